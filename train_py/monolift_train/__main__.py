@@ -1,0 +1,139 @@
+"""``python -m monolift_train``: the training-side stages (monolift-compile calls these).
+
+Exit codes: 0 success, 1 unexpected error, 2 bad input (config, dataset, checkpoint,
+export path): the message names the file and the problem.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from . import checkpoint as ckpt_io
+from . import config as config_mod
+from . import names
+
+EXIT_BAD_INPUT = 2
+
+
+def _cfg(args) -> config_mod.Config:
+    return config_mod.load(args.config)
+
+
+def cmd_synth(args) -> None:
+    from .synth import make_dataset
+    from .train import resolve
+
+    cfg = _cfg(args)
+    out = resolve(args.out or cfg.data.path)
+    make_dataset(out, cfg.model.image_size, cfg.data.synthetic_episodes, cfg.data.synthetic_steps,
+                 args.seed if args.seed is not None else cfg.train.seed, cfg.data.camera)
+    print(f"synthetic dataset: {out}")
+
+
+def cmd_heatmaps(args) -> None:
+    from .data import write_heatmaps
+    from .train import resolve
+
+    cfg = _cfg(args)
+    path = resolve(args.data or cfg.data.path)
+    n = write_heatmaps(path, cfg.data.camera, cfg.data.depth_source)
+    print(f"heatmaps: {n} demos written to {path} (source {cfg.data.depth_source})")
+
+
+def cmd_train(args) -> None:
+    from .train import train
+
+    cfg = _cfg(args)
+    overrides = {}
+    if args.steps is not None:
+        overrides["steps"] = args.steps
+    if args.out_dir is not None:
+        overrides["out_dir"] = args.out_dir
+    if args.device is not None:
+        overrides["device"] = args.device
+    if overrides:
+        cfg = cfg.replace(train=overrides)
+    last = train(cfg, resume=args.resume, fresh=args.fresh, stop_after=args.stop_after)
+    print(f"checkpoint: {last}")
+
+
+def cmd_export(args) -> None:
+    from .export import export
+
+    report = export(_cfg(args), args.out, args.checkpoint)
+    print(json.dumps(report, indent=2))
+
+
+def cmd_params(args) -> None:
+    from .model import MonoLift, format_breakdown, parameter_breakdown
+
+    parts = parameter_breakdown(MonoLift(_cfg(args)))
+    print(json.dumps(parts, indent=2) if args.json else format_breakdown(parts))
+
+
+def cmd_names(args) -> None:
+    print(json.dumps(names.as_dict(), indent=2, sort_keys=True))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m monolift_train", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    def with_config(sp):
+        sp.add_argument("--config", required=True, help="TOML config in models/")
+        return sp
+
+    s = with_config(sub.add_parser("synth", help="write a synthetic dataset in the demo format"))
+    s.add_argument("--out", help="HDF5 path (default: data.path of the config)")
+    s.add_argument("--seed", type=int, help="generator seed (default: train.seed)")
+    s.set_defaults(fn=cmd_synth)
+
+    s = with_config(sub.add_parser("heatmaps", help="add pseudo-coloured depth heatmaps to a dataset"))
+    s.add_argument("--data", help="HDF5 path (default: data.path of the config)")
+    s.set_defaults(fn=cmd_heatmaps)
+
+    s = with_config(sub.add_parser("train", help="train teacher + student (torchrun-aware)"))
+    s.add_argument("--resume", action="store_true", help="continue from OUT_DIR/last.pt if present")
+    s.add_argument("--fresh", action="store_true", help="start over even if OUT_DIR/last.pt exists")
+    s.add_argument("--steps", type=int, help="override train.steps")
+    s.add_argument("--out-dir", help="override train.out_dir")
+    s.add_argument("--device", choices=["auto", "cpu", "cuda"], help="override train.device")
+    s.add_argument("--stop-after", type=int, help="stop after this many steps of this run "
+                   "(checkpoint written); --resume continues")
+    s.set_defaults(fn=cmd_train)
+
+    s = with_config(sub.add_parser("export", help="write DIR/joint.onnx and DIR/golden.npz"))
+    s.add_argument("--checkpoint", help="checkpoint to export (default: fresh weights from the seed)")
+    s.add_argument("--out", required=True, help="output directory")
+    s.set_defaults(fn=cmd_export)
+
+    s = with_config(sub.add_parser("params", help="parameter count per module"))
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=cmd_params)
+
+    s = sub.add_parser("names", help="print the graph / metadata / dataset names as JSON")
+    s.set_defaults(fn=cmd_names)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from .data import DatasetError
+    from .export import ExportError
+
+    try:
+        args.fn(args)
+    except (config_mod.ConfigError, DatasetError, ckpt_io.CheckpointError, ExportError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,300 @@
+"""Demonstrations on disk (robomimic / LIBERO HDF5 layout) and training windows.
+
+Layout written and read here::
+
+    data/                      attrs: monolift_format, camera, action_mean/std/low/high, env
+      demo_<i>/                attrs: num_samples, task, language_instruction
+        actions                (T, A) float32, in the environment's units
+        obs/<camera>_rgb       (T, h, w, 3) uint8, upright
+        obs/<camera>_depth     (T, h, w) float32, metres (simulator depth)
+        obs/<camera>_heatmap   (T, h, w, 3) uint8, written once by the depth stage
+        obs/proprio            (T, P) float32
+
+A LIBERO file uses the same groups (``obs/agentview_rgb``, ``actions``) and keeps its
+instruction in ``data.attrs["problem_info"]`` (JSON); the reader accepts both.
+
+Training windows: the sample for step t of a demo is frames t-H+1 .. t, where indices
+before the first frame repeat frame 0 (names.PAD_REPEAT_FIRST); the runtime pads the same
+way. Targets are the normalised action a_t: (a - action_mean) / action_std.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from . import names
+from .depth import depth_to_heatmap
+
+FORMAT_VERSION = 1
+ACTION_STD_FLOOR = 1e-3  # a constant action dimension normalises to 0, not to inf
+
+
+class DatasetError(ValueError):
+    """A dataset file that cannot be used; the message names the file (and the demo)."""
+
+
+@dataclass
+class Episode:
+    """One demonstration in memory (what a collector produces)."""
+
+    task: str
+    instruction: str
+    rgb: np.ndarray  # (T, h, w, 3) uint8
+    actions: np.ndarray  # (T, A) float32
+    depth: np.ndarray | None = None  # (T, h, w) float32 metres
+    proprio: np.ndarray | None = None  # (T, P) float32
+
+
+def action_stats(actions: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    a = np.concatenate(actions, axis=0).astype(np.float64)
+    return a.mean(0).astype(np.float32), np.maximum(a.std(0), ACTION_STD_FLOOR).astype(np.float32)
+
+
+def write_dataset(path: str | Path, episodes: list[Episode], camera: str, *, env: str,
+                  action_low: np.ndarray, action_high: np.ndarray) -> None:
+    """Write episodes atomically (temp file + rename) with action statistics."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    mean, std = action_stats([e.actions for e in episodes])
+    with h5py.File(tmp, "w", track_order=True) as f:
+        data = f.create_group(names.DS_DATA, track_order=True)
+        data.attrs[names.DS_ATTR_FORMAT] = FORMAT_VERSION
+        data.attrs[names.DS_ATTR_CAMERA] = camera
+        data.attrs["env"] = env
+        data.attrs[names.DS_ATTR_ACTION_MEAN] = mean
+        data.attrs[names.DS_ATTR_ACTION_STD] = std
+        data.attrs[names.DS_ATTR_ACTION_LOW] = np.asarray(action_low, np.float32)
+        data.attrs[names.DS_ATTR_ACTION_HIGH] = np.asarray(action_high, np.float32)
+        for i, ep in enumerate(episodes):
+            _check_episode(ep, f"{path}: episode {i}")
+            g = data.create_group(f"{names.DS_DEMO_PREFIX}{i}")
+            g.attrs[names.DS_ATTR_NUM_SAMPLES] = len(ep.actions)
+            g.attrs[names.DS_ATTR_TASK] = ep.task
+            g.attrs[names.DS_ATTR_INSTRUCTION] = ep.instruction
+            _ds(g, names.DS_ACTIONS, ep.actions.astype(np.float32))
+            obs = g.create_group(names.DS_OBS)
+            _ds(obs, camera + names.DS_RGB_SUFFIX, ep.rgb)
+            if ep.depth is not None:
+                _ds(obs, camera + names.DS_DEPTH_SUFFIX, ep.depth.astype(np.float32))
+            if ep.proprio is not None:
+                _ds(obs, names.DS_PROPRIO, ep.proprio.astype(np.float32))
+    tmp.replace(path)
+
+
+def _ds(group, name, array):
+    # track_times=False: the same data gives the same bytes, run after run.
+    group.create_dataset(name, data=array, compression="lzf", track_times=False)
+
+
+def _check_episode(ep: Episode, where: str) -> None:
+    t = len(ep.actions)
+    if ep.rgb.ndim != 4 or ep.rgb.shape[-1] != 3 or ep.rgb.dtype != np.uint8:
+        raise DatasetError(f"{where}: rgb must be (T, h, w, 3) uint8, got {ep.rgb.shape} {ep.rgb.dtype}")
+    for name, arr in (("rgb", ep.rgb), ("depth", ep.depth), ("proprio", ep.proprio)):
+        if arr is not None and len(arr) != t:
+            raise DatasetError(f"{where}: {name} has {len(arr)} frames but actions has {t} steps")
+
+
+@dataclass
+class Demos:
+    """A dataset file read into memory, frames of all demos concatenated."""
+
+    path: Path
+    camera: str
+    demo_names: list[str]
+    tasks: list[str]  # per demo
+    instructions: list[str]  # per demo
+    offsets: np.ndarray  # (n_demos + 1,) start of each demo in the frame arrays
+    rgb: np.ndarray  # (total, h, w, 3) uint8
+    heatmap: np.ndarray | None  # (total, h, w, 3) uint8
+    actions: np.ndarray  # (total, A) float32, environment units
+    action_mean: np.ndarray
+    action_std: np.ndarray
+    action_low: np.ndarray
+    action_high: np.ndarray
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return int(self.rgb.shape[1]), int(self.rgb.shape[2])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.actions.shape[1])
+
+    def unique_instructions(self) -> list[str]:
+        return sorted(set(self.instructions))
+
+
+def _instruction(path, data, demo, name) -> str:
+    if names.DS_ATTR_INSTRUCTION in demo.attrs:
+        return str(demo.attrs[names.DS_ATTR_INSTRUCTION])
+    if "problem_info" in data.attrs:  # LIBERO keeps it file-wide
+        try:
+            return str(json.loads(data.attrs["problem_info"])["language_instruction"])
+        except (ValueError, KeyError) as e:
+            raise DatasetError(f"{path}: data.attrs['problem_info'] has no language_instruction ({e})") from None
+    raise DatasetError(f"{path}: {name} has no '{names.DS_ATTR_INSTRUCTION}' attribute")
+
+
+def _demo_order(key: str) -> tuple[int, str]:
+    suffix = key[len(names.DS_DEMO_PREFIX):]
+    return (int(suffix), key) if suffix.isdigit() else (1 << 62, key)
+
+
+def read_dataset(path: str | Path, camera: str, tasks: list[str] | None = None,
+                 need_heatmap: bool = False) -> Demos:
+    """Read every demo (of ``tasks``, if given). Problems are :class:`DatasetError`."""
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(f"{path}: dataset not found (run `python -m monolift_train collect` or "
+                           f"`synth` first)")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise DatasetError(f"{path}: not a readable HDF5 file ({e})") from None
+    rgb_key = camera + names.DS_RGB_SUFFIX
+    heat_key = camera + names.DS_HEATMAP_SUFFIX
+    with f:
+        if names.DS_DATA not in f:
+            raise DatasetError(f"{path}: no '{names.DS_DATA}' group (not a robomimic/LIBERO file)")
+        data = f[names.DS_DATA]
+        keys = sorted((k for k in data.keys() if k.startswith(names.DS_DEMO_PREFIX)), key=_demo_order)
+        rgbs, heats, acts = [], [], []
+        demo_names, demo_tasks, demo_instr = [], [], []
+        for key in keys:
+            where = f"{path}: {names.DS_DATA}/{key}"
+            try:
+                g = data[key]
+                task = str(g.attrs.get(names.DS_ATTR_TASK, data.attrs.get(names.DS_ATTR_TASK, "")))
+                if tasks and task not in tasks:
+                    continue
+                obs = g[names.DS_OBS]
+                if rgb_key not in obs:
+                    raise DatasetError(f"{where}: no obs/{rgb_key} (streams: {sorted(obs.keys())})")
+                rgb = obs[rgb_key][()]
+                a = g[names.DS_ACTIONS][()].astype(np.float32)
+                heat = None
+                if need_heatmap:
+                    if heat_key not in obs:
+                        raise DatasetError(f"{where}: no obs/{heat_key}; run the heatmap stage "
+                                           f"(`python -m monolift_train heatmaps`)")
+                    heat = obs[heat_key][()]
+            except DatasetError:
+                raise
+            except (OSError, KeyError, ValueError, RuntimeError) as e:
+                raise DatasetError(f"{where}: unreadable or corrupt ({e})") from None
+            if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
+                raise DatasetError(f"{where}: obs/{rgb_key} must be (T, h, w, 3) uint8, "
+                                   f"got {rgb.shape} {rgb.dtype}")
+            if a.ndim != 2 or len(a) != len(rgb):
+                raise DatasetError(f"{where}: actions {a.shape} and obs/{rgb_key} {rgb.shape} "
+                                   f"differ in length")
+            if heat is not None and heat.shape != rgb.shape:
+                raise DatasetError(f"{where}: obs/{heat_key} {heat.shape} != obs/{rgb_key} {rgb.shape}")
+            if rgbs and (rgb.shape[1:] != rgbs[0].shape[1:] or a.shape[1] != acts[0].shape[1]):
+                raise DatasetError(f"{where}: frame or action shape {rgb.shape[1:]}/{a.shape[1]} "
+                                   f"differs from the first demo's {rgbs[0].shape[1:]}/{acts[0].shape[1]}")
+            rgbs.append(rgb)
+            heats.append(heat)
+            acts.append(a)
+            demo_names.append(key)
+            demo_tasks.append(task)
+            demo_instr.append(_instruction(path, data, g, key))
+        if not rgbs:
+            what = f" for tasks {tasks}" if tasks else ""
+            raise DatasetError(f"{path}: no demos{what}")
+        if names.DS_ATTR_ACTION_MEAN in data.attrs:
+            mean = np.asarray(data.attrs[names.DS_ATTR_ACTION_MEAN], np.float32)
+            std = np.asarray(data.attrs[names.DS_ATTR_ACTION_STD], np.float32)
+        else:  # a foreign file (LIBERO): compute the statistics from what was read
+            mean, std = action_stats(acts)
+        a_dim = acts[0].shape[1]
+        low = np.asarray(data.attrs.get(names.DS_ATTR_ACTION_LOW, -np.ones(a_dim)), np.float32)
+        high = np.asarray(data.attrs.get(names.DS_ATTR_ACTION_HIGH, np.ones(a_dim)), np.float32)
+        if mean.shape != (a_dim,) or std.shape != (a_dim,):
+            raise DatasetError(f"{path}: action statistics have shape {mean.shape}, actions have {a_dim} dims")
+    lengths = [len(a) for a in acts]
+    return Demos(
+        path=path, camera=camera, demo_names=demo_names, tasks=demo_tasks, instructions=demo_instr,
+        offsets=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
+        rgb=np.concatenate(rgbs), heatmap=np.concatenate(heats) if need_heatmap else None,
+        actions=np.concatenate(acts), action_mean=mean, action_std=std,
+        action_low=low, action_high=high,
+    )
+
+
+def write_heatmaps(path: str | Path, camera: str, source: str = "sim") -> int:
+    """The depth stage for simulator depth: add obs/<camera>_heatmap to every demo that
+    lacks one (or has one from another source). Returns how many demos were written."""
+    path = Path(path)
+    depth_key = camera + names.DS_DEPTH_SUFFIX
+    heat_key = camera + names.DS_HEATMAP_SUFFIX
+    if source != "sim":
+        raise DatasetError(f"depth source {source!r} is not available in this build; use 'sim'")
+    written = 0
+    try:
+        f = h5py.File(path, "r+")
+    except OSError as e:
+        raise DatasetError(f"{path}: cannot open for writing heatmaps ({e})") from None
+    with f:
+        for key in sorted(f[names.DS_DATA].keys(), key=_demo_order):
+            obs = f[names.DS_DATA][key][names.DS_OBS]
+            if heat_key in obs and obs[heat_key].attrs.get("source") == source:
+                continue
+            if depth_key not in obs:
+                raise DatasetError(f"{path}: {names.DS_DATA}/{key} has no obs/{depth_key} to make a heatmap from")
+            heat = depth_to_heatmap(obs[depth_key][()])
+            if heat_key in obs:
+                del obs[heat_key]
+            _ds(obs, heat_key, heat)
+            obs[heat_key].attrs["source"] = source
+            written += 1
+    return written
+
+
+class Windows:
+    """Every (demo, step) of a :class:`Demos` as an H-frame training window."""
+
+    def __init__(self, demos: Demos, history: int, embeddings: dict[str, np.ndarray]):
+        self.demos = demos
+        self.history = history
+        starts, steps, demo_of = [], [], []
+        for d in range(len(demos.demo_names)):
+            n = demos.offsets[d + 1] - demos.offsets[d]
+            starts.append(np.full(n, demos.offsets[d]))
+            steps.append(np.arange(n))
+            demo_of.append(np.full(n, d))
+        self.start = np.concatenate(starts)  # (S,) first frame of the sample's demo
+        self.step = np.concatenate(steps)  # (S,) step within the demo
+        self.demo_of = np.concatenate(demo_of)
+        table = demos.unique_instructions()
+        missing = [t for t in table if t not in embeddings]
+        if missing:
+            raise DatasetError(f"{demos.path}: no embedding for instructions {missing}")
+        self.instr_table = np.stack([embeddings[t] for t in table]).astype(np.float32)  # (I, 384)
+        index = {t: i for i, t in enumerate(table)}
+        self.instr_of_demo = np.array([index[t] for t in demos.instructions])
+        self.norm_actions = ((demos.actions - demos.action_mean) / demos.action_std).astype(np.float32)
+
+    def __len__(self) -> int:
+        return len(self.step)
+
+    def frame_indices(self, idx: np.ndarray) -> np.ndarray:
+        """(B,) sample ids -> (B, H) global frame ids, repeating frame 0 before the start."""
+        k = np.arange(-self.history + 1, 1)  # (H,) = -H+1 .. 0
+        t = np.maximum(self.step[idx, None] + k[None, :], 0)
+        return self.start[idx, None] + t
+
+    def batch(self, idx: np.ndarray, need_heatmap: bool):
+        fi = self.frame_indices(idx)
+        rgb = self.demos.rgb[fi]  # (B, H, h, w, 3)
+        heat = self.demos.heatmap[fi] if need_heatmap else None
+        instr = self.instr_table[self.instr_of_demo[self.demo_of[idx]]]  # (B, 384)
+        target = self.norm_actions[self.start[idx] + self.step[idx]]  # (B, A)
+        return rgb, heat, instr, target

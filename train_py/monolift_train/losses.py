@@ -1,0 +1,109 @@
+"""The MonoLift objective: L = L_actor + λs·L_SD + λt·L_TD + λa·L_AD (paper Eqs. 1–4).
+
+One function per term; :func:`monolift_loss` combines them for a variant and returns
+``(loss, parts)`` so every term is logged.
+
+Where gradients stop (``loss.detach_teacher``, default true): in the three distillation
+terms the teacher side is a constant target. The teacher learns only from the expert
+through its own Eq. 1 term; the distillation terms move only the student path. Because the
+encoder, decoder and head are shared, "only the student path" means: gradient reaches the
+shared weights through the student's forward pass, never through the teacher's, and the
+teacher-only fusion attention receives none from distillation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .config import LossConfig
+
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def gaussian_nll(mean: torch.Tensor, std: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Eq. 1, L_actor = -E[log π(a* | o, g)] for a diagonal Gaussian policy.
+
+    mean, std, target: [B, A] (normalised action space). Returns a scalar: the negative
+    log-density summed over the A dimensions, averaged over the batch.
+    """
+    z = (target - mean) / std
+    nll = 0.5 * z.pow(2) + torch.log(std) + _LOG_SQRT_2PI  # (B, A)
+    return nll.sum(-1).mean()
+
+
+def spatial_distillation(f_student: torch.Tensor, f_teacher: torch.Tensor, history: int) -> torch.Tensor:
+    """Eq. 2, L_SD = 1/H Σ_t ‖F_spa,t^S − F_spa,t^T‖².
+
+    f_student, f_teacher: [B*H, N, D] frame-major spatial tokens. F_spa,t is a set of N
+    tokens here, so ‖·‖² is the squared L2 norm over D of each token, averaged over the N
+    tokens (for N = 1 this is Eq. 2 verbatim). Then the mean over the H frames and the batch.
+    """
+    per_token = (f_student - f_teacher).pow(2).sum(-1)  # (B*H, N)
+    per_frame = per_token.mean(-1).reshape(-1, history)  # (B, H)
+    return per_frame.mean(-1).mean()
+
+
+def central_difference(f: torch.Tensor) -> torch.Tensor:
+    """G_t = ∇_t F_t ≈ (F_{t+1} − F_{t−1}) / 2 for the central H−2 steps.
+
+    f: [B, H, D] -> [B, H−2, D]. Requires H >= 3.
+    """
+    if f.shape[1] < 3:
+        raise ValueError(f"central differences need H >= 3 frames, got H = {f.shape[1]}")
+    return 0.5 * (f[:, 2:] - f[:, :-2])
+
+
+def temporal_distillation(tem_student: torch.Tensor, tem_teacher: torch.Tensor) -> torch.Tensor:
+    """Eq. 3, L_TD = 1/(H−2) Σ_{t central} ‖G_t^S − G_t^T‖².
+
+    tem_student, tem_teacher: [B, H, D] decoder outputs at the spatial-token positions
+    (F_tem). ‖·‖² sums over D; the mean runs over the H−2 central steps and the batch.
+    """
+    g_s, g_t = central_difference(tem_student), central_difference(tem_teacher)
+    return (g_s - g_t).pow(2).sum(-1).mean()
+
+
+def action_distillation(mean_t, std_t, mean_s, std_s) -> torch.Tensor:
+    """Eq. 4, L_AD = KL(A^T ‖ A^S) for diagonal Gaussians, closed form:
+
+    KL = Σ_d [ log(σ_S/σ_T) + (σ_T² + (μ_T − μ_S)²) / (2σ_S²) − ½ ].
+    All inputs [B, A]; summed over A, averaged over the batch.
+    """
+    var_s = std_s.pow(2)
+    kl = torch.log(std_s / std_t) + (std_t.pow(2) + (mean_t - mean_s).pow(2)) / (2.0 * var_s) - 0.5
+    return kl.sum(-1).mean()
+
+
+def monolift_loss(out: dict, target: torch.Tensor, lc: LossConfig, history: int):
+    """Total loss for the configured variant.
+
+    out: MonoLift.forward's dict ({"student": ..., "teacher": ...}); target [B, A].
+    Returns (loss, parts) where parts maps each term's name to its (undetached) value.
+    """
+    parts: dict[str, torch.Tensor] = {}
+    loss = target.new_zeros(())
+    s, t = out.get("student"), out.get("teacher")
+    if s is not None:
+        parts["actor_student"] = gaussian_nll(s["mean"], s["std"], target)
+        loss = loss + parts["actor_student"]
+    if t is not None:
+        parts["actor_teacher"] = gaussian_nll(t["mean"], t["std"], target)
+        loss = loss + parts["actor_teacher"]
+    if s is None or t is None:
+        return loss, parts
+
+    def tgt(x: torch.Tensor) -> torch.Tensor:
+        return x.detach() if lc.detach_teacher else x
+
+    if lc.uses_spatial:
+        parts["spatial"] = spatial_distillation(s["spa"], tgt(t["spa"]), history)
+        loss = loss + lc.lambda_spatial * parts["spatial"]
+    if lc.uses_temporal:
+        parts["temporal"] = temporal_distillation(s["tem"], tgt(t["tem"]))
+        loss = loss + lc.lambda_temporal * parts["temporal"]
+    if lc.uses_action:
+        parts["action"] = action_distillation(tgt(t["mean"]), tgt(t["std"]), s["mean"], s["std"])
+        loss = loss + lc.lambda_action * parts["action"]
+    return loss, parts

@@ -1,0 +1,63 @@
+import pytest
+
+from monolift_train import config
+from monolift_train.config import ConfigError, from_dict
+
+from conftest import REPO, tiny_dict, write_toml
+
+
+def test_repo_configs_load():
+    mt15 = config.load(REPO / "models/metaworld-mt15.toml")
+    assert len(mt15.data.tasks) == 15
+    assert mt15.model.image_size == 128 and mt15.model.history == 4
+    qs = config.load(REPO / "models/quickstart.toml")
+    assert qs.data.synthetic and qs.model.image_size == 32
+
+
+def test_unknown_key_names_key_and_file(tmp_path):
+    d = tiny_dict(tmp_path)
+    d["model"]["widht"] = 3
+    p = write_toml(tmp_path / "bad.toml", d)
+    with pytest.raises(ConfigError) as e:
+        config.load(p)
+    assert "model.widht" in str(e.value) and str(p) in str(e.value)
+
+
+def test_unknown_section(tmp_path):
+    d = tiny_dict(tmp_path)
+    d["optimiser"] = {"lr": 1}
+    p = write_toml(tmp_path / "bad.toml", d)
+    with pytest.raises(ConfigError, match="unknown key 'optimiser'"):
+        config.load(p)
+
+
+def test_wrong_type_names_field(tmp_path):
+    d = tiny_dict(tmp_path)
+    d["train"]["steps"] = "many"
+    with pytest.raises(ConfigError, match="train.steps must be int"):
+        from_dict(d, "x.toml")
+
+
+def test_history_below_three_with_temporal_is_an_error(tmp_path):
+    d = tiny_dict(tmp_path, model={"history": 2})
+    with pytest.raises(ConfigError, match="loss.temporal needs model.history >= 3"):
+        from_dict(d, "x.toml")
+    d["loss"] = {"temporal": False}
+    assert from_dict(d, "x.toml").model.history == 2
+    d["loss"] = {"variant": "rgb-only"}  # no teacher: no temporal term, H = 2 is fine
+    assert from_dict(d, "x.toml").loss.uses_temporal is False
+
+
+def test_inconsistent_architecture(tmp_path):
+    with pytest.raises(ConfigError, match="divisible by model.decoder_heads"):
+        from_dict(tiny_dict(tmp_path, model={"decoder_heads": 5}), "x.toml")
+    with pytest.raises(ConfigError, match="divisible by the encoder stride"):
+        from_dict(tiny_dict(tmp_path, model={"image_size": 20}), "x.toml")
+
+
+def test_missing_file_and_bad_toml(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        config.load(tmp_path / "nope.toml")
+    (tmp_path / "broken.toml").write_text("[model\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        config.load(tmp_path / "broken.toml")

@@ -1,0 +1,126 @@
+import h5py
+import numpy as np
+import pytest
+
+from monolift_train import names
+from monolift_train.data import (DatasetError, Episode, Windows, read_dataset, write_dataset,
+                                 write_heatmaps)
+from monolift_train.depth import COLORMAP, depth_to_heatmap
+from monolift_train.synth import make_dataset
+
+
+def _episode(t=5, size=8, task="t", seed=0):
+    g = np.random.default_rng(seed)
+    return Episode(task=task, instruction=f"do {task}",
+                   rgb=g.integers(0, 256, (t, size, size, 3), dtype=np.uint8),
+                   actions=g.standard_normal((t, 4)).astype(np.float32),
+                   depth=g.uniform(0.5, 2.0, (t, size, size)).astype(np.float32),
+                   proprio=g.standard_normal((t, 4)).astype(np.float32))
+
+
+def test_hdf5_round_trip(tmp_path):
+    eps = [_episode(5, task="a", seed=1), _episode(7, task="b", seed=2)]
+    p = tmp_path / "d.hdf5"
+    write_dataset(p, eps, "cam", env="test", action_low=-np.ones(4), action_high=np.ones(4))
+    with h5py.File(p) as f:  # the robomimic / LIBERO layout
+        assert f["data/demo_1/obs/cam_rgb"].shape == (7, 8, 8, 3)
+        assert f["data/demo_0/actions"].shape == (5, 4)
+        assert f["data/demo_0"].attrs["language_instruction"] == "do a"
+    d = read_dataset(p, "cam")
+    assert d.demo_names == ["demo_0", "demo_1"] and d.tasks == ["a", "b"]
+    np.testing.assert_array_equal(d.rgb, np.concatenate([e.rgb for e in eps]))
+    np.testing.assert_array_equal(d.actions, np.concatenate([e.actions for e in eps]))
+    all_a = np.concatenate([e.actions for e in eps]).astype(np.float64)
+    np.testing.assert_allclose(d.action_mean, all_a.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(d.action_std, all_a.std(0), rtol=1e-5)
+    assert read_dataset(p, "cam", tasks=["b"]).tasks == ["b"]
+
+
+def test_same_seed_same_bytes(tmp_path):
+    a, b = tmp_path / "a.hdf5", tmp_path / "b.hdf5"
+    make_dataset(a, 16, 2, 6, seed=3, camera="cam")
+    make_dataset(b, 16, 2, 6, seed=3, camera="cam")
+    assert a.read_bytes() == b.read_bytes()
+
+
+def test_windows_pad_by_repeating_the_first_frame(tmp_path):
+    p = tmp_path / "d.hdf5"
+    write_dataset(p, [_episode(5)], "cam", env="test", action_low=-np.ones(4), action_high=np.ones(4))
+    d = read_dataset(p, "cam")
+    w = Windows(d, history=3, embeddings={"do t": np.ones(384, np.float32)})
+    assert w.frame_indices(np.array([0, 1, 4])).tolist() == [[0, 0, 0], [0, 0, 1], [2, 3, 4]]
+    rgb, _, instr, target = w.batch(np.array([1]), need_heatmap=False)
+    np.testing.assert_array_equal(rgb[0, 0], d.rgb[0])
+    np.testing.assert_array_equal(rgb[0, 2], d.rgb[1])
+    np.testing.assert_allclose(target[0], (d.actions[1] - d.action_mean) / d.action_std, rtol=1e-6)
+
+
+def test_heatmap_on_a_known_ramp():
+    # depth 1, 2, 4 m -> inverse 1, .5, .25 -> normalised 1, 1/3, 0 -> LUT 255, 85, 0
+    depth = np.array([[[1.0, 2.0, 4.0]]], np.float32)
+    heat = depth_to_heatmap(depth)
+    assert heat.shape == (1, 1, 3, 3) and heat.dtype == np.uint8
+    np.testing.assert_array_equal(heat[0, 0], COLORMAP[[255, 85, 0]])
+    # The LUT is the Turbo polynomial: hand-evaluated at x = 0 and x = 1.
+    assert COLORMAP[0].tolist() == [35, 23, 27]
+    assert COLORMAP[255].tolist() == [144, 13, 0]
+    # A constant frame has no relative depth: it maps to index 0.
+    assert (depth_to_heatmap(np.full((1, 2, 2), 3.0)) == COLORMAP[0]).all()
+
+
+def test_heatmap_stage_is_cached(tmp_path):
+    p = tmp_path / "d.hdf5"
+    write_dataset(p, [_episode(4)], "cam", env="test", action_low=-np.ones(4), action_high=np.ones(4))
+    assert write_heatmaps(p, "cam") == 1
+    assert write_heatmaps(p, "cam") == 0  # already there: nothing recomputed
+    d = read_dataset(p, "cam", need_heatmap=True)
+    np.testing.assert_array_equal(d.heatmap, depth_to_heatmap(_episode(4).depth))
+
+
+def test_missing_and_corrupt_files(tmp_path):
+    with pytest.raises(DatasetError, match="dataset not found"):
+        read_dataset(tmp_path / "none.hdf5", "cam")
+    bad = tmp_path / "bad.hdf5"
+    bad.write_bytes(b"not hdf5 at all")
+    with pytest.raises(DatasetError, match="not a readable HDF5"):
+        read_dataset(bad, "cam")
+
+
+def test_truncated_file_names_the_file(tmp_path):
+    p = tmp_path / "d.hdf5"
+    write_dataset(p, [_episode(30, size=32, seed=s) for s in range(3)], "cam", env="test",
+                  action_low=-np.ones(4), action_high=np.ones(4))
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DatasetError) as e:
+        read_dataset(p, "cam")
+    assert str(p) in str(e.value)
+
+
+def test_length_mismatch_and_missing_stream(tmp_path):
+    p = tmp_path / "d.hdf5"
+    write_dataset(p, [_episode(4)], "cam", env="test", action_low=-np.ones(4), action_high=np.ones(4))
+    with h5py.File(p, "r+") as f:
+        del f["data/demo_0/actions"]
+        f["data/demo_0/actions"] = np.zeros((3, 4), np.float32)
+    with pytest.raises(DatasetError, match="demo_0: actions .* differ in length"):
+        read_dataset(p, "cam")
+    with pytest.raises(DatasetError, match="no obs/other_rgb"):
+        read_dataset(p, "other")
+    with pytest.raises(DatasetError, match="frames but actions"):
+        write_dataset(tmp_path / "x.hdf5", [Episode("t", "i", np.zeros((3, 2, 2, 3), np.uint8),
+                                                    np.zeros((4, 4), np.float32))],
+                      "cam", env="t", action_low=-np.ones(4), action_high=np.ones(4))
+
+
+def test_libero_style_instruction(tmp_path):
+    # LIBERO keeps the instruction in data.attrs["problem_info"] and names streams agentview_rgb.
+    p = tmp_path / "libero.hdf5"
+    with h5py.File(p, "w") as f:
+        data = f.create_group("data")
+        data.attrs["problem_info"] = '{"language_instruction": "put the mug on the plate"}'
+        g = data.create_group("demo_0")
+        g["actions"] = np.zeros((3, 7), np.float32)
+        g.create_group("obs")["agentview_rgb"] = np.zeros((3, 4, 4, 3), np.uint8)
+    d = read_dataset(p, "agentview")
+    assert d.instructions == ["put the mug on the plate"] and d.action_dim == 7

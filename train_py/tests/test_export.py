@@ -1,0 +1,103 @@
+import json
+import os
+import subprocess
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+
+from monolift_train import names
+from monolift_train.config import from_dict
+from monolift_train.export import ExportError, export
+from monolift_train.train import train
+
+from conftest import PYTHON, REPO, tiny_dict, write_toml
+
+
+def _run(path, feeds):
+    s = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return dict(zip([o.name for o in s.get_outputs()], s.run(None, {i.name: feeds[i.name] for i in s.get_inputs()})))
+
+
+def test_trained_export_matches_torch(tiny):
+    cfg, tmp = tiny
+    cfg = cfg.replace(train={"steps": 5})
+    last = train(cfg)
+    rep = export(cfg, tmp / "exp", checkpoint=last)
+    model = onnx.load(rep["onnx"])
+    assert [i.name for i in model.graph.input] == [names.RGB, names.DEPTH_HEATMAP, names.INSTRUCTION]
+    assert [o.name for o in model.graph.output] == [*names.STUDENT_OUTPUTS, names.ENCODER_BOUNDARY,
+                                                    *names.TEACHER_OUTPUTS]
+    assert len(model.functions) == 0
+    rgb = model.graph.input[0].type.tensor_type
+    assert rgb.elem_type == onnx.TensorProto.UINT8
+    assert [d.dim_value or d.dim_param for d in rgb.shape.dim] == ["batch", 3, 16, 16, 3]
+    golden = np.load(rep["golden"])
+    got = _run(rep["onnx"], golden)
+    for name in [*names.STUDENT_OUTPUTS, *names.TEACHER_OUTPUTS, names.ENCODER_BOUNDARY]:
+        assert np.abs(got[name] - golden[name]).max() <= 1e-4, name
+    meta = {p.key: p.value for p in model.metadata_props}
+    assert meta[names.META_HISTORY] == "3" and meta[names.META_IMAGE_SIZE] == "16,16"
+    assert meta[names.META_ACTION_DIM] == "4" and meta[names.META_TRAIN_STEP] == "5"
+    assert json.loads(meta[names.META_CONFIG])["model"]["d_model"] == 32
+    assert len(json.loads(meta[names.META_ACTION_STD])) == 4
+    table = json.loads(meta[names.META_INSTRUCTIONS])
+    assert sorted(table) == ["reach the blue block", "reach the red block"]
+    assert all(len(v) == 384 for v in table.values())
+
+
+def test_student_outputs_do_not_depend_on_depth(tiny):
+    cfg, tmp = tiny
+    rep = export(cfg, tmp / "exp")  # fresh weights
+    golden = dict(np.load(rep["golden"]))
+    a = _run(rep["onnx"], golden)
+    golden[names.DEPTH_HEATMAP] = 255 - golden[names.DEPTH_HEATMAP]
+    b = _run(rep["onnx"], golden)
+    np.testing.assert_array_equal(a[names.STUDENT_ACTION_MEAN], b[names.STUDENT_ACTION_MEAN])
+    assert not np.allclose(a[names.TEACHER_ACTION_MEAN], b[names.TEACHER_ACTION_MEAN])
+
+
+def test_batch_axis_is_dynamic(tiny):
+    cfg, tmp = tiny
+    rep = export(cfg, tmp / "exp")
+    g = np.load(rep["golden"])
+    one = {k: g[k][:1] for k in (names.RGB, names.DEPTH_HEATMAP, names.INSTRUCTION)}
+    got = _run(rep["onnx"], one)
+    np.testing.assert_allclose(got[names.STUDENT_ACTION_MEAN], g[names.STUDENT_ACTION_MEAN][:1], atol=1e-5)
+
+
+@pytest.mark.parametrize("variant,inputs,outputs", [
+    ("rgb-only", [names.RGB, names.INSTRUCTION], [*names.STUDENT_OUTPUTS, names.ENCODER_BOUNDARY]),
+    ("rgbd", [names.RGB, names.DEPTH_HEATMAP, names.INSTRUCTION], list(names.TEACHER_OUTPUTS)),
+])
+def test_variant_graphs(tmp_path, variant, inputs, outputs):
+    cfg = from_dict(tiny_dict(tmp_path, loss={"variant": variant}))
+    rep = export(cfg, tmp_path / "exp")
+    m = onnx.load(rep["onnx"])
+    assert [i.name for i in m.graph.input] == inputs
+    assert [o.name for o in m.graph.output] == outputs
+    g = np.load(rep["golden"])
+    got = _run(rep["onnx"], g)
+    for name in outputs:
+        assert np.abs(got[name] - g[name]).max() <= 1e-4
+
+
+def test_export_into_a_read_only_place_is_a_clear_error(tmp_path):
+    cfg = from_dict(tiny_dict(tmp_path))
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    with pytest.raises(ExportError, match="cannot create the export directory"):
+        export(cfg, blocker / "sub")
+    cfg_path = write_toml(tmp_path / "c.toml", tiny_dict(tmp_path))
+    env = {**os.environ, "PYTHONPATH": str(REPO / "train_py")}
+    r = subprocess.run([PYTHON, "-m", "monolift_train", "export", "--config", str(cfg_path), "--out",
+                        "/proc/monolift-export"], env=env, capture_output=True, text=True)
+    assert r.returncode == 2 and "/proc/monolift-export" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_names_cli_lists_the_contract():
+    env = {**os.environ, "PYTHONPATH": str(REPO / "train_py")}
+    r = subprocess.run([PYTHON, "-m", "monolift_train", "names"], env=env, capture_output=True, text=True)
+    d = json.loads(r.stdout)
+    assert d["RGB"] == "rgb" and d["ENCODER_BOUNDARY"] == names.ENCODER_BOUNDARY
