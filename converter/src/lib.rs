@@ -1,1 +1,33 @@
-//! placeholder
+//! monolift-converter: the compiler behind `monolift-compile`. A joint teacher+student
+//! ONNX graph goes in; a small, verified, hashed student artifact comes out.
+//!
+//! Map of the crate (each module may import only those above it):
+//! - [`error`]: the error enum and the documented exit codes;
+//! - [`contract`]: tensor names and metadata keys shared with `train_py` (checked against
+//!   the Python module by a test);
+//! - [`proto`]: decode/encode with generated ONNX protobuf types (why these: see there);
+//! - [`graph`]: a read-only index over a graph (producers, reads, topological order);
+//! - [`validate`]: checks on untrusted models (cycles, dangling reads, tensor sizes,
+//!   external data);
+//! - [`inspect`]: the interface/ops/parameters/dependencies report;
+//! - [`passes`]: the rewrites — `strip` (dead code towards chosen outputs), `split`
+//!   (encoder | temporal at the boundary), `shapes` (declared shapes);
+//! - [`package`]: the artifact directory and its manifest;
+//! - [`verify`]: numerical check of an artifact against the export's golden samples,
+//!   through the runtime crate's tract backend.
+//!
+//! All rewrites operate on the protobuf messages themselves (`onnx_protobuf` types): they
+//! are the one internal form, so whatever a pass does not touch is written back as read.
+
+pub mod contract;
+pub mod error;
+pub mod graph;
+pub mod inspect;
+pub mod package;
+pub mod passes;
+pub mod pipeline;
+pub mod proto;
+pub mod validate;
+pub mod verify;
+
+pub use error::{Error, Result};

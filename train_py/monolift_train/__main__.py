@@ -32,6 +32,29 @@ def cmd_synth(args) -> None:
     print(f"synthetic dataset: {out}")
 
 
+def cmd_data(args) -> None:
+    """The data stage of a config: the synthetic generator or the simulator collector,
+    then heatmaps when the variant has a teacher."""
+    from .data import write_heatmaps
+    from .train import resolve
+
+    cfg = _cfg(args)
+    out = resolve(cfg.data.path)
+    if cfg.data.synthetic:
+        from .synth import make_dataset
+
+        make_dataset(out, cfg.model.image_size, cfg.data.synthetic_episodes, cfg.data.synthetic_steps,
+                     cfg.train.seed, cfg.data.camera)
+        print(f"data: synthetic dataset {out}")
+    else:
+        from .collect import collect_config
+
+        collect_config(cfg, out)
+    if cfg.loss.has_teacher:
+        n = write_heatmaps(out, cfg.data.camera, cfg.data.depth_source)
+        print(f"data: heatmaps written for {n} demos")
+
+
 def cmd_heatmaps(args) -> None:
     from .data import write_heatmaps
     from .train import resolve
@@ -90,6 +113,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="HDF5 path (default: data.path of the config)")
     s.add_argument("--seed", type=int, help="generator seed (default: train.seed)")
     s.set_defaults(fn=cmd_synth)
+
+    s = with_config(sub.add_parser("data", help="make the config's dataset (synthetic or collected) "
+                                   "and its heatmaps"))
+    s.set_defaults(fn=cmd_data)
 
     s = with_config(sub.add_parser("heatmaps", help="add pseudo-coloured depth heatmaps to a dataset"))
     s.add_argument("--data", help="HDF5 path (default: data.path of the config)")

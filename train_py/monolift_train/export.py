@@ -172,6 +172,12 @@ def export(cfg: Config, out_dir: str | Path, checkpoint: str | Path | None = Non
         if cfg.loss.has_student:
             meta[names.META_ENCODER_BOUNDARY] = names.ENCODER_BOUNDARY
             meta[names.META_BOUNDARY_LAYOUT] = "frame-major [B*H, N, D]: row b*H + t is frame t of sample b"
+        if cfg.loss.has_student:  # the tracer leaves N and D symbolic; they are fixed
+            out = next(o for o in proto.graph.output if o.name == names.ENCODER_BOUNDARY)
+            dims = out.type.tensor_type.shape.dim
+            for d, size in zip(dims[1:], (cfg.model.tokens_per_frame, cfg.model.d_model)):
+                d.Clear()
+                d.dim_value = size
         del proto.metadata_props[:]
         for k, v in meta.items():
             proto.metadata_props.add(key=k, value=v)

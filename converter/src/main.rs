@@ -1,0 +1,207 @@
+//! monolift-compile: flags -> settings -> library call -> report. Exit codes are
+//! documented in `--help` (see `error::exit`).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use monolift_converter::error::exit;
+use monolift_converter::{inspect, package, passes, pipeline, proto, validate, verify, Error};
+
+const AFTER_HELP: &str = "\
+Exit codes: 0 ok; 1 internal error; 2 bad input (unreadable, oversized or invalid ONNX,
+unknown output, missing metadata); 3 verification failed (numbers or hashes); 4 cannot
+write the output, or it would overwrite the input; 5 a pipeline stage failed.";
+
+/// The MonoLift compiler: strips the teacher from a joint teacher+student ONNX graph,
+/// splits the student for streaming, verifies it and packages a hashed edge artifact.
+#[derive(Parser)]
+#[command(name = "monolift-compile", version, after_help = AFTER_HELP)]
+struct Cli {
+    /// Refuse ONNX inputs larger than this many bytes.
+    #[arg(long, global = true, default_value_t = proto::DEFAULT_MAX_BYTES)]
+    max_bytes: u64,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Inputs, outputs, ops, parameters, opsets, metadata and, for every output, the graph
+    /// inputs it depends on.
+    Inspect {
+        model: PathBuf,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Keep exactly what the named outputs need; report what went.
+    Strip {
+        model: PathBuf,
+        /// Outputs to keep, comma-separated (graph outputs or typed intermediate tensors).
+        #[arg(long, value_delimiter = ',', required = true)]
+        outputs: Vec<String>,
+        #[arg(short = 'o', long = "out")]
+        out: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Cut a student at the encoder boundary into encoder.onnx (one frame) and
+    /// temporal.onnx (H frames' tokens + instruction -> action).
+    Split {
+        model: PathBuf,
+        /// Boundary tensor (default: the model's monolift.encoder_boundary metadata).
+        #[arg(long)]
+        boundary: Option<String>,
+        /// Outputs of the temporal part (default: the student action mean and std).
+        #[arg(long, value_delimiter = ',')]
+        outputs: Vec<String>,
+        /// Axis of the encoder inputs that holds frames; fixed to 1 in encoder.onnx.
+        #[arg(long, default_value_t = 1)]
+        frame_axis: usize,
+        /// Output directory for encoder.onnx and temporal.onnx.
+        #[arg(short = 'o', long = "out")]
+        out: PathBuf,
+    },
+    /// Write the edge artifact (student.onnx, encoder.onnx, temporal.onnx, manifest.json)
+    /// from a joint export, atomically.
+    Package {
+        joint: PathBuf,
+        #[arg(short = 'o', long = "out")]
+        out: PathBuf,
+        /// Verify against this golden.npz before finishing (default: beside the joint model).
+        #[arg(long)]
+        golden: Option<PathBuf>,
+        /// Skip verification.
+        #[arg(long)]
+        no_verify: bool,
+    },
+    /// Run golden.npz through an artifact with tract: max |diff| <= tolerance against the
+    /// torch outputs, and the streaming pair equal to the full-window student.
+    Verify {
+        artifact: PathBuf,
+        /// Golden samples (default: ARTIFACT/../golden.npz).
+        #[arg(long)]
+        golden: Option<PathBuf>,
+        #[arg(long, default_value_t = 1e-4)]
+        tolerance: f32,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The whole pipeline for a config: Python setup, data, train, export, then package and
+    /// verify; stages whose outputs are up to date are skipped. Leaves OUT/joint.onnx,
+    /// OUT/golden.npz and the artifact in OUT/artifact/.
+    Build {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn load(path: &PathBuf, max: u64) -> Result<onnx_protobuf::ModelProto, Error> {
+    let m = proto::read_model(path, max)?;
+    validate::validate(&m, path.parent())?;
+    Ok(m)
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.cmd {
+        Cmd::Inspect { model, json } => {
+            let m = load(&model, cli.max_bytes)?;
+            let r = inspect::inspect(&m)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                print!("{}", inspect::render_text(&r));
+            }
+        }
+        Cmd::Strip { model, outputs, out, json } => {
+            let mut m = load(&model, cli.max_bytes)?;
+            let rep = passes::strip::strip(&mut m, &outputs)?;
+            proto::write_model(&m, &out, Some(&model))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rep)?);
+            } else {
+                println!(
+                    "{} -> {}: kept {} nodes; removed {} nodes {:?}, {} initializers, {} parameters, inputs {:?}, outputs {:?}, {} value_info, opsets {:?}, functions {:?}",
+                    model.display(), out.display(), rep.kept_nodes, rep.removed_nodes, rep.removed_ops, rep.removed_initializers,
+                    rep.removed_parameters, rep.removed_inputs, rep.removed_outputs, rep.removed_value_info, rep.removed_opsets, rep.removed_functions
+                );
+            }
+        }
+        Cmd::Split { model, boundary, outputs, frame_axis, out } => {
+            let m = load(&model, cli.max_bytes)?;
+            let boundary = match boundary {
+                Some(b) => b,
+                None => package::ExportMeta::read(&m)?
+                    .boundary
+                    .context("no --boundary given and the model has no encoder-boundary metadata")?,
+            };
+            let outputs = if outputs.is_empty() {
+                vec![monolift_converter::contract::STUDENT_ACTION_MEAN.into(), monolift_converter::contract::STUDENT_ACTION_STD.into()]
+            } else {
+                outputs
+            };
+            let (enc, tmp, rep) = passes::split::split(&m, &boundary, &outputs, frame_axis)?;
+            std::fs::create_dir_all(&out).map_err(|source| Error::Write { path: out.clone(), source })?;
+            proto::write_model(&enc, &out.join(package::ENCODER_FILE), Some(&model))?;
+            proto::write_model(&tmp, &out.join(package::TEMPORAL_FILE), Some(&model))?;
+            println!("{}", serde_json::to_string_pretty(&rep)?);
+        }
+        Cmd::Package { joint, out, golden, no_verify } => {
+            let root = pipeline::find_root().unwrap_or_else(|| PathBuf::from("."));
+            let opts = package::PackageOptions { git_commit: pipeline::git_commit(&root), max_bytes: cli.max_bytes };
+            let rep = package::package(&joint, &out, &opts)?;
+            println!("{}", serde_json::to_string_pretty(&rep)?);
+            if !no_verify {
+                let golden = golden.unwrap_or_else(|| joint.with_file_name("golden.npz"));
+                report_verify(verify::verify(&out, &golden, 1e-4)?, false)?;
+            }
+        }
+        Cmd::Verify { artifact, golden, tolerance, json } => {
+            let golden = golden.unwrap_or_else(|| artifact.join("..").join("golden.npz"));
+            report_verify(verify::verify(&artifact, &golden, tolerance)?, json)?;
+        }
+        Cmd::Build { config, out } => {
+            let root = pipeline::find_root().context("cannot find the repository root (set MONOLIFT_ROOT)")?;
+            let opts = pipeline::BuildOptions {
+                python: pipeline::default_python(&root),
+                git_commit: pipeline::git_commit(&root),
+                config: std::path::absolute(&config)?,
+                out: std::path::absolute(&out)?,
+                root,
+                max_bytes: cli.max_bytes,
+            };
+            pipeline::build(&opts)?;
+        }
+    }
+    Ok(())
+}
+
+fn report_verify(rep: verify::VerifyReport, json: bool) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rep)?);
+    } else {
+        for c in &rep.checks {
+            println!("{:<44} max |diff| {:.3e}  tolerance {:.0e}  {}", c.what, c.max_abs_diff, c.tolerance, if c.ok { "ok" } else { "FAILED" });
+        }
+    }
+    if !rep.ok {
+        return Err(Error::Verify(format!("{} of {} checks over tolerance", rep.checks.iter().filter(|c| !c.ok).count(), rep.checks.len())).into());
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::from(exit::OK as u8),
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            let code = e.downcast_ref::<Error>().map(Error::exit_code).unwrap_or(exit::INTERNAL);
+            ExitCode::from(code as u8)
+        }
+    }
+}

@@ -1,0 +1,289 @@
+//! `package`: the edge artifact directory.
+//!
+//! ```text
+//! ARTIFACT/student.onnx    full-window student (rgb + instruction -> action mean, std)
+//! ARTIFACT/encoder.onnx    per-frame encoder (one frame -> spatial tokens)
+//! ARTIFACT/temporal.onnx   H frames' tokens + instruction -> action mean, std
+//! ARTIFACT/manifest.json   everything the runtime needs, sha256 of every file
+//! ```
+//! Written into a temporary directory beside the target and renamed into place, so a
+//! reader sees the old artifact or the new one, never a mix.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use onnx_protobuf::type_proto::Value as TypeValue;
+use onnx_protobuf::{ModelProto, ValueInfoProto};
+use monolift_runtime::artifact::sha256_bytes;
+use monolift_runtime::manifest::{
+    ActionSpec, Dim, FileEntry, ImageSpec, Manifest, ModelSpec, Models, Provenance, TensorNames, TensorSpec,
+    FORMAT_VERSION, MANIFEST_FILE,
+};
+use monolift_runtime::tensor::DType;
+use serde::Serialize;
+
+use crate::contract as c;
+use crate::error::{Error, Result};
+use crate::inspect::parameters;
+use crate::passes::split::{split, SplitReport};
+use crate::passes::strip::{strip, StripReport};
+use crate::proto;
+
+pub const STUDENT_FILE: &str = "student.onnx";
+pub const ENCODER_FILE: &str = "encoder.onnx";
+pub const TEMPORAL_FILE: &str = "temporal.onnx";
+
+/// The metadata the export recorded, parsed.
+#[derive(Debug, Clone)]
+pub struct ExportMeta {
+    pub variant: String,
+    pub config_sha256: String,
+    pub history: usize,
+    pub image: (u32, u32),
+    pub action: ActionSpec,
+    pub boundary: Option<String>,
+    pub train_step: u64,
+    pub padding: String,
+    pub control_rate_hz: f64,
+    pub instructions: BTreeMap<String, Vec<f32>>,
+}
+
+fn meta_map(m: &ModelProto) -> BTreeMap<&str, &str> {
+    m.metadata_props.iter().map(|p| (p.key.as_str(), p.value.as_str())).collect()
+}
+
+fn get<'a>(meta: &BTreeMap<&str, &'a str>, key: &str) -> Result<&'a str> {
+    meta.get(key).copied().ok_or_else(|| Error::Metadata { key: key.into(), detail: "missing (was the model exported by monolift_train?)".into() })
+}
+
+fn parse<T: std::str::FromStr>(meta: &BTreeMap<&str, &str>, key: &str) -> Result<T> {
+    let v = get(meta, key)?;
+    v.trim().parse().map_err(|_| Error::Metadata { key: key.into(), detail: format!("cannot parse {v:?}") })
+}
+
+fn json<T: serde::de::DeserializeOwned>(meta: &BTreeMap<&str, &str>, key: &str) -> Result<T> {
+    serde_json::from_str(get(meta, key)?).map_err(|e| Error::Metadata { key: key.into(), detail: e.to_string() })
+}
+
+impl ExportMeta {
+    pub fn read(m: &ModelProto) -> Result<ExportMeta> {
+        let meta = meta_map(m);
+        let format: u32 = parse(&meta, c::META_FORMAT)?;
+        if format != c::FORMAT_VERSION {
+            return Err(Error::Metadata { key: c::META_FORMAT.into(), detail: format!("contract version {format}, this compiler reads {}", c::FORMAT_VERSION) });
+        }
+        let size = get(&meta, c::META_IMAGE_SIZE)?;
+        let image = size
+            .split_once(',')
+            .and_then(|(h, w)| Some((h.trim().parse().ok()?, w.trim().parse().ok()?)))
+            .ok_or_else(|| Error::Metadata { key: c::META_IMAGE_SIZE.into(), detail: format!("expected \"h,w\", got {size:?}") })?;
+        let dim: usize = parse(&meta, c::META_ACTION_DIM)?;
+        let action = ActionSpec {
+            dim,
+            mean: json(&meta, c::META_ACTION_MEAN)?,
+            std: json(&meta, c::META_ACTION_STD)?,
+            low: json(&meta, c::META_ACTION_LOW)?,
+            high: json(&meta, c::META_ACTION_HIGH)?,
+        };
+        for (key, v) in [(c::META_ACTION_MEAN, &action.mean), (c::META_ACTION_STD, &action.std), (c::META_ACTION_LOW, &action.low), (c::META_ACTION_HIGH, &action.high)] {
+            if v.len() != dim {
+                return Err(Error::Metadata { key: key.into(), detail: format!("{} entries, action_dim is {dim}", v.len()) });
+            }
+        }
+        Ok(ExportMeta {
+            variant: get(&meta, c::META_VARIANT)?.to_string(),
+            config_sha256: get(&meta, c::META_CONFIG_HASH)?.to_string(),
+            history: parse(&meta, c::META_HISTORY)?,
+            image,
+            action,
+            boundary: meta.get(c::META_ENCODER_BOUNDARY).map(|s| s.to_string()),
+            train_step: parse(&meta, c::META_TRAIN_STEP)?,
+            padding: get(&meta, c::META_PAD_MODE)?.to_string(),
+            control_rate_hz: parse(&meta, c::META_CONTROL_RATE)?,
+            instructions: json(&meta, c::META_INSTRUCTIONS)?,
+        })
+    }
+}
+
+fn dtype_of(v: &ValueInfoProto) -> Result<DType> {
+    let et = match v.type_.as_ref().and_then(|t| t.value.as_ref()) {
+        Some(TypeValue::TensorType(tt)) => tt.elem_type,
+        _ => return Err(Error::Invalid(format!("'{}' is not a tensor", v.name))),
+    };
+    match et {
+        1 => Ok(DType::Float32),
+        2 => Ok(DType::Uint8),
+        7 => Ok(DType::Int64),
+        other => Err(Error::Invalid(format!("'{}' has element type {other}; the runtime takes float32, uint8, int64", v.name))),
+    }
+}
+
+fn tensor_spec(v: &ValueInfoProto) -> Result<TensorSpec> {
+    use onnx_protobuf::tensor_shape_proto::dimension::Value as D;
+    let shape = match v.type_.as_ref().and_then(|t| t.value.as_ref()) {
+        Some(TypeValue::TensorType(tt)) => tt
+            .shape
+            .as_ref()
+            .map(|s| {
+                s.dim
+                    .iter()
+                    .map(|d| match &d.value {
+                        Some(D::DimValue(n)) if *n >= 0 => Dim::Fixed(*n as u64),
+                        Some(D::DimParam(p)) => Dim::Symbol(p.clone()),
+                        _ => Dim::Symbol("?".into()),
+                    })
+                    .collect()
+            })
+            .unwrap_or_default(),
+        _ => vec![],
+    };
+    Ok(TensorSpec { name: v.name.clone(), dtype: dtype_of(v)?, shape })
+}
+
+pub fn model_spec(m: &ModelProto, file: &str) -> Result<ModelSpec> {
+    let g = m.graph.as_ref().ok_or_else(|| Error::Invalid("the model has no graph".into()))?;
+    let inits: std::collections::HashSet<&str> = g.initializer.iter().map(|t| t.name.as_str()).collect();
+    Ok(ModelSpec {
+        file: file.into(),
+        inputs: g.input.iter().filter(|i| !inits.contains(i.name.as_str())).map(tensor_spec).collect::<Result<_>>()?,
+        outputs: g.output.iter().map(tensor_spec).collect::<Result<_>>()?,
+        parameters: parameters(m).total,
+    })
+}
+
+/// The student and its streaming pair, cut from a joint export.
+pub struct StudentGraphs {
+    pub student: ModelProto,
+    pub encoder: ModelProto,
+    pub temporal: ModelProto,
+    pub strip: StripReport,
+    pub split: SplitReport,
+}
+
+/// Strip the teacher from `joint` and split the student at the boundary.
+pub fn student_graphs(joint: &ModelProto, meta: &ExportMeta) -> Result<StudentGraphs> {
+    let outs = vec![c::STUDENT_ACTION_MEAN.to_string(), c::STUDENT_ACTION_STD.to_string()];
+    let boundary = meta.boundary.clone().ok_or_else(|| Error::Metadata {
+        key: c::META_ENCODER_BOUNDARY.into(),
+        detail: format!("missing: the '{}' export has no student", meta.variant),
+    })?;
+    let mut student = joint.clone();
+    let mut with_boundary = outs.clone();
+    with_boundary.push(boundary.clone());
+    // First keep the boundary too, so split can find its type; then the deployable model.
+    strip(&mut student, &with_boundary)?;
+    let (encoder, temporal, split_rep) = split(&student, &boundary, &outs, 1)?;
+    let mut full = joint.clone();
+    let strip_rep = strip(&mut full, &outs)?;
+    Ok(StudentGraphs { student: full, encoder, temporal, strip: strip_rep, split: split_rep })
+}
+
+#[derive(Debug, Serialize)]
+pub struct PackageReport {
+    pub artifact: PathBuf,
+    pub strip: StripReport,
+    pub split: SplitReport,
+    pub parameters: BTreeMap<String, u64>,
+    pub files: BTreeMap<String, FileEntry>,
+}
+
+pub struct PackageOptions {
+    pub git_commit: String,
+    pub max_bytes: u64,
+}
+
+/// Compile `joint_path` into the artifact directory `out`.
+pub fn package(joint_path: &Path, out: &Path, opts: &PackageOptions) -> Result<PackageReport> {
+    let joint_bytes = std::fs::read(joint_path).map_err(|source| Error::Read { path: joint_path.into(), source })?;
+    if joint_bytes.len() as u64 > opts.max_bytes {
+        return Err(Error::TooLarge { path: joint_path.into(), bytes: joint_bytes.len() as u64, cap: opts.max_bytes });
+    }
+    let joint = proto::decode(&joint_bytes, joint_path)?;
+    crate::validate::validate(&joint, joint_path.parent())?;
+    let meta = ExportMeta::read(&joint)?;
+    if let (Ok(o), Ok(i)) = (out.canonicalize(), joint_path.canonicalize()) {
+        if i.starts_with(&o) {
+            return Err(Error::WouldOverwriteInput { path: out.into() });
+        }
+    }
+    let sg = student_graphs(&joint, &meta)?;
+
+    let mut files: Vec<(&str, Vec<u8>)> = vec![
+        (STUDENT_FILE, proto::encode(&sg.student)?),
+        (ENCODER_FILE, proto::encode(&sg.encoder)?),
+        (TEMPORAL_FILE, proto::encode(&sg.temporal)?),
+    ];
+    let full = model_spec(&sg.student, STUDENT_FILE)?;
+    let encoder = model_spec(&sg.encoder, ENCODER_FILE)?;
+    let temporal = model_spec(&sg.temporal, TEMPORAL_FILE)?;
+    let mut parameters = BTreeMap::new();
+    parameters.insert("student".to_string(), full.parameters);
+    parameters.insert("encoder".to_string(), encoder.parameters);
+    parameters.insert("temporal".to_string(), temporal.parameters);
+    let file_entries: BTreeMap<String, FileEntry> = files
+        .iter()
+        .map(|(n, b)| (n.to_string(), FileEntry { sha256: sha256_bytes(b), bytes: b.len() as u64 }))
+        .collect();
+    let manifest = Manifest {
+        format_version: FORMAT_VERSION,
+        target: "student".into(),
+        models: Models { full, encoder: Some(encoder), temporal: Some(temporal) },
+        tensors: TensorNames {
+            rgb: c::RGB.into(),
+            instruction: c::INSTRUCTION.into(),
+            action_mean: c::STUDENT_ACTION_MEAN.into(),
+            action_std: c::STUDENT_ACTION_STD.into(),
+            boundary: meta.boundary.clone(),
+        },
+        image: ImageSpec { height: meta.image.0, width: meta.image.1, channels: 3 },
+        history: meta.history,
+        history_padding: meta.padding.clone(),
+        action: meta.action.clone(),
+        control_rate_hz: meta.control_rate_hz,
+        instruction_dim: 384,
+        instructions: meta.instructions.clone(),
+        files: file_entries.clone(),
+        provenance: Provenance {
+            config_sha256: meta.config_sha256.clone(),
+            git_commit: opts.git_commit.clone(),
+            train_step: meta.train_step,
+            variant: meta.variant.clone(),
+            source_sha256: sha256_bytes(&joint_bytes),
+            compiler: format!("monolift-compile {}", env!("CARGO_PKG_VERSION")),
+        },
+    };
+    let text = serde_json::to_vec_pretty(&manifest).map_err(|e| Error::Invalid(e.to_string()))?;
+    files.push((MANIFEST_FILE, text));
+    write_dir_atomic(out, &files)?;
+    Ok(PackageReport { artifact: out.into(), strip: sg.strip, split: sg.split, parameters, files: file_entries })
+}
+
+/// Write `files` into a fresh directory and move it to `out` (replacing an old one).
+pub fn write_dir_atomic(out: &Path, files: &[(&str, Vec<u8>)]) -> Result<()> {
+    let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let werr = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| Error::Write { path, source }
+    };
+    std::fs::create_dir_all(parent).map_err(werr(parent))?;
+    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "artifact".into());
+    let tmp = parent.join(format!(".{name}.{}.tmp", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir(&tmp).map_err(werr(&tmp))?;
+    let result = (|| {
+        for (n, bytes) in files {
+            std::fs::write(tmp.join(n), bytes).map_err(werr(&tmp.join(n)))?;
+        }
+        let old = parent.join(format!(".{name}.{}.old", std::process::id()));
+        if out.exists() {
+            std::fs::rename(out, &old).map_err(werr(out))?;
+        }
+        std::fs::rename(&tmp, out).map_err(werr(out))?;
+        let _ = std::fs::remove_dir_all(&old);
+        Ok(())
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    result
+}

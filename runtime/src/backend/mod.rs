@@ -1,0 +1,83 @@
+//! Inference backends behind one trait. `tract` (pure Rust, default) is always built;
+//! `ort` (onnxruntime, loaded at run time from `ORT_DYLIB_PATH`) with the cargo feature
+//! `ort`.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use crate::manifest::{Dim, ModelSpec};
+use crate::tensor::Tensor;
+
+pub mod tract;
+#[cfg(feature = "ort")]
+pub mod ort;
+
+#[derive(Debug, thiserror::Error)]
+pub enum BackendError {
+    #[error("{path}: {backend} could not load the model: {detail}")]
+    Load { backend: &'static str, path: String, detail: String },
+    #[error("{backend}: inference failed: {detail}")]
+    Run { backend: &'static str, detail: String },
+    #[error("backend '{0}' is not in this build (rebuild monolift-runtime with `--features {0}`)")]
+    NotBuilt(&'static str),
+    #[error("{0}")]
+    Shape(String),
+}
+
+/// One loaded model. `run` takes the inputs in the order of the model's `ModelSpec`
+/// and returns its outputs in the spec's order.
+pub trait Backend: Send {
+    fn name(&self) -> &'static str;
+    fn run(&mut self, inputs: Vec<Tensor>) -> Result<Vec<Tensor>, BackendError>;
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum BackendKind {
+    /// tract-onnx: pure Rust, no native library.
+    Tract,
+    /// onnxruntime through the `ort` crate, from ORT_DYLIB_PATH (cargo feature `ort`).
+    Ort,
+}
+
+#[derive(Clone, Debug)]
+pub struct BackendOptions {
+    /// Intra-op threads; 1 = single-threaded.
+    pub threads: usize,
+}
+
+impl Default for BackendOptions {
+    fn default() -> Self {
+        BackendOptions { threads: 1 }
+    }
+}
+
+/// Concrete shape of a spec with its symbols bound (e.g. batch = 1, frames = H).
+pub fn concrete_shape(dims: &[Dim], symbols: &HashMap<String, usize>) -> Result<Vec<usize>, BackendError> {
+    dims.iter()
+        .map(|d| match d {
+            Dim::Fixed(n) => Ok(*n as usize),
+            Dim::Symbol(s) => symbols
+                .get(s)
+                .copied()
+                .ok_or_else(|| BackendError::Shape(format!("no value for the symbolic dimension '{s}'"))),
+        })
+        .collect()
+}
+
+/// Load `path` (described by `spec`) with the chosen backend, with `symbols` fixing
+/// every symbolic input dimension so the backend can plan for one shape.
+pub fn load(
+    kind: BackendKind,
+    path: &Path,
+    spec: &ModelSpec,
+    symbols: &HashMap<String, usize>,
+    opts: &BackendOptions,
+) -> Result<Box<dyn Backend>, BackendError> {
+    match kind {
+        BackendKind::Tract => Ok(Box::new(tract::TractBackend::load(path, spec, symbols, opts)?)),
+        #[cfg(feature = "ort")]
+        BackendKind::Ort => Ok(Box::new(ort::OrtBackend::load(path, spec, symbols, opts)?)),
+        #[cfg(not(feature = "ort"))]
+        BackendKind::Ort => Err(BackendError::NotBuilt("ort")),
+    }
+}

@@ -1,0 +1,103 @@
+//! tract-onnx backend. The model is optimised once for the concrete input shapes; one
+//! `SimpleState` is kept and reused across steps. With `threads > 1` matrix products run
+//! on a private rayon pool (tract-linalg's `multithread-mm` executor).
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use tract_onnx::prelude::{
+    self as tp, Datum, Framework, InferenceFact, InferenceModelExt, IntoTValue, IntoTensor, TValue, TVec,
+};
+use tract_onnx::tract_core::model::typed::TypedSimpleState;
+use tract_onnx::tract_core::runtime::RunOptions;
+
+use super::{concrete_shape, Backend, BackendError, BackendOptions};
+use crate::manifest::ModelSpec;
+use crate::tensor::{DType, Tensor, TensorData};
+
+pub struct TractBackend {
+    state: TypedSimpleState,
+    shapes: Vec<Vec<usize>>,
+}
+
+fn datum(dt: DType) -> tp::DatumType {
+    match dt {
+        DType::Float32 => f32::datum_type(),
+        DType::Uint8 => u8::datum_type(),
+        DType::Int64 => i64::datum_type(),
+    }
+}
+
+impl TractBackend {
+    pub fn load(
+        path: &Path,
+        spec: &ModelSpec,
+        symbols: &HashMap<String, usize>,
+        opts: &BackendOptions,
+    ) -> Result<TractBackend, BackendError> {
+        let err = |e: tp::TractError| BackendError::Load {
+            backend: "tract",
+            path: path.display().to_string(),
+            detail: format!("{e:#}"),
+        };
+        let mut model = tract_onnx::onnx().model_for_path(path).map_err(err)?;
+        let mut shapes = Vec::new();
+        for (i, input) in spec.inputs.iter().enumerate() {
+            let shape = concrete_shape(&input.shape, symbols)?;
+            model = model
+                .with_input_fact(i, InferenceFact::dt_shape(datum(input.dtype), shape.clone()))
+                .map_err(err)?;
+            shapes.push(shape);
+        }
+        let typed = model.into_optimized().map_err(err)?;
+        let mut run_opts = RunOptions::default();
+        if opts.threads > 1 {
+            run_opts.executor = Some(tract_linalg::multithread::Executor::multithread(opts.threads));
+        }
+        let plan = typed.into_runnable_with_options(&run_opts).map_err(err)?;
+        let state = plan.spawn().map_err(err)?;
+        Ok(TractBackend { state, shapes })
+    }
+}
+
+fn to_tract(t: Tensor) -> Result<TValue, BackendError> {
+    let bad = |e: tp::TractError| BackendError::Shape(format!("{e:#}"));
+    let tensor = match t.data {
+        TensorData::F32(v) => tp::Tensor::from_shape(&t.shape, &v).map_err(bad)?,
+        TensorData::U8(v) => tp::Tensor::from_shape(&t.shape, &v).map_err(bad)?,
+        TensorData::I64(v) => tp::Tensor::from_shape(&t.shape, &v).map_err(bad)?,
+    };
+    Ok(tensor.into_tvalue())
+}
+
+fn from_tract(v: TValue) -> Result<Tensor, BackendError> {
+    let t = v.into_tensor();
+    let shape = t.shape().to_vec();
+    let view = t
+        .to_plain_array_view::<f32>()
+        .map_err(|e| BackendError::Run { backend: "tract", detail: format!("non-f32 output: {e}") })?;
+    Ok(Tensor::f32(shape, view.iter().copied().collect()))
+}
+
+impl Backend for TractBackend {
+    fn name(&self) -> &'static str {
+        "tract"
+    }
+
+    fn run(&mut self, inputs: Vec<Tensor>) -> Result<Vec<Tensor>, BackendError> {
+        if inputs.len() != self.shapes.len() {
+            return Err(BackendError::Shape(format!("{} inputs given, the model takes {}", inputs.len(), self.shapes.len())));
+        }
+        for (i, (t, want)) in inputs.iter().zip(&self.shapes).enumerate() {
+            if &t.shape != want {
+                return Err(BackendError::Shape(format!("input {i}: shape {:?}, the model was planned for {want:?}", t.shape)));
+            }
+        }
+        let tv: TVec<TValue> = inputs.into_iter().map(to_tract).collect::<Result<_, _>>()?;
+        let out = self
+            .state
+            .run(tv)
+            .map_err(|e| BackendError::Run { backend: "tract", detail: format!("{e:#}") })?;
+        out.into_iter().map(from_tract).collect()
+    }
+}

@@ -1,0 +1,130 @@
+//! `manifest.json`: what an edge artifact promises (DESIGN.md, "What the edge artifact
+//! promises"). monolift-compile writes it, monolift-run reads it; this struct is the one
+//! definition both use, so every field name exists once on the Rust side.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::tensor::DType;
+
+/// The manifest format this build reads and writes. Bump on any incompatible change.
+pub const FORMAT_VERSION: u32 = 1;
+pub const MANIFEST_FILE: &str = "manifest.json";
+
+/// One axis of a tensor: a fixed size or a named symbolic size (e.g. "batch").
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Dim {
+    Fixed(u64),
+    Symbol(String),
+}
+
+impl Dim {
+    /// The size with every symbol bound to `symbol_value`.
+    pub fn resolve(&self, symbol_value: usize) -> usize {
+        match self {
+            Dim::Fixed(n) => *n as usize,
+            Dim::Symbol(_) => symbol_value,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TensorSpec {
+    pub name: String,
+    pub dtype: DType,
+    pub shape: Vec<Dim>,
+}
+
+/// One ONNX file of the artifact with its interface.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelSpec {
+    pub file: String,
+    pub inputs: Vec<TensorSpec>,
+    pub outputs: Vec<TensorSpec>,
+    /// Parameters: initializer elements plus Constant-node tensor elements.
+    pub parameters: u64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Models {
+    /// Full-window policy: H frames (+ depth for the rgbd target) + instruction -> action.
+    pub full: ModelSpec,
+    /// Per-frame encoder of the streaming pair (student target only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub encoder: Option<ModelSpec>,
+    /// Temporal head of the streaming pair: H encoder outputs + instruction -> action.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub temporal: Option<ModelSpec>,
+}
+
+/// Graph tensor names, as the joint export named them (read from its metadata).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TensorNames {
+    pub rgb: String,
+    pub instruction: String,
+    pub action_mean: String,
+    pub action_std: String,
+    /// Encoder boundary (streaming only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub boundary: Option<String>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ImageSpec {
+    pub height: u32,
+    pub width: u32,
+    /// Always 3: RGB, uint8, channels last. Normalisation is inside the graph.
+    pub channels: u32,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ActionSpec {
+    pub dim: usize,
+    /// The graph predicts normalised actions x; the controller gets x * std + mean.
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+    /// Bounds in the controller's units; every emitted action is clamped to them.
+    pub low: Vec<f32>,
+    pub high: Vec<f32>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FileEntry {
+    pub sha256: String,
+    pub bytes: u64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Provenance {
+    pub config_sha256: String,
+    pub git_commit: String,
+    pub train_step: u64,
+    pub variant: String,
+    /// sha256 of the joint ONNX graph the artifact was compiled from.
+    pub source_sha256: String,
+    pub compiler: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format_version: u32,
+    /// `student` (RGB only, MonoLift) or `rgbd` (RGB + depth estimator + fused teacher).
+    pub target: String,
+    pub models: Models,
+    pub tensors: TensorNames,
+    pub image: ImageSpec,
+    /// H, frames in the observation window.
+    pub history: usize,
+    /// How the window is filled before H frames exist (`repeat-first`).
+    pub history_padding: String,
+    pub action: ActionSpec,
+    pub control_rate_hz: f64,
+    /// Instruction text -> its 384-d MiniLM-L6 embedding: no language model at the edge.
+    pub instructions: BTreeMap<String, Vec<f32>>,
+    pub instruction_dim: usize,
+    /// sha256 and size of every other file of the artifact.
+    pub files: BTreeMap<String, FileEntry>,
+    pub provenance: Provenance,
+}
