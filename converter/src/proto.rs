@@ -10,8 +10,14 @@
 //! - the code is generated ahead of time: no `protoc`, no build script. The price is the
 //!   exact pin `protobuf = "=3.4.0"` that those generated files require.
 //!
+//! What "lossless" means here: decode -> encode -> decode gives the same message. The
+//! types come from `onnx.proto3` (no field presence), so a scalar explicitly set to its
+//! default (an attribute written as `i: 0`) decodes as 0 and is not re-emitted, and
+//! fields are written in declaration order: the bytes of a first re-encode can differ
+//! from the exporter's, the message cannot; after that the bytes are a fixed point.
+//!
 //! The round trip is tested on our exports and on a model carrying node metadata and
-//! overloads (`tests/roundtrip.rs`).
+//! overloads (`tests/it/untrusted.rs`, `tests/tests/pipeline.rs` at the repo root).
 
 use std::path::Path;
 

@@ -1,0 +1,152 @@
+//! Cross-language tests: the real joint export from train_py through the compiler and
+//! the runtime's loader.
+
+use std::path::Path;
+use std::process::Command;
+
+use monolift_converter::{contract, inspect, package, proto, validate};
+use monolift_integration::{export, monolift_train, ort_compare, root, tiny_toml};
+use monolift_runtime::artifact::Artifact;
+
+fn compile(args: &[&str]) -> (i32, String, String) {
+    let exe = root().join("target/release/monolift-compile");
+    let exe = if exe.exists() { exe } else { root().join("target/debug/monolift-compile") };
+    let out = Command::new(exe).args(args).output().expect("monolift-compile (cargo build it first)");
+    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+#[test]
+fn contract_matches_python() {
+    let py: serde_json::Value = serde_json::from_str(&monolift_train(&["names"])).unwrap();
+    for (name, value) in contract::ALL {
+        assert_eq!(py[name].as_str(), Some(*value), "names.py {name} differs from contract.rs");
+    }
+    assert_eq!(py["FORMAT_VERSION"].as_u64(), Some(contract::FORMAT_VERSION as u64));
+}
+
+#[test]
+fn joint_export_round_trips_losslessly() {
+    let d = tempfile::tempdir().unwrap();
+    export(&tiny_toml(d.path(), "trikd"), d.path(), None);
+    let p = d.path().join("joint.onnx");
+    let bytes = std::fs::read(&p).unwrap();
+    let m = proto::decode(&bytes, &p).unwrap();
+    let again = proto::decode(&proto::encode(&m).unwrap(), &p).unwrap();
+    assert!(m == again, "decode -> encode -> decode changed the message");
+    // The first re-encode may differ in bytes, not in message: rust-protobuf writes fields
+    // in onnx.proto's declaration order (the exporter in field-number order) and does not
+    // re-emit a scalar explicitly set to its default (e.g. an attribute `i: 0`). From then
+    // on the bytes are a fixed point.
+    let ours = proto::encode(&again).unwrap();
+    assert!(proto::encode(&proto::decode(&ours, &p).unwrap()).unwrap() == ours);
+    assert!(ours.len() <= bytes.len());
+    validate::validate(&m, Some(d.path())).unwrap();
+    assert!(m.functions.is_empty(), "the export emits no model-local functions");
+}
+
+#[test]
+fn student_strip_split_package_verify() {
+    let d = tempfile::tempdir().unwrap();
+    export(&tiny_toml(d.path(), "trikd"), d.path(), None);
+    let joint = d.path().join("joint.onnx");
+    let art = d.path().join("artifact");
+    let (code, out, err) = compile(&["package", joint.to_str().unwrap(), "-o", art.to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}\n{err}");
+    assert!(out.contains("streaming pair vs full window (mean)"), "{out}");
+    let a = Artifact::load(&art).unwrap();
+    let m = &a.manifest;
+    assert_eq!(m.history, 3);
+    assert_eq!((m.image.height, m.image.width), (16, 16));
+    let student = proto::read_model(&art.join(package::STUDENT_FILE), proto::DEFAULT_MAX_BYTES).unwrap();
+    let rep = inspect::inspect(&student).unwrap();
+    let inputs: Vec<&str> = rep.inputs.iter().map(|i| i.name.as_str()).collect();
+    assert_eq!(inputs, vec![contract::RGB, contract::INSTRUCTION], "no depth_heatmap input");
+    assert!(!student.graph.node.iter().any(|n| n.name.contains("/fusion/")), "no fusion-attention node");
+    // The stripped student computes exactly what the joint graph's student outputs are.
+    let diffs = ort_compare(&joint, &art.join(package::STUDENT_FILE), &d.path().join("golden.npz"));
+    for name in [contract::STUDENT_ACTION_MEAN, contract::STUDENT_ACTION_STD] {
+        let diff = diffs[name].as_f64().unwrap();
+        assert!(diff <= 1e-6, "{name}: {diff}");
+    }
+    // The encoder reads only rgb; the temporal part only the boundary and the instruction.
+    let enc = &m.models.encoder.as_ref().unwrap().inputs;
+    assert_eq!(enc.iter().map(|i| i.name.as_str()).collect::<Vec<_>>(), vec![contract::RGB]);
+    let tmp = &m.models.temporal.as_ref().unwrap().inputs;
+    assert_eq!(tmp.iter().map(|i| i.name.as_str()).collect::<Vec<_>>(), vec![contract::ENCODER_BOUNDARY, contract::INSTRUCTION]);
+}
+
+#[test]
+fn stripping_with_every_output_changes_nothing_observable() {
+    let d = tempfile::tempdir().unwrap();
+    export(&tiny_toml(d.path(), "trikd"), d.path(), None);
+    let joint = d.path().join("joint.onnx");
+    let all = [contract::STUDENT_ACTION_MEAN, contract::STUDENT_ACTION_STD, contract::ENCODER_BOUNDARY, contract::TEACHER_ACTION_MEAN, contract::TEACHER_ACTION_STD].join(",");
+    let out = d.path().join("all.onnx");
+    let (code, _, err) = compile(&["strip", joint.to_str().unwrap(), "--outputs", &all, "-o", out.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    let diffs = ort_compare(&joint, &out, &d.path().join("golden.npz"));
+    assert_eq!(diffs.as_object().unwrap().len(), 5);
+    for (k, v) in diffs.as_object().unwrap() {
+        assert_eq!(v.as_f64(), Some(0.0), "{k}");
+    }
+}
+
+#[test]
+fn rgb_only_export_has_no_teacher_to_strip_and_rgbd_has_no_student() {
+    let d = tempfile::tempdir().unwrap();
+    export(&tiny_toml(d.path(), "rgb-only"), d.path(), None);
+    let (code, out, err) = compile(&["package", d.path().join("joint.onnx").to_str().unwrap(), "-o", d.path().join("a").to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}{err}");
+    let e = tempfile::tempdir().unwrap();
+    export(&tiny_toml(e.path(), "rgbd"), e.path(), None);
+    let (code, _, err) = compile(&["package", e.path().join("joint.onnx").to_str().unwrap(), "-o", e.path().join("a").to_str().unwrap()]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("monolift.encoder_boundary"), "{err}");
+}
+
+#[test]
+fn mt15_student_is_8_5m_parameters() {
+    let d = tempfile::tempdir().unwrap();
+    export(&root().join("models/metaworld-mt15.toml"), d.path(), None);
+    let joint = d.path().join("joint.onnx");
+    let art = d.path().join("artifact");
+    let t = std::time::Instant::now();
+    let rep = package::package(&joint, &art, &package::PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES }).unwrap();
+    eprintln!("package of the mt15 model: {:.2} s", t.elapsed().as_secs_f64());
+    let n = rep.parameters["student"];
+    // Fresh weights: the exporter merges identical tensors (all-ones norm weights) behind
+    // Identity nodes, so this count is a little below the module count (8.485M).
+    assert!((8_100_000..=8_900_000).contains(&n), "student parameters {n}");
+    let student = proto::read_model(&art.join(package::STUDENT_FILE), proto::DEFAULT_MAX_BYTES).unwrap();
+    assert!(!student.graph.input.iter().any(|i| i.name == contract::DEPTH_HEATMAP));
+    let diffs = ort_compare(&joint, &art.join(package::STUDENT_FILE), &d.path().join("golden.npz"));
+    assert!(diffs[contract::STUDENT_ACTION_MEAN].as_f64().unwrap() <= 1e-6, "{diffs}");
+}
+
+#[test]
+fn verify_fails_on_a_wrong_golden_and_refuses_a_tampered_artifact() {
+    let d = tempfile::tempdir().unwrap();
+    export(&tiny_toml(d.path(), "trikd"), d.path(), None);
+    let art = d.path().join("artifact");
+    let (code, _, err) = compile(&["package", d.path().join("joint.onnx").to_str().unwrap(), "-o", art.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    // A golden from other weights (another seed): numbers differ -> exit 3 with figures.
+    let other = d.path().join("other");
+    let cfg = std::fs::read_to_string(tiny_toml(d.path(), "trikd")).unwrap().replace("device = \"cpu\"", "device = \"cpu\"\nseed = 7");
+    let cfg_path = d.path().join("seed7.toml");
+    std::fs::write(&cfg_path, cfg).unwrap();
+    export(&cfg_path, &other, None);
+    let (code, out, _) = compile(&["verify", art.to_str().unwrap(), "--golden", other.join("golden.npz").to_str().unwrap()]);
+    assert_eq!(code, 3, "{out}");
+    assert!(out.contains("FAILED"), "{out}");
+    // Tamper with one model file: refused before running, naming the file.
+    let f = art.join(package::TEMPORAL_FILE);
+    let mut b = std::fs::read(&f).unwrap();
+    let last = b.len() - 1;
+    b[last] ^= 1;
+    std::fs::write(&f, b).unwrap();
+    let (code, _, err) = compile(&["verify", art.to_str().unwrap()]);
+    assert_eq!(code, 3, "{err}");
+    assert!(err.contains("temporal.onnx") && err.contains("does not match"), "{err}");
+    let _ = Path::new("");
+}
