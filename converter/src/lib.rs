@@ -25,9 +25,11 @@ pub mod graph;
 pub mod inspect;
 pub mod package;
 pub mod passes;
+#[cfg(feature = "verify")]
 pub mod pipeline;
 pub mod proto;
 pub mod validate;
+#[cfg(feature = "verify")]
 pub mod verify;
 
 pub use error::{Error, Result};

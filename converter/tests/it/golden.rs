@@ -31,6 +31,10 @@ fn run_case(name: &str, model: ModelProto, outputs: &[&str]) -> (ModelProto, Str
     if std::env::var_os("UPDATE_GOLDEN").is_some() {
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(&exp_path, &got).unwrap();
+        // Every case's input graph doubles as a fuzzing seed.
+        let seeds = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus/decode_inspect_strip");
+        std::fs::create_dir_all(&seeds).unwrap();
+        std::fs::write(seeds.join(format!("{name}.onnx")), proto::encode(&model).unwrap()).unwrap();
     }
     let want = std::fs::read_to_string(&exp_path).unwrap_or_else(|_| panic!("{} missing (UPDATE_GOLDEN=1)", exp_path.display()));
     assert_eq!(got, want, "dump of case {name} differs from {}", exp_path.display());

@@ -8,6 +8,7 @@ use std::path::Path;
 use crate::manifest::{Dim, ModelSpec};
 use crate::tensor::Tensor;
 
+#[cfg(feature = "tract")]
 pub mod tract;
 #[cfg(feature = "ort")]
 pub mod ort;
@@ -73,8 +74,13 @@ pub fn load(
     symbols: &HashMap<String, usize>,
     opts: &BackendOptions,
 ) -> Result<Box<dyn Backend>, BackendError> {
+    #[cfg(not(all(feature = "tract", feature = "ort")))]
+    let _ = (path, spec, symbols, opts);
     match kind {
+        #[cfg(feature = "tract")]
         BackendKind::Tract => Ok(Box::new(tract::TractBackend::load(path, spec, symbols, opts)?)),
+        #[cfg(not(feature = "tract"))]
+        BackendKind::Tract => Err(BackendError::NotBuilt("tract")),
         #[cfg(feature = "ort")]
         BackendKind::Ort => Ok(Box::new(ort::OrtBackend::load(path, spec, symbols, opts)?)),
         #[cfg(not(feature = "ort"))]
