@@ -6,13 +6,27 @@
 //!   these same types);
 //! - [`artifact`]: loading and verifying an artifact (format version, sha256 of every file);
 //! - [`npz`]: reading `golden.npz` samples;
-//! - [`backend`]: inference behind one trait — tract (default) and ort (feature `ort`).
+//! - [`backend`]: inference behind one trait — tract (default) and ort (feature `ort`);
+//! - [`frame`], [`source`]: frames and where they come from (images, stdin, and with the
+//!   feature `camera` OpenCV video files and cameras);
+//! - [`policy`]: the H-frame window (padding as in training), streaming or full-window;
+//! - [`action`]: un-normalisation, clamping, sampling, the safe action;
+//! - [`sink`]: JSON lines on stdout or UDP datagrams;
+//! - [`control`]: the deadline-driven loop and its summary.
 //!
-//! It imports tract only in `backend::tract` and ort only in `backend::ort`; nothing here
-//! depends on the converter.
+//! It imports tract only in `backend::tract`, ort only in `backend::ort` and OpenCV only
+//! in `camera`; nothing here depends on the converter.
 
+pub mod action;
 pub mod artifact;
 pub mod backend;
+#[cfg(feature = "camera")]
+pub mod camera;
+pub mod control;
+pub mod frame;
 pub mod manifest;
 pub mod npz;
+pub mod policy;
+pub mod sink;
+pub mod source;
 pub mod tensor;

@@ -1,0 +1,94 @@
+//! onnxruntime backend through the `ort` crate, loaded at run time (`load-dynamic`): no
+//! binary is downloaded at build time. The library comes from `ORT_DYLIB_PATH`, e.g. the
+//! one the `onnxruntime` PyPI wheel ships:
+//! `.venv/lib/python3.11/site-packages/onnxruntime/capi/libonnxruntime.so.1.32.0`.
+//! Built against C API 24 (`api-24`): works with onnxruntime 1.24 or newer.
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::OnceLock;
+
+use ort::environment::Environment;
+use ort::session::Session;
+use ort::value::{DynValue, Tensor as OrtTensor};
+
+use super::{concrete_shape, Backend, BackendError, BackendOptions};
+use crate::manifest::ModelSpec;
+use crate::tensor::{Tensor, TensorData};
+
+pub struct OrtBackend {
+    session: Session,
+    shapes: Vec<Vec<usize>>,
+    input_names: Vec<String>,
+}
+
+/// One onnxruntime environment per process, created on first use and kept alive.
+static ENV: OnceLock<Result<Environment, String>> = OnceLock::new();
+
+fn env() -> Result<&'static Environment, BackendError> {
+    let path = std::env::var_os("ORT_DYLIB_PATH").ok_or_else(|| BackendError::Load {
+        backend: "ort",
+        path: "ORT_DYLIB_PATH".into(),
+        detail: "set ORT_DYLIB_PATH to libonnxruntime.so (the onnxruntime wheel ships one in onnxruntime/capi/)".into(),
+    })?;
+    let made = ENV.get_or_init(|| {
+        ort::init_from(&path).map_err(|e| e.to_string())?.build().map_err(|e| e.to_string())
+    });
+    made.as_ref().map_err(|detail| BackendError::Load { backend: "ort", path: Path::new(&path).display().to_string(), detail: detail.clone() })
+}
+
+impl OrtBackend {
+    pub fn load(path: &Path, spec: &ModelSpec, symbols: &HashMap<String, usize>, opts: &BackendOptions) -> Result<OrtBackend, BackendError> {
+        let env = env()?;
+        let err = |e: ort::Error| BackendError::Load { backend: "ort", path: path.display().to_string(), detail: e.to_string() };
+        let session = Session::builder(env)
+            .map_err(err)?
+            .with_intra_threads(opts.threads.max(1))
+            .map_err(|e| err(e.into()))?
+            .with_inter_threads(1)
+            .map_err(|e| err(e.into()))?
+            .commit_from_file(path)
+            .map_err(err)?;
+        let shapes = spec.inputs.iter().map(|i| concrete_shape(&i.shape, symbols)).collect::<Result<_, _>>()?;
+        let input_names = spec.inputs.iter().map(|i| i.name.clone()).collect();
+        Ok(OrtBackend { session, shapes, input_names })
+    }
+}
+
+fn to_ort(t: Tensor) -> Result<DynValue, ort::Error> {
+    let shape: Vec<i64> = t.shape.iter().map(|&d| d as i64).collect();
+    Ok(match t.data {
+        TensorData::F32(v) => OrtTensor::from_array((shape, v))?.into_dyn(),
+        TensorData::U8(v) => OrtTensor::from_array((shape, v))?.into_dyn(),
+        TensorData::I64(v) => OrtTensor::from_array((shape, v))?.into_dyn(),
+    })
+}
+
+impl Backend for OrtBackend {
+    fn name(&self) -> &'static str {
+        "ort"
+    }
+
+    fn run(&mut self, inputs: Vec<Tensor>) -> Result<Vec<Tensor>, BackendError> {
+        let run = |detail: String| BackendError::Run { backend: "ort", detail };
+        if inputs.len() != self.shapes.len() {
+            return Err(BackendError::Shape(format!("{} inputs given, the model takes {}", inputs.len(), self.shapes.len())));
+        }
+        for (i, (t, want)) in inputs.iter().zip(&self.shapes).enumerate() {
+            if &t.shape != want {
+                return Err(BackendError::Shape(format!("input {i}: shape {:?}, expected {want:?}", t.shape)));
+            }
+        }
+        let mut feeds = Vec::with_capacity(inputs.len());
+        for (name, t) in self.input_names.iter().zip(inputs) {
+            feeds.push((name.clone(), to_ort(t).map_err(|e| run(e.to_string()))?));
+        }
+        let outputs = self.session.run(feeds).map_err(|e| run(e.to_string()))?;
+        let mut out = Vec::with_capacity(outputs.len());
+        for (_, v) in outputs.iter() {
+            let (shape, data) = v.try_extract_tensor::<f32>().map_err(|e| run(e.to_string()))?;
+            out.push(Tensor::f32(shape.iter().map(|&d| d as usize).collect(), data.to_vec()));
+        }
+        Ok(out)
+    }
+}

@@ -1,0 +1,171 @@
+//! monolift-run: flags -> settings -> library -> summary. Exit codes in `--help`.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use clap::{Args, Parser, Subcommand};
+use monolift_runtime::action::{ActionMapper, SafeAction};
+use monolift_runtime::artifact::Artifact;
+use monolift_runtime::backend::{BackendKind, BackendOptions};
+use monolift_runtime::control::{self, LoopOptions, RunError};
+use monolift_runtime::policy::{Mode, Policy, PolicyError};
+use monolift_runtime::source::{self, SourceError};
+use monolift_runtime::sink;
+
+const AFTER_HELP: &str = "\
+Backends: tract (default, pure Rust). ort needs a build with `--features ort` and the
+onnxruntime library at run time: ORT_DYLIB_PATH=.venv/lib/python3.11/site-packages/
+onnxruntime/capi/libonnxruntime.so.1.32.0 (the onnxruntime PyPI wheel ships it; built
+against C API 24, so onnxruntime >= 1.24). Sources video:/camera: need `--features camera`.
+
+stdin framing: per frame the ASCII magic MLF1, width and height as little-endian u32, then
+width*height*3 bytes of RGB; frames must have the artifact's size.
+
+Exit codes: 0 ok; 2 bad input (artifact refused: missing, tampered or mismatched file;
+unknown instruction; bad source; empty image directory; unreadable image; wrong frame
+size); 3 inference failed; 4 the camera or video was lost (after --retries); 5 the action
+sink failed. Whenever the run stops on an error, the safe action is sent first.";
+
+/// MonoLift edge runtime: frames in, safe clamped actions out at the control rate.
+#[derive(Parser)]
+#[command(name = "monolift-run", version, after_help = AFTER_HELP)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run the policy on a frame source and emit actions.
+    Run(RunArgs),
+    /// Print an artifact's manifest summary and its instructions (verifies the hashes).
+    Info {
+        #[arg(long)]
+        artifact: PathBuf,
+    },
+}
+
+#[derive(Args)]
+struct RunArgs {
+    /// Artifact directory made by `monolift-compile package`.
+    #[arg(long)]
+    artifact: PathBuf,
+    /// images:DIR | video:PATH | camera:INDEX | stdin
+    #[arg(long)]
+    source: String,
+    /// Task instruction; must be one of the artifact's (see `monolift-run info`).
+    #[arg(long)]
+    instruction: String,
+    #[arg(long, value_enum, default_value_t = BackendKind::Tract)]
+    backend: BackendKind,
+    /// Intra-op threads for the backend (tract: multithreaded matrix products).
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    #[arg(long, value_enum, default_value_t = Mode::Streaming)]
+    mode: Mode,
+    /// Sample from the Gaussian with this seed instead of taking its mean.
+    #[arg(long)]
+    sample: Option<u64>,
+    /// stdout (JSON lines) | udp:HOST:PORT (one JSON datagram per action)
+    #[arg(long, default_value = "stdout")]
+    sink: String,
+    /// Control rate in Hz (default: the manifest's); 0 runs as fast as frames come.
+    #[arg(long)]
+    rate: Option<f64>,
+    /// What goes out instead of a non-finite action, or when the run stops on an error.
+    #[arg(long, value_enum, default_value_t = SafeAction::Zero)]
+    safe_action: SafeAction,
+    /// Stop after this many steps.
+    #[arg(long)]
+    max_steps: Option<u64>,
+    /// Retries of a failing camera before the safe action and exit code 4.
+    #[arg(long, default_value_t = 5)]
+    retries: u32,
+    /// Write the exit summary as JSON here too.
+    #[arg(long)]
+    summary_json: Option<PathBuf>,
+}
+
+mod exit {
+    pub const BAD_INPUT: u8 = 2;
+    pub const INFERENCE: u8 = 3;
+    pub const SOURCE_LOST: u8 = 4;
+    pub const SINK: u8 = 5;
+}
+
+fn fail(code: u8, msg: impl std::fmt::Display) -> ExitCode {
+    eprintln!("error: {msg}");
+    ExitCode::from(code)
+}
+
+fn run(a: RunArgs) -> ExitCode {
+    let art = match Artifact::load(&a.artifact) {
+        Ok(x) => x,
+        Err(e) => return fail(exit::BAD_INPUT, e),
+    };
+    let opts = BackendOptions { threads: a.threads.max(1) };
+    let mut policy = match Policy::new(&art, &a.instruction, a.backend, a.mode, &opts) {
+        Ok(p) => p,
+        Err(e @ PolicyError::Backend(_)) => return fail(exit::INFERENCE, e),
+        Err(e) => return fail(exit::BAD_INPUT, e),
+    };
+    let m = &art.manifest;
+    let mut src = match source::open(&a.source, (m.image.width, m.image.height)) {
+        Ok(s) => s,
+        Err(e) => return fail(exit::BAD_INPUT, e),
+    };
+    let mut out = match sink::open(&a.sink) {
+        Ok(s) => s,
+        Err(e) => return fail(exit::BAD_INPUT, e),
+    };
+    let rate = a.rate.unwrap_or(m.control_rate_hz);
+    let lo = LoopOptions {
+        rate_hz: (rate > 0.0).then_some(rate),
+        max_steps: a.max_steps,
+        retries: a.retries,
+        retry_delay: Duration::from_millis(100),
+    };
+    let mut mapper = ActionMapper::new(m.action.clone(), a.safe_action, a.sample);
+    let (summary, result) = control::run(&mut policy, src.as_mut(), out.as_mut(), &mut mapper, &lo);
+    eprintln!(
+        "summary: {} steps, latency p50 {:.2} ms p99 {:.2} ms (max {:.2}), {} overruns at {} Hz, {} non-finite, {} safe actions, {} dropped frames [{:?} {:?}]",
+        summary.steps, summary.p50_ms, summary.p99_ms, summary.max_ms, summary.overruns, rate, summary.nonfinite_events,
+        summary.safe_actions, summary.dropped_frames, a.backend, a.mode
+    );
+    if let Some(p) = &a.summary_json {
+        let _ = std::fs::write(p, serde_json::to_vec_pretty(&summary).unwrap_or_default());
+    }
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            let code = match &e {
+                RunError::Source { source: SourceError::Camera(_), .. } => exit::SOURCE_LOST,
+                RunError::Source { .. } => exit::BAD_INPUT,
+                RunError::Policy { .. } => exit::INFERENCE,
+                RunError::Sink(_) => exit::SINK,
+            };
+            fail(code, e)
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    match Cli::parse().cmd {
+        Cmd::Run(a) => run(a),
+        Cmd::Info { artifact } => match Artifact::load(&artifact) {
+            Ok(a) => {
+                let m = &a.manifest;
+                println!("artifact {} (format {}, target {}, variant {})", artifact.display(), m.format_version, m.target, m.provenance.variant);
+                println!("image {}x{}, history {}, action dim {}, control {} Hz", m.image.width, m.image.height, m.history, m.action.dim, m.control_rate_hz);
+                println!("parameters: student {}{}", m.models.full.parameters, m.models.encoder.as_ref().map(|e| format!(", encoder {}", e.parameters)).unwrap_or_default());
+                println!("instructions:");
+                for k in m.instructions.keys() {
+                    println!("  {k}");
+                }
+                ExitCode::SUCCESS
+            }
+            Err(e) => fail(exit::BAD_INPUT, e),
+        },
+    }
+}

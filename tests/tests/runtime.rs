@@ -1,0 +1,399 @@
+//! Runtime conformance: one suite, run against every backend in the build (tract always;
+//! ort with the feature `ort` and ORT_DYLIB_PATH, which scripts/test.sh sets).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::OnceLock;
+
+use monolift_converter::package::{package, PackageOptions};
+use monolift_converter::proto;
+use monolift_integration::{export, monolift_train, python, root, tiny_toml};
+use monolift_runtime::action::{ActionMapper, SafeAction};
+use monolift_runtime::artifact::Artifact;
+use monolift_runtime::backend::{BackendKind, BackendOptions};
+use monolift_runtime::control::{self, LoopOptions};
+use monolift_runtime::frame::Frame;
+use monolift_runtime::npz::read_npz;
+use monolift_runtime::policy::{Mode, Policy};
+use monolift_runtime::sink::JsonLines;
+use monolift_runtime::source::{encode_stdin_frame, FrameSource, SourceError};
+
+/// A trained tiny artifact (so the instruction table is real), built once per test run.
+struct Fixture {
+    _dir: tempfile::TempDir,
+    dir: PathBuf,
+    artifact: PathBuf,
+    golden: PathBuf,
+    instruction: String,
+}
+
+fn fixture() -> &'static Fixture {
+    static F: OnceLock<Fixture> = OnceLock::new();
+    F.get_or_init(|| {
+        let d = tempfile::tempdir().unwrap();
+        let dir = d.path().to_path_buf();
+        let cfg = tiny_toml(&dir, "trikd");
+        monolift_train(&["data", "--config", cfg.to_str().unwrap()]);
+        monolift_train(&["train", "--config", cfg.to_str().unwrap()]);
+        export(&cfg, &dir, Some(&dir.join("run/last.pt")));
+        let artifact = dir.join("artifact");
+        package(&dir.join("joint.onnx"), &artifact, &PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES }).unwrap();
+        Fixture { golden: dir.join("golden.npz"), instruction: "reach the red block".into(), _dir: d, dir, artifact }
+    })
+}
+
+fn backends() -> Vec<BackendKind> {
+    let mut v = vec![BackendKind::Tract];
+    if cfg!(feature = "ort") && std::env::var_os("ORT_DYLIB_PATH").is_some() {
+        v.push(BackendKind::Ort);
+    }
+    v
+}
+
+fn frames_of_sample(golden: &Path, s: usize) -> Vec<Frame> {
+    let g = read_npz(golden).unwrap();
+    let rgb = &g["rgb"];
+    let (h, fh, fw) = (rgb.shape[1], rgb.shape[2], rgb.shape[3]);
+    let n = fh * fw * 3;
+    let data = rgb.as_u8().unwrap();
+    (0..h).map(|t| Frame::new(fw as u32, fh as u32, data[(s * h + t) * n..(s * h + t + 1) * n].to_vec())).collect()
+}
+
+fn ort_python(model: &Path, golden: &Path) -> serde_json::Value {
+    let out = Command::new(python()).arg(root().join("tests/py/ort_run.py")).args([model, golden]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn actions_equal_onnxruntime_python_on_the_golden_samples() {
+    let f = fixture();
+    let art = Artifact::load(&f.artifact).unwrap();
+    // The golden batch uses a random instruction vector; feed the same through a policy whose
+    // table entry we overwrite in memory (the artifact on disk stays verified).
+    let g = read_npz(&f.golden).unwrap();
+    let want = ort_python(&f.artifact.join("student.onnx"), &f.golden);
+    let instr = g["instruction"].as_f32().unwrap();
+    for kind in backends() {
+        for mode in [Mode::Full, Mode::Streaming] {
+            for s in 0..g["rgb"].shape[0] {
+                let mut a = art.clone();
+                a.manifest.instructions.insert("golden".into(), instr[s * 384..(s + 1) * 384].to_vec());
+                let mut p = Policy::new(&a, "golden", kind, mode, &BackendOptions::default()).unwrap();
+                let mut out = None;
+                for fr in frames_of_sample(&f.golden, s) {
+                    out = Some(p.step(&fr).unwrap());
+                }
+                let out = out.unwrap();
+                for (name, got) in [("student_action_mean", &out.mean), ("student_action_std", &out.std)] {
+                    let w = &want[name]["data"].as_array().unwrap()[s * 4..(s + 1) * 4];
+                    for (x, y) in got.iter().zip(w) {
+                        let d = (*x as f64 - y.as_f64().unwrap()).abs();
+                        assert!(d <= 1e-4, "{kind:?} {mode:?} sample {s} {name}: {x} vs {y}");
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn streaming_equals_full_window_over_an_episode() {
+    let f = fixture();
+    let art = Artifact::load(&f.artifact).unwrap();
+    // 7 frames (more than H = 3): the padded start and the sliding window are both covered.
+    let frames: Vec<Frame> = (0..7u8)
+        .map(|i| Frame::new(16, 16, (0..16 * 16 * 3).map(|j| ((j as u32 * 7 + i as u32 * 31) % 256) as u8).collect()))
+        .collect();
+    for kind in backends() {
+        let mut full = Policy::new(&art, &f.instruction, kind, Mode::Full, &BackendOptions::default()).unwrap();
+        let mut stream = Policy::new(&art, &f.instruction, kind, Mode::Streaming, &BackendOptions { threads: 2 }).unwrap();
+        for (i, fr) in frames.iter().enumerate() {
+            let (a, b) = (full.step(fr).unwrap(), stream.step(fr).unwrap());
+            for (x, y) in a.mean.iter().zip(&b.mean).chain(a.std.iter().zip(&b.std)) {
+                assert!((x - y).abs() <= 1e-5, "{kind:?} step {i}: {x} vs {y}");
+            }
+        }
+    }
+}
+
+fn run_bin(args: &[&str], stdin: Option<Vec<u8>>) -> (i32, String, String) {
+    let exe = root().join("target/release/monolift-run");
+    let mut c = Command::new(&exe);
+    c.args(args).stdin(if stdin.is_some() { Stdio::piped() } else { Stdio::null() }).stdout(Stdio::piped()).stderr(Stdio::piped());
+    let mut child = c.spawn().unwrap_or_else(|e| panic!("{}: {e} (cargo build --release first)", exe.display()));
+    if let Some(b) = stdin {
+        let mut si = child.stdin.take().unwrap();
+        std::thread::spawn(move || {
+            let _ = si.write_all(&b);
+        });
+    }
+    let out = child.wait_with_output().unwrap();
+    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+fn frame_bytes(w: u32, h: u32, n: usize) -> Vec<u8> {
+    (0..n).flat_map(|i| encode_stdin_frame(&Frame::new(w, h, vec![(i * 40 % 256) as u8; (w * h * 3) as usize]))).collect()
+}
+
+fn backend_names() -> Vec<&'static str> {
+    backends().iter().map(|b| if *b == BackendKind::Tract { "tract" } else { "ort" }).collect()
+}
+
+#[test]
+fn stdin_run_emits_clamped_json_actions() {
+    let f = fixture();
+    let art = Artifact::load(&f.artifact).unwrap();
+    for be in backend_names() {
+        let (code, out, err) = run_bin(
+            &["run", "--artifact", f.artifact.to_str().unwrap(), "--source", "stdin", "--instruction", &f.instruction, "--rate", "0", "--backend", be],
+            Some(frame_bytes(16, 16, 5)),
+        );
+        assert_eq!(code, 0, "{be}: {err}");
+        let lines: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+        assert_eq!(lines.len(), 5);
+        for (i, l) in lines.iter().enumerate() {
+            assert_eq!(l["step"].as_u64(), Some(i as u64));
+            let a: Vec<f64> = l["action"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+            assert_eq!(a.len(), 4);
+            for (k, x) in a.iter().enumerate() {
+                assert!(*x >= art.manifest.action.low[k] as f64 && *x <= art.manifest.action.high[k] as f64);
+            }
+        }
+        assert!(err.contains("summary: 5 steps"), "{err}");
+    }
+}
+
+#[test]
+fn udp_sink_on_loopback() {
+    let f = fixture();
+    let rx = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    rx.set_read_timeout(Some(std::time::Duration::from_secs(20))).unwrap();
+    let addr = format!("udp:{}", rx.local_addr().unwrap());
+    let (code, out, err) = run_bin(
+        &["run", "--artifact", f.artifact.to_str().unwrap(), "--source", "stdin", "--instruction", &f.instruction, "--rate", "0", "--sink", &addr],
+        Some(frame_bytes(16, 16, 3)),
+    );
+    assert_eq!(code, 0, "{err}");
+    assert!(out.is_empty());
+    let mut buf = [0u8; 2048];
+    for i in 0..3 {
+        let n = rx.recv(&mut buf).unwrap();
+        let v: serde_json::Value = serde_json::from_slice(&buf[..n]).unwrap();
+        assert_eq!(v["step"].as_u64(), Some(i));
+    }
+}
+
+#[test]
+fn bad_inputs_have_their_documented_errors_and_exit_codes() {
+    let f = fixture();
+    let a = f.artifact.to_str().unwrap();
+    let run = |args: &[&str], stdin| run_bin(&[&["run", "--rate", "0"], args].concat(), stdin);
+    // Unknown instruction: lists the available ones.
+    let (code, _, err) = run(&["--artifact", a, "--source", "stdin", "--instruction", "fly away"], None);
+    assert_eq!(code, 2);
+    assert!(err.contains("unknown instruction \"fly away\"") && err.contains("\"reach the blue block\""), "{err}");
+    // Wrong frame size on stdin: the safe action goes out, then exit 2.
+    let (code, out, err) = run(&["--artifact", a, "--source", "stdin", "--instruction", &f.instruction], Some(frame_bytes(8, 8, 1)));
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("frame 0 is 8x8, the artifact takes 16x16"), "{err}");
+    assert!(out.contains("\"safe\":true"), "{out}");
+    // Empty image directory, unreadable image.
+    let empty = f.dir.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let (code, _, err) = run(&["--artifact", a, "--source", &format!("images:{}", empty.display()), "--instruction", &f.instruction], None);
+    assert_eq!(code, 2);
+    assert!(err.contains("no png/jpg images"), "{err}");
+    let bad = f.dir.join("bad_images");
+    std::fs::create_dir_all(&bad).unwrap();
+    std::fs::write(bad.join("000.png"), b"not a png").unwrap();
+    let (code, _, err) = run(&["--artifact", a, "--source", &format!("images:{}", bad.display()), "--instruction", &f.instruction], None);
+    assert_eq!(code, 2);
+    assert!(err.contains("000.png: unreadable image"), "{err}");
+    // Missing and tampered artifact files.
+    for (what, damage) in [("missing", 0), ("tampered", 1)] {
+        let copy = f.dir.join(format!("art-{what}"));
+        let _ = std::fs::remove_dir_all(&copy);
+        std::fs::create_dir_all(&copy).unwrap();
+        for e in std::fs::read_dir(&f.artifact).unwrap() {
+            let e = e.unwrap();
+            std::fs::copy(e.path(), copy.join(e.file_name())).unwrap();
+        }
+        let target = copy.join("encoder.onnx");
+        if damage == 0 {
+            std::fs::remove_file(&target).unwrap();
+        } else {
+            let mut b = std::fs::read(&target).unwrap();
+            b[100] ^= 0xff;
+            std::fs::write(&target, b).unwrap();
+        }
+        let (code, _, err) = run(&["--artifact", copy.to_str().unwrap(), "--source", "stdin", "--instruction", &f.instruction], None);
+        assert_eq!(code, 2, "{what}: {err}");
+        assert!(err.contains("encoder.onnx"), "{what}: {err}");
+        assert!(err.contains(if damage == 0 { "missing" } else { "does not match" }), "{what}: {err}");
+    }
+}
+
+/// A source that takes `delay` per frame: the deadline is overrun every step.
+struct Slow {
+    left: usize,
+    delay: std::time::Duration,
+}
+
+impl FrameSource for Slow {
+    fn next(&mut self) -> Result<Option<Frame>, SourceError> {
+        if self.left == 0 {
+            return Ok(None);
+        }
+        self.left -= 1;
+        std::thread::sleep(self.delay);
+        Ok(Some(Frame::new(16, 16, vec![128; 16 * 16 * 3])))
+    }
+}
+
+#[test]
+fn a_slow_source_overruns_the_deadline_and_is_counted() {
+    let f = fixture();
+    let art = Artifact::load(&f.artifact).unwrap();
+    let mut p = Policy::new(&art, &f.instruction, BackendKind::Tract, Mode::Streaming, &BackendOptions::default()).unwrap();
+    let mut src = Slow { left: 4, delay: std::time::Duration::from_millis(30) };
+    let mut sink = JsonLines::new(Vec::new());
+    let mut mapper = ActionMapper::new(art.manifest.action.clone(), SafeAction::Zero, None);
+    let lo = LoopOptions { rate_hz: Some(100.0), max_steps: None, retries: 0, retry_delay: Default::default() };
+    let (s, r) = control::run(&mut p, &mut src, &mut sink, &mut mapper, &lo);
+    r.unwrap();
+    assert_eq!(s.steps, 4);
+    assert_eq!(s.overruns, 4, "{s:?}");
+}
+
+mod nan_model {
+    //! A tiny artifact whose policy outputs NaN: the runtime must send the safe action.
+    use super::*;
+    use monolift_runtime::artifact::sha256_bytes;
+    use monolift_runtime::manifest::*;
+    use onnx_protobuf::tensor_shape_proto::{dimension::Value as D, Dimension};
+    use onnx_protobuf::type_proto::{Tensor as TT, Value as TV};
+    use onnx_protobuf::*;
+
+    fn vi(name: &str, elem: i32, dims: &[i64]) -> ValueInfoProto {
+        let mut shape = TensorShapeProto::new();
+        for &d in dims {
+            let mut dim = Dimension::new();
+            dim.value = Some(D::DimValue(d));
+            shape.dim.push(dim);
+        }
+        let mut tt = TT::new();
+        tt.elem_type = elem;
+        tt.shape = Some(shape).into();
+        let mut t = TypeProto::new();
+        t.value = Some(TV::TensorType(tt));
+        let mut v = ValueInfoProto::new();
+        v.name = name.into();
+        v.type_ = Some(t).into();
+        v
+    }
+
+    fn node(op: &str, i: &[&str], o: &[&str]) -> NodeProto {
+        let mut n = NodeProto::new();
+        n.op_type = op.into();
+        n.name = o[0].into();
+        n.input = i.iter().map(|s| s.to_string()).collect();
+        n.output = o.iter().map(|s| s.to_string()).collect();
+        n
+    }
+
+    fn init_f32(name: &str, dims: &[i64], v: &[f32]) -> TensorProto {
+        let mut t = TensorProto::new();
+        t.name = name.into();
+        t.dims = dims.to_vec();
+        t.data_type = 1;
+        t.float_data = v.to_vec();
+        t
+    }
+
+    fn init_i64(name: &str, v: &[i64]) -> TensorProto {
+        let mut t = TensorProto::new();
+        t.name = name.into();
+        t.dims = vec![v.len() as i64];
+        t.data_type = 7;
+        t.int64_data = v.to_vec();
+        t
+    }
+
+    pub fn artifact(dir: &Path) -> PathBuf {
+        let mut g = GraphProto::new();
+        g.name = "nan".into();
+        g.input.push(vi("rgb", 2, &[1, 3, 16, 16, 3]));
+        g.input.push(vi("instruction", 1, &[1, 384]));
+        g.output.push(vi("mean", 1, &[1, 4]));
+        g.output.push(vi("std", 1, &[1, 4]));
+        g.initializer.push(init_f32("one", &[1, 1], &[1.0]));
+        g.initializer.push(init_i64("shape", &[1, 4]));
+        g.node.push(node("ReduceSum", &["instruction"], &["s"]));
+        g.node.push(node("Mul", &["s", "s"], &["sq"]));
+        g.node.push(node("Add", &["sq", "one"], &["p"]));
+        g.node.push(node("Neg", &["p"], &["n"]));
+        g.node.push(node("Sqrt", &["n"], &["nan"]));
+        g.node.push(node("Expand", &["nan", "shape"], &["mean"]));
+        g.node.push(node("Expand", &["one", "shape"], &["std"]));
+        let mut m = ModelProto::new();
+        m.ir_version = 8;
+        let mut op = OperatorSetIdProto::new();
+        op.version = 17;
+        m.opset_import.push(op);
+        m.graph = Some(g).into();
+        let bytes = m.write_to_bytes().unwrap();
+        let art = dir.join("nan-artifact");
+        std::fs::create_dir_all(&art).unwrap();
+        std::fs::write(art.join("student.onnx"), &bytes).unwrap();
+        let spec = |n: &str, dt, s: &[u64]| TensorSpec { name: n.into(), dtype: dt, shape: s.iter().map(|&d| Dim::Fixed(d)).collect() };
+        use monolift_runtime::tensor::DType::*;
+        let manifest = Manifest {
+            format_version: FORMAT_VERSION,
+            target: "student".into(),
+            models: Models {
+                full: ModelSpec {
+                    file: "student.onnx".into(),
+                    inputs: vec![spec("rgb", Uint8, &[1, 3, 16, 16, 3]), spec("instruction", Float32, &[1, 384])],
+                    outputs: vec![spec("mean", Float32, &[1, 4]), spec("std", Float32, &[1, 4])],
+                    parameters: 3,
+                },
+                encoder: None,
+                temporal: None,
+            },
+            tensors: TensorNames { rgb: "rgb".into(), instruction: "instruction".into(), action_mean: "mean".into(), action_std: "std".into(), boundary: None },
+            image: ImageSpec { height: 16, width: 16, channels: 3 },
+            history: 3,
+            history_padding: "repeat-first".into(),
+            action: ActionSpec { dim: 4, mean: vec![0.0; 4], std: vec![1.0; 4], low: vec![-1.0; 4], high: vec![1.0; 4] },
+            control_rate_hz: 20.0,
+            instructions: [("go".to_string(), vec![0.1f32; 384])].into(),
+            instruction_dim: 384,
+            files: [("student.onnx".to_string(), FileEntry { sha256: sha256_bytes(&bytes), bytes: bytes.len() as u64 })].into(),
+            provenance: Provenance { config_sha256: "-".into(), git_commit: "-".into(), train_step: 0, variant: "test".into(), source_sha256: "-".into(), compiler: "test".into() },
+        };
+        std::fs::write(art.join("manifest.json"), serde_json::to_vec_pretty(&manifest).unwrap()).unwrap();
+        art
+    }
+}
+
+#[test]
+fn a_nan_producing_model_never_reaches_the_controller() {
+    let d = tempfile::tempdir().unwrap();
+    let art = nan_model::artifact(d.path());
+    for be in backend_names() {
+        let (code, out, err) = run_bin(
+            &["run", "--artifact", art.to_str().unwrap(), "--source", "stdin", "--instruction", "go", "--rate", "0", "--mode", "full", "--backend", be],
+            Some(frame_bytes(16, 16, 4)),
+        );
+        assert_eq!(code, 0, "{be}: {err}");
+        for l in out.lines() {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            assert_eq!(v["safe"], true, "{l}");
+            assert_eq!(v["action"], serde_json::json!([0.0, 0.0, 0.0, 0.0]), "{l}");
+        }
+        assert_eq!(out.lines().count(), 4);
+        assert!(err.contains("4 non-finite"), "{be}: {err}");
+    }
+}
