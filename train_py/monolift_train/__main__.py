@@ -32,6 +32,18 @@ def cmd_synth(args) -> None:
     print(f"synthetic dataset: {out}")
 
 
+def cmd_collect(args) -> None:
+    from .collect import collect_config
+    from .train import resolve
+
+    cfg = _cfg(args)
+    tasks = [t for t in args.tasks.split(",") if t] if args.tasks else None
+    try:
+        collect_config(cfg, resolve(args.out or cfg.data.path), tasks, args.demos, args.seed)
+    except ValueError as e:  # unknown task, bad camera: user input
+        raise config_mod.ConfigError(str(e)) from None
+
+
 def cmd_data(args) -> None:
     """The data stage of a config: the synthetic generator or the simulator collector,
     then heatmaps when the variant has a teacher."""
@@ -114,6 +126,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, help="generator seed (default: train.seed)")
     s.set_defaults(fn=cmd_synth)
 
+    s = with_config(sub.add_parser("collect", help="Meta-World scripted-expert demonstrations "
+                                   "with simulator depth"))
+    s.add_argument("--tasks", help="comma-separated tasks (default: data.tasks)")
+    s.add_argument("--demos", type=int, help="successful demos per task (default: data.demos_per_task)")
+    s.add_argument("--seed", type=int, help="collection seed (default: train.seed)")
+    s.add_argument("--out", help="HDF5 path (default: data.path)")
+    s.set_defaults(fn=cmd_collect)
+
     s = with_config(sub.add_parser("data", help="make the config's dataset (synthetic or collected) "
                                    "and its heatmaps"))
     s.set_defaults(fn=cmd_data)
@@ -150,10 +170,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from .data import DatasetError
     from .export import ExportError
+    from .render import RenderError
 
     try:
         args.fn(args)
-    except (config_mod.ConfigError, DatasetError, ckpt_io.CheckpointError, ExportError) as e:
+    except (config_mod.ConfigError, DatasetError, ckpt_io.CheckpointError, ExportError, RenderError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

@@ -111,7 +111,7 @@ class Shard:
                     del g[key]
                 g.attrs["instruction"] = ep.instruction
                 for name, arr in (("rgb", ep.rgb), ("depth", ep.depth), ("actions", ep.actions), ("proprio", ep.proprio)):
-                    g.create_dataset(name, data=arr, compression="lzf", track_times=False)
+                    g.create_dataset(name, data=arr, compression="gzip", compression_opts=1, track_times=False)
             self.done[k] = ok
             f.attrs["attempts"] = json.dumps({str(a): b for a, b in sorted(self.done.items())})
             f.flush()

@@ -63,7 +63,7 @@ def write_dataset(path: str | Path, episodes: list[Episode], camera: str, *, env
     tmp = path.with_name(path.name + ".tmp")
     mean, std = action_stats([e.actions for e in episodes])
     with h5py.File(tmp, "w", track_order=True) as f:
-        data = f.create_group(names.DS_DATA, track_order=True)
+        data = _group(f, names.DS_DATA)
         data.attrs[names.DS_ATTR_FORMAT] = FORMAT_VERSION
         data.attrs[names.DS_ATTR_CAMERA] = camera
         data.attrs["env"] = env
@@ -73,12 +73,12 @@ def write_dataset(path: str | Path, episodes: list[Episode], camera: str, *, env
         data.attrs[names.DS_ATTR_ACTION_HIGH] = np.asarray(action_high, np.float32)
         for i, ep in enumerate(episodes):
             _check_episode(ep, f"{path}: episode {i}")
-            g = data.create_group(f"{names.DS_DEMO_PREFIX}{i}")
+            g = _group(data, f"{names.DS_DEMO_PREFIX}{i}")
             g.attrs[names.DS_ATTR_NUM_SAMPLES] = len(ep.actions)
             g.attrs[names.DS_ATTR_TASK] = ep.task
             g.attrs[names.DS_ATTR_INSTRUCTION] = ep.instruction
             _ds(g, names.DS_ACTIONS, ep.actions.astype(np.float32))
-            obs = g.create_group(names.DS_OBS)
+            obs = _group(g, names.DS_OBS)
             _ds(obs, camera + names.DS_RGB_SUFFIX, ep.rgb)
             if ep.depth is not None:
                 _ds(obs, camera + names.DS_DEPTH_SUFFIX, ep.depth.astype(np.float32))
@@ -87,9 +87,21 @@ def write_dataset(path: str | Path, episodes: list[Episode], camera: str, *, env
     tmp.replace(path)
 
 
+def _group(parent, name: str):
+    """A subgroup without modification times (h5py's create_group always records them,
+    which would make two writes of the same data differ by their timestamps)."""
+    gcpl = h5py.h5p.create(h5py.h5p.GROUP_CREATE)
+    gcpl.set_obj_track_times(False)
+    gcpl.set_link_creation_order(h5py.h5p.CRT_ORDER_TRACKED | h5py.h5p.CRT_ORDER_INDEXED)
+    h5py.h5g.create(parent.id, name.encode(), gcpl=gcpl)
+    return parent[name]
+
+
 def _ds(group, name, array):
-    # track_times=False: the same data gives the same bytes, run after run.
-    group.create_dataset(name, data=array, compression="lzf", track_times=False)
+    # The same data gives the same bytes, run after run: no timestamps, and deflate rather
+    # than LZF (h5py's LZF leaves its hash table uninitialised, so its output varies with
+    # whatever memory it gets, though it always decompresses to the same data).
+    group.create_dataset(name, data=array, compression="gzip", compression_opts=1, track_times=False)
 
 
 def _check_episode(ep: Episode, where: str) -> None:

@@ -47,14 +47,31 @@ class RenderError(RuntimeError):
     pass
 
 
+def _gl_help(e: Exception) -> str:
+    gl = os.environ.get("MUJOCO_GL", "<unset>")
+    return (f"no working MuJoCo GL backend (MUJOCO_GL={gl}): {e}. Set MUJOCO_GL=egl (GPU or Mesa "
+            f"EGL: apt-get install libegl1 libgles2) or MUJOCO_GL=osmesa (software: apt-get install "
+            f"libosmesa6)")
+
+
 def instruction_for(task: str) -> str:
     return INSTRUCTIONS.get(task, task.removesuffix("-v3").replace("-", " "))
 
 
-def valid_tasks() -> list[str]:
-    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+def _metaworld():
+    """Import metaworld (and with it mujoco, which picks its GL backend at import)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        import metaworld
+        import metaworld.env_dict
+        import metaworld.policies
+    except (RuntimeError, ImportError, AttributeError) as e:
+        raise RenderError(_gl_help(e)) from None
+    return metaworld
 
-    return sorted(ALL_V3_ENVIRONMENTS)
+
+def valid_tasks() -> list[str]:
+    return sorted(_metaworld().env_dict.ALL_V3_ENVIRONMENTS)
 
 
 def check_tasks(tasks: list[str]) -> None:
@@ -66,8 +83,7 @@ def check_tasks(tasks: list[str]) -> None:
 
 def expert_for(task: str):
     """The scripted expert shipped with metaworld: sawyer_<task>_v3_policy."""
-    from metaworld import policies
-
+    policies = _metaworld().policies
     words = task.removesuffix("-v3").split("-")
     name = "Sawyer" + "".join(w.capitalize() for w in words) + "V3Policy"
     cls = getattr(policies, name, None)
@@ -79,10 +95,7 @@ def expert_for(task: str):
 def make_env(task: str, task_seed: int):
     """(env, tasks): a Meta-World env for ``task`` and its 50 seeded task variations
     (object and goal positions) from MT1 with ``task_seed``."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    import metaworld
-
-    mt = metaworld.MT1(task, seed=task_seed)
+    mt = _metaworld().MT1(task, seed=task_seed)
     env = mt.train_classes[task]()
     return env, mt.train_tasks
 
@@ -100,11 +113,7 @@ class Camera:
         try:
             self.renderer = mujoco.Renderer(model, size, size)
         except Exception as e:  # noqa: BLE001 - GL errors come as several types
-            gl = os.environ.get("MUJOCO_GL", "<unset>")
-            raise RenderError(
-                f"no working MuJoCo GL backend (MUJOCO_GL={gl}): {e}. Set MUJOCO_GL=egl (GPU or "
-                f"Mesa EGL: apt-get install libegl1) or MUJOCO_GL=osmesa (software: apt-get install "
-                f"libosmesa6)") from None
+            raise RenderError(_gl_help(e)) from None
         self.env = env
         self.camera = camera
         names = [model.camera(i).name for i in range(model.ncam)]

@@ -36,9 +36,14 @@ def test_hdf5_round_trip(tmp_path):
     assert read_dataset(p, "cam", tasks=["b"]).tasks == ["b"]
 
 
-def test_same_seed_same_bytes(tmp_path):
+def test_same_seed_same_bytes_across_a_clock_second(tmp_path):
+    # Regression: h5py groups record modification times (1 s resolution), so two writes of
+    # the same data differed whenever they straddled a second.
+    import time
+
     a, b = tmp_path / "a.hdf5", tmp_path / "b.hdf5"
     make_dataset(a, 16, 2, 6, seed=3, camera="cam")
+    time.sleep(1.1)
     make_dataset(b, 16, 2, 6, seed=3, camera="cam")
     assert a.read_bytes() == b.read_bytes()
 
