@@ -1,11 +1,24 @@
 #!/usr/bin/env bash
-# Command two: every test, Rust and Python. This is what .ci/run calls.
+# Command two: every test, Rust and Python, then a bounded fuzzing run. .ci/run calls it.
+#   MONOLIFT_FUZZ_SECONDS  fuzzing time (default 60)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
+bash scripts/system-deps.sh
 bash scripts/setup.sh
 export MONOLIFT_PYTHON_BIN="$root/.venv/bin/python"
-echo "== cargo test (release: the same build the quickstart uses)"
-cargo test --release --workspace
+# The onnxruntime the wheel ships: the ort backend loads it at run time.
+ORT_DYLIB_PATH="$(ls "$root"/.venv/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.1.* | head -1)"
+export ORT_DYLIB_PATH
+export MUJOCO_GL="${MUJOCO_GL:-egl}"
+# Release profile: the same build the quickstart uses. Both optional backends/sources are
+# built and tested: ort (onnxruntime) and camera (OpenCV).
+features="monolift-integration/ort,monolift-integration/camera"
+echo "== cargo build"
+cargo build --release --workspace --features "$features"
+echo "== cargo test"
+cargo test --release --workspace --features "$features"
 echo "== pytest"
 (cd train_py && "$root/.venv/bin/python" -m pytest -q)
+echo "== fuzz"
+bash scripts/fuzz.sh

@@ -397,3 +397,26 @@ fn a_nan_producing_model_never_reaches_the_controller() {
         assert!(err.contains("4 non-finite"), "{be}: {err}");
     }
 }
+
+#[cfg(feature = "camera")]
+#[test]
+fn a_video_file_through_opencv() {
+    let f = fixture();
+    let video = f.dir.join("clip.avi");
+    // 6 frames of 40x30 MJPG: other than the artifact's 16x16, so they are resized.
+    let script = format!(
+        "import cv2, numpy as np\nw = cv2.VideoWriter({:?}, cv2.VideoWriter_fourcc(*'MJPG'), 20, (40, 30))\nfor i in range(6):\n    w.write(np.full((30, 40, 3), i * 40, np.uint8))\nw.release()\n",
+        video.to_str().unwrap()
+    );
+    let out = Command::new(python()).arg("-c").arg(script).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (code, out, err) = run_bin(
+        &["run", "--artifact", f.artifact.to_str().unwrap(), "--source", &format!("video:{}", video.display()), "--instruction", &f.instruction, "--rate", "0"],
+        None,
+    );
+    assert_eq!(code, 0, "{err}");
+    assert_eq!(out.lines().count(), 6, "{out}");
+    let (code, _, err) = run_bin(&["run", "--artifact", f.artifact.to_str().unwrap(), "--source", "video:/nonexistent.avi", "--instruction", &f.instruction], None);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("/nonexistent.avi"), "{err}");
+}
