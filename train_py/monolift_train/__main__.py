@@ -44,6 +44,15 @@ def cmd_collect(args) -> None:
         raise config_mod.ConfigError(str(e)) from None
 
 
+def cmd_import_libero(args) -> None:
+    from pathlib import Path
+
+    from .libero import import_libero
+
+    n = import_libero([Path(f) for f in args.files], Path(args.out), args.camera, args.size)
+    print(f"import-libero: {n} demos from {len(args.files)} files -> {args.out}")
+
+
 def cmd_data(args) -> None:
     """The data stage of a config: the synthetic generator or the simulator collector,
     then heatmaps when the variant has a teacher."""
@@ -133,6 +142,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, help="collection seed (default: train.seed)")
     s.add_argument("--out", help="HDF5 path (default: data.path)")
     s.set_defaults(fn=cmd_collect)
+
+    s = sub.add_parser("import-libero", help="convert LIBERO task files (e.g. the 8 LIVING_ROOM_SCENE5/6 "
+                       "tasks) into one MonoLift dataset")
+    s.add_argument("files", nargs="+", help="LIBERO *_demo.hdf5 files")
+    s.add_argument("--out", required=True)
+    s.add_argument("--camera", default="agentview")
+    s.add_argument("--size", type=int, help="resize frames to SIZE x SIZE (bilinear)")
+    s.set_defaults(fn=cmd_import_libero)
 
     s = with_config(sub.add_parser("data", help="make the config's dataset (synthetic or collected) "
                                    "and its heatmaps"))

@@ -154,6 +154,15 @@ def _instruction(path, data, demo, name) -> str:
     raise DatasetError(f"{path}: {name} has no '{names.DS_ATTR_INSTRUCTION}' attribute")
 
 
+def _bottom_up(data) -> bool:
+    """LIBERO (robosuite) files in the "opengl" image convention store frames bottom-up;
+    LIBERO files without the attribute were made that way too."""
+    conv = data.attrs.get("macros_image_convention")
+    if conv is None:
+        return "problem_info" in data.attrs
+    return (conv.decode() if isinstance(conv, bytes) else str(conv)) == "opengl"
+
+
 def _demo_order(key: str) -> tuple[int, str]:
     suffix = key[len(names.DS_DEMO_PREFIX):]
     return (int(suffix), key) if suffix.isdigit() else (1 << 62, key)
@@ -190,6 +199,8 @@ def read_dataset(path: str | Path, camera: str, tasks: list[str] | None = None,
                 if rgb_key not in obs:
                     raise DatasetError(f"{where}: no obs/{rgb_key} (streams: {sorted(obs.keys())})")
                 rgb = obs[rgb_key][()]
+                if _bottom_up(data):
+                    rgb = np.ascontiguousarray(rgb[:, ::-1])
                 a = g[names.DS_ACTIONS][()].astype(np.float32)
                 heat = None
                 if need_heatmap:
@@ -197,6 +208,8 @@ def read_dataset(path: str | Path, camera: str, tasks: list[str] | None = None,
                         raise DatasetError(f"{where}: no obs/{heat_key}; run the heatmap stage "
                                            f"(`python -m monolift_train heatmaps`)")
                     heat = obs[heat_key][()]
+                    if _bottom_up(data):
+                        heat = np.ascontiguousarray(heat[:, ::-1])
             except DatasetError:
                 raise
             except (OSError, KeyError, ValueError, RuntimeError) as e:
@@ -247,8 +260,14 @@ def write_heatmaps(path: str | Path, camera: str, source: str = "sim") -> int:
     path = Path(path)
     depth_key = camera + names.DS_DEPTH_SUFFIX
     heat_key = camera + names.DS_HEATMAP_SUFFIX
+    estimator = None
     if source != "sim":
-        raise DatasetError(f"depth source {source!r} is not available in this build; use 'sim'")
+        from . import depth_estimator
+
+        try:
+            estimator = depth_estimator.load(source)
+        except (FileNotFoundError, ValueError, OSError) as e:
+            raise DatasetError(f"depth source {source!r}: {e}") from None
     written = 0
     try:
         f = h5py.File(path, "r+")
@@ -259,15 +278,34 @@ def write_heatmaps(path: str | Path, camera: str, source: str = "sim") -> int:
             obs = f[names.DS_DATA][key][names.DS_OBS]
             if heat_key in obs and obs[heat_key].attrs.get("source") == source:
                 continue
-            if depth_key not in obs:
-                raise DatasetError(f"{path}: {names.DS_DATA}/{key} has no obs/{depth_key} to make a heatmap from")
-            heat = depth_to_heatmap(obs[depth_key][()])
+            if estimator is not None:
+                from .depth import inverse_depth_to_heatmap
+                from .depth_estimator import estimate
+
+                rgb = obs[camera + names.DS_RGB_SUFFIX][()]
+                if _bottom_up(f[names.DS_DATA]):
+                    rgb = np.ascontiguousarray(rgb[:, ::-1])
+                heat = inverse_depth_to_heatmap(estimate(estimator, rgb, input_size=_da_size()))
+                if _bottom_up(f[names.DS_DATA]):  # stored like the RGB it belongs to
+                    heat = heat[:, ::-1]
+            elif depth_key not in obs:
+                raise DatasetError(f"{path}: {names.DS_DATA}/{key} has no obs/{depth_key} to make a heatmap "
+                                   f"from; use a depth-anything-v2:<dir> depth source")
+            else:
+                heat = depth_to_heatmap(obs[depth_key][()])
             if heat_key in obs:
                 del obs[heat_key]
             _ds(obs, heat_key, heat)
             obs[heat_key].attrs["source"] = source
             written += 1
     return written
+
+
+def _da_size() -> int:
+    """Depth Anything input size: 518 (native), or MONOLIFT_DA_SIZE (tests use a small one)."""
+    import os
+
+    return int(os.environ.get("MONOLIFT_DA_SIZE", "518"))
 
 
 class Windows:

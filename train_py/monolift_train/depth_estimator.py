@@ -1,0 +1,78 @@
+"""Depth Anything V2 (transformers' ``DepthAnythingForDepthEstimation``) from local weights.
+
+Source string: ``depth-anything-v2:<dir>`` where ``<dir>`` holds a Hugging Face-format
+checkpoint (``config.json`` + ``model.safetensors``), e.g. a copy of
+``depth-anything/Depth-Anything-V2-Small-hf`` (vits), ``-Base-hf`` (vitb) or ``-Large-hf``
+(vitl). Nothing is downloaded: loading is ``local_files_only``. Original ``.pth``
+checkpoints can be converted with transformers' ``convert_depth_anything_to_hf.py``.
+
+Preprocessing as the model expects: resize to ``input_size`` (518, a multiple of the
+14-pixel patch; bicubic), ImageNet mean/std normalisation. The prediction is relative
+inverse depth at ``input_size``, resized back to the frame (bilinear), then made into a
+heatmap like simulator depth (``depth.inverse_depth_to_heatmap``).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+PREFIX = "depth-anything-v2:"
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+NATIVE_SIZE = 518
+
+
+def weights_dir(source: str) -> Path:
+    if not source.startswith(PREFIX):
+        raise ValueError(f"not a Depth Anything source: {source!r}")
+    d = Path(source[len(PREFIX):])
+    if not (d / "config.json").is_file():
+        raise FileNotFoundError(
+            f"{d}: no config.json — expected a local Hugging Face-format Depth Anything V2 checkpoint "
+            f"(config.json + model.safetensors); weights are never downloaded")
+    return d
+
+
+def load(source: str, device: str = "cpu"):
+    from transformers import DepthAnythingForDepthEstimation
+
+    model = DepthAnythingForDepthEstimation.from_pretrained(str(weights_dir(source)), local_files_only=True)
+    return model.to(device).eval()
+
+
+class Preprocess(torch.nn.Module):
+    """uint8 [N, h, w, 3] -> normalised float [N, 3, s, s] (the model's input)."""
+
+    def __init__(self, size: int = NATIVE_SIZE):
+        super().__init__()
+        self.size = size
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).reshape(1, 3, 1, 1))
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).reshape(1, 3, 1, 1))
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        x = frames.permute(0, 3, 1, 2).to(torch.float32) / 255.0
+        x = F.interpolate(x, size=(self.size, self.size), mode="bicubic", align_corners=False)
+        return (x - self.mean) / self.std
+
+
+@torch.no_grad()
+def estimate(model, frames: np.ndarray, batch: int = 8, input_size: int = NATIVE_SIZE,
+             progress: bool = True) -> np.ndarray:
+    """frames [N, h, w, 3] uint8 -> relative inverse depth [N, h, w] float32."""
+    n, h, w, _ = frames.shape
+    device = next(model.parameters()).device
+    pre = Preprocess(input_size).to(device)
+    out = np.empty((n, h, w), np.float32)
+    for i in tqdm(range(0, n, batch), desc="depth-anything", disable=not progress, file=sys.stderr,
+                  unit="batch", mininterval=1.0):
+        x = pre(torch.from_numpy(frames[i:i + batch]).to(device))
+        d = model(pixel_values=x).predicted_depth  # (b, s, s)
+        d = F.interpolate(d[:, None], size=(h, w), mode="bilinear", align_corners=False)[:, 0]
+        out[i:i + batch] = d.cpu().numpy()
+    return out
