@@ -89,6 +89,23 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Meta-World scripted-expert demonstrations with simulator depth (runs
+    /// `python -m monolift_train collect` in the project's environment).
+    Collect {
+        #[arg(long)]
+        config: PathBuf,
+        /// Comma-separated tasks (default: the config's data.tasks).
+        #[arg(long)]
+        tasks: Option<String>,
+        /// Successful demonstrations per task (default: data.demos_per_task).
+        #[arg(long)]
+        demos: Option<u32>,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Output HDF5 (default: the config's data.path).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// The whole pipeline for a config: Python setup, data, train, export, then package and
     /// verify; stages whose outputs are up to date are skipped. Leaves OUT/joint.onnx,
     /// OUT/golden.npz and the artifact in OUT/artifact/.
@@ -163,6 +180,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Cmd::Verify { artifact, golden, tolerance, json } => {
             let golden = golden.unwrap_or_else(|| artifact.join("..").join("golden.npz"));
             report_verify(verify::verify(&artifact, &golden, tolerance)?, json)?;
+        }
+        Cmd::Collect { config, tasks, demos, seed, out } => {
+            let root = pipeline::find_root().context("cannot find the repository root (set MONOLIFT_ROOT)")?;
+            let mut args: Vec<String> = vec!["collect".into(), "--config".into(), std::path::absolute(&config)?.display().to_string()];
+            if let Some(t) = tasks {
+                args.extend(["--tasks".into(), t]);
+            }
+            if let Some(d) = demos {
+                args.extend(["--demos".into(), d.to_string()]);
+            }
+            if let Some(s) = seed {
+                args.extend(["--seed".into(), s.to_string()]);
+            }
+            if let Some(o) = out {
+                args.extend(["--out".into(), std::path::absolute(&o)?.display().to_string()]);
+            }
+            pipeline::python_stage(&root, "collect", &args)?;
         }
         Cmd::Build { config, out } => {
             let root = pipeline::find_root().context("cannot find the repository root (set MONOLIFT_ROOT)")?;

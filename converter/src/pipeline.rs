@@ -67,6 +67,13 @@ fn run(stage: &str, cmd: &mut Command) -> Result<()> {
     Ok(())
 }
 
+/// Run `python -m monolift_train ARGS` with the project's Python, from the repo root.
+pub fn python_stage(root: &Path, stage: &str, args: &[String]) -> Result<()> {
+    let mut c = Command::new(default_python(root));
+    c.arg("-m").arg("monolift_train").args(args).current_dir(root).env("PYTHONUNBUFFERED", "1");
+    run(stage, &mut c)
+}
+
 struct Stamps {
     dir: PathBuf,
 }

@@ -53,6 +53,41 @@ def cmd_import_libero(args) -> None:
     print(f"import-libero: {n} demos from {len(args.files)} files -> {args.out}")
 
 
+def cmd_eval(args) -> None:
+    from .evaluate import evaluate
+
+    cfg = _cfg(args)
+    tasks = [t for t in args.tasks.split(",") if t] if args.tasks else None
+    episodes = args.episodes or cfg.data.demos_per_task
+    r = evaluate(args.artifact, cfg, args.out or f"{args.artifact}/../eval", episodes, tasks, args.runtime,
+                 args.workers, args.backend)
+    a = r["average"]
+    print(f"eval: average success {a['rate']:.1%} (95% CI {a['ci95'][0]:.0%}-{a['ci95'][1]:.0%}) over "
+          f"{a['episodes']} episodes")
+
+
+def cmd_frames(args) -> None:
+    """Write one demo's RGB frames as PNG files (recorded frames for monolift-run)."""
+    from pathlib import Path
+
+    from PIL import Image
+
+    from .data import read_dataset
+    from .train import resolve
+
+    cfg = _cfg(args)
+    d = read_dataset(resolve(cfg.data.path), cfg.data.camera)
+    if not 0 <= args.demo < len(d.demo_names):
+        raise config_mod.ConfigError(f"{d.path}: no demo {args.demo} (has {len(d.demo_names)})")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    a, b = d.offsets[args.demo], d.offsets[args.demo + 1]
+    for i, frame in enumerate(d.rgb[a:b]):
+        Image.fromarray(frame).save(out / f"{i:05d}.png")
+    print(json.dumps({"frames": int(b - a), "out": str(out), "instruction": d.instructions[args.demo],
+                      "task": d.tasks[args.demo]}))
+
+
 def cmd_data(args) -> None:
     """The data stage of a config: the synthetic generator or the simulator collector,
     then heatmaps when the variant has a teacher."""
@@ -151,6 +186,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--size", type=int, help="resize frames to SIZE x SIZE (bilinear)")
     s.set_defaults(fn=cmd_import_libero)
 
+    s = with_config(sub.add_parser("eval", help="closed-loop Meta-World evaluation of a compiled artifact "
+                                   "through monolift-run"))
+    s.add_argument("--artifact", required=True)
+    s.add_argument("--episodes", type=int, help="episodes per task (default: data.demos_per_task)")
+    s.add_argument("--tasks", help="comma-separated (default: data.tasks)")
+    s.add_argument("--out", help="results directory (default: ARTIFACT/../eval)")
+    s.add_argument("--runtime", help="monolift-run binary (default: target/release/monolift-run)")
+    s.add_argument("--workers", type=int)
+    s.add_argument("--backend", default="tract", choices=["tract", "ort"])
+    s.set_defaults(fn=cmd_eval)
+
+    s = with_config(sub.add_parser("frames", help="write one demo's frames as PNG files"))
+    s.add_argument("--demo", type=int, default=0)
+    s.add_argument("--out", required=True)
+    s.set_defaults(fn=cmd_frames)
+
     s = with_config(sub.add_parser("data", help="make the config's dataset (synthetic or collected) "
                                    "and its heatmaps"))
     s.set_defaults(fn=cmd_data)
@@ -187,11 +238,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from .data import DatasetError
     from .export import ExportError
+    from .evaluate import EvalError
     from .render import RenderError
 
     try:
         args.fn(args)
-    except (config_mod.ConfigError, DatasetError, ckpt_io.CheckpointError, ExportError, RenderError) as e:
+    except (config_mod.ConfigError, DatasetError, ckpt_io.CheckpointError, ExportError, RenderError, EvalError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

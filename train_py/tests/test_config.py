@@ -11,7 +11,7 @@ def test_repo_configs_load():
     assert len(mt15.data.tasks) == 15
     assert mt15.model.image_size == 128 and mt15.model.history == 4
     qs = config.load(REPO / "models/quickstart.toml")
-    assert qs.data.synthetic and qs.model.image_size == 32
+    assert qs.data.tasks and qs.model.image_size == 64 and qs.model.history == 3
 
 
 def test_unknown_key_names_key_and_file(tmp_path):
