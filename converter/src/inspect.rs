@@ -11,6 +11,7 @@ use serde::Serialize;
 use crate::error::{Error, Result};
 use crate::graph::GraphIndex;
 use crate::validate::dtype_name;
+use monolift_runtime::manifest::Dim;
 
 #[derive(Debug, Serialize)]
 pub struct IoInfo {
@@ -53,26 +54,44 @@ pub fn tensor_elements(t: &TensorProto) -> u64 {
     t.dims.iter().try_fold(1u64, |a, &d| if d < 0 { None } else { a.checked_mul(d as u64) }).unwrap_or(0)
 }
 
-pub fn io_info(v: &ValueInfoProto) -> IoInfo {
-    let (dtype, shape) = match v.type_.as_ref().and_then(|t| t.value.as_ref()) {
+/// A value's declared tensor type: element type and dims (an unknown dim is
+/// `Dim::Symbol("?")`, no shape at all is an empty list). `None` for a non-tensor or
+/// missing type.
+pub fn declared(v: &ValueInfoProto) -> Option<(i32, Vec<Dim>)> {
+    match v.type_.as_ref().and_then(|t| t.value.as_ref()) {
         Some(TypeValue::TensorType(tt)) => {
-            let shape = tt
+            let dims = tt
                 .shape
                 .as_ref()
                 .map(|s| {
                     s.dim
                         .iter()
                         .map(|d| match &d.value {
-                            Some(DimValue::DimValue(n)) => serde_json::json!(n),
-                            Some(DimValue::DimParam(p)) => serde_json::json!(p),
-                            _ => serde_json::json!("?"),
+                            Some(DimValue::DimValue(n)) if *n >= 0 => Dim::Fixed(*n as u64),
+                            Some(DimValue::DimParam(p)) => Dim::Symbol(p.clone()),
+                            _ => Dim::Symbol("?".into()),
                         })
                         .collect()
                 })
                 .unwrap_or_default();
-            (dtype_name(tt.elem_type).to_string(), shape)
+            Some((tt.elem_type, dims))
         }
-        Some(_) => ("non-tensor".to_string(), vec![]),
+        _ => None,
+    }
+}
+
+pub fn io_info(v: &ValueInfoProto) -> IoInfo {
+    let (dtype, shape) = match declared(v) {
+        Some((et, dims)) => (
+            dtype_name(et).to_string(),
+            dims.into_iter()
+                .map(|d| match d {
+                    Dim::Fixed(n) => serde_json::json!(n),
+                    Dim::Symbol(s) => serde_json::json!(s),
+                })
+                .collect(),
+        ),
+        None if v.type_.is_some() => ("non-tensor".to_string(), vec![]),
         None => ("?".to_string(), vec![]),
     };
     IoInfo { name: v.name.clone(), dtype, shape }

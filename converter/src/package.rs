@@ -12,11 +12,10 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use onnx_protobuf::type_proto::Value as TypeValue;
 use onnx_protobuf::{ModelProto, ValueInfoProto};
 use monolift_runtime::artifact::sha256_bytes;
 use monolift_runtime::manifest::{
-    ActionSpec, Dim, FileEntry, ImageSpec, Manifest, ModelSpec, Models, Provenance, TensorNames, TensorSpec,
+    ActionSpec, FileEntry, ImageSpec, Manifest, ModelSpec, Models, Provenance, TensorNames, TensorSpec,
     FORMAT_VERSION, MANIFEST_FILE,
 };
 use monolift_runtime::tensor::DType;
@@ -24,7 +23,7 @@ use serde::Serialize;
 
 use crate::contract as c;
 use crate::error::{Error, Result};
-use crate::inspect::parameters;
+use crate::inspect::{declared, parameters};
 use crate::passes::split::{split, SplitReport};
 use crate::passes::strip::{strip, StripReport};
 use crate::proto;
@@ -105,39 +104,15 @@ impl ExportMeta {
     }
 }
 
-fn dtype_of(v: &ValueInfoProto) -> Result<DType> {
-    let et = match v.type_.as_ref().and_then(|t| t.value.as_ref()) {
-        Some(TypeValue::TensorType(tt)) => tt.elem_type,
-        _ => return Err(Error::Invalid(format!("'{}' is not a tensor", v.name))),
-    };
-    match et {
-        1 => Ok(DType::Float32),
-        2 => Ok(DType::Uint8),
-        7 => Ok(DType::Int64),
-        other => Err(Error::Invalid(format!("'{}' has element type {other}; the runtime takes float32, uint8, int64", v.name))),
-    }
-}
-
 fn tensor_spec(v: &ValueInfoProto) -> Result<TensorSpec> {
-    use onnx_protobuf::tensor_shape_proto::dimension::Value as D;
-    let shape = match v.type_.as_ref().and_then(|t| t.value.as_ref()) {
-        Some(TypeValue::TensorType(tt)) => tt
-            .shape
-            .as_ref()
-            .map(|s| {
-                s.dim
-                    .iter()
-                    .map(|d| match &d.value {
-                        Some(D::DimValue(n)) if *n >= 0 => Dim::Fixed(*n as u64),
-                        Some(D::DimParam(p)) => Dim::Symbol(p.clone()),
-                        _ => Dim::Symbol("?".into()),
-                    })
-                    .collect()
-            })
-            .unwrap_or_default(),
-        _ => vec![],
+    let (et, shape) = declared(v).ok_or_else(|| Error::Invalid(format!("'{}' is not a tensor", v.name)))?;
+    let dtype = match et {
+        1 => DType::Float32,
+        2 => DType::Uint8,
+        7 => DType::Int64,
+        other => return Err(Error::Invalid(format!("'{}' has element type {other}; the runtime takes float32, uint8, int64", v.name))),
     };
-    Ok(TensorSpec { name: v.name.clone(), dtype: dtype_of(v)?, shape })
+    Ok(TensorSpec { name: v.name.clone(), dtype, shape })
 }
 
 pub fn model_spec(m: &ModelProto, file: &str) -> Result<ModelSpec> {
