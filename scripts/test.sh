@@ -19,6 +19,11 @@ cargo build --release --workspace --features "$features"
 echo "== cargo test"
 cargo test --release --workspace --features "$features"
 echo "== pytest"
-(cd train_py && "$root/.venv/bin/python" -m pytest -q)
+# The simulator tests run in their own interpreter: Mesa's EGL (llvmpipe) and the LLVM that
+# torch's inductor/triton load do not coexist in one process (it segfaulted when
+# torch.use_deterministic_algorithms imported torch._inductor after MuJoCo had rendered).
+# The product never mixes them either: collection and evaluation render in worker processes.
+(cd train_py && "$root/.venv/bin/python" -m pytest -q --ignore=tests/test_collect.py)
+(cd train_py && "$root/.venv/bin/python" -m pytest -q tests/test_collect.py)
 echo "== fuzz"
 bash scripts/fuzz.sh
