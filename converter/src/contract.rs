@@ -29,6 +29,8 @@ pub const META_TRAIN_STEP: &str = "monolift.train_step";
 pub const META_PAD_MODE: &str = "monolift.history_padding";
 pub const META_CONTROL_RATE: &str = "monolift.control_rate_hz";
 pub const META_INSTRUCTIONS: &str = "monolift.instructions";
+/// 256 x [r, g, b]: the depth heatmap colormap (train_py's depth.COLORMAP).
+pub const META_HEATMAP_LUT: &str = "monolift.heatmap_lut";
 /// The contract version this compiler understands (names.FORMAT_VERSION).
 pub const FORMAT_VERSION: u32 = 1;
 
@@ -58,4 +60,5 @@ pub const ALL: &[(&str, &str)] = &[
     ("META_PAD_MODE", META_PAD_MODE),
     ("META_CONTROL_RATE", META_CONTROL_RATE),
     ("META_INSTRUCTIONS", META_INSTRUCTIONS),
+    ("META_HEATMAP_LUT", META_HEATMAP_LUT),
 ];

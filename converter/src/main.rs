@@ -76,6 +76,14 @@ enum Cmd {
         /// Skip verification.
         #[arg(long)]
         no_verify: bool,
+        /// `student` (MonoLift, RGB only) or `rgbd` (the RGB+Depth baseline: the teacher with
+        /// a depth estimator composed in front; needs --depth-model).
+        #[arg(long, default_value = "student", value_parser = ["student", "rgbd"])]
+        target: String,
+        /// Depth-estimator ONNX for --target rgbd (image batch [N,3,S,S] -> depth [N,S,S]),
+        /// e.g. from `python -m monolift_train export-depth`.
+        #[arg(long)]
+        depth_model: Option<PathBuf>,
     },
     /// Run golden.npz through an artifact with tract: max |diff| <= tolerance against the
     /// torch outputs, and the streaming pair equal to the full-window student.
@@ -167,9 +175,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             proto::write_model(&tmp, &out.join(package::TEMPORAL_FILE), Some(&model))?;
             println!("{}", serde_json::to_string_pretty(&rep)?);
         }
-        Cmd::Package { joint, out, golden, no_verify } => {
+        Cmd::Package { joint, out, golden, no_verify, target, depth_model } => {
             let root = pipeline::find_root().unwrap_or_else(|| PathBuf::from("."));
-            let opts = package::PackageOptions { git_commit: pipeline::git_commit(&root), max_bytes: cli.max_bytes };
+            let rgbd_depth_model = match (target.as_str(), depth_model) {
+                ("rgbd", Some(d)) => Some(d),
+                ("rgbd", None) => anyhow::bail!(Error::Invalid("--target rgbd needs --depth-model DEPTH.onnx".into())),
+                (_, Some(_)) => anyhow::bail!(Error::Invalid("--depth-model is only for --target rgbd".into())),
+                _ => None,
+            };
+            let opts = package::PackageOptions { git_commit: pipeline::git_commit(&root), max_bytes: cli.max_bytes, rgbd_depth_model };
             let rep = package::package(&joint, &out, &opts)?;
             println!("{}", serde_json::to_string_pretty(&rep)?);
             if !no_verify {

@@ -165,7 +165,11 @@ pub struct PackageReport {
 pub struct PackageOptions {
     pub git_commit: String,
     pub max_bytes: u64,
+    /// `Some(depth.onnx)`: the RGB+Depth baseline (`--target rgbd`) instead of the student.
+    pub rgbd_depth_model: Option<PathBuf>,
 }
+
+pub const RGBD_FILE: &str = "rgbd.onnx";
 
 /// Compile `joint_path` into the artifact directory `out`.
 pub fn package(joint_path: &Path, out: &Path, opts: &PackageOptions) -> Result<PackageReport> {
@@ -180,6 +184,9 @@ pub fn package(joint_path: &Path, out: &Path, opts: &PackageOptions) -> Result<P
         if i.starts_with(&o) {
             return Err(Error::WouldOverwriteInput { path: out.into() });
         }
+    }
+    if let Some(depth_path) = &opts.rgbd_depth_model {
+        return package_rgbd(&joint, &joint_bytes, &meta, depth_path, out, opts);
     }
     let sg = student_graphs(&joint, &meta)?;
 
@@ -231,6 +238,62 @@ pub fn package(joint_path: &Path, out: &Path, opts: &PackageOptions) -> Result<P
     files.push((MANIFEST_FILE, text));
     write_dir_atomic(out, &files)?;
     Ok(PackageReport { artifact: out.into(), strip: sg.strip, split: sg.split, parameters, files: file_entries })
+}
+
+/// The RGB+Depth baseline: depth estimator + heatmap ops + teacher, RGB in, action out.
+fn package_rgbd(joint: &ModelProto, joint_bytes: &[u8], meta: &ExportMeta, depth_path: &Path, out: &Path, opts: &PackageOptions) -> Result<PackageReport> {
+    let outs = vec![c::TEACHER_ACTION_MEAN.to_string(), c::TEACHER_ACTION_STD.to_string()];
+    let mut teacher = joint.clone();
+    let strip_rep = strip(&mut teacher, &outs)?;
+    let depth = proto::read_model(depth_path, opts.max_bytes)?;
+    crate::validate::validate(&depth, depth_path.parent())?;
+    let lut = crate::passes::compose::lut_from_metadata(joint)?;
+    let (h, w) = (meta.image.0 as i64, meta.image.1 as i64);
+    let composed = crate::passes::compose::compose_rgbd(&teacher, &depth, &lut, h, w, meta.history as i64)?;
+    crate::validate::validate(&composed, None)?;
+    let bytes = proto::encode(&composed)?;
+    let full = model_spec(&composed, RGBD_FILE)?;
+    let mut parameters = BTreeMap::new();
+    parameters.insert("rgbd".to_string(), full.parameters);
+    parameters.insert("depth_estimator".to_string(), parameters_of(&depth));
+    let file_entries: BTreeMap<String, FileEntry> =
+        [(RGBD_FILE.to_string(), FileEntry { sha256: sha256_bytes(&bytes), bytes: bytes.len() as u64 })].into();
+    let manifest = Manifest {
+        format_version: FORMAT_VERSION,
+        target: "rgbd".into(),
+        models: Models { full, encoder: None, temporal: None },
+        tensors: TensorNames {
+            rgb: c::RGB.into(),
+            instruction: c::INSTRUCTION.into(),
+            action_mean: c::TEACHER_ACTION_MEAN.into(),
+            action_std: c::TEACHER_ACTION_STD.into(),
+            boundary: None,
+        },
+        image: ImageSpec { height: meta.image.0, width: meta.image.1, channels: 3 },
+        history: meta.history,
+        history_padding: meta.padding.clone(),
+        action: meta.action.clone(),
+        control_rate_hz: meta.control_rate_hz,
+        instruction_dim: 384,
+        instructions: meta.instructions.clone(),
+        files: file_entries.clone(),
+        provenance: Provenance {
+            config_sha256: meta.config_sha256.clone(),
+            git_commit: opts.git_commit.clone(),
+            train_step: meta.train_step,
+            variant: meta.variant.clone(),
+            source_sha256: sha256_bytes(joint_bytes),
+            compiler: format!("monolift-compile {} (rgbd, depth model {})", env!("CARGO_PKG_VERSION"), depth_path.display()),
+        },
+    };
+    let text = serde_json::to_vec_pretty(&manifest).map_err(|e| Error::Invalid(e.to_string()))?;
+    write_dir_atomic(out, &[(RGBD_FILE, bytes), (MANIFEST_FILE, text)])?;
+    let split = SplitReport { boundary: String::new(), encoder_inputs: vec![], encoder_nodes: 0, temporal_inputs: vec![], temporal_nodes: 0 };
+    Ok(PackageReport { artifact: out.into(), strip: strip_rep, split, parameters, files: file_entries })
+}
+
+fn parameters_of(m: &ModelProto) -> u64 {
+    parameters(m).total
 }
 
 /// Write `files` into a fresh directory and move it to `out` (replacing an old one).

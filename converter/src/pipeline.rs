@@ -151,7 +151,7 @@ pub fn build(o: &BuildOptions) -> Result<()> {
     if stamps.fresh("package", &k, &[&artifact.join("manifest.json")]) {
         eprintln!("[package] up to date: {}", artifact.display());
     } else {
-        let rep = crate::package::package(&joint, &artifact, &crate::package::PackageOptions { git_commit: o.git_commit.clone(), max_bytes: o.max_bytes })?;
+        let rep = crate::package::package(&joint, &artifact, &crate::package::PackageOptions { git_commit: o.git_commit.clone(), max_bytes: o.max_bytes, rgbd_depth_model: None })?;
         eprintln!(
             "[package] {} — student {} parameters, removed {} teacher nodes ({} parameters), inputs removed: {:?}",
             artifact.display(),

@@ -58,9 +58,20 @@ pub fn verify(artifact_dir: &Path, golden_path: &Path, tolerance: f32) -> Result
     let opts = BackendOptions::default();
     let mut checks = Vec::new();
 
-    // (1) Full window, whole golden batch at once.
     let syms: HashMap<String, usize> = [("batch".to_string(), b)].into();
     let mut full = backend::load(BackendKind::Tract, &art.path_of(&m.models.full), &m.models.full, &syms, &opts)?;
+    if m.target == "rgbd" {
+        // The golden teacher outputs were computed from random heatmaps, not from the
+        // composed depth path: there is no torch reference here (the integration test
+        // compares the composition with the Python pipeline). Check it runs and is finite.
+        let out = full.run(vec![rgb.clone(), instr.clone()])?;
+        let finite = out.iter().all(|t| t.as_f32().is_some_and(|v| v.iter().all(|x| x.is_finite())));
+        let shapes_ok = out.len() == 2 && out[0].shape == want_mean.shape && out[1].shape == want_std.shape;
+        checks.push(Check { what: "rgbd model runs under tract: finite, right shapes".into(), max_abs_diff: 0.0, tolerance, ok: finite && shapes_ok });
+        let ok = checks.iter().all(|c| c.ok);
+        return Ok(VerifyReport { samples: b, checks, ok });
+    }
+    // (1) Full window, whole golden batch at once.
     let out = full.run(vec![rgb.clone(), instr.clone()])?;
     let (fm, fs) = (&out[0], &out[1]);
     check(&mut checks, format!("{} vs torch", m.tensors.action_mean), fm, want_mean, tolerance)?;

@@ -111,7 +111,7 @@ fn mt15_student_is_8_5m_parameters() {
     let joint = d.path().join("joint.onnx");
     let art = d.path().join("artifact");
     let t = std::time::Instant::now();
-    let rep = package::package(&joint, &art, &package::PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES }).unwrap();
+    let rep = package::package(&joint, &art, &package::PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES, rgbd_depth_model: None }).unwrap();
     eprintln!("package of the mt15 model: {:.2} s", t.elapsed().as_secs_f64());
     let n = rep.parameters["student"];
     // Fresh weights: the exporter merges identical tensors (all-ones norm weights) behind
@@ -149,4 +149,55 @@ fn verify_fails_on_a_wrong_golden_and_refuses_a_tampered_artifact() {
     assert_eq!(code, 3, "{err}");
     assert!(err.contains("temporal.onnx") && err.contains("does not match"), "{err}");
     let _ = Path::new("");
+}
+
+#[test]
+fn rgbd_target_composes_depth_estimator_heatmap_and_teacher() {
+    let d = tempfile::tempdir().unwrap();
+    export(&tiny_toml(d.path(), "trikd"), d.path(), None);
+    let (joint, golden) = (d.path().join("joint.onnx"), d.path().join("golden.npz"));
+    let refdir = d.path().join("ref");
+    let out = Command::new(monolift_integration::python())
+        .arg(root().join("tests/py/rgbd_reference.py"))
+        .args([&joint, &golden, &refdir])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let art = d.path().join("rgbd");
+    let depth = refdir.join("depth.onnx");
+    let (code, stdout, err) = compile(&["package", joint.to_str().unwrap(), "-o", art.to_str().unwrap(), "--target", "rgbd", "--depth-model", depth.to_str().unwrap()]);
+    assert_eq!(code, 0, "{stdout}\n{err}");
+    let a = Artifact::load(&art).unwrap();
+    assert_eq!(a.manifest.target, "rgbd");
+    let inputs: Vec<&str> = a.manifest.models.full.inputs.iter().map(|i| i.name.as_str()).collect();
+    assert_eq!(inputs, vec![contract::RGB, contract::INSTRUCTION], "RGB in: no depth input left");
+    // The composed graph against the Python pipeline (torch estimator + numpy heatmap +
+    // onnxruntime teacher), both under onnxruntime.
+    let reference = refdir.join("reference.npz");
+    let got = Command::new(monolift_integration::python()).arg(root().join("tests/py/ort_run.py")).args([&art.join("rgbd.onnx"), &golden]).output().unwrap();
+    assert!(got.status.success(), "{}", String::from_utf8_lossy(&got.stderr));
+    let got: serde_json::Value = serde_json::from_slice(&got.stdout).unwrap();
+    let want = monolift_runtime::npz::read_npz(&reference).unwrap();
+    for name in [contract::TEACHER_ACTION_MEAN, contract::TEACHER_ACTION_STD] {
+        let w = want[name].as_f32().unwrap();
+        let g: Vec<f64> = got[name]["data"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+        let diff = w.iter().zip(&g).map(|(a, b)| (*a as f64 - b).abs()).fold(0.0, f64::max);
+        assert!(diff <= 2e-3, "{name}: composed vs Python pipeline differ by {diff}");
+    }
+    // The heatmap itself: strip the composed graph to it and compare pixel by pixel.
+    let heat_only = d.path().join("heat.onnx");
+    let (code, _, err) = compile(&["strip", art.join("rgbd.onnx").to_str().unwrap(), "--outputs", contract::DEPTH_HEATMAP, "-o", heat_only.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    let heat = Command::new(monolift_integration::python()).arg(root().join("tests/py/ort_run.py")).args([&heat_only, &golden]).output().unwrap();
+    assert!(heat.status.success(), "{}", String::from_utf8_lossy(&heat.stderr));
+    let heat: serde_json::Value = serde_json::from_slice(&heat.stdout).unwrap();
+    let hg: Vec<u8> = heat[contract::DEPTH_HEATMAP]["data"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as u8).collect();
+    let hw = want[contract::DEPTH_HEATMAP].as_u8().unwrap();
+    assert_eq!(hg.len(), hw.len());
+    let same = hg.iter().zip(hw).filter(|(a, b)| a == b).count() as f64 / hw.len() as f64;
+    assert!(same >= 0.99, "only {:.2}% of heatmap bytes agree", 100.0 * same);
+    // Bad input: no depth model.
+    let (code, _, err) = compile(&["package", joint.to_str().unwrap(), "-o", d.path().join("x").to_str().unwrap(), "--target", "rgbd"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--depth-model"), "{err}");
 }

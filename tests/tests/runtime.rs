@@ -38,7 +38,7 @@ fn fixture() -> &'static Fixture {
         monolift_train(&["train", "--config", cfg.to_str().unwrap()]);
         export(&cfg, &dir, Some(&dir.join("run/last.pt")));
         let artifact = dir.join("artifact");
-        package(&dir.join("joint.onnx"), &artifact, &PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES }).unwrap();
+        package(&dir.join("joint.onnx"), &artifact, &PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES, rgbd_depth_model: None }).unwrap();
         Fixture { golden: dir.join("golden.npz"), instruction: "reach the red block".into(), _dir: d, dir, artifact }
     })
 }

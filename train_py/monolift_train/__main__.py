@@ -88,6 +88,19 @@ def cmd_frames(args) -> None:
                       "task": d.tasks[args.demo]}))
 
 
+def cmd_export_depth(args) -> None:
+    from . import depth_estimator as de
+
+    if args.weights:
+        model, what = de.load(f"{de.PREFIX}{args.weights}"), f"weights from {args.weights}"
+    else:
+        model, what = de.random_model(args.variant), "random weights (latency does not depend on them)"
+    n = sum(p.numel() for p in model.parameters())
+    de.export_onnx(model, args.out, args.input_size)
+    print(json.dumps({"out": args.out, "variant": None if args.weights else args.variant, "weights": what,
+                      "parameters": n, "input_size": args.input_size}))
+
+
 def cmd_data(args) -> None:
     """The data stage of a config: the synthetic generator or the simulator collector,
     then heatmaps when the variant has a teacher."""
@@ -201,6 +214,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--demo", type=int, default=0)
     s.add_argument("--out", required=True)
     s.set_defaults(fn=cmd_frames)
+
+    s = sub.add_parser("export-depth", help="Depth Anything V2 as ONNX (for monolift-compile package "
+                       "--target rgbd)")
+    s.add_argument("--variant", choices=["vits", "vitb", "vitl"], default="vitl")
+    s.add_argument("--weights", help="local Hugging Face-format checkpoint dir (default: random weights)")
+    s.add_argument("--input-size", type=int, default=518, help="square input side, a multiple of 14")
+    s.add_argument("--out", required=True)
+    s.set_defaults(fn=cmd_export_depth)
 
     s = with_config(sub.add_parser("data", help="make the config's dataset (synthetic or collected) "
                                    "and its heatmaps"))

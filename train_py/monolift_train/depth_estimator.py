@@ -76,3 +76,49 @@ def estimate(model, frames: np.ndarray, batch: int = 8, input_size: int = NATIVE
         d = F.interpolate(d[:, None], size=(h, w), mode="bilinear", align_corners=False)[:, 0]
         out[i:i + batch] = d.cpu().numpy()
     return out
+
+
+# Published Depth Anything V2 architectures (DINOv2 ViT-S/B/L backbones with the DPT head).
+ARCHITECTURES = {
+    "vits": dict(hidden=384, layers=12, heads=6, out=[3, 6, 9, 12], neck=[48, 96, 192, 384], fusion=64),
+    "vitb": dict(hidden=768, layers=12, heads=12, out=[3, 6, 9, 12], neck=[96, 192, 384, 768], fusion=128),
+    "vitl": dict(hidden=1024, layers=24, heads=16, out=[5, 12, 18, 24], neck=[256, 512, 1024, 1024], fusion=256),
+}
+
+
+def random_model(variant: str, seed: int = 0):
+    """The real architecture of ``variant`` with random weights (latency does not depend on
+    weight values; for benchmarks when no local weights exist)."""
+    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
+
+    a = ARCHITECTURES[variant]
+    bb = Dinov2Config(hidden_size=a["hidden"], num_hidden_layers=a["layers"], num_attention_heads=a["heads"],
+                      intermediate_size=4 * a["hidden"], patch_size=14, image_size=NATIVE_SIZE,
+                      out_indices=a["out"], reshape_hidden_states=False, apply_layernorm=True)
+    cfg = DepthAnythingConfig(backbone_config=bb, neck_hidden_sizes=a["neck"], fusion_hidden_size=a["fusion"],
+                              head_hidden_size=32, depth_estimation_type="relative",
+                              reassemble_hidden_size=a["hidden"])
+    torch.manual_seed(seed)
+    return DepthAnythingForDepthEstimation(cfg).eval()
+
+
+class _Graph(torch.nn.Module):
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, pixel_values):
+        return self.model(pixel_values=pixel_values).predicted_depth
+
+
+def export_onnx(model, path: str | Path, input_size: int = NATIVE_SIZE, opset: int = 17) -> Path:
+    """Export an estimator as pixel_values [N, 3, S, S] -> predicted_depth [N, S, S]
+    (the form `monolift-compile package --target rgbd` composes with the teacher)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    x = torch.zeros(1, 3, input_size, input_size)
+    with torch.no_grad():
+        torch.onnx.export(_Graph(model.eval()), (x,), str(path), input_names=["pixel_values"],
+                          output_names=["predicted_depth"], opset_version=opset, dynamo=False,
+                          dynamic_axes={"pixel_values": {0: "frames"}, "predicted_depth": {0: "frames"}})
+    return path

@@ -28,6 +28,7 @@ from torch import nn
 from . import checkpoint as ckpt_io
 from . import names
 from .config import Config, from_dict
+from .depth import COLORMAP
 from .model import MonoLift, parameter_breakdown
 
 OPSET = 17
@@ -168,6 +169,7 @@ def export(cfg: Config, out_dir: str | Path, checkpoint: str | Path | None = Non
             names.META_PAD_MODE: names.PAD_REPEAT_FIRST,
             names.META_CONTROL_RATE: str(cfg.control.rate_hz),
             names.META_INSTRUCTIONS: json.dumps(instr),
+            names.META_HEATMAP_LUT: json.dumps(COLORMAP.tolist()),
         }
         if cfg.loss.has_student:
             meta[names.META_ENCODER_BOUNDARY] = names.ENCODER_BOUNDARY

@@ -46,6 +46,7 @@ META_OUTPUTS = "monolift.outputs"  # JSON list of graph output names, in order
 META_PAD_MODE = "monolift.history_padding"  # how the first H-1 steps are filled
 META_CONTROL_RATE = "monolift.control_rate_hz"
 META_INSTRUCTIONS = "monolift.instructions"  # JSON {instruction: [384 floats]}
+META_HEATMAP_LUT = "monolift.heatmap_lut"  # JSON [[r, g, b] x 256]: depth.COLORMAP, for graph-side heatmaps
 FORMAT_VERSION = 1
 
 # History padding: before H frames exist, the window is filled by repeating the

@@ -1,0 +1,292 @@
+//! Composing the RGB+Depth baseline: a depth-estimator graph, the heatmap step as graph
+//! ops, and the teacher, into one model that takes only RGB.
+//!
+//! ```text
+//! rgb u8 [B,H,h,w,3] -> [F,3,h,w] float/255 -> Resize(cubic, half_pixel) to S x S
+//!   -> (x - ImageNet mean) / std -> depth_estimator/* -> relative inverse depth [F,S,S]
+//!   -> Resize(linear, half_pixel) to h x w -> per-frame min-max to [0,1] (constant -> 0)
+//!   -> Round(255 x) -> Gather(colormap LUT) -> depth_heatmap u8 [B,H,h,w,3] -> teacher
+//! ```
+//! This is `monolift_train.depth_estimator` + `depth.inverse_depth_to_heatmap` written as
+//! ONNX ops; the LUT comes from the export's metadata, so the colormap is defined once.
+//!
+//! Invariants: every depth-estimator name is prefixed `depth_estimator/` and every glue
+//! name `heatmap/`, so nothing collides with the teacher's names; the graph input
+//! `depth_heatmap` disappears and a node of the same name's producer takes its place (with
+//! a value_info entry so it can be inspected or stripped to); nodes stay topologically
+//! sorted (glue and estimator first: they read only `rgb` and their own initializers).
+
+use onnx_protobuf::{AttributeProto, GraphProto, ModelProto, NodeProto, TensorProto};
+
+use crate::contract as c;
+use crate::error::{Error, Result};
+use crate::inspect::declared;
+use monolift_runtime::manifest::Dim;
+
+pub const DEPTH_PREFIX: &str = "depth_estimator/";
+const GLUE: &str = "heatmap/";
+const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+fn attr_int(name: &str, v: i64) -> AttributeProto {
+    let mut a = AttributeProto::new();
+    a.name = name.into();
+    a.type_ = protobuf::EnumOrUnknown::from_i32(2);
+    a.i = v;
+    a
+}
+
+fn attr_ints(name: &str, v: &[i64]) -> AttributeProto {
+    let mut a = AttributeProto::new();
+    a.name = name.into();
+    a.type_ = protobuf::EnumOrUnknown::from_i32(7);
+    a.ints = v.to_vec();
+    a
+}
+
+fn attr_str(name: &str, v: &str) -> AttributeProto {
+    let mut a = AttributeProto::new();
+    a.name = name.into();
+    a.type_ = protobuf::EnumOrUnknown::from_i32(3);
+    a.s = v.as_bytes().to_vec();
+    a
+}
+
+fn attr_float(name: &str, v: f32) -> AttributeProto {
+    let mut a = AttributeProto::new();
+    a.name = name.into();
+    a.type_ = protobuf::EnumOrUnknown::from_i32(1);
+    a.f = v;
+    a
+}
+
+fn tensor_f32(name: &str, dims: &[i64], v: &[f32]) -> TensorProto {
+    let mut t = TensorProto::new();
+    t.name = name.into();
+    t.dims = dims.to_vec();
+    t.data_type = 1;
+    t.raw_data = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+    t
+}
+
+fn tensor_i64(name: &str, v: &[i64]) -> TensorProto {
+    let mut t = TensorProto::new();
+    t.name = name.into();
+    t.dims = vec![v.len() as i64];
+    t.data_type = 7;
+    t.raw_data = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+    t
+}
+
+/// Builds the glue nodes; every name gets the `heatmap/` prefix.
+struct Glue {
+    nodes: Vec<NodeProto>,
+    inits: Vec<TensorProto>,
+}
+
+impl Glue {
+    fn name(s: &str) -> String {
+        format!("{GLUE}{s}")
+    }
+    fn node(&mut self, op: &str, out: &str, inputs: &[&str], attrs: Vec<AttributeProto>) -> String {
+        let mut n = NodeProto::new();
+        n.op_type = op.into();
+        n.name = Self::name(out);
+        n.input = inputs.iter().map(|s| s.to_string()).collect();
+        n.output = vec![Self::name(out)];
+        n.attribute = attrs;
+        self.nodes.push(n);
+        Self::name(out)
+    }
+    fn f32(&mut self, name: &str, dims: &[i64], v: &[f32]) -> String {
+        self.inits.push(tensor_f32(&Self::name(name), dims, v));
+        Self::name(name)
+    }
+    fn i64(&mut self, name: &str, v: &[i64]) -> String {
+        self.inits.push(tensor_i64(&Self::name(name), v));
+        Self::name(name)
+    }
+    /// `sizes` for Resize: [frames of `x`, rest...] (the frame count stays dynamic).
+    fn sizes(&mut self, tag: &str, x: &str, rest: &[i64]) -> String {
+        let shape = self.node("Shape", &format!("{tag}_shape"), &[x], vec![]);
+        let (s0, s1) = (self.i64(&format!("{tag}_s0"), &[0]), self.i64(&format!("{tag}_s1"), &[1]));
+        let n = self.node("Slice", &format!("{tag}_n"), &[&shape, &s0, &s1], vec![]);
+        let r = self.i64(&format!("{tag}_rest"), rest);
+        self.node("Concat", &format!("{tag}_sizes"), &[&n, &r], vec![attr_int("axis", 0)])
+    }
+}
+
+fn rename(s: &mut String) {
+    if !s.is_empty() {
+        *s = format!("{DEPTH_PREFIX}{s}");
+    }
+}
+
+fn prefix_graph(g: &mut GraphProto) {
+    for n in &mut g.node {
+        rename(&mut n.name);
+        n.input.iter_mut().for_each(rename);
+        n.output.iter_mut().for_each(rename);
+        for a in &mut n.attribute {
+            if let Some(sub) = a.g.as_mut() {
+                prefix_graph(sub);
+            }
+            a.graphs.iter_mut().for_each(prefix_graph);
+        }
+    }
+    for t in &mut g.initializer {
+        rename(&mut t.name);
+    }
+    for v in g.input.iter_mut().chain(g.output.iter_mut()).chain(g.value_info.iter_mut()) {
+        rename(&mut v.name);
+    }
+}
+
+/// The depth estimator's input side S (its input must be [N, 3, S, S] float32).
+fn estimator_io(depth: &ModelProto) -> Result<(String, String, i64)> {
+    let g = depth.graph.as_ref().ok_or_else(|| Error::Invalid("the depth model has no graph".into()))?;
+    let inits: std::collections::HashSet<&str> = g.initializer.iter().map(|t| t.name.as_str()).collect();
+    let inputs: Vec<_> = g.input.iter().filter(|i| !inits.contains(i.name.as_str())).collect();
+    if inputs.len() != 1 || g.output.len() != 1 {
+        return Err(Error::Invalid(format!(
+            "the depth model must have one input (an image batch) and one output (depth), has {} and {}",
+            inputs.len(),
+            g.output.len()
+        )));
+    }
+    let (et, dims) = declared(inputs[0]).ok_or_else(|| Error::Invalid("the depth model's input is not a tensor".into()))?;
+    let side = match (et, dims.as_slice()) {
+        (1, [_, Dim::Fixed(3), Dim::Fixed(h), Dim::Fixed(w)]) if h == w => *h as i64,
+        _ => {
+            return Err(Error::Invalid(format!(
+                "the depth model's input '{}' must be float32 [N, 3, S, S] with a fixed S, is type {et} {dims:?}",
+                inputs[0].name
+            )))
+        }
+    };
+    Ok((inputs[0].name.clone(), g.output[0].name.clone(), side))
+}
+
+/// Compose `depth` (an estimator graph) with `teacher` (stripped to the teacher outputs,
+/// still reading `depth_heatmap`). `lut` is the 256-entry colormap, `h`, `w` the frame
+/// size and `history` H.
+pub fn compose_rgbd(teacher: &ModelProto, depth: &ModelProto, lut: &[[u8; 3]], h: i64, w: i64, history: i64) -> Result<ModelProto> {
+    if lut.len() != 256 {
+        return Err(Error::Metadata { key: c::META_HEATMAP_LUT.into(), detail: format!("{} colormap entries, expected 256", lut.len()) });
+    }
+    let (d_in, d_out, side) = estimator_io(depth)?;
+    let version = |m: &ModelProto| m.opset_import.iter().find(|o| o.domain.is_empty() || o.domain == "ai.onnx").map(|o| o.version);
+    if version(teacher) != version(depth) {
+        return Err(Error::Invalid(format!(
+            "the depth model uses opset {:?}, the teacher {:?}: export the depth model at the teacher's opset",
+            version(depth),
+            version(teacher)
+        )));
+    }
+    let mut dm = depth.clone();
+    prefix_graph(dm.graph.as_mut().unwrap());
+    let (d_in, d_out) = (format!("{DEPTH_PREFIX}{d_in}"), format!("{DEPTH_PREFIX}{d_out}"));
+
+    let mut gl = Glue { nodes: vec![], inits: vec![] };
+    // rgb -> normalised estimator input
+    let frame_shape = gl.i64("frame_shape", &[-1, h, w, 3]);
+    let frames = gl.node("Reshape", "frames", &[c::RGB, &frame_shape], vec![]);
+    let f = gl.node("Cast", "float", &[&frames], vec![attr_int("to", 1)]);
+    let nchw = gl.node("Transpose", "nchw", &[&f], vec![attr_ints("perm", &[0, 3, 1, 2])]);
+    let inv255 = gl.f32("inv255", &[], &[1.0 / 255.0]);
+    let unit = gl.node("Mul", "unit", &[&nchw, &inv255], vec![]);
+    let up_sizes = gl.sizes("up", &unit, &[3, side, side]);
+    let up = gl.node(
+        "Resize",
+        "up",
+        &[&unit, "", "", &up_sizes],
+        vec![attr_str("mode", "cubic"), attr_str("coordinate_transformation_mode", "half_pixel"), attr_float("cubic_coeff_a", -0.75)],
+    );
+    let mean = gl.f32("mean", &[1, 3, 1, 1], &IMAGENET_MEAN);
+    let std = gl.f32("std", &[1, 3, 1, 1], &IMAGENET_STD);
+    let centred = gl.node("Sub", "centred", &[&up, &mean], vec![]);
+    let mut norm = NodeProto::new();
+    norm.op_type = "Div".into();
+    norm.name = Glue::name("pixel_values");
+    norm.input = vec![centred, std];
+    norm.output = vec![d_in.clone()];
+    gl.nodes.push(norm);
+    // estimator output -> heatmap
+    let axes1 = gl.i64("axes1", &[1]);
+    let d4 = gl.node("Unsqueeze", "depth4", &[&d_out, &axes1], vec![]);
+    let down_sizes = gl.sizes("down", &d4, &[1, h, w]);
+    let down = gl.node(
+        "Resize",
+        "down",
+        &[&d4, "", "", &down_sizes],
+        vec![attr_str("mode", "linear"), attr_str("coordinate_transformation_mode", "half_pixel")],
+    );
+    let red = vec![attr_ints("axes", &[1, 2, 3]), attr_int("keepdims", 1)];
+    let lo = gl.node("ReduceMin", "lo", &[&down], red.clone());
+    let hi = gl.node("ReduceMax", "hi", &[&down], red);
+    let span = gl.node("Sub", "span", &[&hi, &lo], vec![]);
+    let zero = gl.f32("zero", &[], &[0.0]);
+    let one = gl.f32("one", &[], &[1.0]);
+    let varies = gl.node("Greater", "varies", &[&span, &zero], vec![]);
+    let safe = gl.node("Where", "safe_span", &[&varies, &span, &one], vec![]);
+    let shifted = gl.node("Sub", "shifted", &[&down, &lo], vec![]);
+    let scaled = gl.node("Div", "scaled", &[&shifted, &safe], vec![]);
+    let unit01 = gl.node("Where", "norm", &[&varies, &scaled, &zero], vec![]);
+    let c255 = gl.f32("c255", &[], &[255.0]);
+    let x255 = gl.node("Mul", "x255", &[&unit01, &c255], vec![]);
+    let rounded = gl.node("Round", "rounded", &[&x255], vec![]);
+    let clipped = gl.node("Clip", "clipped", &[&rounded, &zero, &c255], vec![]);
+    let idx = gl.node("Cast", "index", &[&clipped], vec![attr_int("to", 7)]);
+    let idx3 = gl.node("Squeeze", "index3", &[&idx, &axes1], vec![]);
+    let mut lut_t = TensorProto::new();
+    lut_t.name = Glue::name("colormap");
+    lut_t.dims = vec![256, 3];
+    lut_t.data_type = 2;
+    lut_t.raw_data = lut.iter().flatten().copied().collect();
+    gl.inits.push(lut_t);
+    let colours = gl.node("Gather", "colours", &[&Glue::name("colormap"), &idx3], vec![attr_int("axis", 0)]);
+    let heat_shape = gl.i64("heat_shape", &[-1, history, h, w, 3]);
+    let mut last = NodeProto::new();
+    last.op_type = "Reshape".into();
+    last.name = Glue::name("depth_heatmap");
+    last.input = vec![colours, heat_shape];
+    last.output = vec![c::DEPTH_HEATMAP.into()];
+
+    // Assemble: glue + estimator first, then the teacher; depth_heatmap is now computed.
+    let mut out = teacher.clone();
+    let tg = out.graph.as_mut().ok_or_else(|| Error::Invalid("the teacher model has no graph".into()))?;
+    let heat_vi = tg
+        .input
+        .iter()
+        .position(|i| i.name == c::DEPTH_HEATMAP)
+        .map(|i| tg.input.remove(i))
+        .ok_or_else(|| Error::Invalid(format!("the teacher graph has no '{}' input", c::DEPTH_HEATMAP)))?;
+    let dg = dm.graph.take().unwrap();
+    // Glue up to the estimator's input, the estimator, the rest of the glue, the teacher.
+    let split = gl.nodes.iter().position(|n| n.output == vec![d_in.clone()]).expect("built above") + 1;
+    let post = gl.nodes.split_off(split);
+    let teacher_nodes = std::mem::take(&mut tg.node);
+    tg.node = gl.nodes.into_iter().chain(dg.node).chain(post).chain([last]).chain(teacher_nodes).collect();
+    tg.initializer.extend(gl.inits);
+    tg.initializer.extend(dg.initializer);
+    // Keep its type so the heatmap can be inspected or stripped to, but leave the batch axis
+    // unnamed: a runtime that fixes the input batch must not meet a second "batch" symbol.
+    let mut heat_vi = heat_vi;
+    if let Some(onnx_protobuf::type_proto::Value::TensorType(tt)) = heat_vi.type_.as_mut().and_then(|t| t.value.as_mut()) {
+        if let Some(d0) = tt.shape.as_mut().and_then(|s| s.dim.first_mut()) {
+            d0.value = None;
+        }
+    }
+    tg.value_info.push(heat_vi);
+    Ok(out)
+}
+
+/// The LUT from the export's metadata.
+pub fn lut_from_metadata(m: &ModelProto) -> Result<Vec<[u8; 3]>> {
+    let v = m
+        .metadata_props
+        .iter()
+        .find(|p| p.key == c::META_HEATMAP_LUT)
+        .ok_or_else(|| Error::Metadata { key: c::META_HEATMAP_LUT.into(), detail: "missing (re-export with this version of monolift_train)".into() })?;
+    serde_json::from_str(&v.value).map_err(|e| Error::Metadata { key: c::META_HEATMAP_LUT.into(), detail: e.to_string() })
+}
