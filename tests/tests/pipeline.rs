@@ -119,6 +119,9 @@ fn mt15_student_is_8_5m_parameters() {
     assert!((8_100_000..=8_900_000).contains(&n), "student parameters {n}");
     let student = proto::read_model(&art.join(package::STUDENT_FILE), proto::DEFAULT_MAX_BYTES).unwrap();
     assert!(!student.graph.input.iter().any(|i| i.name == contract::DEPTH_HEATMAP));
+    assert!(!student.graph.node.iter().any(|n| n.name.contains("/fusion/")), "no fusion-attention node");
+    let joint_m = proto::read_model(&joint, proto::DEFAULT_MAX_BYTES).unwrap();
+    assert!(joint_m.graph.node.iter().any(|n| n.name.contains("/fusion/")), "the joint graph has the fusion (the check above means something)");
     let diffs = ort_compare(&joint, &art.join(package::STUDENT_FILE), &d.path().join("golden.npz"));
     assert!(diffs[contract::STUDENT_ACTION_MEAN].as_f64().unwrap() <= 1e-6, "{diffs}");
 }
