@@ -206,7 +206,7 @@ pub fn package(joint_path: &Path, out: &Path, opts: &PackageOptions) -> Result<P
         .iter()
         .map(|(n, b)| (n.to_string(), FileEntry { sha256: sha256_bytes(b), bytes: b.len() as u64 }))
         .collect();
-    let manifest = Manifest {
+    let mut manifest = Manifest {
         format_version: FORMAT_VERSION,
         target: "student".into(),
         models: Models { full, encoder: Some(encoder), temporal: Some(temporal) },
@@ -233,7 +233,9 @@ pub fn package(joint_path: &Path, out: &Path, opts: &PackageOptions) -> Result<P
             source_sha256: sha256_bytes(&joint_bytes),
             compiler: format!("monolift-compile {}", env!("CARGO_PKG_VERSION")),
         },
+        manifest_sha256: String::new(),
     };
+    manifest.seal();
     let text = serde_json::to_vec_pretty(&manifest).map_err(|e| Error::Invalid(e.to_string()))?;
     files.push((MANIFEST_FILE, text));
     write_dir_atomic(out, &files)?;
@@ -258,7 +260,7 @@ fn package_rgbd(joint: &ModelProto, joint_bytes: &[u8], meta: &ExportMeta, depth
     parameters.insert("depth_estimator".to_string(), parameters_of(&depth));
     let file_entries: BTreeMap<String, FileEntry> =
         [(RGBD_FILE.to_string(), FileEntry { sha256: sha256_bytes(&bytes), bytes: bytes.len() as u64 })].into();
-    let manifest = Manifest {
+    let mut manifest = Manifest {
         format_version: FORMAT_VERSION,
         target: "rgbd".into(),
         models: Models { full, encoder: None, temporal: None },
@@ -285,7 +287,9 @@ fn package_rgbd(joint: &ModelProto, joint_bytes: &[u8], meta: &ExportMeta, depth
             source_sha256: sha256_bytes(joint_bytes),
             compiler: format!("monolift-compile {} (rgbd, depth model {})", env!("CARGO_PKG_VERSION"), depth_path.display()),
         },
+        manifest_sha256: String::new(),
     };
+    manifest.seal();
     let text = serde_json::to_vec_pretty(&manifest).map_err(|e| Error::Invalid(e.to_string()))?;
     write_dir_atomic(out, &[(RGBD_FILE, bytes), (MANIFEST_FILE, text)])?;
     let split = SplitReport { boundary: String::new(), encoder_inputs: vec![], encoder_nodes: 0, temporal_inputs: vec![], temporal_nodes: 0 };

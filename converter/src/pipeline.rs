@@ -147,7 +147,9 @@ pub fn build(o: &BuildOptions) -> Result<()> {
     }
 
     step("package", 5);
-    let k = chain("package");
+    // The compiler itself is an input of this stage: a rebuilt monolift-compile repackages.
+    let me = std::env::current_exe().ok().and_then(|p| monolift_runtime::artifact::sha256_file(&p).ok()).unwrap_or_default();
+    let k = chain(&format!("package/{me}"));
     if stamps.fresh("package", &k, &[&artifact.join("manifest.json")]) {
         eprintln!("[package] up to date: {}", artifact.display());
     } else {

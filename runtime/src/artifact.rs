@@ -82,6 +82,10 @@ impl Artifact {
         }
         let manifest: Manifest = serde_json::from_value(raw)
             .map_err(|e| ArtifactError::BadManifest { path: mpath.clone(), detail: e.to_string() })?;
+        let found = manifest.content_hash();
+        if found != manifest.manifest_sha256 {
+            return Err(ArtifactError::Hash { path: mpath.clone(), expected: manifest.manifest_sha256.clone(), found });
+        }
         for (name, entry) in &manifest.files {
             if name.contains('/') || name.contains('\\') || name == ".." || name == MANIFEST_FILE {
                 return Err(ArtifactError::Inconsistent {

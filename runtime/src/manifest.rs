@@ -127,4 +127,22 @@ pub struct Manifest {
     /// sha256 and size of every other file of the artifact.
     pub files: BTreeMap<String, FileEntry>,
     pub provenance: Provenance,
+    /// sha256 of this manifest's own JSON (compact, this struct's field order) written with
+    /// this field empty: the bounds, statistics and table are checked like the files.
+    #[serde(default)]
+    pub manifest_sha256: String,
+}
+
+impl Manifest {
+    /// The self-hash: sha256 of the compact JSON of a copy with `manifest_sha256` empty.
+    pub fn content_hash(&self) -> String {
+        let mut m = self.clone();
+        m.manifest_sha256.clear();
+        crate::artifact::sha256_bytes(&serde_json::to_vec(&m).expect("a manifest always serialises"))
+    }
+
+    /// Set `manifest_sha256` (call last, before writing).
+    pub fn seal(&mut self) {
+        self.manifest_sha256 = self.content_hash();
+    }
 }

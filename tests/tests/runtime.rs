@@ -211,6 +211,21 @@ fn bad_inputs_have_their_documented_errors_and_exit_codes() {
     let (code, _, err) = run(&["--artifact", a, "--source", &format!("images:{}", bad.display()), "--instruction", &f.instruction], None);
     assert_eq!(code, 2);
     assert!(err.contains("000.png: unreadable image"), "{err}");
+    // A tampered manifest (bounds widened): refused, naming it.
+    let copy = f.dir.join("art-manifest");
+    let _ = std::fs::remove_dir_all(&copy);
+    std::fs::create_dir_all(&copy).unwrap();
+    for e in std::fs::read_dir(&f.artifact).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), copy.join(e.file_name())).unwrap();
+    }
+    let mpath = copy.join("manifest.json");
+    let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&mpath).unwrap()).unwrap();
+    v["action"]["high"] = serde_json::json!([5.0, 5.0, 5.0, 5.0]);
+    std::fs::write(&mpath, serde_json::to_vec_pretty(&v).unwrap()).unwrap();
+    let (code, _, err) = run(&["--artifact", copy.to_str().unwrap(), "--source", "stdin", "--instruction", &f.instruction], None);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("manifest.json") && err.contains("does not match"), "{err}");
     // Missing and tampered artifact files.
     for (what, damage) in [("missing", 0), ("tampered", 1)] {
         let copy = f.dir.join(format!("art-{what}"));
@@ -349,7 +364,7 @@ mod nan_model {
         std::fs::write(art.join("student.onnx"), &bytes).unwrap();
         let spec = |n: &str, dt, s: &[u64]| TensorSpec { name: n.into(), dtype: dt, shape: s.iter().map(|&d| Dim::Fixed(d)).collect() };
         use monolift_runtime::tensor::DType::*;
-        let manifest = Manifest {
+        let mut manifest = Manifest {
             format_version: FORMAT_VERSION,
             target: "student".into(),
             models: Models {
@@ -372,7 +387,9 @@ mod nan_model {
             instruction_dim: 384,
             files: [("student.onnx".to_string(), FileEntry { sha256: sha256_bytes(&bytes), bytes: bytes.len() as u64 })].into(),
             provenance: Provenance { config_sha256: "-".into(), git_commit: "-".into(), train_step: 0, variant: "test".into(), source_sha256: "-".into(), compiler: "test".into() },
+            manifest_sha256: String::new(),
         };
+        manifest.seal();
         std::fs::write(art.join("manifest.json"), serde_json::to_vec_pretty(&manifest).unwrap()).unwrap();
         art
     }
