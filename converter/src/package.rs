@@ -190,7 +190,7 @@ pub fn package(joint_path: &Path, out: &Path, opts: &PackageOptions) -> Result<P
     }
     let sg = student_graphs(&joint, &meta)?;
 
-    let mut files: Vec<(&str, Vec<u8>)> = vec![
+    let files: Vec<(&str, Vec<u8>)> = vec![
         (STUDENT_FILE, proto::encode(&sg.student)?),
         (ENCODER_FILE, proto::encode(&sg.encoder)?),
         (TEMPORAL_FILE, proto::encode(&sg.temporal)?),
@@ -202,43 +202,16 @@ pub fn package(joint_path: &Path, out: &Path, opts: &PackageOptions) -> Result<P
     parameters.insert("student".to_string(), full.parameters);
     parameters.insert("encoder".to_string(), encoder.parameters);
     parameters.insert("temporal".to_string(), temporal.parameters);
-    let file_entries: BTreeMap<String, FileEntry> = files
-        .iter()
-        .map(|(n, b)| (n.to_string(), FileEntry { sha256: sha256_bytes(b), bytes: b.len() as u64 }))
-        .collect();
-    let mut manifest = Manifest {
-        format_version: FORMAT_VERSION,
-        target: "student".into(),
-        models: Models { full, encoder: Some(encoder), temporal: Some(temporal) },
-        tensors: TensorNames {
-            rgb: c::RGB.into(),
-            instruction: c::INSTRUCTION.into(),
-            action_mean: c::STUDENT_ACTION_MEAN.into(),
-            action_std: c::STUDENT_ACTION_STD.into(),
-            boundary: meta.boundary.clone(),
-        },
-        image: ImageSpec { height: meta.image.0, width: meta.image.1, channels: 3 },
-        history: meta.history,
-        history_padding: meta.padding.clone(),
-        action: meta.action.clone(),
-        control_rate_hz: meta.control_rate_hz,
-        instruction_dim: 384,
-        instructions: meta.instructions.clone(),
-        files: file_entries.clone(),
-        provenance: Provenance {
-            config_sha256: meta.config_sha256.clone(),
-            git_commit: opts.git_commit.clone(),
-            train_step: meta.train_step,
-            variant: meta.variant.clone(),
-            source_sha256: sha256_bytes(&joint_bytes),
-            compiler: format!("monolift-compile {}", env!("CARGO_PKG_VERSION")),
-        },
-        manifest_sha256: String::new(),
+    let models = Models { full, encoder: Some(encoder), temporal: Some(temporal) };
+    let tensors = TensorNames {
+        rgb: c::RGB.into(),
+        instruction: c::INSTRUCTION.into(),
+        action_mean: c::STUDENT_ACTION_MEAN.into(),
+        action_std: c::STUDENT_ACTION_STD.into(),
+        boundary: meta.boundary.clone(),
     };
-    manifest.seal();
-    let text = serde_json::to_vec_pretty(&manifest).map_err(|e| Error::Invalid(e.to_string()))?;
-    files.push((MANIFEST_FILE, text));
-    write_dir_atomic(out, &files)?;
+    let compiler = format!("monolift-compile {}", env!("CARGO_PKG_VERSION"));
+    let file_entries = write_artifact(out, "student", models, tensors, &meta, &joint_bytes, opts, compiler, files)?;
     Ok(PackageReport { artifact: out.into(), strip: sg.strip, split: sg.split, parameters, files: file_entries })
 }
 
@@ -258,19 +231,42 @@ fn package_rgbd(joint: &ModelProto, joint_bytes: &[u8], meta: &ExportMeta, depth
     let mut parameters = BTreeMap::new();
     parameters.insert("rgbd".to_string(), full.parameters);
     parameters.insert("depth_estimator".to_string(), parameters_of(&depth));
-    let file_entries: BTreeMap<String, FileEntry> =
-        [(RGBD_FILE.to_string(), FileEntry { sha256: sha256_bytes(&bytes), bytes: bytes.len() as u64 })].into();
+    let tensors = TensorNames {
+        rgb: c::RGB.into(),
+        instruction: c::INSTRUCTION.into(),
+        action_mean: c::TEACHER_ACTION_MEAN.into(),
+        action_std: c::TEACHER_ACTION_STD.into(),
+        boundary: None,
+    };
+    let compiler = format!("monolift-compile {} (rgbd, depth model {})", env!("CARGO_PKG_VERSION"), depth_path.display());
+    let models = Models { full, encoder: None, temporal: None };
+    let file_entries = write_artifact(out, "rgbd", models, tensors, meta, joint_bytes, opts, compiler, vec![(RGBD_FILE, bytes)])?;
+    let split = SplitReport { boundary: String::new(), encoder_inputs: vec![], encoder_nodes: 0, temporal_inputs: vec![], temporal_nodes: 0 };
+    Ok(PackageReport { artifact: out.into(), strip: strip_rep, split, parameters, files: file_entries })
+}
+
+/// Hash `files`, write them with a sealed manifest (atomically); returns the file entries.
+#[allow(clippy::too_many_arguments)]
+fn write_artifact(
+    out: &Path,
+    target: &str,
+    models: Models,
+    tensors: TensorNames,
+    meta: &ExportMeta,
+    joint_bytes: &[u8],
+    opts: &PackageOptions,
+    compiler: String,
+    mut files: Vec<(&str, Vec<u8>)>,
+) -> Result<BTreeMap<String, FileEntry>> {
+    let entries: BTreeMap<String, FileEntry> = files
+        .iter()
+        .map(|(n, b)| (n.to_string(), FileEntry { sha256: sha256_bytes(b), bytes: b.len() as u64 }))
+        .collect();
     let mut manifest = Manifest {
         format_version: FORMAT_VERSION,
-        target: "rgbd".into(),
-        models: Models { full, encoder: None, temporal: None },
-        tensors: TensorNames {
-            rgb: c::RGB.into(),
-            instruction: c::INSTRUCTION.into(),
-            action_mean: c::TEACHER_ACTION_MEAN.into(),
-            action_std: c::TEACHER_ACTION_STD.into(),
-            boundary: None,
-        },
+        target: target.into(),
+        models,
+        tensors,
         image: ImageSpec { height: meta.image.0, width: meta.image.1, channels: 3 },
         history: meta.history,
         history_padding: meta.padding.clone(),
@@ -278,22 +274,22 @@ fn package_rgbd(joint: &ModelProto, joint_bytes: &[u8], meta: &ExportMeta, depth
         control_rate_hz: meta.control_rate_hz,
         instruction_dim: 384,
         instructions: meta.instructions.clone(),
-        files: file_entries.clone(),
+        files: entries.clone(),
         provenance: Provenance {
             config_sha256: meta.config_sha256.clone(),
             git_commit: opts.git_commit.clone(),
             train_step: meta.train_step,
             variant: meta.variant.clone(),
             source_sha256: sha256_bytes(joint_bytes),
-            compiler: format!("monolift-compile {} (rgbd, depth model {})", env!("CARGO_PKG_VERSION"), depth_path.display()),
+            compiler,
         },
         manifest_sha256: String::new(),
     };
     manifest.seal();
     let text = serde_json::to_vec_pretty(&manifest).map_err(|e| Error::Invalid(e.to_string()))?;
-    write_dir_atomic(out, &[(RGBD_FILE, bytes), (MANIFEST_FILE, text)])?;
-    let split = SplitReport { boundary: String::new(), encoder_inputs: vec![], encoder_nodes: 0, temporal_inputs: vec![], temporal_nodes: 0 };
-    Ok(PackageReport { artifact: out.into(), strip: strip_rep, split, parameters, files: file_entries })
+    files.push((MANIFEST_FILE, text));
+    write_dir_atomic(out, &files)?;
+    Ok(entries)
 }
 
 fn parameters_of(m: &ModelProto) -> u64 {
