@@ -210,7 +210,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             if let Some(o) = out {
                 args.extend(["--out".into(), std::path::absolute(&o)?.display().to_string()]);
             }
-            pipeline::python_stage(&root, "collect", &args)?;
+            pipeline::python_stage(&pipeline::default_python(&root), &root, "collect", &args)?;
         }
         Cmd::Build { config, out } => {
             let root = pipeline::find_root().context("cannot find the repository root (set MONOLIFT_ROOT)")?;

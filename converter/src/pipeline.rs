@@ -67,9 +67,9 @@ fn run(stage: &str, cmd: &mut Command) -> Result<()> {
     Ok(())
 }
 
-/// Run `python -m monolift_train ARGS` with the project's Python, from the repo root.
-pub fn python_stage(root: &Path, stage: &str, args: &[String]) -> Result<()> {
-    let mut c = Command::new(default_python(root));
+/// Run `python -m monolift_train ARGS` with `python`, from the repo root.
+pub fn python_stage<S: AsRef<std::ffi::OsStr>>(python: &Path, root: &Path, stage: &str, args: &[S]) -> Result<()> {
+    let mut c = Command::new(python);
     c.arg("-m").arg("monolift_train").args(args).current_dir(root).env("PYTHONUNBUFFERED", "1");
     run(stage, &mut c)
 }
@@ -94,11 +94,7 @@ pub fn build(o: &BuildOptions) -> Result<()> {
     let cfg_bytes = std::fs::read(&o.config).map_err(|source| Error::Read { path: o.config.clone(), source })?;
     std::fs::create_dir_all(&o.out).map_err(|source| Error::Write { path: o.out.clone(), source })?;
     let stamps = Stamps { dir: o.out.join(".stamps") };
-    let py = |args: &[&str]| {
-        let mut c = Command::new(&o.python);
-        c.arg("-m").arg("monolift_train").args(args).current_dir(&o.root).env("PYTHONUNBUFFERED", "1");
-        c
-    };
+    let py = |stage: &str, args: &[&str]| python_stage(&o.python, &o.root, stage, args);
     let cfg = o.config.to_string_lossy().into_owned();
     let run_dir = o.out.join("run");
     let ckpt = run_dir.join("last.pt");
@@ -121,7 +117,7 @@ pub fn build(o: &BuildOptions) -> Result<()> {
     if stamps.fresh("data", &k, &[]) {
         eprintln!("[data] up to date");
     } else {
-        run("data", &mut py(&["data", "--config", &cfg]))?;
+        py("data", &["data", "--config", &cfg])?;
         stamps.mark("data", &k)?;
     }
 
@@ -132,7 +128,7 @@ pub fn build(o: &BuildOptions) -> Result<()> {
     } else {
         let rd = run_dir.to_string_lossy().into_owned();
         // --resume: an interrupted build continues its run instead of starting over.
-        run("train", &mut py(&["train", "--config", &cfg, "--out-dir", &rd, "--resume"]))?;
+        py("train", &["train", "--config", &cfg, "--out-dir", &rd, "--resume"])?;
         stamps.mark("train", &k)?;
     }
 
@@ -142,7 +138,7 @@ pub fn build(o: &BuildOptions) -> Result<()> {
         eprintln!("[export] up to date: {}", joint.display());
     } else {
         let (c, od) = (ckpt.to_string_lossy().into_owned(), o.out.to_string_lossy().into_owned());
-        run("export", &mut py(&["export", "--config", &cfg, "--checkpoint", &c, "--out", &od]))?;
+        py("export", &["export", "--config", &cfg, "--checkpoint", &c, "--out", &od])?;
         stamps.mark("export", &k)?;
     }
 

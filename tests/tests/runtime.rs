@@ -185,6 +185,17 @@ fn udp_sink_on_loopback() {
     }
 }
 
+/// A fresh copy of an artifact directory, to damage.
+fn copy_artifact(from: &Path, to: &Path) -> PathBuf {
+    let _ = std::fs::remove_dir_all(to);
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+    }
+    to.to_path_buf()
+}
+
 #[test]
 fn bad_inputs_have_their_documented_errors_and_exit_codes() {
     let f = fixture();
@@ -212,13 +223,7 @@ fn bad_inputs_have_their_documented_errors_and_exit_codes() {
     assert_eq!(code, 2);
     assert!(err.contains("000.png: unreadable image"), "{err}");
     // A tampered manifest (bounds widened): refused, naming it.
-    let copy = f.dir.join("art-manifest");
-    let _ = std::fs::remove_dir_all(&copy);
-    std::fs::create_dir_all(&copy).unwrap();
-    for e in std::fs::read_dir(&f.artifact).unwrap() {
-        let e = e.unwrap();
-        std::fs::copy(e.path(), copy.join(e.file_name())).unwrap();
-    }
+    let copy = copy_artifact(&f.artifact, &f.dir.join("art-manifest"));
     let mpath = copy.join("manifest.json");
     let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&mpath).unwrap()).unwrap();
     v["action"]["high"] = serde_json::json!([5.0, 5.0, 5.0, 5.0]);
@@ -228,13 +233,7 @@ fn bad_inputs_have_their_documented_errors_and_exit_codes() {
     assert!(err.contains("manifest.json") && err.contains("does not match"), "{err}");
     // Missing and tampered artifact files.
     for (what, damage) in [("missing", 0), ("tampered", 1)] {
-        let copy = f.dir.join(format!("art-{what}"));
-        let _ = std::fs::remove_dir_all(&copy);
-        std::fs::create_dir_all(&copy).unwrap();
-        for e in std::fs::read_dir(&f.artifact).unwrap() {
-            let e = e.unwrap();
-            std::fs::copy(e.path(), copy.join(e.file_name())).unwrap();
-        }
+        let copy = copy_artifact(&f.artifact, &f.dir.join(format!("art-{what}")));
         let target = copy.join("encoder.onnx");
         if damage == 0 {
             std::fs::remove_file(&target).unwrap();
