@@ -31,6 +31,12 @@ pub const META_CONTROL_RATE: &str = "monolift.control_rate_hz";
 pub const META_INSTRUCTIONS: &str = "monolift.instructions";
 /// 256 x [r, g, b]: the depth heatmap colormap (train_py's depth.COLORMAP).
 pub const META_HEATMAP_LUT: &str = "monolift.heatmap_lut";
+/// On a depth-estimator export: its variant, its weights ("random (seed N)" or a dir), S.
+pub const META_DEPTH_VARIANT: &str = "monolift.depth.variant";
+pub const META_DEPTH_WEIGHTS: &str = "monolift.depth.weights";
+pub const META_DEPTH_INPUT: &str = "monolift.depth.input_size";
+/// The PyTorch model's parameter count (the published sizes count this).
+pub const META_DEPTH_ARCH_PARAMS: &str = "monolift.depth.architecture_parameters";
 /// The contract version this compiler understands (names.FORMAT_VERSION).
 pub const FORMAT_VERSION: u32 = 1;
 
@@ -61,4 +67,8 @@ pub const ALL: &[(&str, &str)] = &[
     ("META_CONTROL_RATE", META_CONTROL_RATE),
     ("META_INSTRUCTIONS", META_INSTRUCTIONS),
     ("META_HEATMAP_LUT", META_HEATMAP_LUT),
+    ("META_DEPTH_VARIANT", META_DEPTH_VARIANT),
+    ("META_DEPTH_WEIGHTS", META_DEPTH_WEIGHTS),
+    ("META_DEPTH_INPUT", META_DEPTH_INPUT),
+    ("META_DEPTH_ARCH_PARAMS", META_DEPTH_ARCH_PARAMS),
 ];

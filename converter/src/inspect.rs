@@ -100,11 +100,21 @@ pub fn io_info(v: &ValueInfoProto) -> IoInfo {
 pub fn parameters(m: &ModelProto) -> Parameters {
     let g = m.graph.as_ref();
     let inits = g.map(|g| g.initializer.as_slice()).unwrap_or(&[]);
-    let consts: Vec<&TensorProto> = g
-        .map(|g| g.node.iter().filter(|n| n.op_type == "Constant").flat_map(|n| n.attribute.iter().filter_map(|a| a.t.as_ref())).collect())
-        .unwrap_or_default();
+    let const_nodes: Vec<&onnx_protobuf::NodeProto> = g.map(|g| g.node.iter().filter(|n| n.op_type == "Constant").collect()).unwrap_or_default();
+    let consts: Vec<&TensorProto> = const_nodes.iter().flat_map(|n| n.attribute.iter().filter_map(|a| a.t.as_ref())).collect();
+    // Scalar and list forms of Constant (value_float, value_ints, ...) count too.
+    let scalar_elements: u64 = const_nodes
+        .iter()
+        .flat_map(|n| n.attribute.iter())
+        .map(|a| match a.name.as_str() {
+            "value_float" | "value_int" => 1,
+            "value_floats" => a.floats.len() as u64,
+            "value_ints" => a.ints.len() as u64,
+            _ => 0,
+        })
+        .sum();
     let initializer_elements = inits.iter().map(tensor_elements).sum();
-    let constant_elements = consts.iter().map(|t| tensor_elements(t)).sum();
+    let constant_elements = consts.iter().map(|t| tensor_elements(t)).sum::<u64>() + scalar_elements;
     Parameters {
         initializer_elements,
         initializer_tensors: inits.len(),

@@ -122,6 +122,10 @@ enum Cmd {
         config: PathBuf,
         #[arg(long)]
         out: PathBuf,
+        /// Override one config field for every stage (repeatable), e.g.
+        /// `--set loss.variant=rgb-only --set train.seed=1`.
+        #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+        sets: Vec<String>,
     },
 }
 
@@ -212,7 +216,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             pipeline::python_stage(&pipeline::default_python(&root), &root, "collect", &args)?;
         }
-        Cmd::Build { config, out } => {
+        Cmd::Build { config, out, sets } => {
             let root = pipeline::find_root().context("cannot find the repository root (set MONOLIFT_ROOT)")?;
             let opts = pipeline::BuildOptions {
                 python: pipeline::default_python(&root),
@@ -221,6 +225,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 out: std::path::absolute(&out)?,
                 root,
                 max_bytes: cli.max_bytes,
+                sets,
             };
             pipeline::build(&opts)?;
         }

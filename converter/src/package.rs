@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use onnx_protobuf::{ModelProto, ValueInfoProto};
 use monolift_runtime::artifact::sha256_bytes;
 use monolift_runtime::manifest::{
-    ActionSpec, FileEntry, ImageSpec, Manifest, ModelSpec, Models, Provenance, TensorNames, TensorSpec,
+    ActionSpec, DepthEstimator, FileEntry, ImageSpec, Manifest, ModelSpec, Models, Provenance, TensorNames, TensorSpec,
     FORMAT_VERSION, MANIFEST_FILE,
 };
 use monolift_runtime::tensor::DType;
@@ -170,6 +170,8 @@ pub struct PackageOptions {
 }
 
 pub const RGBD_FILE: &str = "rgbd.onnx";
+pub const DEPTH_FILE: &str = "depth.onnx";
+pub const TEACHER_FILE: &str = "teacher.onnx";
 
 /// Compile `joint_path` into the artifact directory `out`.
 pub fn package(joint_path: &Path, out: &Path, opts: &PackageOptions) -> Result<PackageReport> {
@@ -202,20 +204,24 @@ pub fn package(joint_path: &Path, out: &Path, opts: &PackageOptions) -> Result<P
     parameters.insert("student".to_string(), full.parameters);
     parameters.insert("encoder".to_string(), encoder.parameters);
     parameters.insert("temporal".to_string(), temporal.parameters);
-    let models = Models { full, encoder: Some(encoder), temporal: Some(temporal) };
+    let models = Models { full, encoder: Some(encoder), temporal: Some(temporal), depth: None, teacher: None };
     let tensors = TensorNames {
         rgb: c::RGB.into(),
         instruction: c::INSTRUCTION.into(),
         action_mean: c::STUDENT_ACTION_MEAN.into(),
         action_std: c::STUDENT_ACTION_STD.into(),
         boundary: meta.boundary.clone(),
+        depth_heatmap: None,
     };
     let compiler = format!("monolift-compile {}", env!("CARGO_PKG_VERSION"));
-    let file_entries = write_artifact(out, "student", models, tensors, &meta, &joint_bytes, opts, compiler, files)?;
+    let file_entries = write_artifact(out, "student", models, tensors, &meta, &joint_bytes, opts, compiler, None, files)?;
     Ok(PackageReport { artifact: out.into(), strip: sg.strip, split: sg.split, parameters, files: file_entries })
 }
 
 /// The RGB+Depth baseline: depth estimator + heatmap ops + teacher, RGB in, action out.
+/// `rgbd.onnx` is the whole window in one graph; `depth.onnx` (the same graph cut at
+/// `depth_heatmap`, one frame per call) and `teacher.onnx` (the fused policy) are its
+/// streaming pair, so a step estimates depth once, for the new frame, as a deployment would.
 fn package_rgbd(joint: &ModelProto, joint_bytes: &[u8], meta: &ExportMeta, depth_path: &Path, out: &Path, opts: &PackageOptions) -> Result<PackageReport> {
     let outs = vec![c::TEACHER_ACTION_MEAN.to_string(), c::TEACHER_ACTION_STD.to_string()];
     let mut teacher = joint.clone();
@@ -224,25 +230,54 @@ fn package_rgbd(joint: &ModelProto, joint_bytes: &[u8], meta: &ExportMeta, depth
     crate::validate::validate(&depth, depth_path.parent())?;
     let lut = crate::passes::compose::lut_from_metadata(joint)?;
     let (h, w) = (meta.image.0 as i64, meta.image.1 as i64);
-    let composed = crate::passes::compose::compose_rgbd(&teacher, &depth, &lut, h, w, meta.history as i64)?;
+    let composed = crate::passes::compose::compose_rgbd(&teacher, &depth, &lut, h, w)?;
     crate::validate::validate(&composed, None)?;
-    let bytes = proto::encode(&composed)?;
+    let per_frame = depth_per_frame(&composed)?;
     let full = model_spec(&composed, RGBD_FILE)?;
+    let depth_spec = model_spec(&per_frame, DEPTH_FILE)?;
+    let teacher_spec = model_spec(&teacher, TEACHER_FILE)?;
+    let files = vec![(RGBD_FILE, proto::encode(&composed)?), (DEPTH_FILE, proto::encode(&per_frame)?), (TEACHER_FILE, proto::encode(&teacher)?)];
     let mut parameters = BTreeMap::new();
     parameters.insert("rgbd".to_string(), full.parameters);
     parameters.insert("depth_estimator".to_string(), parameters_of(&depth));
+    parameters.insert("depth".to_string(), depth_spec.parameters);
+    parameters.insert("teacher".to_string(), teacher_spec.parameters);
     let tensors = TensorNames {
         rgb: c::RGB.into(),
         instruction: c::INSTRUCTION.into(),
         action_mean: c::TEACHER_ACTION_MEAN.into(),
         action_std: c::TEACHER_ACTION_STD.into(),
         boundary: None,
+        depth_heatmap: Some(c::DEPTH_HEATMAP.into()),
     };
     let compiler = format!("monolift-compile {} (rgbd, depth model {})", env!("CARGO_PKG_VERSION"), depth_path.display());
-    let models = Models { full, encoder: None, temporal: None };
-    let file_entries = write_artifact(out, "rgbd", models, tensors, meta, joint_bytes, opts, compiler, vec![(RGBD_FILE, bytes)])?;
-    let split = SplitReport { boundary: String::new(), encoder_inputs: vec![], encoder_nodes: 0, temporal_inputs: vec![], temporal_nodes: 0 };
+    let models = Models { full, encoder: None, temporal: None, depth: Some(depth_spec), teacher: Some(teacher_spec) };
+    let dmeta = meta_map(&depth);
+    let estimator = DepthEstimator {
+        variant: dmeta.get(c::META_DEPTH_VARIANT).unwrap_or(&"").to_string(),
+        weights: dmeta.get(c::META_DEPTH_WEIGHTS).map(|s| s.to_string()).unwrap_or_else(|| "unknown (not exported by monolift_train export-depth)".into()),
+        input_size: crate::passes::compose::estimator_side(&depth)? as u32,
+        parameters: parameters_of(&depth),
+        architecture_parameters: dmeta.get(c::META_DEPTH_ARCH_PARAMS).and_then(|s| s.parse().ok()),
+    };
+    let file_entries = write_artifact(out, "rgbd", models, tensors, meta, joint_bytes, opts, compiler, Some(estimator), files)?;
+    let split = SplitReport { boundary: c::DEPTH_HEATMAP.into(), encoder_inputs: vec![c::RGB.into()], encoder_nodes: 0, temporal_inputs: vec![], temporal_nodes: 0 };
     Ok(PackageReport { artifact: out.into(), strip: strip_rep, split, parameters, files: file_entries })
+}
+
+/// The composed graph cut at `depth_heatmap`, with the frame axis of `rgb` (and of the
+/// heatmap) fixed to 1: one new frame in, its heatmap out.
+fn depth_per_frame(composed: &ModelProto) -> Result<ModelProto> {
+    use crate::passes::shapes::{drop_value_info, fix_input_dim, set_dim};
+    let mut m = composed.clone();
+    strip(&mut m, &[c::DEPTH_HEATMAP.to_string()])?;
+    drop_value_info(&mut m);
+    fix_input_dim(&mut m, c::RGB, 1, 1)?;
+    let g = m.graph.as_mut().expect("strip keeps the graph");
+    for o in g.output.iter_mut() {
+        set_dim(o, 1, onnx_protobuf::tensor_shape_proto::dimension::Value::DimValue(1))?;
+    }
+    Ok(m)
 }
 
 /// Hash `files`, write them with a sealed manifest (atomically); returns the file entries.
@@ -256,6 +291,7 @@ fn write_artifact(
     joint_bytes: &[u8],
     opts: &PackageOptions,
     compiler: String,
+    depth_estimator: Option<DepthEstimator>,
     mut files: Vec<(&str, Vec<u8>)>,
 ) -> Result<BTreeMap<String, FileEntry>> {
     let entries: BTreeMap<String, FileEntry> = files
@@ -283,6 +319,7 @@ fn write_artifact(
             source_sha256: sha256_bytes(joint_bytes),
             compiler,
         },
+        depth_estimator,
         manifest_sha256: String::new(),
     };
     manifest.seal();

@@ -28,6 +28,8 @@ pub struct BuildOptions {
     pub python: PathBuf,
     pub git_commit: String,
     pub max_bytes: u64,
+    /// `SECTION.KEY=VALUE` config overrides, passed to every Python stage (`--set`).
+    pub sets: Vec<String>,
 }
 
 /// The repository root: `MONOLIFT_ROOT`, else the first ancestor of the current
@@ -94,7 +96,12 @@ pub fn build(o: &BuildOptions) -> Result<()> {
     let cfg_bytes = std::fs::read(&o.config).map_err(|source| Error::Read { path: o.config.clone(), source })?;
     std::fs::create_dir_all(&o.out).map_err(|source| Error::Write { path: o.out.clone(), source })?;
     let stamps = Stamps { dir: o.out.join(".stamps") };
-    let py = |stage: &str, args: &[&str]| python_stage(&o.python, &o.root, stage, args);
+    let sets: Vec<String> = o.sets.iter().flat_map(|s| ["--set".to_string(), s.clone()]).collect();
+    let py = |stage: &str, args: &[&str]| {
+        let mut all: Vec<&str> = args.to_vec();
+        all.extend(sets.iter().map(String::as_str));
+        python_stage(&o.python, &o.root, stage, &all)
+    };
     let cfg = o.config.to_string_lossy().into_owned();
     let run_dir = o.out.join("run");
     let ckpt = run_dir.join("last.pt");
@@ -106,7 +113,11 @@ pub fn build(o: &BuildOptions) -> Result<()> {
     step("setup", 1);
     run("setup", Command::new("bash").arg(o.root.join("scripts/setup.sh")))?;
 
-    let mut key = sha256_bytes(&cfg_bytes);
+    // The overrides are part of what the stages compute from.
+    let mut key = sha256_bytes(format!("{}/{}", sha256_bytes(&cfg_bytes), o.sets.join("\n")).as_bytes());
+    if o.sets.is_empty() {
+        key = sha256_bytes(&cfg_bytes);
+    }
     let mut chain = |stage: &str| {
         key = sha256_bytes(format!("{key}/{stage}").as_bytes());
         key.clone()

@@ -68,6 +68,30 @@ pub fn verify(artifact_dir: &Path, golden_path: &Path, tolerance: f32) -> Result
         let finite = out.iter().all(|t| t.as_f32().is_some_and(|v| v.iter().all(|x| x.is_finite())));
         let shapes_ok = out.len() == 2 && out[0].shape == want_mean.shape && out[1].shape == want_std.shape;
         checks.push(Check { what: "rgbd model runs under tract: finite, right shapes".into(), max_abs_diff: 0.0, tolerance, ok: finite && shapes_ok });
+        // The streaming pair on sample 0: depth.onnx once per frame, teacher.onnx on the window.
+        if let (Some(ds), Some(ts)) = (&m.models.depth, &m.models.teacher) {
+            let mut depth = backend::load(BackendKind::Tract, &art.path_of(ds), ds, &[("batch".to_string(), 1)].into(), &opts)?;
+            let mut teacher = backend::load(BackendKind::Tract, &art.path_of(ts), ts, &[("batch".to_string(), 1), ("frames".to_string(), h)].into(), &opts)?;
+            let frame_len: usize = rgb.shape[2..].iter().product();
+            let rgb_data = rgb.as_u8().ok_or_else(|| Error::Verify("golden rgb is not uint8".into()))?;
+            let mut heat = Vec::with_capacity(h * frame_len);
+            let mut shape = vec![1, 1];
+            shape.extend_from_slice(&rgb.shape[2..]);
+            for t in 0..h {
+                let frame = Tensor::u8(shape.clone(), rgb_data[t * frame_len..(t + 1) * frame_len].to_vec());
+                let hm = depth.run(vec![frame])?.remove(0);
+                heat.extend_from_slice(hm.as_u8().ok_or_else(|| Error::Verify("depth.onnx did not return uint8".into()))?);
+            }
+            let mut wshape = vec![1, h];
+            wshape.extend_from_slice(&rgb.shape[2..]);
+            let inputs = backend::by_name(ts, vec![
+                (m.tensors.rgb.as_str(), rgb.slice0(0, 1)),
+                (crate::contract::DEPTH_HEATMAP, Tensor::u8(wshape, heat)),
+                (m.tensors.instruction.as_str(), instr.slice0(0, 1)),
+            ])?;
+            let s = teacher.run(inputs)?;
+            check(&mut checks, "rgbd streaming pair (depth per frame + teacher) vs rgbd window (mean)".into(), &s[0], &out[0].slice0(0, 1), SPLIT_TOLERANCE)?;
+        }
         let ok = checks.iter().all(|c| c.ok);
         return Ok(VerifyReport { samples: b, checks, ok });
     }

@@ -12,7 +12,9 @@
 //! - [`policy`]: the H-frame window (padding as in training), streaming or full-window;
 //! - [`action`]: un-normalisation, clamping, sampling, the safe action;
 //! - [`sink`]: JSON lines on stdout or UDP datagrams;
-//! - [`control`]: the deadline-driven loop and its summary.
+//! - [`control`]: the deadline-driven loop and its summary;
+//! - [`bench`], [`chart`]: the RGB-only vs RGB+Depth latency table (paper Table 2) and its
+//!   bar chart.
 //!
 //! It imports tract only in `backend::tract`, ort only in `backend::ort` and OpenCV only
 //! in `camera`; nothing here depends on the converter.
@@ -20,8 +22,10 @@
 pub mod action;
 pub mod artifact;
 pub mod backend;
+pub mod bench;
 #[cfg(feature = "camera")]
 pub mod camera;
+pub mod chart;
 pub mod control;
 pub mod frame;
 pub mod manifest;

@@ -24,8 +24,9 @@ width*height*3 bytes of RGB; frames must have the artifact's size.
 
 Exit codes: 0 ok; 2 bad input (artifact refused: missing, tampered or mismatched file;
 unknown instruction; bad source; empty image directory; unreadable image; wrong frame
-size); 3 inference failed; 4 the camera or video was lost (after --retries); 5 the action
-sink failed. Whenever the run stops on an error, the safe action is sent first.";
+size; bench: a baseline without a depth estimator, artifacts of different image size or H,
+--iters 0); 3 inference failed; 4 the camera or video was lost (after --retries); 5 the
+action sink (bench: its output files) failed. Whenever the run stops on an error, the safe action is sent first.";
 
 /// MonoLift edge runtime: frames in, safe clamped actions out at the control rate.
 #[derive(Parser)]
@@ -39,6 +40,9 @@ struct Cli {
 enum Cmd {
     /// Run the policy on a frame source and emit actions.
     Run(RunArgs),
+    /// Table 2 on this machine: per-step time and parameters of the MonoLift student, the
+    /// RGB+Depth baseline and (optionally) the RGB-only variant, on the same frames.
+    Bench(BenchArgs),
     /// Print an artifact's manifest summary and its instructions (verifies the hashes).
     Info {
         #[arg(long)]
@@ -85,6 +89,60 @@ struct RunArgs {
     /// Write the exit summary as JSON here too.
     #[arg(long)]
     summary_json: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// The MonoLift student artifact (`monolift-compile package`).
+    #[arg(long)]
+    artifact: PathBuf,
+    /// The RGB+Depth baseline artifact (`monolift-compile package --target rgbd`).
+    #[arg(long)]
+    baseline: PathBuf,
+    /// The RGB-only variant's artifact (trained with loss.variant = "rgb-only").
+    #[arg(long)]
+    rgb_only: Option<PathBuf>,
+    /// Timed steps per model.
+    #[arg(long, default_value_t = 20)]
+    iters: usize,
+    /// Untimed steps first (the window fills, the backend settles).
+    #[arg(long, default_value_t = 3)]
+    warmup: usize,
+    #[arg(long, value_enum, default_value_t = BackendKind::Tract)]
+    backend: BackendKind,
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// streaming: each new frame is encoded (and its depth estimated) once per step;
+    /// full: every step recomputes the whole window.
+    #[arg(long, value_enum, default_value_t = Mode::Streaming)]
+    mode: Mode,
+    /// Seed of the synthetic frames.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Where table2.json, table2.md and table2.png go.
+    #[arg(long, default_value = "bench")]
+    out: PathBuf,
+}
+
+fn bench(a: BenchArgs) -> ExitCode {
+    use monolift_runtime::bench::{self, BenchError, BenchOptions, Inputs};
+    let o = BenchOptions { iters: a.iters, warmup: a.warmup, backend: a.backend, threads: a.threads, mode: a.mode, seed: a.seed };
+    let inp = Inputs { monolift: &a.artifact, baseline: &a.baseline, rgb_only: a.rgb_only.as_deref() };
+    let table = match bench::run(&inp, &o) {
+        Ok(t) => t,
+        Err(e @ BenchError::Policy { detail: PolicyError::Backend(_), .. }) => return fail(exit::INFERENCE, e),
+        Err(e) => return fail(exit::BAD_INPUT, e),
+    };
+    print!("{}", table.markdown());
+    match table.write(&a.out) {
+        Ok(files) => {
+            for f in files {
+                eprintln!("bench: wrote {}", f.display());
+            }
+            ExitCode::SUCCESS
+        }
+        Err(e) => fail(exit::SINK, e),
+    }
 }
 
 mod exit {
@@ -153,6 +211,7 @@ fn run(a: RunArgs) -> ExitCode {
 fn main() -> ExitCode {
     match Cli::parse().cmd {
         Cmd::Run(a) => run(a),
+        Cmd::Bench(a) => bench(a),
         Cmd::Info { artifact } => match Artifact::load(&artifact) {
             Ok(a) => {
                 let m = &a.manifest;

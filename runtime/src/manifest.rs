@@ -57,6 +57,27 @@ pub struct Models {
     /// Temporal head of the streaming pair: H encoder outputs + instruction -> action.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub temporal: Option<ModelSpec>,
+    /// RGB+Depth streaming, per new frame: rgb [B, 1, h, w, 3] -> depth_heatmap
+    /// [B, 1, h, w, 3] (depth estimator + heatmap ops; rgbd target only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub depth: Option<ModelSpec>,
+    /// RGB+Depth streaming: the fused teacher on the window, rgb + depth_heatmap +
+    /// instruction -> action (rgbd target only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub teacher: Option<ModelSpec>,
+}
+
+impl Models {
+    /// Every model file's spec, with its role.
+    pub fn all(&self) -> Vec<(&'static str, &ModelSpec)> {
+        let mut v = vec![("full", &self.full)];
+        for (role, m) in [("encoder", &self.encoder), ("temporal", &self.temporal), ("depth", &self.depth), ("teacher", &self.teacher)] {
+            if let Some(m) = m {
+                v.push((role, m));
+            }
+        }
+        v
+    }
 }
 
 /// Graph tensor names, as the joint export named them (read from its metadata).
@@ -69,6 +90,9 @@ pub struct TensorNames {
     /// Encoder boundary (streaming only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub boundary: Option<String>,
+    /// The heatmap between depth.onnx and teacher.onnx (rgbd streaming only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub depth_heatmap: Option<String>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -107,6 +131,23 @@ pub struct Provenance {
     pub compiler: String,
 }
 
+/// The depth estimator inside an rgbd artifact (from the estimator export's metadata).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DepthEstimator {
+    /// vits | vitb | vitl, or empty when exported from a weights directory.
+    pub variant: String,
+    /// "random (seed N)" or the local weights directory it was exported from.
+    pub weights: String,
+    /// Square input side S (518 for Depth Anything V2).
+    pub input_size: u32,
+    /// Parameters of the estimator graph alone (what inference reads).
+    pub parameters: u64,
+    /// The PyTorch model's count, as published (24.8M vits, 97.5M vitb, 335.3M vitl); a
+    /// little above `parameters`: weights inference never reads are not exported.
+    #[serde(default)]
+    pub architecture_parameters: Option<u64>,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Manifest {
     pub format_version: u32,
@@ -127,6 +168,9 @@ pub struct Manifest {
     /// sha256 and size of every other file of the artifact.
     pub files: BTreeMap<String, FileEntry>,
     pub provenance: Provenance,
+    /// rgbd target only: which depth estimator runs inside.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub depth_estimator: Option<DepthEstimator>,
     /// sha256 of this manifest's own JSON (compact, this struct's field order) written with
     /// this field empty: the bounds, statistics and table are checked like the files.
     #[serde(default)]

@@ -7,7 +7,10 @@
 //!
 //! Modes: `Streaming` runs `encoder.onnx` once on each new frame and keeps a ring of the
 //! H latest encoder outputs for `temporal.onnx`; `Full` runs the full-window student on the
-//! H latest frames. Both give the same actions (tested).
+//! H latest frames. Both give the same actions (tested). For the RGB+Depth baseline
+//! (`target = "rgbd"`) streaming runs `depth.onnx` (estimator + heatmap) once per new frame
+//! and the fused `teacher.onnx` on the windows of frames and heatmaps; `Full` runs
+//! `rgbd.onnx`, which estimates depth for all H frames every step.
 
 use std::collections::HashMap;
 use std::collections::VecDeque;
@@ -15,7 +18,7 @@ use std::collections::VecDeque;
 use crate::artifact::Artifact;
 use crate::backend::{self, Backend, BackendError, BackendKind, BackendOptions};
 use crate::frame::Frame;
-use crate::manifest::Manifest;
+use crate::manifest::{Manifest, ModelSpec};
 use crate::tensor::Tensor;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -49,15 +52,24 @@ pub struct Gaussian {
     pub std: Vec<f32>,
 }
 
+/// What runs each step.
+enum Engine {
+    /// `models.full` on the H latest frames.
+    Full(Box<dyn Backend>),
+    /// Student streaming pair: encoder per new frame, temporal on the ring of tokens.
+    Student { encoder: Box<dyn Backend>, temporal: Box<dyn Backend>, token_shape: Vec<usize> },
+    /// RGB+Depth streaming pair: depth (estimator + heatmap) per new frame, the fused
+    /// teacher on the rings of frames and heatmaps.
+    Rgbd { depth: Box<dyn Backend>, teacher: Box<dyn Backend>, teacher_spec: ModelSpec },
+}
+
 pub struct Policy {
     manifest: Manifest,
     mode: Mode,
-    full: Option<Box<dyn Backend>>,
-    encoder: Option<Box<dyn Backend>>,
-    temporal: Option<Box<dyn Backend>>,
+    engine: Engine,
     frames: VecDeque<Vec<u8>>,
     tokens: VecDeque<Vec<f32>>,
-    token_shape: Vec<usize>,
+    heatmaps: VecDeque<Vec<u8>>,
     instruction: Vec<f32>,
 }
 
@@ -69,28 +81,31 @@ impl Policy {
         }
         let instruction = art.instruction(instruction).map_err(PolicyError::Instruction)?.to_vec();
         let h = m.history;
-        let one: HashMap<String, usize> = [("batch".to_string(), 1), ("frames".to_string(), h)].into();
-        let (mut full, mut encoder, mut temporal) = (None, None, None);
-        let mut token_shape = Vec::new();
-        match mode {
-            Mode::Full => full = Some(backend::load(kind, &art.path_of(&m.models.full), &m.models.full, &one, opts)?),
-            Mode::Streaming => {
-                let (es, ts) = m.models.encoder.as_ref().zip(m.models.temporal.as_ref()).ok_or(PolicyError::NoStreaming)?;
-                let enc_syms: HashMap<String, usize> = [("batch".to_string(), 1), ("frames".to_string(), 1)].into();
-                encoder = Some(backend::load(kind, &art.path_of(es), es, &enc_syms, opts)?);
-                temporal = Some(backend::load(kind, &art.path_of(ts), ts, &one, opts)?);
-                token_shape = backend::concrete_shape(&ts.inputs[0].shape, &one)?;
-            }
-        }
+        let window: HashMap<String, usize> = [("batch".to_string(), 1), ("frames".to_string(), h)].into();
+        let frame: HashMap<String, usize> = [("batch".to_string(), 1), ("frames".to_string(), 1)].into();
+        let engine = match mode {
+            Mode::Full => Engine::Full(backend::load(kind, &art.path_of(&m.models.full), &m.models.full, &window, opts)?),
+            Mode::Streaming => match (&m.models.encoder, &m.models.temporal, &m.models.depth, &m.models.teacher) {
+                (Some(es), Some(ts), _, _) => Engine::Student {
+                    encoder: backend::load(kind, &art.path_of(es), es, &frame, opts)?,
+                    temporal: backend::load(kind, &art.path_of(ts), ts, &window, opts)?,
+                    token_shape: backend::concrete_shape(&ts.inputs[0].shape, &window)?,
+                },
+                (_, _, Some(ds), Some(ts)) => Engine::Rgbd {
+                    depth: backend::load(kind, &art.path_of(ds), ds, &frame, opts)?,
+                    teacher: backend::load(kind, &art.path_of(ts), ts, &window, opts)?,
+                    teacher_spec: ts.clone(),
+                },
+                _ => return Err(PolicyError::NoStreaming),
+            },
+        };
         Ok(Policy {
             manifest: m,
             mode,
-            full,
-            encoder,
-            temporal,
+            engine,
             frames: VecDeque::with_capacity(h),
             tokens: VecDeque::with_capacity(h),
-            token_shape,
+            heatmaps: VecDeque::with_capacity(h),
             instruction,
         })
     }
@@ -107,6 +122,7 @@ impl Policy {
     pub fn reset(&mut self) {
         self.frames.clear();
         self.tokens.clear();
+        self.heatmaps.clear();
     }
 
     fn push<T: Clone>(ring: &mut VecDeque<T>, item: T, h: usize) {
@@ -129,30 +145,46 @@ impl Policy {
         let h = self.manifest.history;
         let (fh, fw) = (img.height as usize, img.width as usize);
         let instr = Tensor::f32(vec![1, self.instruction.len()], self.instruction.clone());
-        let out = match self.mode {
-            Mode::Full => {
-                Self::push(&mut self.frames, frame.rgb.clone(), h);
-                let mut data = Vec::with_capacity(h * frame.rgb.len());
-                for f in &self.frames {
-                    data.extend_from_slice(f);
-                }
-                let x = Tensor::u8(vec![1, h, fh, fw, 3], data);
-                self.full.as_mut().expect("full mode").run(vec![x, instr])?
+        let window = |ring: &VecDeque<Vec<u8>>| {
+            let mut data = Vec::with_capacity(h * fh * fw * 3);
+            for f in ring {
+                data.extend_from_slice(f);
             }
-            Mode::Streaming => {
+            Tensor::u8(vec![1, h, fh, fw, 3], data)
+        };
+        let out = match &mut self.engine {
+            Engine::Full(full) => {
+                Self::push(&mut self.frames, frame.rgb.clone(), h);
+                full.run(vec![window(&self.frames), instr])?
+            }
+            Engine::Student { encoder, temporal, token_shape } => {
                 let x = Tensor::u8(vec![1, 1, fh, fw, 3], frame.rgb.clone());
-                let tok = self.encoder.as_mut().expect("streaming mode").run(vec![x])?.remove(0);
-                let tok = match tok.data {
+                let tok = match encoder.run(vec![x])?.remove(0).data {
                     crate::tensor::TensorData::F32(v) => v,
                     _ => return Err(BackendError::Run { backend: "encoder", detail: "non-float output".into() }.into()),
                 };
                 Self::push(&mut self.tokens, tok, h);
-                let mut data = Vec::with_capacity(self.token_shape.iter().product());
+                let mut data = Vec::with_capacity(token_shape.iter().product());
                 for t in &self.tokens {
                     data.extend_from_slice(t);
                 }
-                let x = Tensor::f32(self.token_shape.clone(), data);
-                self.temporal.as_mut().expect("streaming mode").run(vec![x, instr])?
+                temporal.run(vec![Tensor::f32(token_shape.clone(), data), instr])?
+            }
+            Engine::Rgbd { depth, teacher, teacher_spec } => {
+                let x = Tensor::u8(vec![1, 1, fh, fw, 3], frame.rgb.clone());
+                let heat = match depth.run(vec![x])?.remove(0).data {
+                    crate::tensor::TensorData::U8(v) if v.len() == frame.rgb.len() => v,
+                    _ => return Err(BackendError::Run { backend: "depth", detail: "depth.onnx must return one uint8 heatmap frame".into() }.into()),
+                };
+                Self::push(&mut self.frames, frame.rgb.clone(), h);
+                Self::push(&mut self.heatmaps, heat, h);
+                let m = &self.manifest.tensors;
+                let heat_name = m.depth_heatmap.as_deref().unwrap_or_default();
+                let inputs = backend::by_name(
+                    teacher_spec,
+                    vec![(m.rgb.as_str(), window(&self.frames)), (heat_name, window(&self.heatmaps)), (m.instruction.as_str(), instr)],
+                )?;
+                teacher.run(inputs)?
             }
         };
         let (mean, std) = (out[0].as_f32().unwrap_or(&[]).to_vec(), out[1].as_f32().unwrap_or(&[]).to_vec());

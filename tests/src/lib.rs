@@ -80,3 +80,14 @@ pub fn ort_compare(a: &Path, b: &Path, golden: &Path) -> serde_json::Value {
     assert!(out.status.success(), "ort_compare failed: {}", String::from_utf8_lossy(&out.stderr));
     serde_json::from_slice(&out.stdout).unwrap()
 }
+
+/// The backends this build can test: tract, and ort when built with the feature and
+/// `ORT_DYLIB_PATH` names the library.
+pub fn backends() -> Vec<monolift_runtime::backend::BackendKind> {
+    use monolift_runtime::backend::BackendKind;
+    let mut v = vec![BackendKind::Tract];
+    if cfg!(feature = "ort") && std::env::var_os("ORT_DYLIB_PATH").is_some() {
+        v.push(BackendKind::Ort);
+    }
+    v
+}

@@ -8,7 +8,7 @@ use std::sync::OnceLock;
 
 use monolift_converter::package::{package, PackageOptions};
 use monolift_converter::proto;
-use monolift_integration::{export, monolift_train, python, root, tiny_toml};
+use monolift_integration::{backends, export, monolift_train, python, root, tiny_toml};
 use monolift_runtime::action::{ActionMapper, SafeAction};
 use monolift_runtime::artifact::Artifact;
 use monolift_runtime::backend::{BackendKind, BackendOptions};
@@ -43,13 +43,6 @@ fn fixture() -> &'static Fixture {
     })
 }
 
-fn backends() -> Vec<BackendKind> {
-    let mut v = vec![BackendKind::Tract];
-    if cfg!(feature = "ort") && std::env::var_os("ORT_DYLIB_PATH").is_some() {
-        v.push(BackendKind::Ort);
-    }
-    v
-}
 
 fn frames_of_sample(golden: &Path, s: usize) -> Vec<Frame> {
     let g = read_npz(golden).unwrap();
@@ -375,8 +368,10 @@ mod nan_model {
                 },
                 encoder: None,
                 temporal: None,
+                depth: None,
+                teacher: None,
             },
-            tensors: TensorNames { rgb: "rgb".into(), instruction: "instruction".into(), action_mean: "mean".into(), action_std: "std".into(), boundary: None },
+            tensors: TensorNames { rgb: "rgb".into(), instruction: "instruction".into(), action_mean: "mean".into(), action_std: "std".into(), boundary: None, depth_heatmap: None },
             image: ImageSpec { height: 16, width: 16, channels: 3 },
             history: 3,
             history_padding: "repeat-first".into(),
@@ -386,6 +381,7 @@ mod nan_model {
             instruction_dim: 384,
             files: [("student.onnx".to_string(), FileEntry { sha256: sha256_bytes(&bytes), bytes: bytes.len() as u64 })].into(),
             provenance: Provenance { config_sha256: "-".into(), git_commit: "-".into(), train_step: 0, variant: "test".into(), source_sha256: "-".into(), compiler: "test".into() },
+            depth_estimator: None,
             manifest_sha256: String::new(),
         };
         manifest.seal();

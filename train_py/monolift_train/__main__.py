@@ -18,7 +18,8 @@ EXIT_BAD_INPUT = 2
 
 
 def _cfg(args) -> config_mod.Config:
-    return config_mod.load(args.config)
+    cfg = config_mod.load(args.config)
+    return config_mod.override(cfg, getattr(args, "set", None) or [])
 
 
 def cmd_synth(args) -> None:
@@ -92,11 +93,12 @@ def cmd_export_depth(args) -> None:
     from . import depth_estimator as de
 
     if args.weights:
-        model, what = de.load(f"{de.PREFIX}{args.weights}"), f"weights from {args.weights}"
+        model, what, tag = de.load(f"{de.PREFIX}{args.weights}"), f"weights from {args.weights}", args.weights
     else:
         model, what = de.random_model(args.variant), "random weights (latency does not depend on them)"
+        tag = "random (seed 0)"
     n = sum(p.numel() for p in model.parameters())
-    de.export_onnx(model, args.out, args.input_size)
+    de.export_onnx(model, args.out, args.input_size, variant="" if args.weights else args.variant, weights=tag)
     print(json.dumps({"out": args.out, "variant": None if args.weights else args.variant, "weights": what,
                       "parameters": n, "input_size": args.input_size}))
 
@@ -176,6 +178,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     def with_config(sp):
         sp.add_argument("--config", required=True, help="TOML config in models/")
+        sp.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                        help="override one config field (repeatable), e.g. --set loss.variant=rgb-only "
+                             "--set train.seed=1; VALUE is TOML, a bare word is a string")
         return sp
 
     s = with_config(sub.add_parser("synth", help="write a synthetic dataset in the demo format"))

@@ -343,6 +343,27 @@ def from_dict(d: dict, where: str = "<dict>") -> Config:
     return _build(Config, d, where, "")
 
 
+def override(cfg: Config, assignments: list[str]) -> Config:
+    """``cfg`` with ``SECTION.KEY=VALUE`` assignments applied (VALUE parsed as TOML; a bare
+    word is a string). Checked like a config file: unknown fields and bad values fail."""
+    changes: dict[str, dict] = {}
+    for a in assignments:
+        key, sep, value = a.partition("=")
+        section, dot, field = key.strip().partition(".")
+        if not sep or not dot or not field:
+            raise ConfigError(f"--set {a!r}: expected SECTION.KEY=VALUE, e.g. loss.variant=rgb-only")
+        try:
+            v = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            v = value
+        if section not in cfg.to_dict():
+            raise ConfigError(f"--set {a!r}: no config section {section!r}")
+        changes.setdefault(section, {})[field] = v
+    if not changes:
+        return cfg
+    return cfg.replace(**changes)
+
+
 def load(path: str | Path) -> Config:
     """Read a TOML config; every problem is a :class:`ConfigError` naming ``path``."""
     path = Path(path)

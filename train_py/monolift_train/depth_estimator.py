@@ -99,7 +99,14 @@ def random_model(variant: str, seed: int = 0):
                               head_hidden_size=32, depth_estimation_type="relative",
                               reassemble_hidden_size=a["hidden"])
     torch.manual_seed(seed)
-    return DepthAnythingForDepthEstimation(cfg).eval()
+    model = DepthAnythingForDepthEstimation(cfg).eval()
+    # Fresh initialisation leaves many tensors identical (LayerNorm ones and zeros, layer
+    # scales), which the ONNX exporter then stores once: the export would hold fewer
+    # parameters than the architecture. A small perturbation makes every tensor distinct.
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 1e-3)
+    return model
 
 
 class _Graph(torch.nn.Module):
@@ -111,9 +118,15 @@ class _Graph(torch.nn.Module):
         return self.model(pixel_values=pixel_values).predicted_depth
 
 
-def export_onnx(model, path: str | Path, input_size: int = NATIVE_SIZE, opset: int = 17) -> Path:
+def export_onnx(model, path: str | Path, input_size: int = NATIVE_SIZE, opset: int = 17,
+                variant: str = "", weights: str = "") -> Path:
     """Export an estimator as pixel_values [N, 3, S, S] -> predicted_depth [N, S, S]
-    (the form `monolift-compile package --target rgbd` composes with the teacher)."""
+    (the form `monolift-compile package --target rgbd` composes with the teacher), with
+    its variant, weights and input size in the metadata (they reach the rgbd manifest)."""
+    import onnx
+
+    from . import names
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     x = torch.zeros(1, 3, input_size, input_size)
@@ -121,4 +134,10 @@ def export_onnx(model, path: str | Path, input_size: int = NATIVE_SIZE, opset: i
         torch.onnx.export(_Graph(model.eval()), (x,), str(path), input_names=["pixel_values"],
                           output_names=["predicted_depth"], opset_version=opset, dynamo=False,
                           dynamic_axes={"pixel_values": {0: "frames"}, "predicted_depth": {0: "frames"}})
+    m = onnx.load(str(path))
+    n_params = sum(p.numel() for p in model.parameters())
+    for k, v in ((names.META_DEPTH_VARIANT, variant), (names.META_DEPTH_WEIGHTS, weights),
+                 (names.META_DEPTH_INPUT, str(input_size)), (names.META_DEPTH_ARCH_PARAMS, str(n_params))):
+        m.metadata_props.add(key=k, value=v)
+    onnx.save(m, str(path))
     return path

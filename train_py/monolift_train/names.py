@@ -47,6 +47,14 @@ META_PAD_MODE = "monolift.history_padding"  # how the first H-1 steps are filled
 META_CONTROL_RATE = "monolift.control_rate_hz"
 META_INSTRUCTIONS = "monolift.instructions"  # JSON {instruction: [384 floats]}
 META_HEATMAP_LUT = "monolift.heatmap_lut"  # JSON [[r, g, b] x 256]: depth.COLORMAP, for graph-side heatmaps
+# On a depth-estimator export (``export-depth``), copied into an rgbd artifact's manifest:
+META_DEPTH_VARIANT = "monolift.depth.variant"  # vits | vitb | vitl | "" (from a weights dir)
+META_DEPTH_WEIGHTS = "monolift.depth.weights"  # "random (seed N)" or the local weights dir
+META_DEPTH_INPUT = "monolift.depth.input_size"  # square input side S
+# The PyTorch model's parameter count (what the published sizes count); the graph holds a
+# few fewer: parameters inference never reads (DINOv2's mask token, one unused convolution
+# of the first fusion stage) are not exported.
+META_DEPTH_ARCH_PARAMS = "monolift.depth.architecture_parameters"
 FORMAT_VERSION = 1
 
 # History padding: before H frames exist, the window is filled by repeating the

@@ -97,3 +97,17 @@ def test_depth_anything_without_weights_is_a_clear_error(tmp_path):
     p = write_libero_file(tmp_path / "x_demo.hdf5", n_demos=1, t=2)
     with pytest.raises(DatasetError, match="no config.json .* never downloaded"):
         write_heatmaps(p, "agentview", f"depth-anything-v2:{tmp_path / 'missing'}")
+
+
+def test_depth_export_records_variant_weights_and_parameters(tmp_path, tiny_depth_anything):
+    import onnx
+
+    from monolift_train import depth_estimator as de
+    from monolift_train import names
+
+    model = de.load(f"{de.PREFIX}{tiny_depth_anything}")
+    p = de.export_onnx(model, tmp_path / "d.onnx", 28, variant="", weights=str(tiny_depth_anything))
+    meta = {m.key: m.value for m in onnx.load(str(p)).metadata_props}
+    assert meta[names.META_DEPTH_WEIGHTS] == str(tiny_depth_anything)
+    assert meta[names.META_DEPTH_INPUT] == "28" and meta[names.META_DEPTH_VARIANT] == ""
+    assert int(meta[names.META_DEPTH_ARCH_PARAMS]) == sum(q.numel() for q in model.parameters())

@@ -142,6 +142,11 @@ fn prefix_graph(g: &mut GraphProto) {
     }
 }
 
+/// The depth estimator's input side S.
+pub fn estimator_side(depth: &ModelProto) -> Result<i64> {
+    Ok(estimator_io(depth)?.2)
+}
+
 /// The depth estimator's input side S (its input must be [N, 3, S, S] float32).
 fn estimator_io(depth: &ModelProto) -> Result<(String, String, i64)> {
     let g = depth.graph.as_ref().ok_or_else(|| Error::Invalid("the depth model has no graph".into()))?;
@@ -169,8 +174,8 @@ fn estimator_io(depth: &ModelProto) -> Result<(String, String, i64)> {
 
 /// Compose `depth` (an estimator graph) with `teacher` (stripped to the teacher outputs,
 /// still reading `depth_heatmap`). `lut` is the 256-entry colormap, `h`, `w` the frame
-/// size and `history` H.
-pub fn compose_rgbd(teacher: &ModelProto, depth: &ModelProto, lut: &[[u8; 3]], h: i64, w: i64, history: i64) -> Result<ModelProto> {
+/// size.
+pub fn compose_rgbd(teacher: &ModelProto, depth: &ModelProto, lut: &[[u8; 3]], h: i64, w: i64) -> Result<ModelProto> {
     if lut.len() != 256 {
         return Err(Error::Metadata { key: c::META_HEATMAP_LUT.into(), detail: format!("{} colormap entries, expected 256", lut.len()) });
     }
@@ -245,7 +250,9 @@ pub fn compose_rgbd(teacher: &ModelProto, depth: &ModelProto, lut: &[[u8; 3]], h
     lut_t.raw_data = lut.iter().flatten().copied().collect();
     gl.inits.push(lut_t);
     let colours = gl.node("Gather", "colours", &[&Glue::name("colormap"), &idx3], vec![attr_int("axis", 0)]);
-    let heat_shape = gl.i64("heat_shape", &[-1, history, h, w, 3]);
+    // Back to rgb's own shape [B, H', h, w, 3]: the same graph then serves a window (H' = H)
+    // and, cut at depth_heatmap with the frame axis fixed to 1, one frame per call.
+    let heat_shape = gl.node("Shape", "heat_shape", &[c::RGB], vec![]);
     let mut last = NodeProto::new();
     last.op_type = "Reshape".into();
     last.name = Glue::name("depth_heatmap");

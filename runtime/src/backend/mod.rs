@@ -65,6 +65,20 @@ pub fn concrete_shape(dims: &[Dim], symbols: &HashMap<String, usize>) -> Result<
         .collect()
 }
 
+/// Order named tensors as `spec`'s inputs (for graphs with several inputs, e.g. the
+/// rgbd teacher's rgb, depth_heatmap, instruction).
+pub fn by_name(spec: &ModelSpec, mut named: Vec<(&str, Tensor)>) -> Result<Vec<Tensor>, BackendError> {
+    spec.inputs
+        .iter()
+        .map(|i| {
+            let at = named.iter().position(|(n, _)| *n == i.name).ok_or_else(|| {
+                BackendError::Shape(format!("{}: no tensor given for its input '{}'", spec.file, i.name))
+            })?;
+            Ok(named.swap_remove(at).1)
+        })
+        .collect()
+}
+
 /// Load `path` (described by `spec`) with the chosen backend, with `symbols` fixing
 /// every symbolic input dimension so the backend can plan for one shape.
 pub fn load(

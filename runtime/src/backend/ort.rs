@@ -86,6 +86,10 @@ impl Backend for OrtBackend {
         let outputs = self.session.run(feeds).map_err(|e| run(e.to_string()))?;
         let mut out = Vec::with_capacity(outputs.len());
         for (_, v) in outputs.iter() {
+            if let Ok((shape, data)) = v.try_extract_tensor::<u8>() {
+                out.push(Tensor::u8(shape.iter().map(|&d| d as usize).collect(), data.to_vec()));
+                continue;
+            }
             let (shape, data) = v.try_extract_tensor::<f32>().map_err(|e| run(e.to_string()))?;
             out.push(Tensor::f32(shape.iter().map(|&d| d as usize).collect(), data.to_vec()));
         }

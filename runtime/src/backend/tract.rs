@@ -73,6 +73,10 @@ fn to_tract(t: Tensor) -> Result<TValue, BackendError> {
 fn from_tract(v: TValue) -> Result<Tensor, BackendError> {
     let t = v.into_tensor();
     let shape = t.shape().to_vec();
+    if t.datum_type() == u8::datum_type() {
+        let view = t.to_plain_array_view::<u8>().map_err(|e| BackendError::Run { backend: "tract", detail: format!("{e}") })?;
+        return Ok(Tensor::u8(shape, view.iter().copied().collect()));
+    }
     let view = t
         .to_plain_array_view::<f32>()
         .map_err(|e| BackendError::Run { backend: "tract", detail: format!("non-f32 output: {e}") })?;
