@@ -64,8 +64,9 @@ enum Cmd {
         #[arg(short = 'o', long = "out")]
         out: PathBuf,
     },
-    /// Write the edge artifact (student.onnx, encoder.onnx, temporal.onnx, manifest.json)
-    /// from a joint export, atomically.
+    /// Write the edge artifact from a joint export, atomically: student.onnx, encoder.onnx,
+    /// temporal.onnx, manifest.json; with --target rgbd: rgbd.onnx (whole window),
+    /// depth.onnx (one frame -> heatmap), teacher.onnx, manifest.json.
     Package {
         joint: PathBuf,
         #[arg(short = 'o', long = "out")]

@@ -199,26 +199,36 @@ pub fn run(inp: &Inputs, o: &BenchOptions) -> Result<Table, BenchError> {
     let est = base.manifest.depth_estimator.clone().expect("checked above");
     let variant = if est.variant.is_empty() { "from weights".to_string() } else { est.variant.clone() };
     let mut todo: Vec<(String, &Path, &Artifact, String)> = vec![
-        ("MonoLift".into(), inp.monolift, &mono, format!("student ({}), RGB only", mm.provenance.variant)),
+        ("MonoLift".into(), inp.monolift, &mono, format!("student of variant '{}' ({} training steps), RGB only", mm.provenance.variant, mm.provenance.train_step)),
         (
             format!("RGB+Depth (DA-V2 {variant})"),
             inp.baseline,
             &base,
             format!(
-                "Depth Anything V2 {variant} at {s}x{s} ({p:.2}M parameters in the graph{a}; weights: {w}, latency does not depend on weight values) + heatmap ops + fused teacher",
+                "Depth Anything V2 {variant} at {s}x{s} ({p:.2}M parameters in the graph{a}; weights: {w}, latency does not depend on weight values) + heatmap ops + fused teacher of variant '{t}' ({n} training steps)",
                 s = est.input_size,
                 p = est.parameters as f64 / 1e6,
                 a = est.architecture_parameters.map(|a| format!(", {:.2}M in the PyTorch model", a as f64 / 1e6)).unwrap_or_default(),
-                w = est.weights
+                w = est.weights,
+                t = base.manifest.provenance.variant,
+                n = base.manifest.provenance.train_step
             ),
         ),
     ];
     if let (Some(p), Some(a)) = (inp.rgb_only, rgb.as_ref()) {
-        todo.push(("RGB-only".into(), p, a, format!("same architecture, variant '{}' (no distillation)", a.manifest.provenance.variant)));
+        todo.push(("RGB-only".into(), p, a, format!("same architecture, variant '{}' ({} training steps)", a.manifest.provenance.variant, a.manifest.provenance.train_step)));
     }
+    // The cheap models first, back to back, then the baseline: after a large model the
+    // caches and the allocator are in another state, which must not tilt the RGB-only row.
+    let order: Vec<usize> = (0..todo.len()).filter(|&i| i != 1).chain([1]).collect();
+    let mut timed = Vec::new();
+    for &i in &order {
+        let (label, dir, art, _) = &todo[i];
+        timed.push((i, time_one(dir, art, &fr, o, label)?));
+    }
+    timed.sort_by_key(|(i, _)| *i);
     let mut rows = Vec::new();
-    for (label, dir, art, note) in todo {
-        let (mut t, load_s) = time_one(dir, art, &fr, o, &label)?;
+    for ((label, dir, art, note), (_, (mut t, load_s))) in todo.into_iter().zip(timed) {
         t.sort_by(|a, b| a.total_cmp(b));
         let parameters = step_parameters(art, o.mode);
         rows.push(Row {
