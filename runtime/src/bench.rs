@@ -276,8 +276,11 @@ impl Table {
             self.backend, self.threads, self.mode, self.image[0], self.image[1], self.history, self.iters, self.warmup
         );
         s += "| model | time p50 (ms) | time p99 (ms) | params (M) | × MonoLift |\n| --- | ---: | ---: | ---: | ---: |\n";
+        // Three significant figures or so, from sub-millisecond students to seconds.
+        let ms = |v: f64| if v < 10.0 { format!("{v:.2}") } else { format!("{v:.1}") };
+        let mparams = |v: f64| if v < 1.0 { format!("{v:.3}") } else { format!("{v:.1}") };
         for r in &self.rows {
-            s += &format!("| {} | {:.1} | {:.1} | {:.1} | {:.2}× |\n", r.model, r.p50_ms, r.p99_ms, r.parameters_m, r.ratio);
+            s += &format!("| {} | {} | {} | {} | {:.2}× |\n", r.model, ms(r.p50_ms), ms(r.p99_ms), mparams(r.parameters_m), r.ratio);
         }
         s += &format!("\n{}.\n", self.note);
         for r in &self.rows {

@@ -15,6 +15,7 @@ and ``strips/<task>.png`` (frames of one episode per task).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import multiprocessing as mp
@@ -135,11 +136,18 @@ def evaluate(artifact: Path, cfg, out: Path, episodes: int, tasks: list[str] | N
         raise EvalError(f"{runtime}: monolift-run not built (cargo build --release -p monolift-runtime)")
     out.mkdir(parents=True, exist_ok=True)
     log = out / "episodes.jsonl"
+    # Episodes belong to one artifact: its manifest's self-hash (or the file's hash).
+    art_id = manifest.get("manifest_sha256") or hashlib.sha256((artifact / "manifest.json").read_bytes()).hexdigest()
     done = {}
-    if log.exists():  # resume: finished episodes are kept
-        for line in log.read_text().splitlines():
-            r = json.loads(line)
-            done[(r["task"], r["episode"])] = r
+    if log.exists():  # resume: finished episodes of this artifact are kept
+        rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+        stale = [r for r in rows if r.get("artifact_sha256") != art_id]
+        if stale:
+            print(f"eval: {len(stale)} episodes in {log} are of another artifact; evaluating again", file=sys.stderr)
+            log.write_text("".join(json.dumps(r) + "\n" for r in rows if r.get("artifact_sha256") == art_id))
+        for r in rows:
+            if r.get("artifact_sha256") == art_id:
+                done[(r["task"], r["episode"])] = r
     todo = [(t, k, cfg.train.seed, str(artifact), runtime, cfg.data.camera, cfg.model.image_size,
              cfg.data.max_episode_steps, instruction_for(t), k == 0, backend)
             for t in tasks for k in range(episodes) if (t, k) not in done]
@@ -149,6 +157,7 @@ def evaluate(artifact: Path, cfg, out: Path, episodes: int, tasks: list[str] | N
         for r in tqdm(pool.imap_unordered(episode, todo), total=len(todo), desc="eval", unit="episode",
                       file=sys.stderr, mininterval=1.0):
             frames = r.pop("frames", None)
+            r["artifact_sha256"] = art_id
             if frames:
                 save_strip(frames, strips / f"{r['task']}.png")
             f.write(json.dumps(r) + "\n")
