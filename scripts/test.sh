@@ -23,7 +23,7 @@ echo "== pytest"
 # torch's inductor/triton load do not coexist in one process (it segfaulted when
 # torch.use_deterministic_algorithms imported torch._inductor after MuJoCo had rendered).
 # The product never mixes them either: collection and evaluation render in worker processes.
-(cd train_py && "$root/.venv/bin/python" -m pytest -q --ignore=tests/test_collect.py)
-(cd train_py && "$root/.venv/bin/python" -m pytest -q tests/test_collect.py)
+(cd train_py && "$root/.venv/bin/python" -m pytest -q --ignore=tests/test_collect.py --ignore=tests/test_eval_sim.py)
+(cd train_py && "$root/.venv/bin/python" -m pytest -q tests/test_collect.py tests/test_eval_sim.py)
 echo "== fuzz"
 bash scripts/fuzz.sh

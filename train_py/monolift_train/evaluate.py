@@ -139,14 +139,14 @@ def evaluate(artifact: Path, cfg, out: Path, episodes: int, tasks: list[str] | N
     # Episodes belong to one artifact: its manifest's self-hash (or the file's hash).
     art_id = manifest.get("manifest_sha256") or hashlib.sha256((artifact / "manifest.json").read_bytes()).hexdigest()
     done = {}
-    if log.exists():  # resume: finished episodes of this artifact are kept
+    if log.exists():  # resume: the finished episodes of this artifact are kept
         rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
         stale = [r for r in rows if r.get("artifact_sha256") != art_id]
         if stale:
             print(f"eval: {len(stale)} episodes in {log} are of another artifact; evaluating again", file=sys.stderr)
             log.write_text("".join(json.dumps(r) + "\n" for r in rows if r.get("artifact_sha256") == art_id))
-        for r in rows:
-            if r.get("artifact_sha256") == art_id:
+        for r in rows:  # an episode that failed to run is run again
+            if r.get("artifact_sha256") == art_id and not r.get("error"):
                 done[(r["task"], r["episode"])] = r
     todo = [(t, k, cfg.train.seed, str(artifact), runtime, cfg.data.camera, cfg.model.image_size,
              cfg.data.max_episode_steps, instruction_for(t), k == 0, backend)

@@ -1,0 +1,101 @@
+"""The closed-loop evaluator on a real (tiny) compiled artifact in Meta-World: results,
+resume, a runtime that dies mid-episode, and its bad inputs. Simulator tests: run in
+their own interpreter (scripts/test.sh), like test_collect.py."""
+
+import json
+import shutil
+import subprocess
+
+import pytest
+
+from monolift_train.config import from_dict
+from monolift_train.evaluate import EvalError, evaluate
+
+from conftest import PYTHON, REPO, tiny_dict, write_toml
+
+TASK = "button-press-topdown-v3"
+COMPILER = REPO / "target/release/monolift-compile"
+RUNTIME = REPO / "target/release/monolift-run"
+
+
+def cli(*args):
+    r = subprocess.run([PYTHON, "-m", "monolift_train", *args], capture_output=True, text=True, cwd=REPO)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return r.stdout
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """One collected demo, two training steps, export, package: a 16x16 artifact whose
+    instruction table holds the task's instruction."""
+    if not (COMPILER.exists() and RUNTIME.exists()):
+        pytest.skip("needs the release binaries (cargo build --release)")
+    tmp = tmp_path_factory.mktemp("eval")
+    d = tiny_dict(tmp, data={"synthetic": False, "tasks": [TASK], "demos_per_task": 1, "max_episode_steps": 150},
+                  train={"steps": 2, "checkpoint_every": 2})
+    cfg_path = write_toml(tmp / "tiny.toml", d)
+    cli("data", "--config", str(cfg_path))
+    cli("train", "--config", str(cfg_path))
+    cli("export", "--config", str(cfg_path), "--checkpoint", str(tmp / "run/last.pt"), "--out", str(tmp / "exp"))
+    r = subprocess.run([str(COMPILER), "package", str(tmp / "exp/joint.onnx"), "-o", str(tmp / "artifact")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    # Episodes of 8 steps: enough to exercise the loop, short enough for a test.
+    return from_dict(d, str(cfg_path)).replace(data={"max_episode_steps": 8}), tmp / "artifact", tmp
+
+
+def test_results_per_task_difficulty_and_average_with_intervals(built):
+    cfg, art, tmp = built
+    out = tmp / "res"
+    r = evaluate(art, cfg, out, episodes=2, workers=2)
+    t = r["per_task"][TASK]
+    assert t["episodes"] == 2 and t["difficulty"] == "easy" and 0 <= t["rate"] <= 1
+    lo, hi = t["ci95"]
+    assert 0 <= lo <= t["rate"] <= hi <= 1 and hi - lo > 0.3  # two episodes: a wide interval
+    assert r["per_difficulty"]["easy"]["episodes"] == 2 and r["average"]["episodes"] == 2
+    rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    assert sorted(x["episode"] for x in rows) == [0, 1]
+    assert all(x["artifact_sha256"] and x["error"] is None and 1 <= x["steps"] <= 8 for x in rows)
+    for f in ("results.json", "results.md", "success.png", f"strips/{TASK}.png"):
+        assert (out / f).stat().st_size > 0, f
+    # Resume: the two finished episodes are kept, only the third runs.
+    r = evaluate(art, cfg, out, episodes=3, workers=1)
+    assert r["per_task"][TASK]["episodes"] == 3
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 3
+
+
+def test_a_runtime_that_dies_mid_episode_keeps_the_finished_ones(built, tmp_path):
+    cfg, art, tmp = built
+    out = tmp_path / "res"
+    evaluate(art, cfg, out, episodes=1, workers=1)
+    # A runtime that answers two frames and then dies.
+    fake = tmp_path / "dying-run"
+    fake.write_text(f"#!/bin/sh\n{RUNTIME} \"$@\" --max-steps 2\necho 'simulated crash' >&2\nexit 3\n")
+    fake.chmod(0o755)
+    with pytest.raises(EvalError, match=r"(?s)died at step 2.*simulated crash.*finished episodes are in"):
+        evaluate(art, cfg, out, episodes=2, workers=1, runtime=str(fake))
+    rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    assert [x["error"] is None for x in sorted(rows, key=lambda x: x["episode"])] == [True, False]
+    res = json.loads((out / "results.json").read_text())
+    assert res["per_task"][TASK]["episodes"] == 1, "the failed episode is not counted"
+    # The failed episode runs again on the next call (with a working runtime).
+    r = evaluate(art, cfg, out, episodes=2, workers=1)
+    assert r["per_task"][TASK]["episodes"] == 2
+
+
+def test_bad_inputs(built, tmp_path):
+    cfg, art, _ = built
+    other = cfg.replace(model={"image_size": 32})
+    with pytest.raises(EvalError, match="takes 16x16 frames but the config renders 32x32"):
+        evaluate(art, other, tmp_path / "a", episodes=1)
+    with pytest.raises(Exception, match="no-such-task"):
+        evaluate(art, cfg.replace(data={"tasks": ["no-such-task-v3"]}), tmp_path / "b", episodes=1)
+    bad = tmp_path / "art"
+    shutil.copytree(art, bad)
+    m = json.loads((bad / "manifest.json").read_text())
+    m["action"]["dim"] = 3
+    (bad / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(EvalError, match="3-d actions; Meta-World takes 4"):
+        evaluate(bad, cfg, tmp_path / "c", episodes=1)
+    with pytest.raises(EvalError, match="monolift-run not built"):
+        evaluate(art, cfg, tmp_path / "d", episodes=1, runtime=str(tmp_path / "nothing"))
