@@ -50,6 +50,20 @@ enum Cmd {
     },
 }
 
+/// How the policy runs: shared by `run` and `bench`.
+#[derive(Args)]
+struct EngineArgs {
+    #[arg(long, value_enum, default_value_t = BackendKind::Tract)]
+    backend: BackendKind,
+    /// Intra-op threads for the backend (tract: multithreaded matrix products).
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// streaming: each new frame is encoded (for RGB+Depth: its depth estimated) once per
+    /// step; full: every step recomputes the whole window.
+    #[arg(long, value_enum, default_value_t = Mode::Streaming)]
+    mode: Mode,
+}
+
 #[derive(Args)]
 struct RunArgs {
     /// Artifact directory made by `monolift-compile package`.
@@ -61,13 +75,8 @@ struct RunArgs {
     /// Task instruction; must be one of the artifact's (see `monolift-run info`).
     #[arg(long)]
     instruction: String,
-    #[arg(long, value_enum, default_value_t = BackendKind::Tract)]
-    backend: BackendKind,
-    /// Intra-op threads for the backend (tract: multithreaded matrix products).
-    #[arg(long, default_value_t = 1)]
-    threads: usize,
-    #[arg(long, value_enum, default_value_t = Mode::Streaming)]
-    mode: Mode,
+    #[command(flatten)]
+    engine: EngineArgs,
     /// Sample from the Gaussian with this seed instead of taking its mean.
     #[arg(long)]
     sample: Option<u64>,
@@ -108,14 +117,8 @@ struct BenchArgs {
     /// Untimed steps first (the window fills, the backend settles).
     #[arg(long, default_value_t = 3)]
     warmup: usize,
-    #[arg(long, value_enum, default_value_t = BackendKind::Tract)]
-    backend: BackendKind,
-    #[arg(long, default_value_t = 1)]
-    threads: usize,
-    /// streaming: each new frame is encoded (and its depth estimated) once per step;
-    /// full: every step recomputes the whole window.
-    #[arg(long, value_enum, default_value_t = Mode::Streaming)]
-    mode: Mode,
+    #[command(flatten)]
+    engine: EngineArgs,
     /// Seed of the synthetic frames.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -126,7 +129,8 @@ struct BenchArgs {
 
 fn bench(a: BenchArgs) -> ExitCode {
     use monolift_runtime::bench::{self, BenchError, BenchOptions, Inputs};
-    let o = BenchOptions { iters: a.iters, warmup: a.warmup, backend: a.backend, threads: a.threads, mode: a.mode, seed: a.seed };
+    let e = &a.engine;
+    let o = BenchOptions { iters: a.iters, warmup: a.warmup, backend: e.backend, threads: e.threads, mode: e.mode, seed: a.seed };
     let inp = Inputs { monolift: &a.artifact, baseline: &a.baseline, rgb_only: a.rgb_only.as_deref() };
     let table = match bench::run(&inp, &o) {
         Ok(t) => t,
@@ -162,8 +166,8 @@ fn run(a: RunArgs) -> ExitCode {
         Ok(x) => x,
         Err(e) => return fail(exit::BAD_INPUT, e),
     };
-    let opts = BackendOptions { threads: a.threads.max(1) };
-    let mut policy = match Policy::new(&art, &a.instruction, a.backend, a.mode, &opts) {
+    let opts = BackendOptions { threads: a.engine.threads.max(1) };
+    let mut policy = match Policy::new(&art, &a.instruction, a.engine.backend, a.engine.mode, &opts) {
         Ok(p) => p,
         Err(e @ PolicyError::Backend(_)) => return fail(exit::INFERENCE, e),
         Err(e) => return fail(exit::BAD_INPUT, e),
@@ -189,7 +193,7 @@ fn run(a: RunArgs) -> ExitCode {
     eprintln!(
         "summary: {} steps, latency p50 {:.2} ms p99 {:.2} ms (max {:.2}), {} overruns at {} Hz, {} non-finite, {} safe actions, {} dropped frames [{:?} {:?}]",
         summary.steps, summary.p50_ms, summary.p99_ms, summary.max_ms, summary.overruns, rate, summary.nonfinite_events,
-        summary.safe_actions, summary.dropped_frames, a.backend, a.mode
+        summary.safe_actions, summary.dropped_frames, a.engine.backend, a.engine.mode
     );
     if let Some(p) = &a.summary_json {
         let _ = std::fs::write(p, serde_json::to_vec_pretty(&summary).unwrap_or_default());

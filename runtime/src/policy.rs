@@ -23,9 +23,10 @@ use crate::tensor::Tensor;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Mode {
-    /// encoder.onnx per new frame + temporal.onnx on the window of encoder outputs.
+    /// Once per new frame encoder.onnx (RGB+Depth: depth.onnx), then temporal.onnx
+    /// (teacher.onnx) on the window.
     Streaming,
-    /// student.onnx on the whole window every step.
+    /// student.onnx (RGB+Depth: rgbd.onnx) on the whole window every step.
     Full,
 }
 

@@ -29,7 +29,7 @@ def built(tmp_path_factory):
     """One collected demo, two training steps, export, package: a 16x16 artifact whose
     instruction table holds the task's instruction."""
     if not (COMPILER.exists() and RUNTIME.exists()):
-        pytest.skip("needs the release binaries (cargo build --release)")
+        pytest.fail("needs the release binaries: cargo build --release -p monolift-converter -p monolift-runtime")
     tmp = tmp_path_factory.mktemp("eval")
     d = tiny_dict(tmp, data={"synthetic": False, "tasks": [TASK], "demos_per_task": 1, "max_episode_steps": 150},
                   train={"steps": 2, "checkpoint_every": 2})
