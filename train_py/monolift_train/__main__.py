@@ -29,7 +29,7 @@ def cmd_synth(args) -> None:
     cfg = _cfg(args)
     out = resolve(args.out or cfg.data.path)
     make_dataset(out, cfg.model.image_size, cfg.data.synthetic_episodes, cfg.data.synthetic_steps,
-                 args.seed if args.seed is not None else cfg.train.seed, cfg.data.camera)
+                 args.seed if args.seed is not None else cfg.data_seed, cfg.data.camera)
     print(f"synthetic dataset: {out}")
 
 
@@ -65,6 +65,21 @@ def cmd_eval(args) -> None:
     a = r["average"]
     print(f"eval: average success {a['rate']:.1%} (95% CI {a['ci95'][0]:.0%}-{a['ci95'][1]:.0%}) over "
           f"{a['episodes']} episodes")
+
+
+def cmd_study(args) -> None:
+    from .study import run_study
+
+    seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
+    variants = [v for v in args.variants.split(",") if v] if args.variants else None
+    cfg = _cfg(args)
+    r = run_study(args.study, args.config, args.out or f"results/{cfg.name}-{args.study}", seeds,
+                  args.episodes or cfg.data.demos_per_task, variants, args.set, args.compiler, args.runtime,
+                  args.workers)
+    from pathlib import Path
+
+    print((Path(args.out or f"results/{cfg.name}-{args.study}") / "study.md").read_text())
+    print(f"study: {r['seconds']} s")
 
 
 def cmd_frames(args) -> None:
@@ -115,7 +130,7 @@ def cmd_data(args) -> None:
         from .synth import make_dataset
 
         make_dataset(out, cfg.model.image_size, cfg.data.synthetic_episodes, cfg.data.synthetic_steps,
-                     cfg.train.seed, cfg.data.camera)
+                     cfg.data_seed, cfg.data.camera)
         print(f"data: synthetic dataset {out}")
     else:
         from .collect import collect_config
@@ -185,14 +200,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = with_config(sub.add_parser("synth", help="write a synthetic dataset in the demo format"))
     s.add_argument("--out", help="HDF5 path (default: data.path of the config)")
-    s.add_argument("--seed", type=int, help="generator seed (default: train.seed)")
+    s.add_argument("--seed", type=int, help="generator seed (default: data.seed, else train.seed)")
     s.set_defaults(fn=cmd_synth)
 
     s = with_config(sub.add_parser("collect", help="Meta-World scripted-expert demonstrations "
                                    "with simulator depth"))
     s.add_argument("--tasks", help="comma-separated tasks (default: data.tasks)")
     s.add_argument("--demos", type=int, help="successful demos per task (default: data.demos_per_task)")
-    s.add_argument("--seed", type=int, help="collection seed (default: train.seed)")
+    s.add_argument("--seed", type=int, help="collection seed (default: data.seed, else train.seed)")
     s.add_argument("--out", help="HDF5 path (default: data.path)")
     s.set_defaults(fn=cmd_collect)
 
@@ -214,6 +229,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int)
     s.add_argument("--backend", default="tract", choices=["tract", "ort"])
     s.set_defaults(fn=cmd_eval)
+
+    s = with_config(sub.add_parser("study", help="train, compile and evaluate a study's variants over "
+                                   "several seeds (ablation: TriKD, w/o spatial/temporal/action, RGB-only)"))
+    s.add_argument("study", choices=["ablation"])
+    s.add_argument("--seeds", default="0,1,2", help="training seeds, comma-separated (default 0,1,2)")
+    s.add_argument("--episodes", type=int, help="evaluation episodes per task and run (default: data.demos_per_task)")
+    s.add_argument("--variants", help="a subset, comma-separated (default: all of the study's)")
+    s.add_argument("--out", help="results directory (default: results/<config name>-<study>)")
+    s.add_argument("--compiler", help="monolift-compile binary (default: target/release/monolift-compile)")
+    s.add_argument("--runtime", help="monolift-run binary (default: target/release/monolift-run)")
+    s.add_argument("--workers", type=int, help="evaluation processes")
+    s.set_defaults(fn=cmd_study)
 
     s = with_config(sub.add_parser("frames", help="write one demo's frames as PNG files"))
     s.add_argument("--demo", type=int, default=0)
@@ -266,10 +293,12 @@ def main(argv: list[str] | None = None) -> int:
     from .export import ExportError
     from .evaluate import EvalError
     from .render import RenderError
+    from .study import StudyError
 
     try:
         args.fn(args)
-    except (config_mod.ConfigError, DatasetError, ckpt_io.CheckpointError, ExportError, RenderError, EvalError) as e:
+    except (config_mod.ConfigError, DatasetError, ckpt_io.CheckpointError, ExportError, RenderError, EvalError,
+            StudyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

@@ -193,7 +193,7 @@ def collect_config(cfg, out: Path, tasks: list[str] | None = None, demos: int | 
     tasks = tasks or cfg.data.tasks
     if not tasks:
         raise ValueError(f"{cfg.source}: data.tasks is empty; name the Meta-World tasks to collect")
-    stats = collect(tasks, demos or cfg.data.demos_per_task, cfg.train.seed if seed is None else seed,
+    stats = collect(tasks, demos or cfg.data.demos_per_task, cfg.data_seed if seed is None else seed,
                     out, cfg.data.camera, cfg.model.image_size, cfg.data.max_episode_steps)
     for t, s in stats.items():
         print(f"collect: {t:<28} {s['demos']} demos, expert success {s['expert_success_rate']:.0%} "

@@ -11,6 +11,7 @@ import dataclasses
 import hashlib
 import json
 import tomllib
+import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +38,9 @@ class DataConfig:
     """Step limit of one episode, in collection and in evaluation."""
     depth_source: str = "sim"
     """``sim`` (simulator depth) or ``depth-anything-v2:<dir>`` (local weights)."""
+    seed: int | None = None
+    """Seed of the demonstrations (and of the evaluation episodes, offset from it); unset:
+    ``train.seed``. Studies fix it so training seeds vary on the same data."""
     synthetic: bool = False
     """Use the built-in synthetic generator instead of a simulator (CI, no MuJoCo)."""
     synthetic_episodes: int = 8
@@ -280,6 +284,11 @@ class Config:
     def sha256(self) -> str:
         return hashlib.sha256(self.to_json().encode()).hexdigest()
 
+    @property
+    def data_seed(self) -> int:
+        """The demonstrations' seed: ``data.seed``, else ``train.seed``."""
+        return self.train.seed if self.data.seed is None else self.data.seed
+
     def replace(self, **sections) -> "Config":
         """A copy with some fields changed: ``cfg.replace(loss={"variant": "rgb-only"})``."""
         d = self.to_dict()
@@ -298,6 +307,11 @@ def _positive(where: str, name: str, value) -> None:
 
 def _check_type(where: str, key: str, value, hint) -> None:
     origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType) and type(None) in typing.get_args(hint):
+        if value is None:
+            return
+        (hint,) = [a for a in typing.get_args(hint) if a is not type(None)]
+        origin = typing.get_origin(hint)
     if origin is list:
         (item,) = typing.get_args(hint)
         if not isinstance(value, list):

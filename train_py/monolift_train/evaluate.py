@@ -148,7 +148,7 @@ def evaluate(artifact: Path, cfg, out: Path, episodes: int, tasks: list[str] | N
         for r in rows:  # an episode that failed to run is run again
             if r.get("artifact_sha256") == art_id and not r.get("error"):
                 done[(r["task"], r["episode"])] = r
-    todo = [(t, k, cfg.train.seed, str(artifact), runtime, cfg.data.camera, cfg.model.image_size,
+    todo = [(t, k, cfg.data_seed, str(artifact), runtime, cfg.data.camera, cfg.model.image_size,
              cfg.data.max_episode_steps, instruction_for(t), k == 0, backend)
             for t in tasks for k in range(episodes) if (t, k) not in done]
     workers = workers or min(len(todo) or 1, os.cpu_count() or 1)
@@ -166,7 +166,7 @@ def evaluate(artifact: Path, cfg, out: Path, episodes: int, tasks: list[str] | N
     results = summarise(done, tasks, episodes)
     results.update({"artifact": str(artifact), "config": cfg.source, "config_sha256": cfg.sha256(),
                     "episodes_per_task": episodes, "backend": backend,
-                    "seed": cfg.train.seed, "eval_seed_offset": EVAL_SEED_OFFSET})
+                    "seed": cfg.data_seed, "eval_seed_offset": EVAL_SEED_OFFSET})
     (out / "results.json").write_text(json.dumps(results, indent=2))
     (out / "results.md").write_text(markdown(results))
     plot(results, out / "success.png")

@@ -99,3 +99,27 @@ def test_bad_inputs(built, tmp_path):
         evaluate(bad, cfg, tmp_path / "c", episodes=1)
     with pytest.raises(EvalError, match="monolift-run not built"):
         evaluate(art, cfg, tmp_path / "d", episodes=1, runtime=str(tmp_path / "nothing"))
+
+
+def test_ablation_study_trains_compiles_and_evaluates_each_variant_and_seed(built, tmp_path):
+    from monolift_train.study import run_study
+
+    cfg, _, tmp = built
+    log = tmp_path / "log.jsonl"
+    r = run_study("ablation", cfg.source, tmp_path / "study", seeds=[0, 1], episodes=1,
+                  variants=["trikd", "rgb-only"], log=log)
+    assert [(x["variant"], x["seed"]) for x in r["runs"]] == [("trikd", 0), ("trikd", 1), ("rgb-only", 0), ("rgb-only", 1)]
+    assert all("data.seed=0" in x["sets"] for x in r["runs"]), "the same demonstrations for every run"
+    for v in ("trikd", "rgb-only"):
+        m = json.loads((tmp_path / f"study/{v}-seed1/artifact/manifest.json").read_text())
+        assert m["provenance"]["variant"] == v
+        s = r["summary"][v]
+        assert s["episodes"] == 2 and len(s["seed_rates"]) == 2 and 0 <= s["ci95"][0] <= s["pooled"] <= s["ci95"][1]
+    # The two seeds trained different networks from the same data.
+    a, b = (json.loads((tmp_path / f"study/trikd-seed{k}/artifact/manifest.json").read_text()) for k in (0, 1))
+    assert a["files"]["student.onnx"]["sha256"] != b["files"]["student.onnx"]["sha256"]
+    for f in ("study.json", "study.md", "study.png"):
+        assert (tmp_path / "study" / f).stat().st_size > 0
+    row = json.loads(log.read_text().splitlines()[-1])
+    assert row["study"] == "ablation" and row["config_sha256"] == r["config_sha256"] and row["git_commit"]
+    assert "MonoLift (TriKD)" in (tmp_path / "study/study.md").read_text()
