@@ -114,10 +114,11 @@ pub fn build(o: &BuildOptions) -> Result<()> {
     run("setup", Command::new("bash").arg(o.root.join("scripts/setup.sh")))?;
 
     // The overrides are part of what the stages compute from.
-    let mut key = sha256_bytes(format!("{}/{}", sha256_bytes(&cfg_bytes), o.sets.join("\n")).as_bytes());
-    if o.sets.is_empty() {
-        key = sha256_bytes(&cfg_bytes);
-    }
+    let mut key = if o.sets.is_empty() {
+        sha256_bytes(&cfg_bytes)
+    } else {
+        sha256_bytes(format!("{}/{}", sha256_bytes(&cfg_bytes), o.sets.join("\n")).as_bytes())
+    };
     let mut chain = |stage: &str| {
         key = sha256_bytes(format!("{key}/{stage}").as_bytes());
         key.clone()

@@ -18,7 +18,7 @@ use std::collections::VecDeque;
 use crate::artifact::Artifact;
 use crate::backend::{self, Backend, BackendError, BackendKind, BackendOptions};
 use crate::frame::Frame;
-use crate::manifest::{Manifest, ModelSpec};
+use crate::manifest::Manifest;
 use crate::tensor::Tensor;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -61,7 +61,8 @@ enum Engine {
     Student { encoder: Box<dyn Backend>, temporal: Box<dyn Backend>, token_shape: Vec<usize> },
     /// RGB+Depth streaming pair: depth (estimator + heatmap) per new frame, the fused
     /// teacher on the rings of frames and heatmaps.
-    Rgbd { depth: Box<dyn Backend>, teacher: Box<dyn Backend>, teacher_spec: ModelSpec },
+    /// `slots`: where rgb, the heatmap and the instruction go among the teacher's inputs.
+    Rgbd { depth: Box<dyn Backend>, teacher: Box<dyn Backend>, slots: Vec<usize> },
 }
 
 pub struct Policy {
@@ -95,7 +96,11 @@ impl Policy {
                 (_, _, Some(ds), Some(ts)) => Engine::Rgbd {
                     depth: backend::load(kind, &art.path_of(ds), ds, &frame, opts)?,
                     teacher: backend::load(kind, &art.path_of(ts), ts, &window, opts)?,
-                    teacher_spec: ts.clone(),
+                    slots: {
+                        let t = &m.tensors;
+                        let heat = t.depth_heatmap.as_deref().ok_or(PolicyError::NoStreaming)?;
+                        backend::input_slots(ts, &[&t.rgb, heat, &t.instruction])?
+                    },
                 },
                 _ => return Err(PolicyError::NoStreaming),
             },
@@ -171,7 +176,7 @@ impl Policy {
                 }
                 temporal.run(vec![Tensor::f32(token_shape.clone(), data), instr])?
             }
-            Engine::Rgbd { depth, teacher, teacher_spec } => {
+            Engine::Rgbd { depth, teacher, slots } => {
                 let x = Tensor::u8(vec![1, 1, fh, fw, 3], frame.rgb.clone());
                 let heat = match depth.run(vec![x])?.remove(0).data {
                     crate::tensor::TensorData::U8(v) if v.len() == frame.rgb.len() => v,
@@ -179,13 +184,7 @@ impl Policy {
                 };
                 Self::push(&mut self.frames, frame.rgb.clone(), h);
                 Self::push(&mut self.heatmaps, heat, h);
-                let m = &self.manifest.tensors;
-                let heat_name = m.depth_heatmap.as_deref().unwrap_or_default();
-                let inputs = backend::by_name(
-                    teacher_spec,
-                    vec![(m.rgb.as_str(), window(&self.frames)), (heat_name, window(&self.heatmaps)), (m.instruction.as_str(), instr)],
-                )?;
-                teacher.run(inputs)?
+                teacher.run(backend::in_slots(slots, vec![window(&self.frames), window(&self.heatmaps), instr]))?
             }
         };
         let (mean, std) = (out[0].as_f32().unwrap_or(&[]).to_vec(), out[1].as_f32().unwrap_or(&[]).to_vec());

@@ -65,18 +65,36 @@ pub fn concrete_shape(dims: &[Dim], symbols: &HashMap<String, usize>) -> Result<
         .collect()
 }
 
-/// Order named tensors as `spec`'s inputs (for graphs with several inputs, e.g. the
-/// rgbd teacher's rgb, depth_heatmap, instruction).
-pub fn by_name(spec: &ModelSpec, mut named: Vec<(&str, Tensor)>) -> Result<Vec<Tensor>, BackendError> {
-    spec.inputs
+/// Where each of `names` sits among `spec`'s inputs (for graphs with several inputs, e.g.
+/// the rgbd teacher's rgb, depth_heatmap, instruction); every input must be named once.
+pub fn input_slots(spec: &ModelSpec, names: &[&str]) -> Result<Vec<usize>, BackendError> {
+    if names.len() != spec.inputs.len() {
+        return Err(BackendError::Shape(format!("{}: {} tensors named, the model takes {}", spec.file, names.len(), spec.inputs.len())));
+    }
+    names
         .iter()
-        .map(|i| {
-            let at = named.iter().position(|(n, _)| *n == i.name).ok_or_else(|| {
-                BackendError::Shape(format!("{}: no tensor given for its input '{}'", spec.file, i.name))
-            })?;
-            Ok(named.swap_remove(at).1)
+        .map(|n| {
+            spec.inputs.iter().position(|i| i.name == *n).ok_or_else(|| {
+                BackendError::Shape(format!("{}: the model has no input '{n}'", spec.file))
+            })
         })
         .collect()
+}
+
+/// `tensors` (in the order of the names `slots` was made from) in the model's input order.
+pub fn in_slots(slots: &[usize], tensors: Vec<Tensor>) -> Vec<Tensor> {
+    let mut out: Vec<Option<Tensor>> = (0..slots.len()).map(|_| None).collect();
+    for (&at, t) in slots.iter().zip(tensors) {
+        out[at] = Some(t);
+    }
+    out.into_iter().map(|t| t.expect("input_slots names every input once")).collect()
+}
+
+/// Order named tensors as `spec`'s inputs.
+pub fn by_name(spec: &ModelSpec, named: Vec<(&str, Tensor)>) -> Result<Vec<Tensor>, BackendError> {
+    let names: Vec<&str> = named.iter().map(|(n, _)| *n).collect();
+    let slots = input_slots(spec, &names)?;
+    Ok(in_slots(&slots, named.into_iter().map(|(_, t)| t).collect()))
 }
 
 /// Load `path` (described by `spec`) with the chosen backend, with `symbols` fixing
