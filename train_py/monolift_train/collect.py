@@ -128,9 +128,25 @@ class Shard:
 
 def collect(tasks: list[str], demos: int, seed: int, out: Path, camera: str, size: int,
             max_steps: int, workers: int | None = None, max_attempts_factor: int = 5) -> dict:
-    """Collect ``demos`` successful demonstrations per task into ``out``; returns stats."""
+    """Collect ``demos`` successful demonstrations per task into ``out``; returns stats.
+
+    An ``out`` that a finished collection with the same arguments wrote (its ``collect_key``
+    attribute) is kept as it is: a build whose overrides touch only training does not
+    recollect (and rewrite) the data every other run shares.
+    """
     check_tasks(tasks)
     out = Path(out)
+    key = json.dumps({"tasks": list(tasks), "demos": demos, "seed": seed, "camera": camera, "size": size,
+                      "max_steps": max_steps}, sort_keys=True)
+    if out.exists():
+        try:
+            with h5py.File(out, "r") as f:
+                a = f[names.DS_DATA].attrs
+                if a.get("collect_key") == key and "expert_stats" in a:
+                    print(f"collect: {out} already holds this collection, kept", file=sys.stderr)
+                    return json.loads(a["expert_stats"])
+        except (OSError, KeyError):
+            pass  # unreadable or foreign: collected afresh below
     parts = out.with_name(out.name + ".parts")
     shards = {t: Shard(parts / f"{t}.hdf5", camera) for t in tasks}
     workers = workers or min(len(tasks) * demos, os.cpu_count() or 1)
@@ -179,6 +195,7 @@ def collect(tasks: list[str], demos: int, seed: int, out: Path, camera: str, siz
     with h5py.File(out, "r+") as f:
         f[names.DS_DATA].attrs["expert_stats"] = json.dumps(stats, sort_keys=True)
         f[names.DS_DATA].attrs["collect_seed"] = seed
+        f[names.DS_DATA].attrs["collect_key"] = key
     for s in shards.values():
         s.path.unlink(missing_ok=True)
     try:

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 VARIANTS = ("trikd", "rgb-only", "rgbd")
+SPATIAL_NORMS = ("none", "batch")
 
 
 class ConfigError(ValueError):
@@ -166,6 +167,10 @@ class LossConfig:
     action: bool = True
     """Use L_AD (Eq. 4)."""
     lambda_spatial: float = 1.0
+    spatial_norm: str = "none"
+    """L_SD on raw tokens (``none``, Eq. 2 as written) or on channels standardised over the
+    batch (``batch``: scale-free, cannot be met by collapsing the shared encoder; see
+    ``losses.spatial_distillation``)."""
     lambda_temporal: float = 1.0
     lambda_action: float = 0.1
     detach_teacher: bool = True
@@ -177,6 +182,9 @@ class LossConfig:
     def validate(self, where: str, model: ModelConfig) -> None:
         if self.variant not in VARIANTS:
             raise ConfigError(f"{where}: loss.variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.spatial_norm not in SPATIAL_NORMS:
+            raise ConfigError(f"{where}: loss.spatial_norm must be one of {SPATIAL_NORMS}, "
+                              f"got {self.spatial_norm!r}")
         for name in ("lambda_spatial", "lambda_temporal", "lambda_action"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{where}: loss.{name} must be >= 0")

@@ -17,7 +17,7 @@ import math
 
 import torch
 
-from .config import LossConfig
+from .config import SPATIAL_NORMS, LossConfig
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -33,13 +33,40 @@ def gaussian_nll(mean: torch.Tensor, std: torch.Tensor, target: torch.Tensor) ->
     return nll.sum(-1).mean()
 
 
-def spatial_distillation(f_student: torch.Tensor, f_teacher: torch.Tensor, history: int) -> torch.Tensor:
+_NORM_EPS = 1e-5
+
+
+def standardise_channels(f: torch.Tensor) -> torch.Tensor:
+    """Each of the D channels to zero mean and unit variance over every token of the batch.
+
+    f: [F, N, D]. The statistics are over the F*N tokens (biased variance, + 1e-5), so a
+    channel that does not vary across the batch comes out as ~0.
+    """
+    flat = f.reshape(-1, f.shape[-1])
+    mu = flat.mean(0)
+    var = flat.var(0, unbiased=False)
+    return (f - mu) / torch.sqrt(var + _NORM_EPS)
+
+
+def spatial_distillation(f_student: torch.Tensor, f_teacher: torch.Tensor, history: int,
+                         norm: str = "none") -> torch.Tensor:
     """Eq. 2, L_SD = 1/H Σ_t ‖F_spa,t^S − F_spa,t^T‖².
 
     f_student, f_teacher: [B*H, N, D] frame-major spatial tokens. F_spa,t is a set of N
     tokens here, so ‖·‖² is the squared L2 norm over D of each token, averaged over the N
     tokens (for N = 1 this is Eq. 2 verbatim). Then the mean over the H frames and the batch.
+
+    norm = "none" is Eq. 2 as written. With the one shared encoder on both sides it has a
+    trivial minimum, shrinking E's output toward a constant, and our reduced runs found it
+    (the student ignored its images, 0% success; README "Reduced protocol"). norm = "batch"
+    first standardises each side's channels over the batch (:func:`standardise_channels`),
+    so the loss is 2·Σ_D(1 − corr_d) per token: scale-free, and a collapsed student
+    scores the maximum instead of zero.
     """
+    if norm == "batch":
+        f_student, f_teacher = standardise_channels(f_student), standardise_channels(f_teacher)
+    elif norm != "none":
+        raise ValueError(f"spatial norm must be one of {SPATIAL_NORMS}, got {norm!r}")
     per_token = (f_student - f_teacher).pow(2).sum(-1)  # (B*H, N)
     per_frame = per_token.mean(-1).reshape(-1, history)  # (B, H)
     return per_frame.mean(-1).mean()
@@ -98,7 +125,7 @@ def monolift_loss(out: dict, target: torch.Tensor, lc: LossConfig, history: int)
         return x.detach() if lc.detach_teacher else x
 
     if lc.uses_spatial:
-        parts["spatial"] = spatial_distillation(s["spa"], tgt(t["spa"]), history)
+        parts["spatial"] = spatial_distillation(s["spa"], tgt(t["spa"]), history, lc.spatial_norm)
         loss = loss + lc.lambda_spatial * parts["spatial"]
     if lc.uses_temporal:
         parts["temporal"] = temporal_distillation(s["tem"], tgt(t["tem"]))

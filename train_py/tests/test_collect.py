@@ -57,6 +57,13 @@ def test_collection_is_deterministic_and_complete(tmp_path):
         assert 0.1 < depth.min() < depth.max()  # metres, a real scene
         assert "expert_stats" in f["data"].attrs
     assert not (tmp_path / "a.hdf5.parts").exists()
+    # The same collection again keeps the file (no recollection, same bytes, same stats);
+    # other arguments collect afresh.
+    before = a.stat().st_mtime_ns
+    stats = collect(["reach-v3"], 2, 5, a, "corner2", 32, 500, workers=1)
+    assert a.stat().st_mtime_ns == before and stats["reach-v3"]["demos"] == 2
+    collect(["reach-v3"], 1, 5, a, "corner2", 32, 500, workers=1)
+    assert len(read_dataset(a, "corner2").tasks) == 1
 
 
 def test_interrupted_collection_resumes_to_the_same_file(tmp_path, monkeypatch):

@@ -118,3 +118,20 @@ def test_variant_terms(tmp_path):
         x = torch.zeros(1, h, s, s, 3, dtype=torch.uint8)
         _, parts = monolift_loss(m(x, x, torch.zeros(1, 384)), torch.zeros(1, 4), cfg.loss, h)
         assert set(parts) == want
+
+
+def test_spatial_distillation_batch_norm_by_hand():
+    # F = 2 frames (B = 1, H = 2), N = 1, D = 1. Student channel (1, 3): mean 2, std 1 ->
+    # (-1, 1). Teacher (10, 0): mean 5, std 5 -> (1, -1). Per frame (±2)^2 = 4 -> 4 (up to
+    # the 1e-5 in the variance).
+    s = torch.tensor([[[1.0]], [[3.0]]])
+    t = torch.tensor([[[10.0]], [[0.0]]])
+    assert spatial_distillation(s, t, history=2, norm="batch").item() == pytest.approx(4.0, rel=1e-4)
+    assert spatial_distillation(s, t, history=2).item() == pytest.approx((81 + 9) / 2)
+    # Scale-free: multiplying the student by 0.1 leaves it unchanged, where Eq. 2 as written
+    # rewards the shrink (the collapse the option exists for).
+    assert spatial_distillation(s * 0.1, 4 * t, 2, "batch").item() == pytest.approx(4.0, rel=1e-3)
+    # A collapsed (constant) student scores D per token against a varying teacher.
+    assert spatial_distillation(torch.ones(2, 1, 1), t, 2, "batch").item() == pytest.approx(1.0, rel=1e-4)
+    with pytest.raises(ValueError, match="spatial norm"):
+        spatial_distillation(s, t, 2, "layer")
