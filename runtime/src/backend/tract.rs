@@ -83,6 +83,52 @@ fn from_tract(v: TValue) -> Result<Tensor, BackendError> {
     Ok(Tensor::f32(shape, view.iter().copied().collect()))
 }
 
+/// Time spent in one node of the optimised plan, summed over the profiled runs.
+#[derive(Clone, Debug)]
+pub struct NodeTime {
+    pub id: usize,
+    pub name: String,
+    /// The optimised op's name (e.g. `Conv`, `EinSum`, `OptMatMul`).
+    pub op: String,
+    /// The op's own description (for a matmul: the kernel tract picked).
+    pub info: Vec<String>,
+    pub nanos: u128,
+}
+
+impl TractBackend {
+    /// Run `runs` times on `inputs` (after one untimed warm-up run) and time every node of
+    /// the optimised plan: where tract's time goes, for `examples/tract_profile.rs`.
+    pub fn profile(&mut self, inputs: Vec<Tensor>, runs: usize) -> Result<Vec<NodeTime>, BackendError> {
+        let tv: TVec<TValue> = inputs.into_iter().map(to_tract).collect::<Result<_, _>>()?;
+        let run_err = |e: tp::TractError| BackendError::Run { backend: "tract", detail: format!("{e:#}") };
+        self.state.run(tv.clone()).map_err(run_err)?;
+        let n = self.state.plan().model().nodes().len();
+        let mut nanos = vec![0u128; n];
+        for _ in 0..runs {
+            self.state
+                .run_plan_with_eval(tv.clone(), |ctx, state, node, input| {
+                    let t0 = std::time::Instant::now();
+                    let r = tract_onnx::tract_core::plan::eval(ctx, state, node, input);
+                    nanos[node.id] += t0.elapsed().as_nanos();
+                    r
+                })
+                .map_err(run_err)?;
+        }
+        let model = self.state.plan().model();
+        Ok(model
+            .nodes()
+            .iter()
+            .map(|node| NodeTime {
+                id: node.id,
+                name: node.name.clone(),
+                op: node.op().name().to_string(),
+                info: node.op().info().unwrap_or_default(),
+                nanos: nanos[node.id],
+            })
+            .collect())
+    }
+}
+
 impl Backend for TractBackend {
     fn name(&self) -> &'static str {
         "tract"
