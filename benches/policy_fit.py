@@ -8,6 +8,7 @@ frames. A policy that ignores its images moves < 0.01 under frame shuffling and 
 no better than the per-task mean; a collapsed encoder's tokens barely vary.
 
 usage: .venv/bin/python benches/policy_fit.py RUN/last.pt [--samples 256]
+(for the RGB+Depth variant, loss.variant = "rgbd", the teacher path with its heatmaps is checked)
 """
 
 import argparse
@@ -38,12 +39,18 @@ def main():
     _, w = load_training_data(cfg, 0, 1)
     rng = np.random.default_rng(0)
     idx = rng.choice(len(w), min(a.samples, len(w)), replace=False)
-    rgb, _, instr, target = w.batch(idx, False)
+    rgbd = not cfg.loss.has_student  # the RGB+Depth baseline: its teacher path is the policy
+    rgb, heat, instr, target = w.batch(idx, rgbd)
     perm = rng.permutation(len(idx))
     with torch.inference_mode():
-        run = lambda r, i: model.student(torch.from_numpy(r), torch.from_numpy(i))["mean"].numpy()  # noqa: E731
+        def run(r, i, h=heat):
+            if rgbd:
+                return model.teacher(torch.from_numpy(r), torch.from_numpy(h), torch.from_numpy(i))["mean"].numpy()
+            return model.student(torch.from_numpy(r), torch.from_numpy(i))["mean"].numpy()
+
         mean = run(rgb, instr)
-        frames_shuffled = run(rgb[perm], instr)
+        # frames shuffled: for the RGB+Depth policy the heatmaps move with their frames
+        frames_shuffled = run(rgb[perm], instr, heat[perm] if rgbd else None)
         instr_shuffled = run(rgb, instr[perm])
         tokens = model.encoder(torch.from_numpy(rgb[:64]))
     task = w.instr_of_demo[w.demo_of[idx]]

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 VARIANTS = ("trikd", "rgb-only", "rgbd")
-SPATIAL_NORMS = ("none", "batch")
+SPATIAL_NORMS = ("none", "frame")
 
 
 class ConfigError(ValueError):
@@ -168,11 +168,18 @@ class LossConfig:
     """Use L_AD (Eq. 4)."""
     lambda_spatial: float = 1.0
     spatial_norm: str = "none"
-    """L_SD on raw tokens (``none``, Eq. 2 as written) or on channels standardised over the
-    batch (``batch``: scale-free, cannot be met by collapsing the shared encoder; see
-    ``losses.spatial_distillation``)."""
+    """L_SD on raw tokens (``none``, Eq. 2 as written) or on tokens standardised across the
+    frames of the batch (``frame``: scale-free, cannot be met by an encoder that ignores its
+    images; see ``losses.spatial_distillation``)."""
     lambda_temporal: float = 1.0
     lambda_action: float = 0.1
+    distill_start: int = 0
+    """Training steps with no distillation at all (λs, λt, λa multiplied by 0): the teacher
+    and the student first learn from the expert alone. From a random teacher the three terms
+    pull the student towards image-independent features (README, "Reduced protocol")."""
+    distill_ramp: int = 0
+    """After ``distill_start``, the distillation weights rise linearly from 0 to their
+    values over this many steps (0: at once)."""
     detach_teacher: bool = True
     """Teacher-side quantities enter L_SD / L_TD / L_AD as constants (no gradient). The
     teacher then learns only from the expert (its own Eq. 1 term) and the distillation
@@ -185,7 +192,7 @@ class LossConfig:
         if self.spatial_norm not in SPATIAL_NORMS:
             raise ConfigError(f"{where}: loss.spatial_norm must be one of {SPATIAL_NORMS}, "
                               f"got {self.spatial_norm!r}")
-        for name in ("lambda_spatial", "lambda_temporal", "lambda_action"):
+        for name in ("lambda_spatial", "lambda_temporal", "lambda_action", "distill_start", "distill_ramp"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{where}: loss.{name} must be >= 0")
         if self.uses_temporal and model.history < 3:
@@ -194,6 +201,15 @@ class LossConfig:
                 f"central H-2 steps), got history = {model.history}; set loss.temporal = false "
                 f"or raise model.history"
             )
+
+    def distill_scale(self, step: int | None) -> float:
+        """The factor on the three distillation weights at training step ``step`` (0-based;
+        None: fully on, as after training)."""
+        if step is None or step >= self.distill_start + self.distill_ramp:
+            return 1.0
+        if step < self.distill_start:
+            return 0.0
+        return (step - self.distill_start + 1) / (self.distill_ramp + 1)
 
     @property
     def has_student(self) -> bool:

@@ -36,15 +36,15 @@ def gaussian_nll(mean: torch.Tensor, std: torch.Tensor, target: torch.Tensor) ->
 _NORM_EPS = 1e-5
 
 
-def standardise_channels(f: torch.Tensor) -> torch.Tensor:
-    """Each of the D channels to zero mean and unit variance over every token of the batch.
+def standardise_over_frames(f: torch.Tensor) -> torch.Tensor:
+    """Every (token, channel) to zero mean and unit variance across the F frames of the batch.
 
-    f: [F, N, D]. The statistics are over the F*N tokens (biased variance, + 1e-5), so a
-    channel that does not vary across the batch comes out as ~0.
+    f: [F, N, D]; the statistics are per token position and channel over the F frames
+    (biased variance, + 1e-5). What is the same in every frame (a fixed spatial pattern, a
+    constant) comes out as ~0, so only what distinguishes one frame from another is compared.
     """
-    flat = f.reshape(-1, f.shape[-1])
-    mu = flat.mean(0)
-    var = flat.var(0, unbiased=False)
+    mu = f.mean(0, keepdim=True)
+    var = f.var(0, unbiased=False, keepdim=True)
     return (f - mu) / torch.sqrt(var + _NORM_EPS)
 
 
@@ -57,14 +57,16 @@ def spatial_distillation(f_student: torch.Tensor, f_teacher: torch.Tensor, histo
     tokens (for N = 1 this is Eq. 2 verbatim). Then the mean over the H frames and the batch.
 
     norm = "none" is Eq. 2 as written. With the one shared encoder on both sides it has a
-    trivial minimum, shrinking E's output toward a constant, and our reduced runs found it
-    (the student ignored its images, 0% success; README "Reduced protocol"). norm = "batch"
-    first standardises each side's channels over the batch (:func:`standardise_channels`),
-    so the loss is 2·Σ_D(1 − corr_d) per token: scale-free, and a collapsed student
-    scores the maximum instead of zero.
+    trivial minimum, an E whose output does not depend on the image, and our reduced runs
+    found it (the student ignored its images, 0% success; README "Reduced protocol").
+    norm = "frame" first standardises both sides across the frames of the batch
+    (:func:`standardise_over_frames`): the loss becomes 2·Σ_D(1 − corr) per token, the
+    correlation taken over frames; it is scale-free, and an image-independent student
+    scores the maximum instead of zero. (Standardising over all tokens of the batch is not
+    enough: a fixed spatial pattern, the same in every frame, still matches; measured.)
     """
-    if norm == "batch":
-        f_student, f_teacher = standardise_channels(f_student), standardise_channels(f_teacher)
+    if norm == "frame":
+        f_student, f_teacher = standardise_over_frames(f_student), standardise_over_frames(f_teacher)
     elif norm != "none":
         raise ValueError(f"spatial norm must be one of {SPATIAL_NORMS}, got {norm!r}")
     per_token = (f_student - f_teacher).pow(2).sum(-1)  # (B*H, N)
@@ -103,11 +105,13 @@ def action_distillation(mean_t, std_t, mean_s, std_s) -> torch.Tensor:
     return kl.sum(-1).mean()
 
 
-def monolift_loss(out: dict, target: torch.Tensor, lc: LossConfig, history: int):
-    """Total loss for the configured variant.
+def monolift_loss(out: dict, target: torch.Tensor, lc: LossConfig, history: int, step: int | None = None):
+    """Total loss for the configured variant at training step ``step``.
 
     out: MonoLift.forward's dict ({"student": ..., "teacher": ...}); target [B, A].
-    Returns (loss, parts) where parts maps each term's name to its (undetached) value.
+    The distillation weights are scaled by ``lc.distill_scale(step)`` (the warm-up).
+    Returns (loss, parts) where parts maps each term's name to its (undetached, unweighted)
+    value.
     """
     parts: dict[str, torch.Tensor] = {}
     loss = target.new_zeros(())
@@ -121,16 +125,18 @@ def monolift_loss(out: dict, target: torch.Tensor, lc: LossConfig, history: int)
     if s is None or t is None:
         return loss, parts
 
+    k = lc.distill_scale(step)
+
     def tgt(x: torch.Tensor) -> torch.Tensor:
         return x.detach() if lc.detach_teacher else x
 
     if lc.uses_spatial:
         parts["spatial"] = spatial_distillation(s["spa"], tgt(t["spa"]), history, lc.spatial_norm)
-        loss = loss + lc.lambda_spatial * parts["spatial"]
+        loss = loss + k * lc.lambda_spatial * parts["spatial"]
     if lc.uses_temporal:
         parts["temporal"] = temporal_distillation(s["tem"], tgt(t["tem"]))
-        loss = loss + lc.lambda_temporal * parts["temporal"]
+        loss = loss + k * lc.lambda_temporal * parts["temporal"]
     if lc.uses_action:
         parts["action"] = action_distillation(tgt(t["mean"]), tgt(t["std"]), s["mean"], s["std"])
-        loss = loss + lc.lambda_action * parts["action"]
+        loss = loss + k * lc.lambda_action * parts["action"]
     return loss, parts

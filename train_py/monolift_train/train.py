@@ -214,7 +214,7 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
         rgb_t = torch.from_numpy(rgb).to(device)
         heat_t = torch.from_numpy(heat).to(device) if heat is not None else None
         out = net(rgb_t, heat_t, torch.from_numpy(instr).to(device))
-        loss, parts = monolift_loss(out, torch.from_numpy(target).to(device), cfg.loss, cfg.model.history)
+        loss, parts = monolift_loss(out, torch.from_numpy(target).to(device), cfg.loss, cfg.model.history, step)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"step {step}: non-finite loss {loss.item()} "
                                      f"({ {k: v.item() for k, v in parts.items()} })")

@@ -82,6 +82,18 @@ def test_total_is_weighted_sum_of_parts(tmp_path):
     assert loss.item() == pytest.approx(want.item(), rel=1e-6)
 
 
+def test_distillation_warm_up(tmp_path):
+    # 2 steps off, then a ramp over 3 steps: factors 0, 0, 1/4, 2/4, 3/4, 1, 1.
+    cfg, _, out, target = _out_and_target(tmp_path, lambda_spatial=0.5, distill_start=2, distill_ramp=3)
+    assert [cfg.loss.distill_scale(s) for s in range(7)] == [0, 0, 0.25, 0.5, 0.75, 1, 1]
+    assert cfg.loss.distill_scale(None) == 1
+    for step, k in [(0, 0.0), (3, 0.5), (9, 1.0)]:
+        loss, parts = monolift_loss(out, target, cfg.loss, cfg.model.history, step)
+        want = (parts["actor_student"] + parts["actor_teacher"]
+                + k * (0.5 * parts["spatial"] + parts["temporal"] + 0.1 * parts["action"]))
+        assert loss.item() == pytest.approx(want.item(), rel=1e-6)
+
+
 def test_branches_can_be_disabled(tmp_path):
     cfg, _, out, target = _out_and_target(tmp_path, spatial=False, action=False)
     _, parts = monolift_loss(out, target, cfg.loss, cfg.model.history)
@@ -120,18 +132,23 @@ def test_variant_terms(tmp_path):
         assert set(parts) == want
 
 
-def test_spatial_distillation_batch_norm_by_hand():
-    # F = 2 frames (B = 1, H = 2), N = 1, D = 1. Student channel (1, 3): mean 2, std 1 ->
+def test_spatial_distillation_frame_norm_by_hand():
+    # F = 2 frames (B = 1, H = 2), N = 1, D = 1. Student over frames (1, 3): mean 2, std 1 ->
     # (-1, 1). Teacher (10, 0): mean 5, std 5 -> (1, -1). Per frame (±2)^2 = 4 -> 4 (up to
     # the 1e-5 in the variance).
     s = torch.tensor([[[1.0]], [[3.0]]])
     t = torch.tensor([[[10.0]], [[0.0]]])
-    assert spatial_distillation(s, t, history=2, norm="batch").item() == pytest.approx(4.0, rel=1e-4)
+    assert spatial_distillation(s, t, history=2, norm="frame").item() == pytest.approx(4.0, rel=1e-4)
     assert spatial_distillation(s, t, history=2).item() == pytest.approx((81 + 9) / 2)
     # Scale-free: multiplying the student by 0.1 leaves it unchanged, where Eq. 2 as written
     # rewards the shrink (the collapse the option exists for).
-    assert spatial_distillation(s * 0.1, 4 * t, 2, "batch").item() == pytest.approx(4.0, rel=1e-3)
+    assert spatial_distillation(s * 0.1, 4 * t, 2, "frame").item() == pytest.approx(4.0, rel=1e-3)
     # A collapsed (constant) student scores D per token against a varying teacher.
-    assert spatial_distillation(torch.ones(2, 1, 1), t, 2, "batch").item() == pytest.approx(1.0, rel=1e-4)
+    assert spatial_distillation(torch.ones(2, 1, 1), t, 2, "frame").item() == pytest.approx(1.0, rel=1e-4)
+    # So does a fixed spatial pattern, varying over the N tokens but the same in every frame
+    # (the escape left open by statistics over all tokens of the batch).
+    pattern = torch.tensor([[[1.0], [-1.0]]]).repeat(2, 1, 1)  # (F=2, N=2, D=1)
+    teacher = torch.tensor([[[1.0], [2.0]], [[-1.0], [0.0]]])
+    assert spatial_distillation(pattern, teacher, 2, "frame").item() == pytest.approx(1.0, rel=1e-4)
     with pytest.raises(ValueError, match="spatial norm"):
         spatial_distillation(s, t, 2, "layer")
