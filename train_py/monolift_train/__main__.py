@@ -231,8 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(fn=cmd_eval)
 
     s = with_config(sub.add_parser("study", help="train, compile and evaluate a study's variants over "
-                                   "several seeds (ablation: TriKD, w/o spatial/temporal/action, RGB-only)"))
-    s.add_argument("study", choices=["ablation"])
+                                   "several seeds (ablation: TriKD, w/o spatial/temporal/action, RGB-only; "
+                                   "transfer: an RT-1-style discretised head with and without spatial + temporal)"))
+    s.add_argument("study", choices=["ablation", "transfer"])
     s.add_argument("--seeds", default="0,1,2", help="training seeds, comma-separated (default 0,1,2)")
     s.add_argument("--episodes", type=int, help="evaluation episodes per task and run (default: data.demos_per_task)")
     s.add_argument("--variants", help="a subset, comma-separated (default: all of the study's)")

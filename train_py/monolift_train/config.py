@@ -18,6 +18,7 @@ from pathlib import Path
 
 VARIANTS = ("trikd", "rgb-only", "rgbd")
 SPATIAL_NORMS = ("none", "frame")
+HEADS = ("gaussian", "discrete")
 
 
 class ConfigError(ValueError):
@@ -108,12 +109,19 @@ class ModelConfig:
     head_hidden: int = 256
     min_std: float = 1e-3
     """Floor on the predicted standard deviation: std = min_std + softplus(raw)."""
+    head: str = "gaussian"
+    """``gaussian`` (MonoLift's head: mean and std, Eq. 1) or ``discrete`` (RT-1 style:
+    ``action_bins`` uniform bins per dimension over the action bounds, cross-entropy; it
+    deploys the centre of the most likely bin as the mean, the categorical's spread as std)."""
+    action_bins: int = 256
 
     def validate(self, where: str) -> None:
         for name in ("image_size", "history", "action_dim", "lang_dim", "stem_channels",
                      "d_model", "decoder_layers", "decoder_heads", "ff_dim", "fusion_heads",
-                     "head_layers", "head_hidden", "norm_groups"):
+                     "head_layers", "head_hidden", "norm_groups", "action_bins"):
             _positive(where, f"model.{name}", getattr(self, name))
+        if self.head not in HEADS:
+            raise ConfigError(f"{where}: model.head must be one of {HEADS}, got {self.head!r}")
         if len(self.stage_channels) != len(self.stage_blocks) or not self.stage_channels:
             raise ConfigError(
                 f"{where}: model.stage_channels ({self.stage_channels}) and model.stage_blocks "
@@ -195,6 +203,11 @@ class LossConfig:
         for name in ("lambda_spatial", "lambda_temporal", "lambda_action", "distill_start", "distill_ramp"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{where}: loss.{name} must be >= 0")
+        if self.uses_action and model.head != "gaussian":
+            raise ConfigError(
+                f"{where}: loss.action (Eq. 4, a KL between Gaussians) needs model.head = "
+                f"\"gaussian\", got {model.head!r}; set loss.action = false"
+            )
         if self.uses_temporal and model.history < 3:
             raise ConfigError(
                 f"{where}: loss.temporal needs model.history >= 3 (central differences over the "

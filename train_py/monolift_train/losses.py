@@ -48,6 +48,22 @@ def standardise_over_frames(f: torch.Tensor) -> torch.Tensor:
     return (f - mu) / torch.sqrt(var + _NORM_EPS)
 
 
+def binned_cross_entropy(logits: torch.Tensor, centres: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The discrete head's actor loss (RT-1): each target dimension's nearest bin is the
+    class. logits [B, A, K], centres [A, K], target [B, A]; cross-entropy summed over the A
+    dimensions, averaged over the batch."""
+    cls = (target.unsqueeze(-1) - centres).abs().argmin(-1)  # (B, A)
+    ce = torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), cls.reshape(-1), reduction="none")
+    return ce.reshape(cls.shape).sum(-1).mean()
+
+
+def actor_loss(path: dict, target: torch.Tensor, centres: torch.Tensor | None) -> torch.Tensor:
+    """Eq. 1 for a Gaussian head; the binned cross-entropy for a discrete one."""
+    if "logits" in path:
+        return binned_cross_entropy(path["logits"], centres, target)
+    return gaussian_nll(path["mean"], path["std"], target)
+
+
 def spatial_distillation(f_student: torch.Tensor, f_teacher: torch.Tensor, history: int,
                          norm: str = "none") -> torch.Tensor:
     """Eq. 2, L_SD = 1/H Σ_t ‖F_spa,t^S − F_spa,t^T‖².
@@ -105,11 +121,13 @@ def action_distillation(mean_t, std_t, mean_s, std_s) -> torch.Tensor:
     return kl.sum(-1).mean()
 
 
-def monolift_loss(out: dict, target: torch.Tensor, lc: LossConfig, history: int, step: int | None = None):
+def monolift_loss(out: dict, target: torch.Tensor, lc: LossConfig, history: int, step: int | None = None,
+                  centres: torch.Tensor | None = None):
     """Total loss for the configured variant at training step ``step``.
 
     out: MonoLift.forward's dict ({"student": ..., "teacher": ...}); target [B, A].
     The distillation weights are scaled by ``lc.distill_scale(step)`` (the warm-up).
+    ``centres``: the discrete head's bin centres [A, K] (its actor loss needs them).
     Returns (loss, parts) where parts maps each term's name to its (undetached, unweighted)
     value.
     """
@@ -117,10 +135,10 @@ def monolift_loss(out: dict, target: torch.Tensor, lc: LossConfig, history: int,
     loss = target.new_zeros(())
     s, t = out.get("student"), out.get("teacher")
     if s is not None:
-        parts["actor_student"] = gaussian_nll(s["mean"], s["std"], target)
+        parts["actor_student"] = actor_loss(s, target, centres)
         loss = loss + parts["actor_student"]
     if t is not None:
-        parts["actor_teacher"] = gaussian_nll(t["mean"], t["std"], target)
+        parts["actor_teacher"] = actor_loss(t, target, centres)
         loss = loss + parts["actor_teacher"]
     if s is None or t is None:
         return loss, parts

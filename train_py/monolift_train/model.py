@@ -291,6 +291,47 @@ class GaussianHead(nn.Module):
         return mean, self.min_std + F.softplus(raw)
 
 
+class DiscreteHead(nn.Module):
+    """RT-1-style head: the MLP -> per-dimension logits over ``action_bins`` bins.
+
+    The bins are uniform over each dimension's bounds in the normalised action space
+    (``centres``, a buffer set from the data by :meth:`set_action_range`; the default
+    [-1, 1] until then). Deployed outputs keep the Gaussian head's contract: ``mean`` is the
+    centre of the most likely bin (RT-1's argmax, written as a max-mask so the ONNX graph
+    has only ReduceMax/Equal/ReduceSum), ``std`` the categorical's standard deviation about
+    its expectation (+ min_std). Training uses ``logits`` (cross-entropy).
+    """
+
+    def __init__(self, m: ModelConfig):
+        super().__init__()
+        layers: list[nn.Module] = []
+        d_in = m.d_model
+        for _ in range(m.head_layers - 1):
+            layers += [nn.Linear(d_in, m.head_hidden), nn.GELU()]
+            d_in = m.head_hidden
+        layers.append(nn.Linear(d_in, m.action_dim * m.action_bins))
+        self.mlp = nn.Sequential(*layers)
+        self.action_dim, self.bins, self.min_std = m.action_dim, m.action_bins, m.min_std
+        self.register_buffer("centres", torch.linspace(-1.0, 1.0, m.action_bins).repeat(m.action_dim, 1))
+
+    @torch.no_grad()
+    def set_action_range(self, low, high) -> None:
+        """Bins from ``low`` to ``high`` per dimension (normalised action space)."""
+        low = torch.as_tensor(low, dtype=torch.float32).reshape(-1, 1)
+        high = torch.as_tensor(high, dtype=torch.float32).reshape(-1, 1)
+        t = torch.linspace(0.0, 1.0, self.bins).reshape(1, -1)
+        self.centres.copy_(low + (high - low) * t)
+
+    def forward(self, f_act: torch.Tensor):
+        logits = self.mlp(f_act).reshape(-1, self.action_dim, self.bins)  # (B, A, K)
+        p = logits.softmax(-1)
+        expect = (p * self.centres).sum(-1, keepdim=True)
+        std = ((p * (self.centres - expect).pow(2)).sum(-1) + 1e-12).sqrt() + self.min_std
+        top = (logits == logits.amax(-1, keepdim=True)).to(logits.dtype)
+        mode = (top * self.centres).sum(-1) / top.sum(-1)
+        return mode, std, logits
+
+
 # --------------------------------------------------------------------------------------
 # The whole policy
 # --------------------------------------------------------------------------------------
@@ -306,7 +347,7 @@ class MonoLift(nn.Module):
         self.encoder = SpatialEncoder(m)
         self.fusion = DualPathFusion(m.d_model, m.fusion_heads) if cfg.loss.has_teacher else None
         self.decoder = TemporalDecoder(m)
-        self.head = GaussianHead(m)
+        self.head = DiscreteHead(m) if m.head == "discrete" else GaussianHead(m)
 
     def student(self, rgb: torch.Tensor, instruction: torch.Tensor) -> dict[str, torch.Tensor]:
         f_spa = self.encoder(rgb)  # (B*H, N, D)
@@ -324,8 +365,11 @@ class MonoLift(nn.Module):
 
     def _tail(self, f_spa, instruction):
         f_tem, f_act = self.decoder(f_spa, instruction)
-        mean, std = self.head(f_act)
-        return {"spa": f_spa, "tem": f_tem, "mean": mean, "std": std}
+        out = self.head(f_act)
+        res = {"spa": f_spa, "tem": f_tem, "mean": out[0], "std": out[1]}
+        if len(out) == 3:
+            res["logits"] = out[2]  # the discrete head's (B, A, K) bin logits
+        return res
 
     def forward(self, rgb, depth_heatmap, instruction):
         """Both paths as the variant needs them: {"student": {...}, "teacher": {...}}."""

@@ -2,7 +2,8 @@
 the same data, the same training seeds and the same unseen evaluation episodes.
 
 ``ablation`` (paper Figure 5a): full TriKD, w/o spatial, w/o temporal, w/o action, and
-w/o TriKD (the RGB-only student). Each (variant, seed) is one ``monolift-compile build``
+w/o TriKD (the RGB-only student). ``transfer`` (Figure 5b): an RT-1-style discretised head
+(``model.head = "discrete"``) alone and with the spatial and temporal distillation. Each (variant, seed) is one ``monolift-compile build``
 into ``OUT/<variant>-seed<S>/`` with ``--set`` overrides, then the closed-loop evaluator on
 its artifact. The demonstrations are fixed (``data.seed`` = the config's), so seeds vary
 only the training; evaluation episodes come from the same seed for every run. Both
@@ -38,9 +39,16 @@ STUDIES: dict[str, list[tuple[str, list[str]]]] = {
         ("wo-action", ["loss.action=false"]),
         ("rgb-only", ["loss.variant=rgb-only"]),
     ],
+    # paper Figure 5b: TriKD's spatial and temporal branches on another policy family, an
+    # RT-1-style discretised head (per-dimension bins, cross-entropy); no action branch.
+    "transfer": [
+        ("rt1", ["loss.variant=rgb-only", "model.head=discrete"]),
+        ("rt1-trikd", ["model.head=discrete", "loss.action=false"]),
+    ],
 }
 LABELS = {"trikd": "MonoLift (TriKD)", "wo-spatial": "w/o spatial", "wo-temporal": "w/o temporal",
-          "wo-action": "w/o action", "rgb-only": "w/o TriKD (RGB-only)"}
+          "wo-action": "w/o action", "rgb-only": "w/o TriKD (RGB-only)",
+          "rt1": "RT-1 head", "rt1-trikd": "RT-1 head + spatial + temporal"}
 
 
 class StudyError(RuntimeError):

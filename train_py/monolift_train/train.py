@@ -153,7 +153,12 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
         torch.use_deterministic_algorithms(True)
 
     demos, windows = load_training_data(cfg, rank, world)
-    model = MonoLift(cfg).to(device)
+    model = MonoLift(cfg)
+    if cfg.model.head == "discrete":  # bins over the action bounds, in the normalised space
+        model.head.set_action_range((demos.action_low - demos.action_mean) / demos.action_std,
+                                    (demos.action_high - demos.action_mean) / demos.action_std)
+    model = model.to(device)
+    centres = getattr(model.head, "centres", None)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
     start = 0
@@ -214,7 +219,8 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
         rgb_t = torch.from_numpy(rgb).to(device)
         heat_t = torch.from_numpy(heat).to(device) if heat is not None else None
         out = net(rgb_t, heat_t, torch.from_numpy(instr).to(device))
-        loss, parts = monolift_loss(out, torch.from_numpy(target).to(device), cfg.loss, cfg.model.history, step)
+        loss, parts = monolift_loss(out, torch.from_numpy(target).to(device), cfg.loss, cfg.model.history, step,
+                                    centres)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"step {step}: non-finite loss {loss.item()} "
                                      f"({ {k: v.item() for k, v in parts.items()} })")

@@ -72,3 +72,15 @@ def test_set_overrides_fields_and_checks_them():
                      ("loss.variant=bogus", "loss.variant must be one of"), ("x", "SECTION.KEY=VALUE")]:
         with pytest.raises(ConfigError, match=msg):
             config.override(cfg, [bad])
+
+
+def test_every_study_variant_is_a_valid_config():
+    from monolift_train.study import STUDIES
+
+    base = config.load(REPO / "models/reduced.toml")
+    for name, table in STUDIES.items():
+        for variant, sets in table:
+            c = config.override(base, sets)  # validates
+            assert (c.model.head == "discrete") == variant.startswith("rt1"), (name, variant)
+            if variant == "rt1-trikd":
+                assert c.loss.uses_spatial and c.loss.uses_temporal and not c.loss.uses_action

@@ -101,3 +101,25 @@ def test_names_cli_lists_the_contract():
     r = subprocess.run([PYTHON, "-m", "monolift_train", "names"], env=env, capture_output=True, text=True)
     d = json.loads(r.stdout)
     assert d["RGB"] == "rgb" and d["ENCODER_BOUNDARY"] == names.ENCODER_BOUNDARY
+
+
+def test_discrete_head_exports_and_matches_torch(tmp_path):
+    # The RT-1-style head (transferability study): trains on the binned cross-entropy and
+    # deploys under the same contract (mean = the most likely bin's centre), in onnxruntime
+    # as in torch.
+    from monolift_train.synth import make_dataset
+
+    cfg = from_dict(tiny_dict(tmp_path, model={"head": "discrete", "action_bins": 16},
+                              loss={"variant": "rgb-only"}, train={"steps": 5}))
+    make_dataset(cfg.data.path, cfg.model.image_size, cfg.data.synthetic_episodes,
+                 cfg.data.synthetic_steps, 0, cfg.data.camera)
+    last = train(cfg)
+    rep = export(cfg, tmp_path / "exp", checkpoint=last)
+    golden = np.load(rep["golden"])
+    got = _run(rep["onnx"], golden)
+    for name in names.STUDENT_OUTPUTS:
+        assert np.abs(got[name] - golden[name]).max() <= 1e-4, name
+    import torch
+    centres = torch.load(last, weights_only=False)["model"]["head.centres"].numpy()
+    mean = golden[names.STUDENT_OUTPUTS[0]]
+    assert all(np.isclose(mean[:, a, None], centres[a]).any(-1).all() for a in range(4))

@@ -152,3 +152,13 @@ def test_spatial_distillation_frame_norm_by_hand():
     assert spatial_distillation(pattern, teacher, 2, "frame").item() == pytest.approx(1.0, rel=1e-4)
     with pytest.raises(ValueError, match="spatial norm"):
         spatial_distillation(s, t, 2, "layer")
+
+
+def test_binned_cross_entropy_by_hand():
+    from monolift_train.losses import binned_cross_entropy
+
+    centres = torch.tensor([[-1.0, 0.0, 1.0]])  # A = 1, K = 3
+    logits = torch.tensor([[[0.0, 0.0, math.log(2.0)]]])  # p = (1, 1, 2) / 4
+    # target 0.8 -> nearest bin 2 (centre 1.0): -log(2/4) = ln 2; target -0.4 -> bin 1: ln 4
+    got = binned_cross_entropy(logits.repeat(2, 1, 1), centres, torch.tensor([[0.8], [-0.4]]))
+    assert got.item() == pytest.approx((math.log(2) + math.log(4)) / 2, rel=1e-6)

@@ -1,3 +1,6 @@
+import math
+
+import pytest
 import torch
 from torch import nn
 
@@ -124,3 +127,34 @@ def test_rgb_only_has_no_teacher(tmp_path):
     assert m.fusion is None and parameter_breakdown(m)["teacher_only"] == 0
     rgb, dep, instr = _inputs(cfg)
     assert set(m(rgb, None, instr)) == {"student"}
+
+
+def test_discrete_head_by_hand(tmp_path):
+    from monolift_train.model import DiscreteHead
+
+    cfg = from_dict(tiny_dict(tmp_path, model={"head": "discrete", "action_bins": 3, "action_dim": 2,
+                                                "head_layers": 1, "min_std": 1e-6}, loss={"action": False}))
+    h = DiscreteHead(cfg.model)
+    h.set_action_range([-1.0, 0.0], [1.0, 4.0])  # centres (-1, 0, 1) and (0, 2, 4)
+    assert h.centres.tolist() == [[-1.0, 0.0, 1.0], [0.0, 2.0, 4.0]]
+    lin = h.mlp[0]
+    with torch.no_grad():  # logits independent of the input: dim 0 -> (0, ln 3, 0), dim 1 -> (5, 0, 0)
+        lin.weight.zero_()
+        lin.bias.copy_(torch.tensor([0.0, math.log(3.0), 0.0, 5.0, 0.0, 0.0]))
+    mode, std, logits = h(torch.randn(2, cfg.model.d_model))
+    assert logits.shape == (2, 2, 3)
+    # dim 0: p = (1, 3, 1)/5, mode = centre 0 = 0.0; E = 0, var = (1 + 1)/5 = 0.4
+    # dim 1: p = (e^5, 1, 1)/(e^5 + 2), mode = 0.0; E = 6/(e^5+2); var = Σ p (c - E)^2
+    p1 = torch.tensor([math.exp(5), 1.0, 1.0]) / (math.exp(5) + 2)
+    c1 = torch.tensor([0.0, 2.0, 4.0])
+    e1 = (p1 * c1).sum()
+    assert mode[0].tolist() == [0.0, 0.0]
+    assert std[0, 0].item() == pytest.approx(math.sqrt(0.4), rel=1e-5)
+    assert std[0, 1].item() == pytest.approx(((p1 * (c1 - e1) ** 2).sum()).sqrt().item(), rel=1e-4)
+
+
+def test_discrete_head_refuses_the_action_kl(tmp_path):
+    with pytest.raises(config.ConfigError, match="loss.action"):
+        from_dict(tiny_dict(tmp_path, model={"head": "discrete"}))
+    with pytest.raises(config.ConfigError, match="model.head"):
+        from_dict(tiny_dict(tmp_path, model={"head": "bins"}))
