@@ -33,6 +33,23 @@ def test_short_training_lowers_the_loss(tiny):
     assert last < 0.7 * first, (first, last)
 
 
+def test_distillation_waits_for_its_start_step(tiny):
+    # metrics.csv rows are logged after step k (0-based) as "step" k + 1: with distill_start
+    # = 4 and a ramp of 3, rows 1-4 carry no distillation, rows 5-7 a quarter to three
+    # quarters of it, rows 8- all of it.
+    cfg, tmp = tiny
+    cfg = cfg.replace(train={"steps": 10}, loss={"distill_start": 4, "distill_ramp": 3})
+    train(cfg)
+    for r in _metrics(tmp / "run"):
+        k = cfg.loss.distill_scale(int(r["step"]) - 1)
+        p = {key: float(r[key]) for key in ("actor_student", "actor_teacher", "spatial", "temporal", "action")}
+        want = (p["actor_student"] + p["actor_teacher"]
+                + k * (cfg.loss.lambda_spatial * p["spatial"] + cfg.loss.lambda_temporal * p["temporal"]
+                       + cfg.loss.lambda_action * p["action"]))
+        assert float(r["loss"]) == pytest.approx(want, rel=1e-4, abs=1e-5), r["step"]
+    assert [cfg.loss.distill_scale(s) for s in (3, 4, 7)] == [0.0, 0.25, 1.0]
+
+
 def test_existing_checkpoint_is_not_overwritten_silently(tiny):
     cfg, tmp = tiny
     cfg = cfg.replace(train={"steps": 2})
