@@ -270,18 +270,23 @@ class TemporalDecoder(nn.Module):
         return f_tem, f_act
 
 
+def head_mlp(m: ModelConfig, out: int) -> nn.Sequential:
+    """The policy head's MLP: M = head_layers linear layers (GELU between), d_model -> out."""
+    layers: list[nn.Module] = []
+    d_in = m.d_model
+    for _ in range(m.head_layers - 1):
+        layers += [nn.Linear(d_in, m.head_hidden), nn.GELU()]
+        d_in = m.head_hidden
+    layers.append(nn.Linear(d_in, out))
+    return nn.Sequential(*layers)
+
+
 class GaussianHead(nn.Module):
     """MLP with M linear layers -> diagonal Gaussian (mean, std = min_std + softplus)."""
 
     def __init__(self, m: ModelConfig):
         super().__init__()
-        layers: list[nn.Module] = []
-        d_in = m.d_model
-        for _ in range(m.head_layers - 1):
-            layers += [nn.Linear(d_in, m.head_hidden), nn.GELU()]
-            d_in = m.head_hidden
-        layers.append(nn.Linear(d_in, 2 * m.action_dim))
-        self.mlp = nn.Sequential(*layers)
+        self.mlp = head_mlp(m, 2 * m.action_dim)
         self.action_dim = m.action_dim
         self.min_std = m.min_std
 
@@ -304,13 +309,7 @@ class DiscreteHead(nn.Module):
 
     def __init__(self, m: ModelConfig):
         super().__init__()
-        layers: list[nn.Module] = []
-        d_in = m.d_model
-        for _ in range(m.head_layers - 1):
-            layers += [nn.Linear(d_in, m.head_hidden), nn.GELU()]
-            d_in = m.head_hidden
-        layers.append(nn.Linear(d_in, m.action_dim * m.action_bins))
-        self.mlp = nn.Sequential(*layers)
+        self.mlp = head_mlp(m, m.action_dim * m.action_bins)
         self.action_dim, self.bins, self.min_std = m.action_dim, m.action_bins, m.min_std
         self.register_buffer("centres", torch.linspace(-1.0, 1.0, m.action_bins).repeat(m.action_dim, 1))
 
