@@ -139,8 +139,9 @@ pub fn build(o: &BuildOptions) -> Result<()> {
         eprintln!("[train] up to date: {}", ckpt.display());
     } else {
         let rd = run_dir.to_string_lossy().into_owned();
-        // --resume: an interrupted build continues its run instead of starting over.
-        py("train", &["train", "--config", &cfg, "--out-dir", &rd, "--resume"])?;
+        // --resume: an interrupted build continues its run instead of starting over; a run
+        // of an edited config is moved aside (OUT/run.<sha12>) and training starts over.
+        py("train", &["train", "--config", &cfg, "--out-dir", &rd, "--resume", "--restart-if-changed"])?;
         stamps.mark("train", &k)?;
     }
 

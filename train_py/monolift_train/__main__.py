@@ -164,7 +164,8 @@ def cmd_train(args) -> None:
         overrides["device"] = args.device
     if overrides:
         cfg = cfg.replace(train=overrides)
-    last = train(cfg, resume=args.resume, fresh=args.fresh, stop_after=args.stop_after)
+    last = train(cfg, resume=args.resume, fresh=args.fresh, stop_after=args.stop_after,
+                 restart_if_changed=args.restart_if_changed)
     print(f"checkpoint: {last}")
 
 
@@ -267,6 +268,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = with_config(sub.add_parser("train", help="train teacher + student (torchrun-aware)"))
     s.add_argument("--resume", action="store_true", help="continue from OUT_DIR/last.pt if present")
     s.add_argument("--fresh", action="store_true", help="start over even if OUT_DIR/last.pt exists")
+    s.add_argument("--restart-if-changed", action="store_true",
+                   help="with --resume: a checkpoint of another config is moved aside to OUT_DIR.<sha12> "
+                   "and training starts over (instead of an error)")
     s.add_argument("--steps", type=int, help="override train.steps")
     s.add_argument("--out-dir", help="override train.out_dir")
     s.add_argument("--device", choices=["auto", "cpu", "cuda"], help="override train.device")

@@ -131,11 +131,15 @@ def load_training_data(cfg: Config, rank: int, world: int):
     return demos, Windows(demos, cfg.model.history, emb)
 
 
-def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: int | None = None) -> Path:
+def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: int | None = None,
+          restart_if_changed: bool = False) -> Path:
     """Train ``cfg``; returns the path of the final checkpoint (``out_dir/last.pt``).
 
     ``stop_after`` ends the run after that many steps of this invocation, checkpoint
-    written (used to test resumption without killing a process).
+    written (used to test resumption without killing a process). ``restart_if_changed``
+    (with ``resume``): a checkpoint trained with another config is not an error; its whole
+    run directory is moved aside to ``<out_dir>.<its config sha12>`` and training starts
+    over (what ``monolift-compile build`` asks for after a config edit).
     """
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -162,6 +166,19 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
     start = 0
+    if resume and last.exists() and restart_if_changed:
+        saved = from_dict(ckpt_io.load(last)["config"], str(last))
+        if saved.to_dict() != cfg.to_dict():
+            aside = out_dir.with_name(f"{out_dir.name}.{saved.sha256()[:12]}")
+            if main:
+                k = 1
+                while aside.exists():
+                    aside, k = out_dir.with_name(f"{out_dir.name}.{saved.sha256()[:12]}.{k}"), k + 1
+                out_dir.rename(aside)
+                print(f"train: {last} was trained with another config; moved to {aside}, starting over",
+                      file=sys.stderr)
+            if world > 1:
+                dist.barrier()
     if resume and last.exists():
         state = ckpt_io.load(last)
         saved = from_dict(state["config"], str(last))

@@ -62,6 +62,24 @@ def _state(path):
     return ckpt_io.load(path)
 
 
+def test_resume_of_an_edited_config(tiny):
+    cfg, tmp = tiny
+    a = cfg.replace(train={"steps": 2})
+    train(a)
+    b = a.replace(train={"lr": 5e-4})
+    with pytest.raises(ckpt_io.CheckpointError, match="another config"):
+        train(b, resume=True)
+    # With restart_if_changed the old run is kept aside, whole, and b starts from step 0.
+    last = train(b, resume=True, restart_if_changed=True)
+    aside = tmp / f"run.{a.sha256()[:12]}"
+    assert _state(aside / "last.pt")["config"] == a.to_dict()
+    assert len(_metrics(aside)) == 2
+    assert _state(last)["config"] == b.to_dict() and [int(r["step"]) for r in _metrics(tmp / "run")] == [1, 2]
+    # Same config again: resumed (nothing to do), nothing moved.
+    train(b, resume=True, restart_if_changed=True)
+    assert sorted(p.name for p in tmp.iterdir() if p.name.startswith("run")) == ["run", aside.name]
+
+
 def test_kill_and_resume_matches_an_uninterrupted_run(tiny):
     cfg, tmp = tiny
     base = tiny_dict(tmp, train={"steps": 40, "checkpoint_every": 10})
