@@ -166,8 +166,9 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
     start = 0
-    if resume and last.exists() and restart_if_changed:
-        saved = from_dict(ckpt_io.load(last)["config"], str(last))
+    state = ckpt_io.load(last) if resume and last.exists() else None
+    if state is not None and restart_if_changed:
+        saved = from_dict(state["config"], str(last))
         if saved.to_dict() != cfg.to_dict():
             aside = out_dir.with_name(f"{out_dir.name}.{saved.sha256()[:12]}")
             if main:
@@ -179,8 +180,8 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
                       file=sys.stderr)
             if world > 1:
                 dist.barrier()
-    if resume and last.exists():
-        state = ckpt_io.load(last)
+            state = None
+    if state is not None:
         saved = from_dict(state["config"], str(last))
         if saved.to_dict() != cfg.to_dict():
             raise ckpt_io.CheckpointError(f"{last}: was trained with another config "
