@@ -57,10 +57,11 @@ def binned_cross_entropy(logits: torch.Tensor, centres: torch.Tensor, target: to
     return ce.reshape(cls.shape).sum(-1).mean()
 
 
-def actor_loss(path: dict, target: torch.Tensor, centres: torch.Tensor | None) -> torch.Tensor:
-    """Eq. 1 for a Gaussian head; the binned cross-entropy for a discrete one."""
+def actor_loss(path: dict, target: torch.Tensor) -> torch.Tensor:
+    """Eq. 1 for a Gaussian head; the binned cross-entropy for a discrete one (its path
+    carries ``logits`` and the bin ``centres``)."""
     if "logits" in path:
-        return binned_cross_entropy(path["logits"], centres, target)
+        return binned_cross_entropy(path["logits"], path["centres"], target)
     return gaussian_nll(path["mean"], path["std"], target)
 
 
@@ -121,13 +122,11 @@ def action_distillation(mean_t, std_t, mean_s, std_s) -> torch.Tensor:
     return kl.sum(-1).mean()
 
 
-def monolift_loss(out: dict, target: torch.Tensor, lc: LossConfig, history: int, step: int | None = None,
-                  centres: torch.Tensor | None = None):
+def monolift_loss(out: dict, target: torch.Tensor, lc: LossConfig, history: int, step: int | None = None):
     """Total loss for the configured variant at training step ``step``.
 
     out: MonoLift.forward's dict ({"student": ..., "teacher": ...}); target [B, A].
     The distillation weights are scaled by ``lc.distill_scale(step)`` (the warm-up).
-    ``centres``: the discrete head's bin centres [A, K] (its actor loss needs them).
     Returns (loss, parts) where parts maps each term's name to its (undetached, unweighted)
     value.
     """
@@ -135,10 +134,10 @@ def monolift_loss(out: dict, target: torch.Tensor, lc: LossConfig, history: int,
     loss = target.new_zeros(())
     s, t = out.get("student"), out.get("teacher")
     if s is not None:
-        parts["actor_student"] = actor_loss(s, target, centres)
+        parts["actor_student"] = actor_loss(s, target)
         loss = loss + parts["actor_student"]
     if t is not None:
-        parts["actor_teacher"] = actor_loss(t, target, centres)
+        parts["actor_teacher"] = actor_loss(t, target)
         loss = loss + parts["actor_teacher"]
     if s is None or t is None:
         return loss, parts

@@ -367,7 +367,8 @@ class MonoLift(nn.Module):
         out = self.head(f_act)
         res = {"spa": f_spa, "tem": f_tem, "mean": out[0], "std": out[1]}
         if len(out) == 3:
-            res["logits"] = out[2]  # the discrete head's (B, A, K) bin logits
+            # the discrete head's (B, A, K) bin logits and its (A, K) bin centres
+            res["logits"], res["centres"] = out[2], self.head.centres
         return res
 
     def forward(self, rgb, depth_heatmap, instruction):

@@ -162,7 +162,6 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
         model.head.set_action_range((demos.action_low - demos.action_mean) / demos.action_std,
                                     (demos.action_high - demos.action_mean) / demos.action_std)
     model = model.to(device)
-    centres = getattr(model.head, "centres", None)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
     start = 0
@@ -237,8 +236,7 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
         rgb_t = torch.from_numpy(rgb).to(device)
         heat_t = torch.from_numpy(heat).to(device) if heat is not None else None
         out = net(rgb_t, heat_t, torch.from_numpy(instr).to(device))
-        loss, parts = monolift_loss(out, torch.from_numpy(target).to(device), cfg.loss, cfg.model.history, step,
-                                    centres)
+        loss, parts = monolift_loss(out, torch.from_numpy(target).to(device), cfg.loss, cfg.model.history, step)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"step {step}: non-finite loss {loss.item()} "
                                      f"({ {k: v.item() for k, v in parts.items()} })")
