@@ -7,6 +7,10 @@
 pub const RGB: &str = "rgb";
 pub const DEPTH_HEATMAP: &str = "depth_heatmap";
 pub const INSTRUCTION: &str = "instruction";
+/// Metric sensor depth, float32 [B, H, h, w] metres (`--target rgbd-sensor`).
+pub const SENSOR_DEPTH: &str = "depth";
+/// golden.npz: the reference heatmaps of its `depth` samples (depth.depth_to_heatmap).
+pub const GOLDEN_SENSOR_HEATMAP: &str = "depth_heatmap_of_depth";
 pub const STUDENT_ACTION_MEAN: &str = "student_action_mean";
 pub const STUDENT_ACTION_STD: &str = "student_action_std";
 pub const TEACHER_ACTION_MEAN: &str = "teacher_action_mean";
@@ -45,6 +49,8 @@ pub const ALL: &[(&str, &str)] = &[
     ("RGB", RGB),
     ("DEPTH_HEATMAP", DEPTH_HEATMAP),
     ("INSTRUCTION", INSTRUCTION),
+    ("SENSOR_DEPTH", SENSOR_DEPTH),
+    ("GOLDEN_SENSOR_HEATMAP", GOLDEN_SENSOR_HEATMAP),
     ("STUDENT_ACTION_MEAN", STUDENT_ACTION_MEAN),
     ("STUDENT_ACTION_STD", STUDENT_ACTION_STD),
     ("TEACHER_ACTION_MEAN", TEACHER_ACTION_MEAN),

@@ -65,8 +65,8 @@ enum Cmd {
         out: PathBuf,
     },
     /// Write the edge artifact from a joint export, atomically: student.onnx, encoder.onnx,
-    /// temporal.onnx, manifest.json; with --target rgbd: rgbd.onnx (whole window),
-    /// depth.onnx (one frame -> heatmap), teacher.onnx, manifest.json.
+    /// temporal.onnx, manifest.json; with --target rgbd or rgbd-sensor: rgbd.onnx (whole
+    /// window), depth.onnx (one frame -> heatmap), teacher.onnx, manifest.json.
     Package {
         joint: PathBuf,
         #[arg(short = 'o', long = "out")]
@@ -77,9 +77,11 @@ enum Cmd {
         /// Skip verification.
         #[arg(long)]
         no_verify: bool,
-        /// `student` (MonoLift, RGB only) or `rgbd` (the RGB+Depth baseline: the teacher with
-        /// a depth estimator composed in front; needs --depth-model).
-        #[arg(long, default_value = "student", value_parser = ["student", "rgbd"])]
+        /// `student` (MonoLift, RGB only); `rgbd` (the RGB+Depth baseline: the teacher with a
+        /// depth estimator composed in front; needs --depth-model); `rgbd-sensor` (the
+        /// RGB+Depth baseline on a depth sensor's metric depth, float32 metres, made into the
+        /// heatmap in the graph: what the closed-loop evaluator feeds from the simulator).
+        #[arg(long, default_value = "student", value_parser = ["student", "rgbd", "rgbd-sensor"])]
         target: String,
         /// Depth-estimator ONNX for --target rgbd (image batch [N,3,S,S] -> depth [N,S,S]),
         /// e.g. from `python -m monolift_train export-depth`.
@@ -182,13 +184,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Cmd::Package { joint, out, golden, no_verify, target, depth_model } => {
             let root = pipeline::find_root().unwrap_or_else(|| PathBuf::from("."));
-            let rgbd_depth_model = match (target.as_str(), depth_model) {
-                ("rgbd", Some(d)) => Some(d),
+            let target = match (target.as_str(), depth_model) {
+                ("rgbd", Some(d)) => package::Target::Rgbd { depth_model: d },
                 ("rgbd", None) => anyhow::bail!(Error::Invalid("--target rgbd needs --depth-model DEPTH.onnx".into())),
                 (_, Some(_)) => anyhow::bail!(Error::Invalid("--depth-model is only for --target rgbd".into())),
-                _ => None,
+                ("rgbd-sensor", None) => package::Target::RgbdSensor,
+                _ => package::Target::Student,
             };
-            let opts = package::PackageOptions { git_commit: pipeline::git_commit(&root), max_bytes: cli.max_bytes, rgbd_depth_model };
+            let opts = package::PackageOptions { git_commit: pipeline::git_commit(&root), max_bytes: cli.max_bytes, target };
             let rep = package::package(&joint, &out, &opts)?;
             println!("{}", serde_json::to_string_pretty(&rep)?);
             if !no_verify {

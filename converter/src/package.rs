@@ -64,6 +64,26 @@ fn json<T: serde::de::DeserializeOwned>(meta: &BTreeMap<&str, &str>, key: &str) 
     serde_json::from_str(get(meta, key)?).map_err(|e| Error::Metadata { key: key.into(), detail: e.to_string() })
 }
 
+/// The target a build deploys for an export: the student, or for the RGB+Depth variant
+/// (`loss.variant = "rgbd"`, no student) the baseline on sensor depth. A teacher trained on
+/// estimated heatmaps (`data.depth_source = "depth-anything-v2:..."`) needs that estimator
+/// at inference: `package --target rgbd --depth-model` with its export.
+pub fn build_target(joint: &ModelProto) -> Result<Target> {
+    let meta = meta_map(joint);
+    if get(&meta, c::META_VARIANT)? != "rgbd" {
+        return Ok(Target::Student);
+    }
+    let cfg: serde_json::Value = json(&meta, c::META_CONFIG)?;
+    match cfg.pointer("/data/depth_source").and_then(|v| v.as_str()) {
+        Some("sim") | None => Ok(Target::RgbdSensor),
+        Some(other) => Err(Error::Invalid(format!(
+            "the rgbd variant was trained on heatmaps from {other:?}, so it needs that estimator at inference: \
+             export it (`python -m monolift_train export-depth --weights DIR -o depth.onnx`) and run \
+             `monolift-compile package JOINT.onnx -o DIR --target rgbd --depth-model depth.onnx`"
+        ))),
+    }
+}
+
 impl ExportMeta {
     pub fn read(m: &ModelProto) -> Result<ExportMeta> {
         let meta = meta_map(m);
@@ -162,11 +182,34 @@ pub struct PackageReport {
     pub files: BTreeMap<String, FileEntry>,
 }
 
+/// What the artifact deploys.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Target {
+    /// The MonoLift student: RGB only (`--target student`).
+    Student,
+    /// The RGB+Depth baseline with a depth estimator composed in front of the teacher: RGB
+    /// only in (`--target rgbd --depth-model DEPTH.onnx`).
+    Rgbd { depth_model: PathBuf },
+    /// The RGB+Depth baseline on a depth sensor's (or the simulator's) metric depth: RGB and
+    /// depth in, the heatmap made in the graph (`--target rgbd-sensor`).
+    RgbdSensor,
+}
+
+impl Target {
+    /// The manifest's `target`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Target::Student => "student",
+            Target::Rgbd { .. } => "rgbd",
+            Target::RgbdSensor => "rgbd-sensor",
+        }
+    }
+}
+
 pub struct PackageOptions {
     pub git_commit: String,
     pub max_bytes: u64,
-    /// `Some(depth.onnx)`: the RGB+Depth baseline (`--target rgbd`) instead of the student.
-    pub rgbd_depth_model: Option<PathBuf>,
+    pub target: Target,
 }
 
 pub const RGBD_FILE: &str = "rgbd.onnx";
@@ -187,8 +230,10 @@ pub fn package(joint_path: &Path, out: &Path, opts: &PackageOptions) -> Result<P
             return Err(Error::WouldOverwriteInput { path: out.into() });
         }
     }
-    if let Some(depth_path) = &opts.rgbd_depth_model {
-        return package_rgbd(&joint, &joint_bytes, &meta, depth_path, out, opts);
+    match &opts.target {
+        Target::Rgbd { depth_model } => return package_rgbd(&joint, &joint_bytes, &meta, Some(depth_model), out, opts),
+        Target::RgbdSensor => return package_rgbd(&joint, &joint_bytes, &meta, None, out, opts),
+        Target::Student => {}
     }
     let sg = student_graphs(&joint, &meta)?;
 
@@ -212,34 +257,49 @@ pub fn package(joint_path: &Path, out: &Path, opts: &PackageOptions) -> Result<P
         action_std: c::STUDENT_ACTION_STD.into(),
         boundary: meta.boundary.clone(),
         depth_heatmap: None,
+        depth: None,
     };
     let compiler = format!("monolift-compile {}", env!("CARGO_PKG_VERSION"));
     let file_entries = write_artifact(out, "student", models, tensors, &meta, &joint_bytes, opts, compiler, None, files)?;
     Ok(PackageReport { artifact: out.into(), strip: sg.strip, split: sg.split, parameters, files: file_entries })
 }
 
-/// The RGB+Depth baseline: depth estimator + heatmap ops + teacher, RGB in, action out.
-/// `rgbd.onnx` is the whole window in one graph; `depth.onnx` (the same graph cut at
-/// `depth_heatmap`, one frame per call) and `teacher.onnx` (the fused policy) are its
-/// streaming pair, so a step estimates depth once, for the new frame, as a deployment would.
-fn package_rgbd(joint: &ModelProto, joint_bytes: &[u8], meta: &ExportMeta, depth_path: &Path, out: &Path, opts: &PackageOptions) -> Result<PackageReport> {
+/// The RGB+Depth baselines. With `depth_path` (an estimator graph): estimator + heatmap
+/// ops + teacher, RGB in, action out. Without (`rgbd-sensor`): heatmap ops on a sensor's
+/// metric depth + teacher, RGB and depth in. `rgbd.onnx` is the whole window in one graph;
+/// `depth.onnx` (the same graph cut at `depth_heatmap`, one frame per call) and
+/// `teacher.onnx` (the fused policy) are its streaming pair, so a step makes the heatmap
+/// once, for the new frame, as a deployment would.
+fn package_rgbd(joint: &ModelProto, joint_bytes: &[u8], meta: &ExportMeta, depth_path: Option<&Path>, out: &Path, opts: &PackageOptions) -> Result<PackageReport> {
     let outs = vec![c::TEACHER_ACTION_MEAN.to_string(), c::TEACHER_ACTION_STD.to_string()];
     let mut teacher = joint.clone();
     let strip_rep = strip(&mut teacher, &outs)?;
-    let depth = proto::read_model(depth_path, opts.max_bytes)?;
-    crate::validate::validate(&depth, depth_path.parent())?;
     let lut = crate::passes::compose::lut_from_metadata(joint)?;
     let (h, w) = (meta.image.0 as i64, meta.image.1 as i64);
-    let composed = crate::passes::compose::compose_rgbd(&teacher, &depth, &lut, h, w)?;
+    let depth = match depth_path {
+        Some(p) => {
+            let d = proto::read_model(p, opts.max_bytes)?;
+            crate::validate::validate(&d, p.parent())?;
+            Some(d)
+        }
+        None => None,
+    };
+    let composed = match &depth {
+        Some(d) => crate::passes::compose::compose_rgbd(&teacher, d, &lut, h, w)?,
+        None => crate::passes::compose::compose_rgbd_sensor(&teacher, &lut, h, w)?,
+    };
     crate::validate::validate(&composed, None)?;
-    let per_frame = depth_per_frame(&composed)?;
+    let depth_input = if depth.is_some() { c::RGB } else { c::SENSOR_DEPTH };
+    let per_frame = depth_per_frame(&composed, depth_input)?;
     let full = model_spec(&composed, RGBD_FILE)?;
     let depth_spec = model_spec(&per_frame, DEPTH_FILE)?;
     let teacher_spec = model_spec(&teacher, TEACHER_FILE)?;
     let files = vec![(RGBD_FILE, proto::encode(&composed)?), (DEPTH_FILE, proto::encode(&per_frame)?), (TEACHER_FILE, proto::encode(&teacher)?)];
     let mut parameters = BTreeMap::new();
     parameters.insert("rgbd".to_string(), full.parameters);
-    parameters.insert("depth_estimator".to_string(), parameters_of(&depth));
+    if let Some(d) = &depth {
+        parameters.insert("depth_estimator".to_string(), parameters_of(d));
+    }
     parameters.insert("depth".to_string(), depth_spec.parameters);
     parameters.insert("teacher".to_string(), teacher_spec.parameters);
     let tensors = TensorNames {
@@ -249,30 +309,39 @@ fn package_rgbd(joint: &ModelProto, joint_bytes: &[u8], meta: &ExportMeta, depth
         action_std: c::TEACHER_ACTION_STD.into(),
         boundary: None,
         depth_heatmap: Some(c::DEPTH_HEATMAP.into()),
+        depth: depth.is_none().then(|| c::SENSOR_DEPTH.into()),
     };
-    let compiler = format!("monolift-compile {} (rgbd, depth model {})", env!("CARGO_PKG_VERSION"), depth_path.display());
+    let compiler = match depth_path {
+        Some(p) => format!("monolift-compile {} (rgbd, depth model {})", env!("CARGO_PKG_VERSION"), p.display()),
+        None => format!("monolift-compile {} (rgbd-sensor)", env!("CARGO_PKG_VERSION")),
+    };
     let models = Models { full, encoder: None, temporal: None, depth: Some(depth_spec), teacher: Some(teacher_spec) };
-    let dmeta = meta_map(&depth);
-    let estimator = DepthEstimator {
-        variant: dmeta.get(c::META_DEPTH_VARIANT).unwrap_or(&"").to_string(),
-        weights: dmeta.get(c::META_DEPTH_WEIGHTS).map(|s| s.to_string()).unwrap_or_else(|| "unknown (not exported by monolift_train export-depth)".into()),
-        input_size: crate::passes::compose::estimator_side(&depth)? as u32,
-        parameters: parameters_of(&depth),
-        architecture_parameters: dmeta.get(c::META_DEPTH_ARCH_PARAMS).and_then(|s| s.parse().ok()),
+    let estimator = match &depth {
+        Some(d) => {
+            let dmeta = meta_map(d);
+            Some(DepthEstimator {
+                variant: dmeta.get(c::META_DEPTH_VARIANT).unwrap_or(&"").to_string(),
+                weights: dmeta.get(c::META_DEPTH_WEIGHTS).map(|s| s.to_string()).unwrap_or_else(|| "unknown (not exported by monolift_train export-depth)".into()),
+                input_size: crate::passes::compose::estimator_side(d)? as u32,
+                parameters: parameters_of(d),
+                architecture_parameters: dmeta.get(c::META_DEPTH_ARCH_PARAMS).and_then(|s| s.parse().ok()),
+            })
+        }
+        None => None,
     };
-    let file_entries = write_artifact(out, "rgbd", models, tensors, meta, joint_bytes, opts, compiler, Some(estimator), files)?;
-    let split = SplitReport { boundary: c::DEPTH_HEATMAP.into(), encoder_inputs: vec![c::RGB.into()], encoder_nodes: 0, temporal_inputs: vec![], temporal_nodes: 0 };
+    let file_entries = write_artifact(out, opts.target.name(), models, tensors, meta, joint_bytes, opts, compiler, estimator, files)?;
+    let split = SplitReport { boundary: c::DEPTH_HEATMAP.into(), encoder_inputs: vec![depth_input.into()], encoder_nodes: 0, temporal_inputs: vec![], temporal_nodes: 0 };
     Ok(PackageReport { artifact: out.into(), strip: strip_rep, split, parameters, files: file_entries })
 }
 
-/// The composed graph cut at `depth_heatmap`, with the frame axis of `rgb` (and of the
-/// heatmap) fixed to 1: one new frame in, its heatmap out.
-fn depth_per_frame(composed: &ModelProto) -> Result<ModelProto> {
+/// The composed graph cut at `depth_heatmap`, with the frame axis of `input` (`rgb`, or
+/// the sensor's `depth`) and of the heatmap fixed to 1: one new frame in, its heatmap out.
+fn depth_per_frame(composed: &ModelProto, input: &str) -> Result<ModelProto> {
     use crate::passes::shapes::{drop_value_info, fix_input_dim, set_dim};
     let mut m = composed.clone();
     strip(&mut m, &[c::DEPTH_HEATMAP.to_string()])?;
     drop_value_info(&mut m);
-    fix_input_dim(&mut m, c::RGB, 1, 1)?;
+    fix_input_dim(&mut m, input, 1, 1)?;
     let g = m.graph.as_mut().expect("strip keeps the graph");
     for o in g.output.iter_mut() {
         set_dim(o, 1, onnx_protobuf::tensor_shape_proto::dimension::Value::DimValue(1))?;

@@ -7,6 +7,7 @@
 //! train   python -m monolift_train train --resume   -> OUT/run/last.pt
 //! export  python -m monolift_train export           -> OUT/joint.onnx, OUT/golden.npz
 //! package strip + split                             -> OUT/artifact/
+//!         (the rgbd variant: --target rgbd-sensor)
 //! verify  golden.npz through the artifact (tract)
 //! ```
 //! Up to date means: the stage's stamp in `OUT/.stamps/` records the same key, made from
@@ -162,15 +163,20 @@ pub fn build(o: &BuildOptions) -> Result<()> {
     if stamps.fresh("package", &k, &[&artifact.join("manifest.json")]) {
         eprintln!("[package] up to date: {}", artifact.display());
     } else {
-        let rep = crate::package::package(&joint, &artifact, &crate::package::PackageOptions { git_commit: o.git_commit.clone(), max_bytes: o.max_bytes, rgbd_depth_model: None })?;
-        eprintln!(
-            "[package] {} — student {} parameters, removed {} teacher nodes ({} parameters), inputs removed: {:?}",
-            artifact.display(),
-            rep.parameters["student"],
-            rep.strip.removed_nodes,
-            rep.strip.removed_parameters,
-            rep.strip.removed_inputs
-        );
+        let target = crate::package::build_target(&crate::proto::read_model(&joint, o.max_bytes)?)?;
+        let rep = crate::package::package(&joint, &artifact, &crate::package::PackageOptions { git_commit: o.git_commit.clone(), max_bytes: o.max_bytes, target: target.clone() })?;
+        if target == crate::package::Target::Student {
+            eprintln!(
+                "[package] {} — student {} parameters, removed {} teacher nodes ({} parameters), inputs removed: {:?}",
+                artifact.display(),
+                rep.parameters["student"],
+                rep.strip.removed_nodes,
+                rep.strip.removed_parameters,
+                rep.strip.removed_inputs
+            );
+        } else {
+            eprintln!("[package] {} — {} baseline: rgbd.onnx {} parameters (depth from the sensor, heatmap in the graph)", artifact.display(), target.name(), rep.parameters["rgbd"]);
+        }
         stamps.mark("package", &k)?;
     }
 

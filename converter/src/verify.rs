@@ -1,7 +1,10 @@
 //! `verify`: run `golden.npz` through the artifact with tract and compare with the torch
 //! outputs the export recorded. Checks (1) the full-window student against torch,
 //! (2) the encoder, frame by frame, against torch's encoder-boundary output, and (3) the
-//! streaming pair (encoder per frame + temporal) against the full-window student.
+//! streaming pair (encoder per frame + temporal) against the full-window student. An
+//! `rgbd-sensor` artifact: (1) teacher.onnx against torch's teacher, (2) depth.onnx, frame by
+//! frame, against the Python heatmaps of golden's sensor depth, exactly, and (3) rgbd.onnx
+//! on rgb + depth against teacher.onnx on rgb + those heatmaps.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -60,6 +63,11 @@ pub fn verify(artifact_dir: &Path, golden_path: &Path, tolerance: f32) -> Result
 
     let syms: HashMap<String, usize> = [("batch".to_string(), b)].into();
     let mut full = backend::load(BackendKind::Tract, &art.path_of(&m.models.full), &m.models.full, &syms, &opts)?;
+    if m.target == "rgbd-sensor" {
+        checks.extend(verify_sensor(&art, &golden, golden_path, tolerance)?);
+        let ok = checks.iter().all(|c| c.ok);
+        return Ok(VerifyReport { samples: b, checks, ok });
+    }
     if m.target == "rgbd" {
         // The golden teacher outputs were computed from random heatmaps, not from the
         // composed depth path: there is no torch reference here (the integration test
@@ -145,4 +153,52 @@ pub fn verify(artifact_dir: &Path, golden_path: &Path, tolerance: f32) -> Result
     }
     let ok = checks.iter().all(|c| c.ok);
     Ok(VerifyReport { samples: b, checks, ok })
+}
+
+/// The checks of an `rgbd-sensor` artifact (module docs).
+fn verify_sensor(art: &Artifact, golden: &std::collections::BTreeMap<String, Tensor>, golden_path: &Path, tolerance: f32) -> Result<Vec<Check>> {
+    use crate::contract as c;
+    let m = &art.manifest;
+    let (Some(ds), Some(ts), Some(depth_name)) = (&m.models.depth, &m.models.teacher, &m.tensors.depth) else {
+        return Err(Error::Verify("an rgbd-sensor artifact needs depth.onnx, teacher.onnx and a depth tensor".into()));
+    };
+    let rgb = get(golden, &m.tensors.rgb, golden_path)?;
+    let instr = get(golden, &m.tensors.instruction, golden_path)?;
+    let heat = get(golden, c::DEPTH_HEATMAP, golden_path)?;
+    let sensor = get(golden, depth_name, golden_path)?;
+    let want_heat = get(golden, c::GOLDEN_SENSOR_HEATMAP, golden_path)?;
+    let b = rgb.shape[0];
+    let h = m.history;
+    let opts = BackendOptions::default();
+    let mut checks = Vec::new();
+    let syms: HashMap<String, usize> = [("batch".to_string(), b), ("frames".to_string(), h)].into();
+    let mut teacher = backend::load(BackendKind::Tract, &art.path_of(ts), ts, &syms, &opts)?;
+    let run_teacher = |t: &mut Box<dyn backend::Backend>, hm: &Tensor| -> Result<Vec<Tensor>> {
+        let inputs = backend::by_name(ts, vec![(m.tensors.rgb.as_str(), rgb.clone()), (c::DEPTH_HEATMAP, hm.clone()), (m.tensors.instruction.as_str(), instr.clone())])?;
+        Ok(t.run(inputs)?)
+    };
+    // (1) the fused teacher against torch (golden's random heatmaps).
+    let out = run_teacher(&mut teacher, heat)?;
+    check(&mut checks, format!("{} vs torch", m.tensors.action_mean), &out[0], get(golden, &m.tensors.action_mean, golden_path)?, tolerance)?;
+    check(&mut checks, format!("{} vs torch", m.tensors.action_std), &out[1], get(golden, &m.tensors.action_std, golden_path)?, tolerance)?;
+    // (2) the heatmap ops, one frame per call, against depth.depth_to_heatmap: exactly.
+    let mut depth = backend::load(BackendKind::Tract, &art.path_of(ds), ds, &[("batch".to_string(), 1)].into(), &opts)?;
+    let frame_len: usize = sensor.shape[2..].iter().product();
+    let sd = sensor.as_f32().ok_or_else(|| Error::Verify("golden depth is not float32".into()))?;
+    let mut heat_frames = Vec::with_capacity(b * h * frame_len * 3);
+    for f in 0..b * h {
+        let mut shape = vec![1, 1];
+        shape.extend_from_slice(&sensor.shape[2..]);
+        let hm = depth.run(vec![Tensor::f32(shape, sd[f * frame_len..(f + 1) * frame_len].to_vec())])?.remove(0);
+        heat_frames.extend_from_slice(hm.as_u8().ok_or_else(|| Error::Verify("depth.onnx did not return uint8".into()))?);
+    }
+    let got_heat = Tensor::u8(want_heat.shape.clone(), heat_frames);
+    check(&mut checks, "depth.onnx per frame vs depth_to_heatmap (uint8 levels)".into(), &got_heat, want_heat, 0.0)?;
+    // (3) the whole window from sensor depth against the teacher on the Python heatmaps.
+    let mut full = backend::load(BackendKind::Tract, &art.path_of(&m.models.full), &m.models.full, &syms, &opts)?;
+    let inputs = backend::by_name(&m.models.full, vec![(m.tensors.rgb.as_str(), rgb.clone()), (depth_name.as_str(), sensor.clone()), (m.tensors.instruction.as_str(), instr.clone())])?;
+    let got = full.run(inputs)?;
+    let want = run_teacher(&mut teacher, want_heat)?;
+    check(&mut checks, "rgbd.onnx on sensor depth vs teacher on Python heatmaps (mean)".into(), &got[0], &want[0], SPLIT_TOLERANCE)?;
+    Ok(checks)
 }

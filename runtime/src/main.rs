@@ -20,11 +20,13 @@ onnxruntime/capi/libonnxruntime.so.1.32.0 (the onnxruntime PyPI wheel ships it; 
 against C API 24, so onnxruntime >= 1.24). Sources video:/camera: need `--features camera`.
 
 stdin framing: per frame the ASCII magic MLF1, width and height as little-endian u32, then
-width*height*3 bytes of RGB; frames must have the artifact's size.
+width*height*3 bytes of RGB; frames must have the artifact's size. A frame with depth (an
+rgbd-sensor artifact needs one with every frame) has the magic MLD1 and, after the RGB,
+width*height little-endian float32 depths in metres.
 
 Exit codes: 0 ok; 2 bad input (artifact refused: missing, tampered or mismatched file;
 unknown instruction; bad source; empty image directory; unreadable image; wrong frame
-size; bench: a baseline without a depth estimator, artifacts of different image size or H,
+size; a frame without depth for an rgbd-sensor artifact; bench: a baseline without a depth estimator, artifacts of different image size or H,
 --iters 0); 3 inference failed; 4 the camera or video was lost (after --retries); 5 the
 action sink (bench: its output files) failed. Whenever the run stops on an error, the safe action is sent first.";
 
@@ -204,6 +206,7 @@ fn run(a: RunArgs) -> ExitCode {
             let code = match &e {
                 RunError::Source { source: SourceError::Camera(_), .. } => exit::SOURCE_LOST,
                 RunError::Source { .. } => exit::BAD_INPUT,
+                RunError::Policy { source: PolicyError::NeedsDepth | PolicyError::DepthSize { .. }, .. } => exit::BAD_INPUT,
                 RunError::Policy { .. } => exit::INFERENCE,
                 RunError::Sink(_) => exit::SINK,
             };

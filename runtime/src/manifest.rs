@@ -58,11 +58,12 @@ pub struct Models {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub temporal: Option<ModelSpec>,
     /// RGB+Depth streaming, per new frame: rgb [B, 1, h, w, 3] -> depth_heatmap
-    /// [B, 1, h, w, 3] (depth estimator + heatmap ops; rgbd target only).
+    /// [B, 1, h, w, 3] (depth estimator + heatmap ops; rgbd target), or the sensor's
+    /// depth [B, 1, h, w] -> depth_heatmap (heatmap ops; rgbd-sensor target).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub depth: Option<ModelSpec>,
     /// RGB+Depth streaming: the fused teacher on the window, rgb + depth_heatmap +
-    /// instruction -> action (rgbd target only).
+    /// instruction -> action (rgbd and rgbd-sensor targets).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub teacher: Option<ModelSpec>,
 }
@@ -93,6 +94,10 @@ pub struct TensorNames {
     /// The heatmap between depth.onnx and teacher.onnx (rgbd streaming only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub depth_heatmap: Option<String>,
+    /// The sensor's metric depth, float32 [B, H, h, w] metres (`rgbd-sensor` only): an
+    /// input of rgbd.onnx and depth.onnx, so every frame must come with depth.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub depth: Option<String>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -151,7 +156,8 @@ pub struct DepthEstimator {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Manifest {
     pub format_version: u32,
-    /// `student` (RGB only, MonoLift) or `rgbd` (RGB + depth estimator + fused teacher).
+    /// `student` (RGB only, MonoLift), `rgbd` (RGB + depth estimator + fused teacher) or
+    /// `rgbd-sensor` (RGB + a sensor's metric depth + fused teacher).
     pub target: String,
     pub models: Models,
     pub tensors: TensorNames,

@@ -10,7 +10,10 @@
 //! H latest frames. Both give the same actions (tested). For the RGB+Depth baseline
 //! (`target = "rgbd"`) streaming runs `depth.onnx` (estimator + heatmap) once per new frame
 //! and the fused `teacher.onnx` on the windows of frames and heatmaps; `Full` runs
-//! `rgbd.onnx`, which estimates depth for all H frames every step.
+//! `rgbd.onnx`, which estimates depth for all H frames every step. The RGB+Depth baseline
+//! on sensor depth (`target = "rgbd-sensor"`) is the same with the frame's metric depth,
+//! not its RGB, going into `depth.onnx` (heatmap ops only) and `rgbd.onnx`; its frames must
+//! carry depth.
 
 use std::collections::HashMap;
 use std::collections::VecDeque;
@@ -42,6 +45,10 @@ pub enum PolicyError {
     NoStreaming,
     #[error("artifact history padding {0:?} is not supported (this runtime implements \"repeat-first\")")]
     Padding(String),
+    #[error("this artifact (target rgbd-sensor) takes a depth image with every frame; feed frames with depth (stdin framing MLD1)")]
+    NeedsDepth,
+    #[error("the frame's depth image has {got} values, the artifact takes {want} (one per pixel)")]
+    DepthSize { got: usize, want: usize },
     #[error("model output has {got} values, the manifest's action_dim is {want}")]
     ActionDim { got: usize, want: usize },
 }
@@ -55,14 +62,16 @@ pub struct Gaussian {
 
 /// What runs each step.
 enum Engine {
-    /// `models.full` on the H latest frames.
-    Full(Box<dyn Backend>),
+    /// `models.full` on the H latest frames. `sensor`: where rgb, depth and the instruction
+    /// go among its inputs (rgbd-sensor only).
+    Full { full: Box<dyn Backend>, sensor: Option<Vec<usize>> },
     /// Student streaming pair: encoder per new frame, temporal on the ring of tokens.
     Student { encoder: Box<dyn Backend>, temporal: Box<dyn Backend>, token_shape: Vec<usize> },
     /// RGB+Depth streaming pair: depth (estimator + heatmap) per new frame, the fused
     /// teacher on the rings of frames and heatmaps.
     /// `slots`: where rgb, the heatmap and the instruction go among the teacher's inputs.
-    Rgbd { depth: Box<dyn Backend>, teacher: Box<dyn Backend>, slots: Vec<usize> },
+    /// `sensor`: depth.onnx reads the frame's metric depth (rgbd-sensor), not its RGB.
+    Rgbd { depth: Box<dyn Backend>, teacher: Box<dyn Backend>, slots: Vec<usize>, sensor: bool },
 }
 
 pub struct Policy {
@@ -72,6 +81,7 @@ pub struct Policy {
     frames: VecDeque<Vec<u8>>,
     tokens: VecDeque<Vec<f32>>,
     heatmaps: VecDeque<Vec<u8>>,
+    depths: VecDeque<Vec<f32>>,
     instruction: Vec<f32>,
 }
 
@@ -85,8 +95,15 @@ impl Policy {
         let h = m.history;
         let window: HashMap<String, usize> = [("batch".to_string(), 1), ("frames".to_string(), h)].into();
         let frame: HashMap<String, usize> = [("batch".to_string(), 1), ("frames".to_string(), 1)].into();
+        let sensor = m.tensors.depth.clone();
         let engine = match mode {
-            Mode::Full => Engine::Full(backend::load(kind, &art.path_of(&m.models.full), &m.models.full, &window, opts)?),
+            Mode::Full => Engine::Full {
+                full: backend::load(kind, &art.path_of(&m.models.full), &m.models.full, &window, opts)?,
+                sensor: match &sensor {
+                    Some(d) => Some(backend::input_slots(&m.models.full, &[&m.tensors.rgb, d, &m.tensors.instruction])?),
+                    None => None,
+                },
+            },
             Mode::Streaming => match (&m.models.encoder, &m.models.temporal, &m.models.depth, &m.models.teacher) {
                 (Some(es), Some(ts), _, _) => Engine::Student {
                     encoder: backend::load(kind, &art.path_of(es), es, &frame, opts)?,
@@ -101,6 +118,7 @@ impl Policy {
                         let heat = t.depth_heatmap.as_deref().ok_or(PolicyError::NoStreaming)?;
                         backend::input_slots(ts, &[&t.rgb, heat, &t.instruction])?
                     },
+                    sensor: sensor.is_some(),
                 },
                 _ => return Err(PolicyError::NoStreaming),
             },
@@ -112,6 +130,7 @@ impl Policy {
             frames: VecDeque::with_capacity(h),
             tokens: VecDeque::with_capacity(h),
             heatmaps: VecDeque::with_capacity(h),
+            depths: VecDeque::with_capacity(h),
             instruction,
         })
     }
@@ -129,6 +148,7 @@ impl Policy {
         self.frames.clear();
         self.tokens.clear();
         self.heatmaps.clear();
+        self.depths.clear();
     }
 
     fn push<T: Clone>(ring: &mut VecDeque<T>, item: T, h: usize) {
@@ -148,6 +168,15 @@ impl Policy {
         if frame.width != img.width || frame.height != img.height {
             return Err(PolicyError::FrameSize { got_w: frame.width, got_h: frame.height, want_w: img.width, want_h: img.height });
         }
+        if self.manifest.tensors.depth.is_some() {
+            match &frame.depth {
+                None => return Err(PolicyError::NeedsDepth),
+                Some(d) if d.len() != (img.width * img.height) as usize => {
+                    return Err(PolicyError::DepthSize { got: d.len(), want: (img.width * img.height) as usize })
+                }
+                Some(_) => {}
+            }
+        }
         let h = self.manifest.history;
         let (fh, fw) = (img.height as usize, img.width as usize);
         let instr = Tensor::f32(vec![1, self.instruction.len()], self.instruction.clone());
@@ -159,9 +188,18 @@ impl Policy {
             Tensor::u8(vec![1, h, fh, fw, 3], data)
         };
         let out = match &mut self.engine {
-            Engine::Full(full) => {
+            Engine::Full { full, sensor: None } => {
                 Self::push(&mut self.frames, frame.rgb.clone(), h);
                 full.run(vec![window(&self.frames), instr])?
+            }
+            Engine::Full { full, sensor: Some(slots) } => {
+                Self::push(&mut self.frames, frame.rgb.clone(), h);
+                Self::push(&mut self.depths, frame.depth.clone().expect("checked above"), h);
+                let mut d = Vec::with_capacity(h * fh * fw);
+                for f in &self.depths {
+                    d.extend_from_slice(f);
+                }
+                full.run(backend::in_slots(slots, vec![window(&self.frames), Tensor::f32(vec![1, h, fh, fw], d), instr]))?
             }
             Engine::Student { encoder, temporal, token_shape } => {
                 let x = Tensor::u8(vec![1, 1, fh, fw, 3], frame.rgb.clone());
@@ -176,8 +214,11 @@ impl Policy {
                 }
                 temporal.run(vec![Tensor::f32(token_shape.clone(), data), instr])?
             }
-            Engine::Rgbd { depth, teacher, slots } => {
-                let x = Tensor::u8(vec![1, 1, fh, fw, 3], frame.rgb.clone());
+            Engine::Rgbd { depth, teacher, slots, sensor } => {
+                let x = match (*sensor, &frame.depth) {
+                    (true, Some(d)) => Tensor::f32(vec![1, 1, fh, fw], d.clone()),
+                    _ => Tensor::u8(vec![1, 1, fh, fw, 3], frame.rgb.clone()),
+                };
                 let heat = match depth.run(vec![x])?.remove(0).data {
                     crate::tensor::TensorData::U8(v) if v.len() == frame.rgb.len() => v,
                     _ => return Err(BackendError::Run { backend: "depth", detail: "depth.onnx must return one uint8 heatmap frame".into() }.into()),

@@ -3,9 +3,11 @@
 //!
 //! stdin framing (so a simulator or another process can feed frames): every frame is a
 //! 12-byte header — the ASCII magic `MLF1`, then width and height as little-endian u32 —
-//! followed by width * height * 3 bytes of RGB (row-major, channels last). Frames must
-//! have the artifact's size: a producer that renders should render at that size. End of
-//! input ends the run.
+//! followed by width * height * 3 bytes of RGB (row-major, channels last). A frame with
+//! depth (for `rgbd-sensor` artifacts) has the magic `MLD1` and, after the RGB, width *
+//! height little-endian float32 depths in metres (0 = no return). Frames must have the
+//! artifact's size: a producer that renders should render at that size. End of input ends
+//! the run.
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -13,6 +15,8 @@ use std::path::{Path, PathBuf};
 use crate::frame::Frame;
 
 pub const STDIN_MAGIC: &[u8; 4] = b"MLF1";
+/// A frame with depth after its RGB.
+pub const STDIN_MAGIC_DEPTH: &[u8; 4] = b"MLD1";
 
 #[derive(Debug, thiserror::Error)]
 pub enum SourceError {
@@ -136,9 +140,11 @@ impl FrameSource for StdinSource {
         if !read_full(&mut *self.input, &mut header).map_err(|e| SourceError::Stdin(format!("frame {}: header: {e}", self.index)))? {
             return Ok(None);
         }
-        if &header[..4] != STDIN_MAGIC {
-            return Err(SourceError::Stdin(format!("frame {}: bad magic {:?} (expected \"MLF1\")", self.index, &header[..4])));
-        }
+        let with_depth = match &header[..4] {
+            m if m == STDIN_MAGIC => false,
+            m if m == STDIN_MAGIC_DEPTH => true,
+            m => return Err(SourceError::Stdin(format!("frame {}: bad magic {:?} (expected \"MLF1\" or \"MLD1\")", self.index, m))),
+        };
         let w = u32::from_le_bytes(header[4..8].try_into().unwrap());
         let h = u32::from_le_bytes(header[8..12].try_into().unwrap());
         if (w, h) != self.size {
@@ -148,17 +154,31 @@ impl FrameSource for StdinSource {
         if !read_full(&mut *self.input, &mut rgb).map_err(|e| SourceError::Stdin(format!("frame {}: pixels: {e}", self.index)))? {
             return Err(SourceError::Stdin(format!("frame {}: header without pixels", self.index)));
         }
+        let mut frame = Frame::new(w, h, rgb);
+        if with_depth {
+            let mut bytes = vec![0u8; (w * h * 4) as usize];
+            if !read_full(&mut *self.input, &mut bytes).map_err(|e| SourceError::Stdin(format!("frame {}: depth: {e}", self.index)))? {
+                return Err(SourceError::Stdin(format!("frame {}: MLD1 frame without depth", self.index)));
+            }
+            frame = frame.with_depth(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect());
+        }
         self.index += 1;
-        Ok(Some(Frame::new(w, h, rgb)))
+        Ok(Some(frame))
     }
 }
 
-/// Encode one frame in the stdin framing (for producers and tests).
+/// Encode one frame in the stdin framing (for producers and tests): `MLD1` with its
+/// depth when it has one, else `MLF1`.
 pub fn encode_stdin_frame(f: &Frame) -> Vec<u8> {
-    let mut b = Vec::with_capacity(12 + f.rgb.len());
-    b.extend_from_slice(STDIN_MAGIC);
+    let mut b = Vec::with_capacity(12 + f.rgb.len() + f.depth.as_ref().map_or(0, |d| 4 * d.len()));
+    b.extend_from_slice(if f.depth.is_some() { STDIN_MAGIC_DEPTH } else { STDIN_MAGIC });
     b.extend_from_slice(&f.width.to_le_bytes());
     b.extend_from_slice(&f.height.to_le_bytes());
     b.extend_from_slice(&f.rgb);
+    if let Some(d) = &f.depth {
+        for x in d {
+            b.extend_from_slice(&x.to_le_bytes());
+        }
+    }
     b
 }

@@ -92,10 +92,14 @@ impl Tensor {
         Tensor { shape, data }
     }
 
-    /// Largest absolute element-wise difference of two float tensors of the same shape.
+    /// Largest absolute element-wise difference of two float (or two uint8) tensors of the
+    /// same shape.
     pub fn max_abs_diff(&self, other: &Tensor) -> Option<f32> {
         if self.shape != other.shape {
             return None;
+        }
+        if let (Some(a), Some(b)) = (self.as_u8(), other.as_u8()) {
+            return Some(a.iter().zip(b).map(|(x, y)| x.abs_diff(*y) as f32).fold(0.0, f32::max));
         }
         let (a, b) = (self.as_f32()?, other.as_f32()?);
         Some(a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max))

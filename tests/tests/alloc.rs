@@ -60,7 +60,7 @@ fn the_step_reaches_a_steady_state_heap() {
     package(
         &dir.join("joint.onnx"),
         &artifact,
-        &PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES, rgbd_depth_model: None },
+        &PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES, target: monolift_converter::package::Target::Student },
     )
     .unwrap();
     let art = Artifact::load(&artifact).unwrap();

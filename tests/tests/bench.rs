@@ -23,7 +23,7 @@ struct Fixture {
 }
 
 fn pkg(joint: &Path, out: &Path, depth: Option<&Path>) {
-    let o = PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES, rgbd_depth_model: depth.map(Path::to_path_buf) };
+    let o = PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES, target: depth.map_or(monolift_converter::package::Target::Student, |d| monolift_converter::package::Target::Rgbd { depth_model: d.to_path_buf() }) };
     package(joint, out, &o).unwrap();
 }
 

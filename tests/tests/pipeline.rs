@@ -111,7 +111,7 @@ fn mt15_student_is_8_5m_parameters() {
     let joint = d.path().join("joint.onnx");
     let art = d.path().join("artifact");
     let t = std::time::Instant::now();
-    let rep = package::package(&joint, &art, &package::PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES, rgbd_depth_model: None }).unwrap();
+    let rep = package::package(&joint, &art, &package::PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES, target: monolift_converter::package::Target::Student }).unwrap();
     eprintln!("package of the mt15 model: {:.2} s", t.elapsed().as_secs_f64());
     let n = rep.parameters["student"];
     // Fresh weights: the exporter merges identical tensors (all-ones norm weights) behind

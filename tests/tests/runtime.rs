@@ -38,7 +38,7 @@ fn fixture() -> &'static Fixture {
         monolift_train(&["train", "--config", cfg.to_str().unwrap()]);
         export(&cfg, &dir, Some(&dir.join("run/last.pt")));
         let artifact = dir.join("artifact");
-        package(&dir.join("joint.onnx"), &artifact, &PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES, rgbd_depth_model: None }).unwrap();
+        package(&dir.join("joint.onnx"), &artifact, &PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES, target: monolift_converter::package::Target::Student }).unwrap();
         Fixture { golden: dir.join("golden.npz"), instruction: "reach the red block".into(), _dir: d, dir, artifact }
     })
 }
@@ -371,7 +371,7 @@ mod nan_model {
                 depth: None,
                 teacher: None,
             },
-            tensors: TensorNames { rgb: "rgb".into(), instruction: "instruction".into(), action_mean: "mean".into(), action_std: "std".into(), boundary: None, depth_heatmap: None },
+            tensors: TensorNames { rgb: "rgb".into(), instruction: "instruction".into(), action_mean: "mean".into(), action_std: "std".into(), boundary: None, depth_heatmap: None, depth: None },
             image: ImageSpec { height: 16, width: 16, channels: 3 },
             history: 3,
             history_padding: "repeat-first".into(),

@@ -4,7 +4,9 @@
                     outputs student_action_mean/std, teacher_action_mean/std and the
                             encoder boundary student_spatial_tokens, as the variant has them
 ``DIR/golden.npz``  the sample inputs under their graph-input names and the torch outputs
-                    under their graph-output names.
+                    under their graph-output names; with a teacher also ``depth`` (sensor-like
+                    metric depth) and ``depth_heatmap_of_depth`` (its heatmaps), the
+                    reference for an ``rgbd-sensor`` artifact's heatmap ops.
 
 The legacy TorchScript exporter (``dynamo=False``) is used: it exported the decoder
 cleanly where the dynamo exporter failed, and it emits no model-local functions (checked
@@ -28,7 +30,7 @@ from torch import nn
 from . import checkpoint as ckpt_io
 from . import names
 from .config import Config, from_dict
-from .depth import COLORMAP
+from .depth import COLORMAP, depth_to_heatmap
 from .model import MonoLift, parameter_breakdown
 
 OPSET = 17
@@ -89,6 +91,24 @@ def sample_inputs(cfg: Config, batch: int, seed: int) -> dict[str, np.ndarray]:
     e = g.standard_normal((batch, m.lang_dim)).astype(np.float32)
     x[names.INSTRUCTION] = e / np.linalg.norm(e, axis=1, keepdims=True)  # like MiniLM: unit norm
     return x
+
+
+def sensor_depth_samples(cfg: Config, batch: int, seed: int) -> dict[str, np.ndarray]:
+    """For a teacher: metric depth like a sensor's (smooth, 0.3-2.5 m, a few invalid zero
+    pixels in one frame) and its heatmaps by ``depth.depth_to_heatmap``, the reference for the heatmap
+    ops the compiler writes into an ``rgbd-sensor`` artifact."""
+    if not cfg.loss.has_teacher:
+        return {}
+    m = cfg.model
+    g = np.random.default_rng(seed)
+    s = m.image_size
+    yy, xx = np.meshgrid(np.linspace(0, 1, s), np.linspace(0, 1, s), indexing="ij")
+    base = g.uniform(0.3, 1.2, (batch, m.history, 1, 1)) + g.uniform(0.2, 1.3, (batch, m.history, 1, 1)) * yy
+    depth = (base + 0.05 * np.sin(7 * xx) + g.uniform(0, 0.01, (batch, m.history, s, s))).astype(np.float32)
+    # Dropouts (no return) in the first frame only: clamped to MIN_DEPTH, their inverse then
+    # dominates that frame's min-max, as in the Python path; the other frames stay smooth.
+    depth[0, 0][g.random(depth.shape[2:]) < 0.01] = 0.0
+    return {names.SENSOR_DEPTH: depth, names.GOLDEN_SENSOR_HEATMAP: depth_to_heatmap(depth)}
 
 
 def _check_writable(out_dir: Path) -> None:
@@ -186,7 +206,7 @@ def export(cfg: Config, out_dir: str | Path, checkpoint: str | Path | None = Non
         proto.producer_name = "monolift_train"
         onnx.checker.check_model(proto)
         onnx.save(proto, str(onnx_path))
-        np.savez(tmp / "golden.npz", **inputs, **dict(zip(out_names, torch_out)))
+        np.savez(tmp / "golden.npz", **inputs, **dict(zip(out_names, torch_out)), **sensor_depth_samples(cfg, golden_batch, cfg.train.seed + 2))
         for name in ("joint.onnx", "golden.npz"):
             os.replace(tmp / name, out_dir / name)
     finally:

@@ -12,6 +12,11 @@ from __future__ import annotations
 RGB = "rgb"  # uint8 [B, H, h, w, 3]; normalisation happens inside the graph
 DEPTH_HEATMAP = "depth_heatmap"  # uint8 [B, H, h, w, 3], pseudo-coloured inverse depth
 INSTRUCTION = "instruction"  # float32 [B, 384], MiniLM-L6 sentence embedding
+# The RGB+Depth baseline with depth from a sensor (``--target rgbd-sensor``): metric depth,
+# float32 [B, H, h, w] metres, made into the heatmap inside the compiled graph. Not an
+# input of the joint export; golden.npz carries samples of it and their reference heatmaps.
+SENSOR_DEPTH = "depth"
+GOLDEN_SENSOR_HEATMAP = "depth_heatmap_of_depth"  # uint8 [B, H, h, w, 3] = depth.depth_to_heatmap(depth)
 
 # --- graph outputs --------------------------------------------------------------------
 STUDENT_ACTION_MEAN = "student_action_mean"  # float32 [B, A], normalised action space

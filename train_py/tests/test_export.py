@@ -8,6 +8,7 @@ import onnxruntime as ort
 import pytest
 
 from monolift_train import names
+from monolift_train.depth import depth_to_heatmap
 from monolift_train.config import from_dict
 from monolift_train.export import ExportError, export
 from monolift_train.train import train
@@ -81,6 +82,16 @@ def test_variant_graphs(tmp_path, variant, inputs, outputs):
     got = _run(rep["onnx"], g)
     for name in outputs:
         assert np.abs(got[name] - g[name]).max() <= 1e-4
+    # A teacher's golden file carries sensor-like depth and its Python heatmaps, the
+    # reference of an rgbd-sensor artifact; a student-only one does not.
+    has_teacher = names.DEPTH_HEATMAP in inputs
+    assert (names.SENSOR_DEPTH in g) == has_teacher and (names.GOLDEN_SENSOR_HEATMAP in g) == has_teacher
+    if has_teacher:
+        d, hm = g[names.SENSOR_DEPTH], g[names.GOLDEN_SENSOR_HEATMAP]
+        assert d.dtype == np.float32 and d.shape == g[names.RGB].shape[:4]
+        assert (d[0, 0] == 0).any() and d.max() < 3.0  # dropouts, metric range
+        np.testing.assert_array_equal(hm, depth_to_heatmap(d))
+        assert len(np.unique(hm[1].reshape(-1, 3), axis=0)) > 50  # a spread of colours, not a constant
 
 
 def test_export_into_a_read_only_place_is_a_clear_error(tmp_path):

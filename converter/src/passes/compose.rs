@@ -9,6 +9,8 @@
 //! ```
 //! This is `monolift_train.depth_estimator` + `depth.inverse_depth_to_heatmap` written as
 //! ONNX ops; the LUT comes from the export's metadata, so the colormap is defined once.
+//! [`compose_rgbd_sensor`] is the same heatmap step on metric depth from a sensor
+//! (`depth.depth_to_heatmap`): rgb and depth in, no estimator.
 //!
 //! Invariants: every depth-estimator name is prefixed `depth_estimator/` and every glue
 //! name `heatmap/`, so nothing collides with the teacher's names; the graph input
@@ -105,6 +107,49 @@ impl Glue {
     fn i64(&mut self, name: &str, v: &[i64]) -> String {
         self.inits.push(tensor_i64(&Self::name(name), v));
         Self::name(name)
+    }
+    fn f64(&mut self, name: &str, v: f64) -> String {
+        let mut t = TensorProto::new();
+        t.name = Self::name(name);
+        t.data_type = 11;
+        t.raw_data = v.to_le_bytes().to_vec();
+        self.inits.push(t);
+        Self::name(name)
+    }
+    /// `x` [F, 1, h, w] (inverse depth, f32, or f64 when `double`) -> `colours` [F, h, w, 3]
+    /// uint8: per-frame min-max to [0, 1] (a constant frame -> 0), then, in f32,
+    /// Round(255 x) (half to even, like numpy) and the colormap LUT. `double` keeps the
+    /// normalisation in f64, as `depth.normalise_per_frame` computes it, so the indices
+    /// match the Python heatmaps exactly.
+    fn heatmap(&mut self, x: &str, lut: &[[u8; 3]], double: bool) -> String {
+        let red = vec![attr_ints("axes", &[1, 2, 3]), attr_int("keepdims", 1)];
+        let lo = self.node("ReduceMin", "lo", &[x], red.clone());
+        let hi = self.node("ReduceMax", "hi", &[x], red);
+        let span = self.node("Sub", "span", &[&hi, &lo], vec![]);
+        let (nzero, none) = if double { (self.f64("zero64", 0.0), self.f64("one64", 1.0)) } else { (self.f32("zero", &[], &[0.0]), self.f32("one", &[], &[1.0])) };
+        let varies = self.node("Greater", "varies", &[&span, &nzero], vec![]);
+        let safe = self.node("Where", "safe_span", &[&varies, &span, &none], vec![]);
+        let shifted = self.node("Sub", "shifted", &[x, &lo], vec![]);
+        let scaled = self.node("Div", "scaled", &[&shifted, &safe], vec![]);
+        let mut unit01 = self.node("Where", "norm", &[&varies, &scaled, &nzero], vec![]);
+        let zero = if double { self.f32("zero", &[], &[0.0]) } else { nzero };
+        if double {
+            unit01 = self.node("Cast", "norm32", &[&unit01], vec![attr_int("to", 1)]);
+        }
+        let c255 = self.f32("c255", &[], &[255.0]);
+        let x255 = self.node("Mul", "x255", &[&unit01, &c255], vec![]);
+        let rounded = self.node("Round", "rounded", &[&x255], vec![]);
+        let clipped = self.node("Clip", "clipped", &[&rounded, &zero, &c255], vec![]);
+        let idx = self.node("Cast", "index", &[&clipped], vec![attr_int("to", 7)]);
+        let axes1 = self.i64("squeeze_axes", &[1]);
+        let idx3 = self.node("Squeeze", "index3", &[&idx, &axes1], vec![]);
+        let mut lut_t = TensorProto::new();
+        lut_t.name = Self::name("colormap");
+        lut_t.dims = vec![256, 3];
+        lut_t.data_type = 2;
+        lut_t.raw_data = lut.iter().flatten().copied().collect();
+        self.inits.push(lut_t);
+        self.node("Gather", "colours", &[&Self::name("colormap"), &idx3], vec![attr_int("axis", 0)])
     }
     /// `sizes` for Resize: [frames of `x`, rest...] (the frame count stays dynamic).
     fn sizes(&mut self, tag: &str, x: &str, rest: &[i64]) -> String {
@@ -226,30 +271,7 @@ pub fn compose_rgbd(teacher: &ModelProto, depth: &ModelProto, lut: &[[u8; 3]], h
         &[&d4, "", "", &down_sizes],
         vec![attr_str("mode", "linear"), attr_str("coordinate_transformation_mode", "half_pixel")],
     );
-    let red = vec![attr_ints("axes", &[1, 2, 3]), attr_int("keepdims", 1)];
-    let lo = gl.node("ReduceMin", "lo", &[&down], red.clone());
-    let hi = gl.node("ReduceMax", "hi", &[&down], red);
-    let span = gl.node("Sub", "span", &[&hi, &lo], vec![]);
-    let zero = gl.f32("zero", &[], &[0.0]);
-    let one = gl.f32("one", &[], &[1.0]);
-    let varies = gl.node("Greater", "varies", &[&span, &zero], vec![]);
-    let safe = gl.node("Where", "safe_span", &[&varies, &span, &one], vec![]);
-    let shifted = gl.node("Sub", "shifted", &[&down, &lo], vec![]);
-    let scaled = gl.node("Div", "scaled", &[&shifted, &safe], vec![]);
-    let unit01 = gl.node("Where", "norm", &[&varies, &scaled, &zero], vec![]);
-    let c255 = gl.f32("c255", &[], &[255.0]);
-    let x255 = gl.node("Mul", "x255", &[&unit01, &c255], vec![]);
-    let rounded = gl.node("Round", "rounded", &[&x255], vec![]);
-    let clipped = gl.node("Clip", "clipped", &[&rounded, &zero, &c255], vec![]);
-    let idx = gl.node("Cast", "index", &[&clipped], vec![attr_int("to", 7)]);
-    let idx3 = gl.node("Squeeze", "index3", &[&idx, &axes1], vec![]);
-    let mut lut_t = TensorProto::new();
-    lut_t.name = Glue::name("colormap");
-    lut_t.dims = vec![256, 3];
-    lut_t.data_type = 2;
-    lut_t.raw_data = lut.iter().flatten().copied().collect();
-    gl.inits.push(lut_t);
-    let colours = gl.node("Gather", "colours", &[&Glue::name("colormap"), &idx3], vec![attr_int("axis", 0)]);
+    let colours = gl.heatmap(&down, lut, false);
     // Back to rgb's own shape [B, H', h, w, 3]: the same graph then serves a window (H' = H)
     // and, cut at depth_heatmap with the frame axis fixed to 1, one frame per call.
     let heat_shape = gl.node("Shape", "heat_shape", &[c::RGB], vec![]);
@@ -259,26 +281,38 @@ pub fn compose_rgbd(teacher: &ModelProto, depth: &ModelProto, lut: &[[u8; 3]], h
     last.input = vec![colours, heat_shape];
     last.output = vec![c::DEPTH_HEATMAP.into()];
 
-    // Assemble: glue + estimator first, then the teacher; depth_heatmap is now computed.
+    // Glue up to the estimator's input, the estimator, the rest of the glue, the teacher.
+    let dg = dm.graph.take().unwrap();
+    let split = gl.nodes.iter().position(|n| n.output == vec![d_in.clone()]).expect("built above") + 1;
+    let post = gl.nodes.split_off(split);
+    let nodes: Vec<NodeProto> = gl.nodes.into_iter().chain(dg.node).chain(post).chain([last]).collect();
+    let inits: Vec<TensorProto> = gl.inits.into_iter().chain(dg.initializer).collect();
+    feed_teacher(teacher, nodes, inits, None)
+}
+
+/// `teacher` with `nodes` (which compute `depth_heatmap`) in front of its own: the graph
+/// input `depth_heatmap` goes, `extra_input` (if any) comes, and the heatmap keeps a
+/// value_info entry. Nodes stay topologically sorted: `nodes` read only graph inputs and
+/// their own initializers.
+fn feed_teacher(teacher: &ModelProto, nodes: Vec<NodeProto>, inits: Vec<TensorProto>, extra_input: Option<onnx_protobuf::ValueInfoProto>) -> Result<ModelProto> {
     let mut out = teacher.clone();
     let tg = out.graph.as_mut().ok_or_else(|| Error::Invalid("the teacher model has no graph".into()))?;
-    let heat_vi = tg
+    let mut heat_vi = tg
         .input
         .iter()
         .position(|i| i.name == c::DEPTH_HEATMAP)
         .map(|i| tg.input.remove(i))
         .ok_or_else(|| Error::Invalid(format!("the teacher graph has no '{}' input", c::DEPTH_HEATMAP)))?;
-    let dg = dm.graph.take().unwrap();
-    // Glue up to the estimator's input, the estimator, the rest of the glue, the teacher.
-    let split = gl.nodes.iter().position(|n| n.output == vec![d_in.clone()]).expect("built above") + 1;
-    let post = gl.nodes.split_off(split);
     let teacher_nodes = std::mem::take(&mut tg.node);
-    tg.node = gl.nodes.into_iter().chain(dg.node).chain(post).chain([last]).chain(teacher_nodes).collect();
-    tg.initializer.extend(gl.inits);
-    tg.initializer.extend(dg.initializer);
+    tg.node = nodes.into_iter().chain(teacher_nodes).collect();
+    tg.initializer.extend(inits);
+    if let Some(vi) = extra_input {
+        // Just before the instruction, so the order reads rgb, depth, instruction.
+        let at = tg.input.iter().position(|i| i.name == c::INSTRUCTION).unwrap_or(tg.input.len());
+        tg.input.insert(at, vi);
+    }
     // Keep its type so the heatmap can be inspected or stripped to, but leave the batch axis
     // unnamed: a runtime that fixes the input batch must not meet a second "batch" symbol.
-    let mut heat_vi = heat_vi;
     if let Some(onnx_protobuf::type_proto::Value::TensorType(tt)) = heat_vi.type_.as_mut().and_then(|t| t.value.as_mut()) {
         if let Some(d0) = tt.shape.as_mut().and_then(|s| s.dim.first_mut()) {
             d0.value = None;
@@ -286,6 +320,60 @@ pub fn compose_rgbd(teacher: &ModelProto, depth: &ModelProto, lut: &[[u8; 3]], h
     }
     tg.value_info.push(heat_vi);
     Ok(out)
+}
+
+/// `depth.MIN_DEPTH`: metres; zero or negative sensor depth (no return) is clamped to it
+/// before inversion. golden.npz's sensor samples hold such pixels, so verify checks it.
+pub const MIN_DEPTH: f64 = 1e-3;
+
+/// The RGB+Depth baseline with depth from a sensor (`--target rgbd-sensor`): metric depth
+/// in, `depth.depth_to_heatmap` as graph ops, then the teacher.
+///
+/// ```text
+/// depth f32 [B,H',h,w] metres -> [F,1,h,w] -> f64 -> Max(MIN_DEPTH) -> 1/x
+///   -> per-frame min-max to [0,1] (constant -> 0) -> f32 -> Round(255 x) -> Gather(LUT)
+///   -> depth_heatmap u8 [B,H',h,w,3] -> teacher
+/// ```
+/// The normalisation runs in f64 like the Python, so the heatmaps match it exactly.
+pub fn compose_rgbd_sensor(teacher: &ModelProto, lut: &[[u8; 3]], h: i64, w: i64) -> Result<ModelProto> {
+    if lut.len() != 256 {
+        return Err(Error::Metadata { key: c::META_HEATMAP_LUT.into(), detail: format!("{} colormap entries, expected 256", lut.len()) });
+    }
+    let tg = teacher.graph.as_ref().ok_or_else(|| Error::Invalid("the teacher model has no graph".into()))?;
+    let rgb_vi = tg.input.iter().find(|i| i.name == c::RGB).ok_or_else(|| Error::Invalid(format!("the teacher graph has no '{}' input", c::RGB)))?;
+    // depth: rgb's [B, H, h, w] without the channel axis, float32.
+    let mut depth_vi = rgb_vi.clone();
+    depth_vi.name = c::SENSOR_DEPTH.into();
+    match depth_vi.type_.as_mut().and_then(|t| t.value.as_mut()) {
+        Some(onnx_protobuf::type_proto::Value::TensorType(tt)) => {
+            tt.elem_type = 1;
+            if let Some(shape) = tt.shape.as_mut() {
+                shape.dim.truncate(4);
+            }
+        }
+        _ => return Err(Error::Invalid(format!("the teacher's '{}' input is not a tensor", c::RGB))),
+    }
+    let mut gl = Glue { nodes: vec![], inits: vec![] };
+    let frame_shape = gl.i64("sensor_frame_shape", &[-1, 1, h, w]);
+    let frames = gl.node("Reshape", "sensor_frames", &[c::SENSOR_DEPTH, &frame_shape], vec![]);
+    let d64 = gl.node("Cast", "sensor_f64", &[&frames], vec![attr_int("to", 11)]);
+    let min_depth = gl.f64("min_depth", MIN_DEPTH);
+    let clamped = gl.node("Max", "clamped", &[&d64, &min_depth], vec![]);
+    let one = gl.f64("numerator", 1.0);
+    let inv = gl.node("Div", "inverse", &[&one, &clamped], vec![]);
+    let colours = gl.heatmap(&inv, lut, true);
+    // [F, h, w, 3] -> depth's own shape + [3]: a window, or one frame once the frame axis
+    // is fixed to 1.
+    let dshape = gl.node("Shape", "sensor_shape", &[c::SENSOR_DEPTH], vec![]);
+    let three = gl.i64("channels", &[3]);
+    let heat_shape = gl.node("Concat", "heat_shape", &[&dshape, &three], vec![attr_int("axis", 0)]);
+    let mut last = NodeProto::new();
+    last.op_type = "Reshape".into();
+    last.name = Glue::name("depth_heatmap");
+    last.input = vec![colours, heat_shape];
+    last.output = vec![c::DEPTH_HEATMAP.into()];
+    gl.nodes.push(last);
+    feed_teacher(teacher, gl.nodes, gl.inits, Some(depth_vi))
 }
 
 /// The LUT from the export's metadata.
