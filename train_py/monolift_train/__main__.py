@@ -75,7 +75,7 @@ def cmd_study(args) -> None:
     cfg = _cfg(args)
     r = run_study(args.study, args.config, args.out or f"results/{cfg.name}-{args.study}", seeds,
                   args.episodes or cfg.data.demos_per_task, variants, args.set, args.compiler, args.runtime,
-                  args.workers)
+                  args.workers, depth_weights=args.depth_weights)
     from pathlib import Path
 
     print((Path(args.out or f"results/{cfg.name}-{args.study}") / "study.md").read_text())
@@ -233,8 +233,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = with_config(sub.add_parser("study", help="train, compile and evaluate a study's variants over "
                                    "several seeds (ablation: TriKD, w/o spatial/temporal/action, RGB-only; "
-                                   "transfer: an RT-1-style discretised head with and without spatial + temporal)"))
-    s.add_argument("study", choices=["ablation", "transfer"])
+                                   "transfer: an RT-1-style discretised head with and without spatial + temporal; "
+                                   "rgbd: the RGB+Depth baseline, depth at inference, beside TriKD and RGB-only; "
+                                   "depth-quality: TriKD on simulator depth vs Depth Anything V2 heatmaps)"))
+    s.add_argument("study", choices=["ablation", "transfer", "rgbd", "depth-quality"])
     s.add_argument("--seeds", default="0,1,2", help="training seeds, comma-separated (default 0,1,2)")
     s.add_argument("--episodes", type=int, help="evaluation episodes per task and run (default: data.demos_per_task)")
     s.add_argument("--variants", help="a subset, comma-separated (default: all of the study's)")
@@ -242,6 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--compiler", help="monolift-compile binary (default: target/release/monolift-compile)")
     s.add_argument("--runtime", help="monolift-run binary (default: target/release/monolift-run)")
     s.add_argument("--workers", type=int, help="evaluation processes")
+    s.add_argument("--depth-weights", help="depth-quality: a directory with vits/, vitb/, vitl/ local Depth "
+                   "Anything V2 checkpoints (Hugging Face format); variants without one are skipped")
     s.set_defaults(fn=cmd_study)
 
     s = with_config(sub.add_parser("frames", help="write one demo's frames as PNG files"))

@@ -1,8 +1,9 @@
 """Closed-loop evaluation of the compiled artifact in Meta-World.
 
 What runs is what ships: every episode starts ``monolift-run run --source stdin`` on the
-artifact, renders each frame exactly as collection did (``render.Camera``), writes it in
-the stdin framing, reads the action the runtime emits (JSON line) and steps the
+artifact, renders each frame exactly as collection did (``render.Camera``; for an
+``rgbd-sensor`` artifact, the RGB+Depth baseline, also the depth of the same state), writes
+it in the stdin framing, reads the action the runtime emits (JSON line) and steps the
 simulator with it. Success = ``info["success"]`` at any step, up to
 ``data.max_episode_steps``. Episode seeds come from ``seed + EVAL_SEED_OFFSET``: other
 task variations and reset seeds than any demonstration's.
@@ -54,14 +55,19 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def _frame_bytes(rgb: np.ndarray) -> bytes:
+def _frame_bytes(rgb: np.ndarray, depth: np.ndarray | None = None) -> bytes:
+    """monolift-run's stdin framing: MLF1 (RGB), or MLD1 (RGB, then float32 metres)."""
     h, w, _ = rgb.shape
-    return b"MLF1" + int(w).to_bytes(4, "little") + int(h).to_bytes(4, "little") + rgb.tobytes()
+    head = (b"MLF1" if depth is None else b"MLD1") + int(w).to_bytes(4, "little") + int(h).to_bytes(4, "little")
+    body = np.ascontiguousarray(rgb, np.uint8).tobytes()
+    if depth is not None:
+        body += np.ascontiguousarray(depth, "<f4").tobytes()
+    return head + body
 
 
 def episode(args) -> dict:
     """One closed-loop episode through monolift-run; never raises (errors are recorded)."""
-    (task, k, seed, artifact, runtime, camera, size, max_steps, instruction, keep_frames, backend) = args
+    (task, k, seed, artifact, runtime, camera, size, max_steps, instruction, keep_frames, backend, with_depth) = args
     import warnings
 
     warnings.filterwarnings("ignore")
@@ -81,7 +87,9 @@ def episode(args) -> dict:
             rgb = cam.rgb()
             if keep_frames:
                 frames.append(rgb)
-            proc.stdin.write(_frame_bytes(rgb))
+            # The RGB+Depth baseline on sensor depth gets the simulator's metric depth of the
+            # same physics state, rendered as collection rendered it.
+            proc.stdin.write(_frame_bytes(rgb, cam.depth() if with_depth else None))
             proc.stdin.flush()
             line = proc.stdout.readline()
             if not line:
@@ -131,6 +139,8 @@ def evaluate(artifact: Path, cfg, out: Path, episodes: int, tasks: list[str] | N
     if missing:
         raise EvalError(f"{artifact}: no instruction for tasks {missing} in the artifact's table "
                         f"({sorted(manifest['instructions'])})")
+    # An rgbd-sensor artifact (the RGB+Depth baseline) takes the simulator's depth per frame.
+    with_depth = bool(manifest.get("tensors", {}).get("depth"))
     runtime = runtime or str(Path(__file__).resolve().parents[2] / "target/release/monolift-run")
     if not os.access(runtime, os.X_OK):
         raise EvalError(f"{runtime}: monolift-run not built (cargo build --release -p monolift-runtime)")
@@ -149,7 +159,7 @@ def evaluate(artifact: Path, cfg, out: Path, episodes: int, tasks: list[str] | N
             if r.get("artifact_sha256") == art_id and not r.get("error"):
                 done[(r["task"], r["episode"])] = r
     todo = [(t, k, cfg.data_seed, str(artifact), runtime, cfg.data.camera, cfg.model.image_size,
-             cfg.data.max_episode_steps, instruction_for(t), k == 0, backend)
+             cfg.data.max_episode_steps, instruction_for(t), k == 0, backend, with_depth)
             for t in tasks for k in range(episodes) if (t, k) not in done]
     workers = workers or min(len(todo) or 1, os.cpu_count() or 1)
     strips = out / "strips"

@@ -3,7 +3,13 @@ the same data, the same training seeds and the same unseen evaluation episodes.
 
 ``ablation`` (paper Figure 5a): full TriKD, w/o spatial, w/o temporal, w/o action, and
 w/o TriKD (the RGB-only student). ``transfer`` (Figure 5b): an RT-1-style discretised head
-(``model.head = "discrete"``) alone and with the spatial and temporal distillation. Each (variant, seed) is one ``monolift-compile build``
+(``model.head = "discrete"``) alone and with the spatial and temporal distillation.
+``rgbd``: the RGB+Depth baseline (the teacher alone, ``loss.variant = "rgbd"``, deployed as
+an ``rgbd-sensor`` artifact that gets the simulator's depth with every frame) beside
+MonoLift and RGB-only. ``depth-quality`` (Figure 5c): MonoLift trained on heatmaps from
+simulator depth and from Depth Anything V2 vits / vitb / vitl, for the variants whose local
+weights exist under ``--depth-weights DIR`` (``DIR/vits`` ...); the others are skipped and
+listed as such in the results. Each (variant, seed) is one ``monolift-compile build``
 into ``OUT/<variant>-seed<S>/`` with ``--set`` overrides, then the closed-loop evaluator on
 its artifact. The demonstrations are fixed (``data.seed`` = the config's), so seeds vary
 only the training; evaluation episodes come from the same seed for every run. Both
@@ -45,10 +51,24 @@ STUDIES: dict[str, list[tuple[str, list[str]]]] = {
         ("rt1", ["loss.variant=rgb-only", "model.head=discrete"]),
         ("rt1-trikd", ["model.head=discrete", "loss.action=false"]),
     ],
+    # The RGB+Depth baseline needs depth at inference: the build packages it for sensor
+    # depth and the evaluator sends the simulator's depth with each frame.
+    "rgbd": [
+        ("trikd", []),
+        ("rgb-only", ["loss.variant=rgb-only"]),
+        ("rgbd", ["loss.variant=rgbd"]),
+    ],
+    # paper Figure 5c; the estimator variants are added by ``depth_quality_table``.
+    "depth-quality": [
+        ("depth-sim", ["data.depth_source=sim"]),
+    ],
 }
+DEPTH_VARIANTS = ("vits", "vitb", "vitl")
 LABELS = {"trikd": "MonoLift (TriKD)", "wo-spatial": "w/o spatial", "wo-temporal": "w/o temporal",
           "wo-action": "w/o action", "rgb-only": "w/o TriKD (RGB-only)",
-          "rt1": "RT-1 head", "rt1-trikd": "RT-1 head + spatial + temporal"}
+          "rt1": "RT-1 head", "rt1-trikd": "RT-1 head + spatial + temporal",
+          "rgbd": "RGB+Depth (depth at inference)", "depth-sim": "simulator depth",
+          **{f"depth-{v}": f"Depth Anything V2 {v}" for v in DEPTH_VARIANTS}}
 
 
 class StudyError(RuntimeError):
@@ -61,13 +81,35 @@ def _git_commit() -> str:
     return (r.stdout.strip() or "unknown") + ("-dirty" if dirty else "")
 
 
+def depth_quality_table(depth_weights: Path | None) -> tuple[list[tuple[str, list[str]]], dict[str, str]]:
+    """Simulator depth, then each Depth Anything V2 variant with local weights in
+    ``depth_weights/<variant>`` (config.json + model.safetensors); the rest are skipped, with
+    the reason."""
+    table = list(STUDIES["depth-quality"])
+    skipped = {}
+    for v in DEPTH_VARIANTS:
+        d = Path(depth_weights) / v if depth_weights else None
+        if d is not None and (d / "config.json").is_file():
+            table.append((f"depth-{v}", [f"data.depth_source=depth-anything-v2:{d.resolve()}"]))
+        else:
+            skipped[f"depth-{v}"] = (f"no local weights at {d}" if d is not None else
+                                     "no --depth-weights DIR given") + " (weights are never downloaded)"
+    return table, skipped
+
+
 def run_study(name: str, config_path: str, out: Path, seeds: list[int], episodes: int,
               variants: list[str] | None = None, sets: list[str] | None = None,
               compiler: str | None = None, runtime: str | None = None, workers: int | None = None,
-              log: Path | None = None) -> dict:
+              log: Path | None = None, depth_weights: Path | None = None) -> dict:
     if name not in STUDIES:
         raise StudyError(f"unknown study {name!r}; known: {sorted(STUDIES)}")
-    table = STUDIES[name]
+    table, skipped = STUDIES[name], {}
+    if name == "depth-quality":
+        table, skipped = depth_quality_table(depth_weights)
+        for v, why in skipped.items():
+            print(f"== study {name}: skipping {v}: {why}", flush=True)
+    elif depth_weights:
+        raise StudyError(f"--depth-weights is for the depth-quality study, not {name!r}")
     if variants:
         unknown = [v for v in variants if v not in dict(table)]
         if unknown:
@@ -101,6 +143,7 @@ def run_study(name: str, config_path: str, out: Path, seeds: list[int], episodes
     summary = summarise(runs, [v for v, _ in table])
     result = {"study": name, "config": str(config_path), "config_sha256": base.sha256(), "seeds": seeds,
               "episodes_per_task": episodes, "tasks": base.data.tasks, "runs": runs, "summary": summary,
+              "skipped": skipped,
               "git_commit": _git_commit(), "seconds": round(time.time() - t0)}
     (out / "study.json").write_text(json.dumps(result, indent=2))
     (out / "study.md").write_text(markdown(result))
@@ -110,7 +153,7 @@ def run_study(name: str, config_path: str, out: Path, seeds: list[int], episodes
     row = {"time": time.strftime("%Y-%m-%dT%H:%M:%S"), "study": name, "command": " ".join(sys.argv),
            "config": str(config_path), "config_sha256": base.sha256(), "git_commit": result["git_commit"],
            "out": str(out), "summary": {v: {"pooled": x["pooled"], "ci95": x["ci95"], "seed_rates": x["seed_rates"]}
-                                        for v, x in summary.items()}}
+                                        for v, x in summary.items()}, "skipped": skipped}
     with open(log, "a") as f:
         f.write(json.dumps(row) + "\n")
     return result
@@ -144,6 +187,8 @@ def markdown(r: dict) -> str:
         lines.append(f"| {LABELS.get(v, v)} | {x['success']}/{x['episodes']} = {x['pooled']:.0%} ({lo:.0%}–{hi:.0%}) | "
                      + ", ".join(f"{q:.0%}" for q in x["seed_rates"]) + " | "
                      + " | ".join(f"{x['per_task'][t]:.0%}" for t in tasks) + " |")
+    for v, why in r.get("skipped", {}).items():
+        lines.append(f"| {LABELS.get(v, v)} | not run: {why} | | " + " | ".join("" for _ in tasks) + " |")
     return "\n".join(lines) + "\n"
 
 

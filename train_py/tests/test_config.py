@@ -84,3 +84,19 @@ def test_every_study_variant_is_a_valid_config():
             assert (c.model.head == "discrete") == variant.startswith("rt1"), (name, variant)
             if variant == "rt1-trikd":
                 assert c.loss.uses_spatial and c.loss.uses_temporal and not c.loss.uses_action
+
+
+def test_depth_quality_study_runs_the_estimators_with_local_weights_and_lists_the_rest(tmp_path):
+    from monolift_train.study import depth_quality_table
+
+    (tmp_path / "vitb").mkdir()
+    (tmp_path / "vitb/config.json").write_text("{}")
+    (tmp_path / "vits").mkdir()  # no config.json: not a checkpoint
+    table, skipped = depth_quality_table(tmp_path)
+    assert [v for v, _ in table] == ["depth-sim", "depth-vitb"]
+    assert table[1][1] == [f"data.depth_source=depth-anything-v2:{(tmp_path / 'vitb').resolve()}"]
+    assert set(skipped) == {"depth-vits", "depth-vitl"} and "no local weights at" in skipped["depth-vits"]
+    base = config.load(REPO / "models/reduced.toml")
+    assert config.override(base, table[1][1]).data.depth_source.endswith("/vitb")
+    table, skipped = depth_quality_table(None)
+    assert [v for v, _ in table] == ["depth-sim"] and len(skipped) == 3

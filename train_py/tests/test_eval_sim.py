@@ -123,3 +123,34 @@ def test_ablation_study_trains_compiles_and_evaluates_each_variant_and_seed(buil
     row = json.loads(log.read_text().splitlines()[-1])
     assert row["study"] == "ablation" and row["config_sha256"] == r["config_sha256"] and row["git_commit"]
     assert "MonoLift (TriKD)" in (tmp_path / "study/study.md").read_text()
+
+
+def test_the_rgbd_study_deploys_the_baseline_on_simulator_depth(built, tmp_path):
+    """`study rgbd`: the RGB+Depth variant builds into an rgbd-sensor artifact and the
+    evaluator sends the simulator's depth with each frame (monolift-run refuses a frame
+    without one, so every episode running to its end shows the depth arrived)."""
+    from monolift_train.study import run_study
+
+    cfg, _, _ = built
+    r = run_study("rgbd", cfg.source, tmp_path / "study", seeds=[0], episodes=2, variants=["rgbd"],
+                  log=tmp_path / "log.jsonl")
+    m = json.loads((tmp_path / "study/rgbd-seed0/artifact/manifest.json").read_text())
+    assert m["target"] == "rgbd-sensor" and m["tensors"]["depth"] == "depth"
+    rows = [json.loads(x) for x in (tmp_path / "study/rgbd-seed0/eval/episodes.jsonl").read_text().splitlines()]
+    assert len(rows) == 2 and all(x["error"] is None and x["steps"] > 1 for x in rows)
+    assert r["summary"]["rgbd"]["episodes"] == 2
+    assert "RGB+Depth (depth at inference)" in (tmp_path / "study/study.md").read_text()
+
+
+def test_frames_with_depth_use_the_documented_framing():
+    import numpy as np
+
+    from monolift_train.evaluate import _frame_bytes
+
+    rgb = np.arange(18, dtype=np.uint8).reshape(2, 3, 3)
+    depth = np.array([[0.5, 1.0, 0.0], [2.0, 0.25, 3.5]], np.float32)
+    b = _frame_bytes(rgb, depth)
+    assert b[:4] == b"MLD1" and int.from_bytes(b[4:8], "little") == 3 and int.from_bytes(b[8:12], "little") == 2
+    assert b[12:30] == rgb.tobytes() and len(b) == 12 + 18 + 24
+    np.testing.assert_array_equal(np.frombuffer(b[30:], "<f4").reshape(2, 3), depth)
+    assert _frame_bytes(rgb)[:4] == b"MLF1" and len(_frame_bytes(rgb)) == 30
