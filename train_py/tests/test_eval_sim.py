@@ -154,3 +154,32 @@ def test_frames_with_depth_use_the_documented_framing():
     assert b[12:30] == rgb.tobytes() and len(b) == 12 + 18 + 24
     np.testing.assert_array_equal(np.frombuffer(b[30:], "<f4").reshape(2, 3), depth)
     assert _frame_bytes(rgb)[:4] == b"MLF1" and len(_frame_bytes(rgb)) == 30
+
+
+def test_the_depth_quality_study_trains_on_estimated_heatmaps_where_weights_exist(built, tmp_path, monkeypatch):
+    """`study depth-quality` with local weights for one variant only (a tiny random Depth
+    Anything V2 as `vits`): simulator depth and that variant run, the other two are listed
+    as not run; the estimator's heatmaps change what the student learns."""
+    import h5py
+    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
+
+    from monolift_train.study import run_study
+
+    bb = Dinov2Config(hidden_size=32, num_hidden_layers=4, num_attention_heads=2, intermediate_size=64,
+                      patch_size=14, image_size=28, out_indices=[1, 2, 3, 4], reshape_hidden_states=False)
+    da = DepthAnythingConfig(backbone_config=bb, neck_hidden_sizes=[8, 16, 32, 32], fusion_hidden_size=16,
+                             head_hidden_size=8, depth_estimation_type="relative", reassemble_hidden_size=32)
+    DepthAnythingForDepthEstimation(da).save_pretrained(tmp_path / "weights/vits")
+    monkeypatch.setenv("MONOLIFT_DA_SIZE", "28")  # the tiny model's input side (inherited by the stages)
+    cfg, _, _ = built
+    r = run_study("depth-quality", cfg.source, tmp_path / "study", seeds=[0], episodes=1,
+                  log=tmp_path / "log.jsonl", depth_weights=tmp_path / "weights")
+    assert [x["variant"] for x in r["runs"]] == ["depth-sim", "depth-vits"]
+    assert set(r["skipped"]) == {"depth-vitb", "depth-vitl"}
+    md = (tmp_path / "study/study.md").read_text()
+    assert "Depth Anything V2 vitb | not run: no local weights at" in md
+    with h5py.File(cfg.data.path) as f:  # the last variant's heatmaps are the estimator's
+        demo = next(iter(f["data"].values()))
+        assert demo["obs"][cfg.data.camera + "_heatmap"].attrs["source"].startswith("depth-anything-v2:")
+    a, b = (json.loads((tmp_path / f"study/depth-{v}-seed0/artifact/manifest.json").read_text()) for v in ("sim", "vits"))
+    assert a["files"]["student.onnx"]["sha256"] != b["files"]["student.onnx"]["sha256"]
