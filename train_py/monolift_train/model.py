@@ -35,19 +35,32 @@ class GroupNorm(nn.GroupNorm):
 
     The legacy ONNX exporter lowers ``nn.GroupNorm`` through InstanceNormalization on a
     reshaped tensor; writing the statistics out keeps the graph to ops every runtime we
-    target implements. Same maths as ``F.group_norm`` (biased variance).
+    target implements. Same maths as ``F.group_norm`` (biased variance), arranged for the
+    edge: the statistics and the affine parameters are first combined into one scale and
+    one shift per channel (tensors of n x c values), so the feature map itself is touched by
+    the two reductions, one subtract and square, and a single multiply-add — no per-element
+    division, no separate normalise and affine passes.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not torch.onnx.is_in_onnx_export():
             return F.group_norm(x, self.num_groups, self.weight, self.bias, self.eps)
-        n, c, h, w = x.shape
-        g = x.reshape(n, self.num_groups, -1)  # (n, G, c/G*h*w)
-        mean = g.mean(dim=2, keepdim=True)
-        var = ((g - mean) ** 2).mean(dim=2, keepdim=True)
-        g = (g - mean) / torch.sqrt(var + self.eps)
-        x = g.reshape(n, c, h, w)
-        return x * self.weight.reshape(1, c, 1, 1) + self.bias.reshape(1, c, 1, 1)
+        return group_norm_edge(x, self.num_groups, self.weight, self.bias, self.eps)
+
+
+def group_norm_edge(x: torch.Tensor, groups: int, weight: torch.Tensor, bias: torch.Tensor,
+                    eps: float) -> torch.Tensor:
+    """``F.group_norm`` as the export writes it (see :class:`GroupNorm`)."""
+    n, c, h, w = x.shape
+    g = x.reshape(n, groups, -1)  # (n, G, c/G*h*w)
+    mean = g.mean(dim=2, keepdim=True)  # (n, G, 1)
+    d = g - mean
+    var = (d * d).mean(dim=2, keepdim=True)
+    inv = 1.0 / torch.sqrt(var + eps)  # (n, G, 1): small
+    per_channel = (n, groups, c // groups)
+    scale = inv.expand(per_channel).reshape(n, c) * weight  # (n, c)
+    shift = bias - mean.expand(per_channel).reshape(n, c) * scale
+    return x * scale.reshape(n, c, 1, 1) + shift.reshape(n, c, 1, 1)
 
 
 class BasicBlock(nn.Module):

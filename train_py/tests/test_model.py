@@ -6,7 +6,7 @@ from torch import nn
 
 from monolift_train import config
 from monolift_train.config import from_dict
-from monolift_train.model import DualPathFusion, MonoLift, MultiHeadAttention, parameter_breakdown
+from monolift_train.model import DualPathFusion, MonoLift, MultiHeadAttention, group_norm_edge, parameter_breakdown
 
 from conftest import REPO, tiny_dict
 
@@ -158,3 +158,16 @@ def test_discrete_head_refuses_the_action_kl(tmp_path):
         from_dict(tiny_dict(tmp_path, model={"head": "discrete"}))
     with pytest.raises(config.ConfigError, match="model.head"):
         from_dict(tiny_dict(tmp_path, model={"head": "bins"}))
+
+
+def test_the_exported_group_norm_is_f_group_norm():
+    # Offsets and scales far from a normalised input, a per-channel affine far from (1, 0):
+    # the per-channel scale/shift form the export writes must still equal F.group_norm.
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(3, 16, 5, 7, generator=g) * 4.0 + torch.linspace(-20, 30, 16).reshape(1, 16, 1, 1)
+    w, b = torch.randn(16, generator=g) * 2, torch.randn(16, generator=g)
+    want = torch.nn.functional.group_norm(x, 4, w, b, 1e-5)
+    got = group_norm_edge(x, 4, w, b, 1e-5)
+    assert (got - want).abs().max() < 2e-5
+    # And it is not the ungrouped (per-channel) or unscaled form.
+    assert (group_norm_edge(x, 16, w, b, 1e-5) - want).abs().max() > 0.1
