@@ -20,7 +20,7 @@ use crate::source::{FrameSource, SourceError};
 pub enum RunError {
     #[error("source failed after {attempts} attempts: {source}")]
     Source { attempts: u32, source: SourceError },
-    #[error("inference failed at step {step}: {source}")]
+    #[error("policy step {step}: {source}")]
     Policy { step: u64, source: PolicyError },
     #[error("action sink failed: {0}")]
     Sink(std::io::Error),

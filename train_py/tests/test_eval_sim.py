@@ -161,15 +161,21 @@ def test_the_depth_quality_study_trains_on_estimated_heatmaps_where_weights_exis
     Anything V2 as `vits`): simulator depth and that variant run, the other two are listed
     as not run; the estimator's heatmaps change what the student learns."""
     import h5py
-    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
 
     from monolift_train.study import run_study
 
-    bb = Dinov2Config(hidden_size=32, num_hidden_layers=4, num_attention_heads=2, intermediate_size=64,
-                      patch_size=14, image_size=28, out_indices=[1, 2, 3, 4], reshape_hidden_states=False)
-    da = DepthAnythingConfig(backbone_config=bb, neck_hidden_sizes=[8, 16, 32, 32], fusion_hidden_size=16,
-                             head_hidden_size=8, depth_estimation_type="relative", reassemble_hidden_size=32)
-    DepthAnythingForDepthEstimation(da).save_pretrained(tmp_path / "weights/vits")
+    # Written by another interpreter: importing transformers' model code into this one, which
+    # already holds MuJoCo's EGL context, crashed it (segfault in torch's lazy CUDA probing).
+    tiny = f"""
+from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
+bb = Dinov2Config(hidden_size=32, num_hidden_layers=4, num_attention_heads=2, intermediate_size=64,
+                  patch_size=14, image_size=28, out_indices=[1, 2, 3, 4], reshape_hidden_states=False)
+da = DepthAnythingConfig(backbone_config=bb, neck_hidden_sizes=[8, 16, 32, 32], fusion_hidden_size=16,
+                         head_hidden_size=8, depth_estimation_type="relative", reassemble_hidden_size=32)
+DepthAnythingForDepthEstimation(da).save_pretrained({str(tmp_path / "weights/vits")!r})
+"""
+    r = subprocess.run([PYTHON, "-c", tiny], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
     monkeypatch.setenv("MONOLIFT_DA_SIZE", "28")  # the tiny model's input side (inherited by the stages)
     cfg, _, _ = built
     r = run_study("depth-quality", cfg.source, tmp_path / "study", seeds=[0], episodes=1,
