@@ -62,6 +62,16 @@ device = "cpu"
     p
 }
 
+/// The tiny config of `variant` in `dir`: data, a few training steps, and the export of
+/// the checkpoint into `dir` (joint.onnx, golden.npz). Returns the config's path.
+pub fn trained_export(dir: &Path, variant: &str) -> PathBuf {
+    let cfg = tiny_toml(dir, variant);
+    monolift_train(&["data", "--config", cfg.to_str().unwrap()]);
+    monolift_train(&["train", "--config", cfg.to_str().unwrap()]);
+    export(&cfg, dir, Some(&dir.join("run/last.pt")));
+    cfg
+}
+
 /// Export `config` (fresh weights, or a checkpoint) into `out`.
 pub fn export(config: &Path, out: &Path, checkpoint: Option<&Path>) {
     let mut args = vec!["export", "--config", config.to_str().unwrap(), "--out", out.to_str().unwrap()];

@@ -11,7 +11,7 @@ use std::sync::Mutex;
 
 use monolift_converter::package::{package, PackageOptions};
 use monolift_converter::proto;
-use monolift_integration::{backends, export, monolift_train, tiny_toml};
+use monolift_integration::{backends, trained_export};
 use monolift_runtime::artifact::Artifact;
 use monolift_runtime::backend::BackendOptions;
 use monolift_runtime::frame::Frame;
@@ -52,10 +52,7 @@ static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 fn the_step_reaches_a_steady_state_heap() {
     let d = tempfile::tempdir().unwrap();
     let dir = d.path();
-    let cfg = tiny_toml(dir, "trikd");
-    monolift_train(&["data", "--config", cfg.to_str().unwrap()]);
-    monolift_train(&["train", "--config", cfg.to_str().unwrap()]);
-    export(&cfg, dir, Some(&dir.join("run/last.pt")));
+    trained_export(dir, "trikd");
     let artifact = dir.join("artifact");
     package(
         &dir.join("joint.onnx"),

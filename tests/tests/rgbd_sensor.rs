@@ -9,7 +9,7 @@ use std::sync::OnceLock;
 
 use monolift_converter::package::{build_target, package, PackageOptions, Target};
 use monolift_converter::proto;
-use monolift_integration::{backends, export, monolift_train, python, root, tiny_toml};
+use monolift_integration::{backends, python, root, trained_export};
 use monolift_runtime::artifact::Artifact;
 use monolift_runtime::backend::BackendOptions;
 use monolift_runtime::frame::Frame;
@@ -30,10 +30,7 @@ fn fixture() -> &'static Fixture {
     F.get_or_init(|| {
         let d = tempfile::tempdir().unwrap();
         let dir = d.path().to_path_buf();
-        let cfg = tiny_toml(&dir, "rgbd");
-        monolift_train(&["data", "--config", cfg.to_str().unwrap()]);
-        monolift_train(&["train", "--config", cfg.to_str().unwrap()]);
-        export(&cfg, &dir, Some(&dir.join("run/last.pt")));
+        trained_export(&dir, "rgbd");
         let joint = dir.join("joint.onnx");
         // What `monolift-compile build` picks for this export.
         let target = build_target(&proto::read_model(&joint, proto::DEFAULT_MAX_BYTES).unwrap()).unwrap();

@@ -8,7 +8,7 @@ use std::sync::OnceLock;
 
 use monolift_converter::package::{package, PackageOptions};
 use monolift_converter::proto;
-use monolift_integration::{backends, export, monolift_train, python, root, tiny_toml};
+use monolift_integration::{backends, python, root, trained_export};
 use monolift_runtime::action::{ActionMapper, SafeAction};
 use monolift_runtime::artifact::Artifact;
 use monolift_runtime::backend::{BackendKind, BackendOptions};
@@ -33,10 +33,7 @@ fn fixture() -> &'static Fixture {
     F.get_or_init(|| {
         let d = tempfile::tempdir().unwrap();
         let dir = d.path().to_path_buf();
-        let cfg = tiny_toml(&dir, "trikd");
-        monolift_train(&["data", "--config", cfg.to_str().unwrap()]);
-        monolift_train(&["train", "--config", cfg.to_str().unwrap()]);
-        export(&cfg, &dir, Some(&dir.join("run/last.pt")));
+        trained_export(&dir, "trikd");
         let artifact = dir.join("artifact");
         package(&dir.join("joint.onnx"), &artifact, &PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES, target: monolift_converter::package::Target::Student }).unwrap();
         Fixture { golden: dir.join("golden.npz"), instruction: "reach the red block".into(), _dir: d, dir, artifact }
