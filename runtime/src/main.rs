@@ -57,7 +57,8 @@ enum Cmd {
 struct EngineArgs {
     #[arg(long, value_enum, default_value_t = BackendKind::Tract)]
     backend: BackendKind,
-    /// Intra-op threads for the backend (tract: multithreaded matrix products).
+    /// Intra-op threads for the backend (tract: multithreaded matrix products); the models of
+    /// a streaming policy share one pool of them.
     #[arg(long, default_value_t = 1)]
     threads: usize,
     /// streaming: each new frame is encoded (for RGB+Depth: its depth estimated) once per

@@ -8,7 +8,7 @@ use std::collections::HashMap;
 use std::path::Path;
 use std::sync::OnceLock;
 
-use ort::environment::Environment;
+use ort::environment::{Environment, GlobalThreadPoolOptions};
 use ort::session::Session;
 use ort::value::{DynValue, Tensor as OrtTensor};
 
@@ -22,33 +22,48 @@ pub struct OrtBackend {
     input_names: Vec<String>,
 }
 
-/// One onnxruntime environment per process, created on first use and kept alive.
-static ENV: OnceLock<Result<Environment, String>> = OnceLock::new();
+/// One onnxruntime environment per process, created on first use and kept alive, with
+/// one intra-op thread pool that every session of that thread count shares. A streaming
+/// policy runs two sessions (encoder, temporal) one after the other; with a pool each,
+/// the idle pool's spinning threads competed with the running one for the cores (mt15
+/// student, streaming, 2 threads: 18.0 ms per step with a pool per session, slower than
+/// 1 thread's 12.3; 7.8 ms with the shared pool; `benches/runtime_latency.py`).
+static ENV: OnceLock<Result<(Environment, usize), String>> = OnceLock::new();
 
-fn env() -> Result<&'static Environment, BackendError> {
+fn env(threads: usize) -> Result<&'static (Environment, usize), BackendError> {
     let path = std::env::var_os("ORT_DYLIB_PATH").ok_or_else(|| BackendError::Load {
         backend: "ort",
         path: "ORT_DYLIB_PATH".into(),
         detail: "set ORT_DYLIB_PATH to libonnxruntime.so (the onnxruntime wheel ships one in onnxruntime/capi/)".into(),
     })?;
     let made = ENV.get_or_init(|| {
-        ort::init_from(&path).map_err(|e| e.to_string())?.build().map_err(|e| e.to_string())
+        let pool = GlobalThreadPoolOptions::default()
+            .with_intra_threads(threads)
+            .and_then(|p| p.with_inter_threads(1))
+            .map_err(|e| e.to_string())?;
+        let env = ort::init_from(&path).map_err(|e| e.to_string())?.with_global_thread_pool(pool).build().map_err(|e| e.to_string())?;
+        Ok((env, threads))
     });
     made.as_ref().map_err(|detail| BackendError::Load { backend: "ort", path: Path::new(&path).display().to_string(), detail: detail.clone() })
 }
 
 impl OrtBackend {
     pub fn load(path: &Path, spec: &ModelSpec, symbols: &HashMap<String, usize>, opts: &BackendOptions) -> Result<OrtBackend, BackendError> {
-        let env = env()?;
+        let threads = opts.threads.max(1);
+        let (env, pool_threads) = env(threads)?;
         let err = |e: ort::Error| BackendError::Load { backend: "ort", path: path.display().to_string(), detail: e.to_string() };
-        let session = Session::builder(env)
-            .map_err(err)?
-            .with_intra_threads(opts.threads.max(1))
-            .map_err(|e| err(e.into()))?
-            .with_inter_threads(1)
-            .map_err(|e| err(e.into()))?
-            .commit_from_file(path)
-            .map_err(err)?;
+        let mut builder = Session::builder(env).map_err(err)?;
+        if threads != *pool_threads {
+            // Another thread count than the process's shared pool: a pool of its own, which
+            // does not spin (it would compete with the shared one's threads).
+            builder = builder
+                .with_independent_thread_pool()
+                .and_then(|b| b.with_intra_threads(threads))
+                .and_then(|b| b.with_inter_threads(1))
+                .and_then(|b| b.with_intra_op_spinning(false))
+                .map_err(|e| err(e.into()))?;
+        }
+        let session = builder.commit_from_file(path).map_err(err)?;
         let shapes = spec.inputs.iter().map(|i| concrete_shape(&i.shape, symbols)).collect::<Result<_, _>>()?;
         let input_names = spec.inputs.iter().map(|i| i.name.clone()).collect();
         Ok(OrtBackend { session, shapes, input_names })

@@ -1,6 +1,7 @@
 //! tract-onnx backend. The model is optimised once for the concrete input shapes; one
 //! `SimpleState` is kept and reused across steps. With `threads > 1` matrix products run
-//! on a private rayon pool (tract-linalg's `multithread-mm` executor).
+//! on a rayon pool (tract-linalg's `multithread-mm` executor) that every model of the
+//! process with that thread count shares.
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -52,12 +53,22 @@ impl TractBackend {
         let typed = model.into_optimized().map_err(err)?;
         let mut run_opts = RunOptions::default();
         if opts.threads > 1 {
-            run_opts.executor = Some(tract_linalg::multithread::Executor::multithread(opts.threads));
+            run_opts.executor = Some(shared_executor(opts.threads));
         }
         let plan = typed.into_runnable_with_options(&run_opts).map_err(err)?;
         let state = plan.spawn().map_err(err)?;
         Ok(TractBackend { state, shapes })
     }
+}
+
+/// One rayon pool per thread count for the whole process: the two models of a streaming
+/// policy run one after the other on the same threads instead of two pools' threads
+/// competing for the cores.
+fn shared_executor(threads: usize) -> tract_linalg::multithread::Executor {
+    use std::sync::{Mutex, OnceLock};
+    static POOLS: OnceLock<Mutex<HashMap<usize, tract_linalg::multithread::Executor>>> = OnceLock::new();
+    let mut pools = POOLS.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
+    pools.entry(threads).or_insert_with(|| tract_linalg::multithread::Executor::multithread(threads)).clone()
 }
 
 fn to_tract(t: Tensor) -> Result<TValue, BackendError> {
@@ -149,5 +160,22 @@ impl Backend for TractBackend {
             .run(tv)
             .map_err(|e| BackendError::Run { backend: "tract", detail: format!("{e:#}") })?;
         out.into_iter().map(from_tract).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use tract_linalg::multithread::Executor;
+
+    #[test]
+    fn models_of_one_thread_count_share_one_pool() {
+        let pool = |e: Executor| match e {
+            Executor::MultiThread(p) => p,
+            other => panic!("not a private pool: {other:?}"),
+        };
+        let (a, b, c) = (pool(super::shared_executor(2)), pool(super::shared_executor(2)), pool(super::shared_executor(3)));
+        assert!(std::sync::Arc::ptr_eq(&a, &b));
+        assert!(!std::sync::Arc::ptr_eq(&a, &c));
+        assert_eq!((a.current_num_threads(), c.current_num_threads()), (2, 3));
     }
 }
