@@ -12,7 +12,7 @@ use std::path::PathBuf;
 
 use monolift_runtime::artifact::Artifact;
 use monolift_runtime::backend::tract::TractBackend;
-use monolift_runtime::backend::{concrete_shape, BackendOptions};
+use monolift_runtime::backend::{concrete_shape, Backend, BackendOptions};
 use monolift_runtime::tensor::{DType, Tensor};
 
 fn main() -> anyhow::Result<()> {
@@ -51,10 +51,23 @@ fn main() -> anyhow::Result<()> {
             })
         })
         .collect::<anyhow::Result<_>>()?;
+    // Plain runs first: the node sum below leaves out what a run spends between nodes.
+    let mut wall: Vec<f64> = (0..runs)
+        .map(|_| {
+            let t0 = std::time::Instant::now();
+            be.run(inputs.clone()).map(|_| t0.elapsed().as_secs_f64() * 1e3)
+        })
+        .collect::<Result<_, _>>()?;
+    wall.sort_by(f64::total_cmp);
     let nodes = be.profile(inputs, runs)?;
     let total: u128 = nodes.iter().map(|n| n.nanos).sum();
     let ms = |ns: u128| ns as f64 / runs as f64 / 1e6;
-    println!("{role}: {} nodes, {:.2} ms per run summed over nodes ({runs} runs, {threads} thread(s))", nodes.len(), ms(total));
+    println!(
+        "{role}: {} nodes, {:.2} ms per run summed over nodes, plain run median {:.2} ms ({runs} runs, {threads} thread(s))",
+        nodes.len(),
+        ms(total),
+        wall[wall.len() / 2]
+    );
     let mut by_op: HashMap<&str, (u128, usize)> = HashMap::new();
     for n in &nodes {
         let e = by_op.entry(n.op.as_str()).or_default();
