@@ -37,6 +37,45 @@ def windows(frames, h):
         yield np.stack(ring)[None]
 
 
+def load_student(checkpoint_path):
+    ck = checkpoint.load(checkpoint_path)
+    model = MonoLift(from_dict(ck["config"]))
+    model.load_state_dict(ck["model"])
+    return model.eval()
+
+
+def step_flops(model, h, ih, iw, instr):
+    """FLOPs of one step by torch's own counter (matmuls, convolutions, attention):
+    {"full window": ..., "streaming": ..., "encoder": ...}; streaming encodes one frame."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    win0 = torch.zeros((1, h, ih, iw, 3), dtype=torch.uint8)
+    with torch.inference_mode():
+        with FlopCounterMode(display=False) as fc:
+            model.student(win0, torch.from_numpy(instr))
+        full_flops = fc.get_total_flops()
+        with FlopCounterMode(display=False) as fc:
+            model.encoder(win0[:, :1])
+        enc_flops = fc.get_total_flops()
+    return {"full window": full_flops, "streaming": full_flops - (h - 1) * enc_flops, "encoder": enc_flops}
+
+
+def torch_full_window_ms(model, frames, h, instr, threads, warmup):
+    """PyTorch eager on the full window of every step (the runtime's padding): per-step ms
+    after `warmup` steps."""
+    torch.set_num_threads(threads)
+    wins = [torch.from_numpy(w) for w in windows(frames, h)]
+    ti = torch.from_numpy(instr)
+    ms = []
+    with torch.inference_mode():
+        for i, w in enumerate(wins):
+            t = time.perf_counter()
+            model.student(w, ti)
+            if i >= warmup:
+                ms.append((time.perf_counter() - t) * 1e3)
+    return ms
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--checkpoint", required=True)
@@ -49,10 +88,7 @@ def main():
     m = json.loads((art / "manifest.json").read_text())
     h, (ih, iw) = m["history"], (m["image"]["height"], m["image"]["width"])
     instr = np.asarray(next(iter(m["instructions"].values())), np.float32)[None]
-    ck = checkpoint.load(a.checkpoint)
-    model = MonoLift(from_dict(ck["config"]))
-    model.load_state_dict(ck["model"])
-    model.eval()
+    model = load_student(a.checkpoint)
     n = a.warmup + a.steps
     frames = list(np.random.default_rng(0).integers(0, 256, (n, ih, iw, 3), dtype=np.uint8))
     names = m["tensors"]
@@ -65,35 +101,22 @@ def main():
             step(i, f)
             if i >= a.warmup:
                 ms.append((time.perf_counter() - t) * 1e3)
+        report(label, threads, ms)
+
+    def report(label, threads, ms):
         p50, p99 = stats(ms)
         f = flops["streaming" if "streaming" in label else "full window"]
         rows.append({"runner": label, "threads": threads, "p50_ms": p50, "p99_ms": p99, "gflops": f / p50 / 1e6})
         print(f"{label:<34} {threads} thread(s): p50 {p50:7.2f} ms  p99 {p99:7.2f} ms  "
               f"{f / p50 / 1e6:6.1f} GFLOP/s", flush=True)
 
-    # FLOPs of one step (torch's own counter: matmuls, convolutions, attention), to turn
-    # latencies into achieved GFLOP/s against the machine's matmul peak.
-    from torch.utils.flop_counter import FlopCounterMode
-
-    win0 = torch.from_numpy(next(windows(frames, h)))
-    with torch.inference_mode():
-        with FlopCounterMode(display=False) as fc:
-            model.student(win0, torch.from_numpy(instr))
-        full_flops = fc.get_total_flops()
-        with FlopCounterMode(display=False) as fc:
-            model.encoder(win0[:, :1])
-        enc_flops = fc.get_total_flops()
-    stream_flops = full_flops - (h - 1) * enc_flops
-    print(f"FLOPs per step: full window {full_flops / 1e9:.3f} G, streaming (1 frame encoded) "
-          f"{stream_flops / 1e9:.3f} G (encoder {enc_flops / 1e9:.3f} G per frame)")
-    flops = {"full window": full_flops, "streaming": stream_flops}
+    flops = step_flops(model, h, ih, iw, instr)
+    print(f"FLOPs per step: full window {flops['full window'] / 1e9:.3f} G, streaming (1 frame encoded) "
+          f"{flops['streaming'] / 1e9:.3f} G (encoder {flops['encoder'] / 1e9:.3f} G per frame)")
 
     for threads in (1, 2):
-        torch.set_num_threads(threads)
+        report("pytorch eager, full window", threads, torch_full_window_ms(model, frames, h, instr, threads, a.warmup))
         wins = list(windows(frames, h))
-        ti = torch.from_numpy(instr)
-        with torch.inference_mode():
-            timed("pytorch eager, full window", threads, lambda i, f: model.student(torch.from_numpy(wins[i]), ti))
         so = ort.SessionOptions()
         so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
         full = ort.InferenceSession(str(art / m["models"]["full"]["file"]), so, providers=["CPUExecutionProvider"])

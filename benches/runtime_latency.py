@@ -18,6 +18,32 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def stdin_frames(h, w, steps, seed=0):
+    """`steps` random frames in the runtime's stdin framing (MLF1)."""
+    g = np.random.default_rng(seed)
+    return b"".join(b"MLF1" + w.to_bytes(4, "little") + h.to_bytes(4, "little")
+                    + g.integers(0, 256, (h, w, 3), dtype=np.uint8).tobytes() for _ in range(steps))
+
+
+def monolift_run(artifact, frames, instruction, backend, mode, threads):
+    """One unpaced monolift-run over `frames`: its summary (p50_ms, p99_ms, ...), or None and
+    the error's tail."""
+    with tempfile.NamedTemporaryFile(suffix=".json") as s:
+        r = subprocess.run([str(ROOT / "target/release/monolift-run"), "run", "--artifact", str(artifact),
+                            "--source", "stdin", "--instruction", instruction, "--rate", "0", "--mode", mode,
+                            "--backend", backend, "--threads", str(threads), "--summary-json", s.name],
+                           input=frames, capture_output=True, env=os.environ)
+        if r.returncode:
+            return None, r.stderr.decode()[-300:]
+        return json.loads(Path(s.name).read_text()), None
+
+
+def first_instruction(m):
+    if not m["instructions"]:
+        raise SystemExit("artifact has no instruction table (export from a checkpoint)")
+    return sorted(m["instructions"])[0]
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--artifact", required=True)
@@ -25,26 +51,16 @@ def main():
     p.add_argument("--backends", default="tract,ort")
     a = p.parse_args()
     m = json.loads((Path(a.artifact) / "manifest.json").read_text())
-    h, w = m["image"]["height"], m["image"]["width"]
-    instr = sorted(m["instructions"])[0] if m["instructions"] else None
-    if instr is None:
-        raise SystemExit("artifact has no instruction table (export from a checkpoint)")
-    g = np.random.default_rng(0)
-    frames = b"".join(b"MLF1" + w.to_bytes(4, "little") + h.to_bytes(4, "little")
-                      + g.integers(0, 256, (h, w, 3), dtype=np.uint8).tobytes() for _ in range(a.steps))
+    instr = first_instruction(m)
+    frames = stdin_frames(m["image"]["height"], m["image"]["width"], a.steps)
     rows = []
     for backend in a.backends.split(","):
         for mode in ("streaming", "full"):
             for threads in (1, 2):
-                with tempfile.NamedTemporaryFile(suffix=".json") as s:
-                    r = subprocess.run([str(ROOT / "target/release/monolift-run"), "run", "--artifact", a.artifact,
-                                        "--source", "stdin", "--instruction", instr, "--rate", "0", "--mode", mode,
-                                        "--backend", backend, "--threads", str(threads), "--summary-json", s.name],
-                                       input=frames, capture_output=True, env=os.environ)
-                    if r.returncode:
-                        print(f"{backend} {mode} x{threads}: failed: {r.stderr.decode()[-300:]}")
-                        continue
-                    summ = json.loads(Path(s.name).read_text())
+                summ, err = monolift_run(a.artifact, frames, instr, backend, mode, threads)
+                if summ is None:
+                    print(f"{backend} {mode} x{threads}: failed: {err}")
+                    continue
                 rows.append((backend, mode, threads, summ["p50_ms"], summ["p99_ms"]))
     base = {t: r[3] for r in rows for t in (1, 2) if r[0] == "ort" and r[1] == "streaming" and r[2] == t}
     print(f"| backend | mode | threads | p50 ms | p99 ms | p50 / streaming ort |")
