@@ -4,7 +4,7 @@
 //!
 //! ```text
 //! cargo run --release -p monolift-runtime [--features ort] --example ab_step -- \
-//!     ARTIFACT_A[:BACKEND] ARTIFACT_B[:BACKEND] [STEPS] [MODE] [THREADS]
+//!     ARTIFACT_A[:BACKEND] ARTIFACT_B[:BACKEND] [STEPS] [MODE] [THREADS | THREADS_A/THREADS_B]
 //! ```
 //! BACKEND is `tract` (default) or `ort` (needs `--features ort` and ORT_DYLIB_PATH); MODE
 //! `streaming` (default) or `full`. Frames are seeded random RGB of the artifact's size
@@ -39,7 +39,7 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.len() < 2 {
-        anyhow::bail!("usage: ab_step ARTIFACT_A[:BACKEND] ARTIFACT_B[:BACKEND] [STEPS] [MODE] [THREADS]");
+        anyhow::bail!("usage: ab_step ARTIFACT_A[:BACKEND] ARTIFACT_B[:BACKEND] [STEPS] [MODE] [THREADS | THREADS_A/THREADS_B]");
     }
     let steps: usize = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(200);
     let mode = match args.get(3).map(String::as_str) {
@@ -47,9 +47,14 @@ fn main() -> anyhow::Result<()> {
         Some("full") => Mode::Full,
         Some(m) => anyhow::bail!("mode {m:?}: streaming or full"),
     };
-    let threads: usize = args.get(4).map(|s| s.parse()).transpose()?.unwrap_or(1);
-    let (name_a, mut a) = side(&args[0], mode, threads)?;
-    let (name_b, mut b) = side(&args[1], mode, threads)?;
+    // THREADS is one count for both sides, or A/B (e.g. 1/2) to compare thread counts.
+    let threads = args.get(4).map(String::as_str).unwrap_or("1");
+    let (ta_n, tb_n): (usize, usize) = match threads.split_once('/') {
+        Some((x, y)) => (x.parse()?, y.parse()?),
+        None => (threads.parse()?, threads.parse()?),
+    };
+    let (name_a, mut a) = side(&args[0], mode, ta_n)?;
+    let (name_b, mut b) = side(&args[1], mode, tb_n)?;
     let (w, h) = (a.manifest().image.width, a.manifest().image.height);
     if (b.manifest().image.width, b.manifest().image.height) != (w, h) {
         anyhow::bail!("the two artifacts take frames of different sizes");
@@ -94,7 +99,7 @@ fn main() -> anyhow::Result<()> {
     for v in [&mut ta, &mut tb, &mut ratio] {
         v.sort_by(f64::total_cmp);
     }
-    println!("{steps} alternating steps ({mode:?}, {threads} thread(s)), after {warmup} warm-up steps each");
+    println!("{steps} alternating steps ({mode:?}, {ta_n}/{tb_n} thread(s)), after {warmup} warm-up steps each");
     for (name, t) in [("A", &ta), ("B", &tb)] {
         let label = if name == "A" { &name_a } else { &name_b };
         println!("{name} {label}: median {:.2} ms, p10 {:.2}, p90 {:.2}", quantile(t, 0.5), quantile(t, 0.1), quantile(t, 0.9));

@@ -65,12 +65,14 @@ fn actions_equal_onnxruntime_python_on_the_golden_samples() {
     let g = read_npz(&f.golden).unwrap();
     let want = ort_python(&f.artifact.join("student.onnx"), &f.golden);
     let instr = g["instruction"].as_f32().unwrap();
+    // Both thread counts: tract's convolutions then run on our packed kernels split over
+    // the spinning pool (AVX-512 machines), onnxruntime on its global pool.
     for kind in backends() {
-        for mode in [Mode::Full, Mode::Streaming] {
+        for (mode, threads) in [(Mode::Full, 1), (Mode::Streaming, 1), (Mode::Full, 2), (Mode::Streaming, 2)] {
             for s in 0..g["rgb"].shape[0] {
                 let mut a = art.clone();
                 a.manifest.instructions.insert("golden".into(), instr[s * 384..(s + 1) * 384].to_vec());
-                let mut p = Policy::new(&a, "golden", kind, mode, &BackendOptions::default()).unwrap();
+                let mut p = Policy::new(&a, "golden", kind, mode, &BackendOptions { threads }).unwrap();
                 let mut out = None;
                 for fr in frames_of_sample(&f.golden, s) {
                     out = Some(p.step(&fr).unwrap());
@@ -80,11 +82,15 @@ fn actions_equal_onnxruntime_python_on_the_golden_samples() {
                     let w = &want[name]["data"].as_array().unwrap()[s * 4..(s + 1) * 4];
                     for (x, y) in got.iter().zip(w) {
                         let d = (*x as f64 - y.as_f64().unwrap()).abs();
-                        assert!(d <= 1e-4, "{kind:?} {mode:?} sample {s} {name}: {x} vs {y}");
+                        assert!(d <= 1e-4, "{kind:?} {mode:?} {threads} thread(s) sample {s} {name}: {x} vs {y}");
                     }
                 }
             }
         }
+    }
+    if monolift_runtime::backend::conv::supported() {
+        let n = monolift_runtime::backend::tract_packed::replaced_total();
+        assert!(n > 0, "no convolution ran on the packed kernels: the comparison did not cover them");
     }
 }
 

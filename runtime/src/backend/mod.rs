@@ -9,7 +9,13 @@ use crate::manifest::{Dim, ModelSpec};
 use crate::tensor::Tensor;
 
 #[cfg(feature = "tract")]
+pub mod conv;
+#[cfg(feature = "tract")]
+pub mod pool;
+#[cfg(feature = "tract")]
 pub mod tract;
+#[cfg(feature = "tract")]
+pub mod tract_packed;
 #[cfg(feature = "ort")]
 pub mod ort;
 

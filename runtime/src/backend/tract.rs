@@ -1,7 +1,10 @@
 //! tract-onnx backend. The model is optimised once for the concrete input shapes; one
-//! `SimpleState` is kept and reused across steps. With `threads > 1` matrix products run
-//! on a rayon pool (tract-linalg's `multithread-mm` executor) that every model of the
-//! process with that thread count shares.
+//! `SimpleState` is kept and reused across steps. On a CPU with AVX-512F the convolutions
+//! and the large constant-weight products run on our packed kernels (`tract_packed`),
+//! split over a spinning pool of `threads` that every model of the process with that
+//! thread count shares, and tract's own ops run on the calling thread. Elsewhere (or with
+//! `MONOLIFT_TRACT_KERNELS=tract`) tract lowers everything itself and, with `threads > 1`,
+//! runs its matrix products on a shared rayon pool (tract-linalg's `multithread-mm`).
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -50,9 +53,19 @@ impl TractBackend {
                 .map_err(err)?;
             shapes.push(shape);
         }
-        let typed = model.into_optimized().map_err(err)?;
+        let mut typed = model.into_typed().map_err(err)?;
+        typed.declutter().map_err(err)?;
+        // Our packed kernels take the convolutions and the large products and run them on
+        // a spinning pool; tract's own ops then stay on the calling thread (its rayon pool
+        // sleeps between ops and its wake-ups cost more than the second core gave).
+        let packed = super::tract_packed::enabled();
+        if packed {
+            super::tract_packed::replace_convolutions(&mut typed, opts.threads).map_err(err)?;
+            super::tract_packed::replace_linears(&mut typed, opts.threads).map_err(err)?;
+        }
+        typed.optimize().map_err(err)?;
         let mut run_opts = RunOptions::default();
-        if opts.threads > 1 {
+        if opts.threads > 1 && !packed {
             run_opts.executor = Some(shared_executor(opts.threads));
         }
         let plan = typed.into_runnable_with_options(&run_opts).map_err(err)?;

@@ -1,0 +1,631 @@
+//! A direct f32 NCHW convolution with an AVX-512 register-blocked kernel, for the tract
+//! backend's convolutions (see `tract.rs`, which swaps it in for tract's own lowering).
+//!
+//! Why it exists: tract 0.23 lowers these convolutions to a lazy im2col feeding its matrix
+//! kernel and reaches 73–88 GFLOP/s on the student's 3×3 convolutions on one core, where
+//! onnxruntime's MLAS reaches ≈ 170 (README, "runtime targets"). This computes
+//! `out[m, n] = bias[m] + Σ_k w[m, k] · col[k, n]` the way MLAS and BLIS do:
+//!
+//! - the weights are packed once, at load, in panels of [`MR`] output channels
+//!   (`a[panel][k][MR]`, `k` in OIHW order);
+//! - per step the input is copied once into a zero-padded buffer, and each panel of
+//!   [`NR`] output positions gathers its im2col columns from it (`b[k][NR]`, contiguous
+//!   copies of whole output-row segments, no bounds checks);
+//! - an `MR × NR` kernel keeps 16 zmm accumulators and does `2·MR` FMAs per `k` from two
+//!   vector loads and `MR` broadcasts, and stores the tile (plus bias) straight into the
+//!   NCHW output, whose rows are contiguous along the output positions.
+//!
+//! Several threads split the output positions between them, each with its own column
+//! scratch. The arithmetic order per output (sum over `k` in order, then `+ bias`) does
+//! not depend on the thread count, so 1 and 2 threads give identical bits.
+
+/// Output channels per kernel tile.
+pub const MR: usize = 8;
+/// Output positions per kernel tile (two zmm registers).
+pub const NR: usize = 32;
+
+/// Shape of one 2-D convolution (group 1, NCHW, batch 1).
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct ConvGeometry {
+    pub c_in: usize,
+    pub h: usize,
+    pub w: usize,
+    pub c_out: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: (usize, usize),
+    pub dilation: (usize, usize),
+    /// Zero padding before the first row and column.
+    pub pad_before: (usize, usize),
+    pub h_out: usize,
+    pub w_out: usize,
+}
+
+impl ConvGeometry {
+    pub fn k(&self) -> usize {
+        self.c_in * self.kh * self.kw
+    }
+    pub fn n(&self) -> usize {
+        self.h_out * self.w_out
+    }
+    /// Multiply-adds of one run.
+    pub fn macs(&self) -> usize {
+        self.c_out * self.k() * self.n()
+    }
+    /// Padded input extent: exactly what the output positions and taps reach.
+    fn padded(&self) -> (usize, usize) {
+        (
+            (self.h_out - 1) * self.stride.0 + (self.kh - 1) * self.dilation.0 + 1,
+            (self.w_out - 1) * self.stride.1 + (self.kw - 1) * self.dilation.1 + 1,
+        )
+    }
+}
+
+/// One contiguous run of output positions (same output row) inside an `NR` panel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+struct Segment {
+    /// First column of the panel it fills.
+    dst: u32,
+    /// Offset in the padded input of the first position's top-left tap.
+    src: u32,
+    len: u32,
+}
+
+/// A convolution ready to run: packed weights, padded bias, the gather plan.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct PackedConv {
+    pub geo: ConvGeometry,
+    /// `m_panels × k × MR`, rows past `c_out` zero. Stored as bits so the op can derive
+    /// `Hash`/`Eq` (tract's op traits ask for them).
+    a: Vec<u32>,
+    bias: Vec<u32>,
+    /// Per input tap `k`: its offset in the padded input.
+    deltas: Vec<u32>,
+    segments: Vec<Segment>,
+    /// Panel `q`'s segments are `segments[seg_start[q]..seg_start[q + 1]]`.
+    seg_start: Vec<u32>,
+}
+
+/// Whether this CPU can run [`PackedConv`]; the caller keeps tract's own convolution
+/// where it cannot.
+pub fn supported() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+impl PackedConv {
+    /// `weights` in OIHW order (`c_out × c_in × kh × kw`), `bias` of `c_out` or empty.
+    pub fn new(geo: ConvGeometry, weights: &[f32], bias: &[f32]) -> Result<PackedConv, String> {
+        let k = geo.k();
+        if weights.len() != geo.c_out * k {
+            return Err(format!(
+                "kernel has {} values, geometry needs {}",
+                weights.len(),
+                geo.c_out * k
+            ));
+        }
+        if !bias.is_empty() && bias.len() != geo.c_out {
+            return Err(format!(
+                "bias has {} values for {} output channels",
+                bias.len(),
+                geo.c_out
+            ));
+        }
+        if geo.h_out == 0 || geo.w_out == 0 || k == 0 {
+            return Err("empty convolution".into());
+        }
+        let (hp, wp) = geo.padded();
+        if geo.c_in * hp * wp >= u32::MAX as usize {
+            return Err("input too large".into());
+        }
+        let m_panels = geo.c_out.div_ceil(MR);
+        let mut a = vec![0u32; m_panels * k * MR];
+        for m in 0..geo.c_out {
+            let (p, r) = (m / MR, m % MR);
+            for kk in 0..k {
+                a[(p * k + kk) * MR + r] = weights[m * k + kk].to_bits();
+            }
+        }
+        let mut b = vec![0u32; m_panels * MR];
+        for (m, v) in bias.iter().enumerate() {
+            b[m] = v.to_bits();
+        }
+        let mut deltas = Vec::with_capacity(k);
+        for ci in 0..geo.c_in {
+            for ky in 0..geo.kh {
+                for kx in 0..geo.kw {
+                    deltas.push(
+                        (ci * hp * wp + ky * geo.dilation.0 * wp + kx * geo.dilation.1) as u32,
+                    );
+                }
+            }
+        }
+        let n = geo.n();
+        let mut segments = Vec::new();
+        let mut seg_start = vec![0u32];
+        for q in 0..n.div_ceil(NR) {
+            let mut pos = q * NR;
+            let end = ((q + 1) * NR).min(n);
+            while pos < end {
+                let (oy, ox) = (pos / geo.w_out, pos % geo.w_out);
+                let len = (geo.w_out - ox).min(end - pos);
+                segments.push(Segment {
+                    dst: (pos - q * NR) as u32,
+                    src: (oy * geo.stride.0 * wp + ox * geo.stride.1) as u32,
+                    len: len as u32,
+                });
+                pos += len;
+            }
+            seg_start.push(segments.len() as u32);
+        }
+        Ok(PackedConv {
+            geo,
+            a,
+            bias: b,
+            deltas,
+            segments,
+            seg_start,
+        })
+    }
+
+    fn n_panels(&self) -> usize {
+        self.seg_start.len() - 1
+    }
+
+    /// Floats of padded input [`run`](Self::run) needs.
+    pub fn padded_len(&self) -> usize {
+        let (hp, wp) = self.geo.padded();
+        self.geo.c_in * hp * wp
+    }
+
+    /// Floats of column scratch one thread needs.
+    pub fn scratch_len(&self) -> usize {
+        self.geo.k() * NR
+    }
+
+    /// Copies the input (`c_in × h × w`) into `padded` with the zero border.
+    pub fn pad_input(&self, x: &[f32], padded: &mut [f32]) {
+        let g = &self.geo;
+        let (hp, wp) = g.padded();
+        let (py, px) = g.pad_before;
+        padded.fill(0.0);
+        for c in 0..g.c_in {
+            for iy in 0..g.h {
+                let y = iy + py;
+                if y >= hp {
+                    break;
+                }
+                let cols = g.w.min(wp.saturating_sub(px));
+                let src = &x[(c * g.h + iy) * g.w..][..cols];
+                padded[(c * hp + y) * wp + px..][..cols].copy_from_slice(src);
+            }
+        }
+    }
+
+    /// Computes output panels `panels` (of `NR` positions each) into `out`
+    /// (`c_out × n`, row-major) from the padded input, using `scratch` (≥ `scratch_len`).
+    ///
+    /// # Safety
+    /// `out` must point at `c_out · n` writable floats that no other thread writes in these
+    /// panels' columns, and [`supported`] must be true.
+    pub unsafe fn run_panels(
+        &self,
+        padded: &[f32],
+        panels: std::ops::Range<usize>,
+        scratch: &mut [f32],
+        out: *mut f32,
+    ) {
+        let g = &self.geo;
+        let (k, n) = (g.k(), g.n());
+        let scratch = &mut scratch[..k * NR];
+        for q in panels {
+            let segs = &self.segments[self.seg_start[q] as usize..self.seg_start[q + 1] as usize];
+            let cols = (n - q * NR).min(NR);
+            if cols < NR {
+                scratch.fill(0.0);
+            }
+            pack_panel(&self.deltas, segs, g.stride.1, padded, scratch);
+            for p in 0..g.c_out.div_ceil(MR) {
+                let rows = (g.c_out - p * MR).min(MR);
+                let a = self.a.as_ptr().add(p * k * MR) as *const f32;
+                let bias = self.bias.as_ptr().add(p * MR) as *const f32;
+                let c = out.add(p * MR * n + q * NR);
+                kernel(k, a, (1, MR), scratch.as_ptr(), bias, c, n, rows, cols);
+            }
+        }
+    }
+
+    /// Single-threaded run over every panel (`out.len() == c_out · n`).
+    pub fn run(&self, x: &[f32], out: &mut [f32], padded: &mut Vec<f32>, scratch: &mut Vec<f32>) {
+        assert!(supported(), "PackedConv::run needs AVX-512F");
+        assert_eq!(x.len(), self.geo.c_in * self.geo.h * self.geo.w);
+        assert_eq!(out.len(), self.geo.c_out * self.geo.n());
+        padded.resize(self.padded_len(), 0.0);
+        scratch.resize(self.scratch_len(), 0.0);
+        self.pad_input(x, padded);
+        // SAFETY: `out` is exclusively borrowed and has c_out·n floats; AVX-512F checked.
+        unsafe { self.run_panels(padded, 0..self.n_panels(), scratch, out.as_mut_ptr()) }
+    }
+
+    /// Panels for thread `t` of `threads`: contiguous, as even as whole panels allow.
+    pub fn panels_of(&self, t: usize, threads: usize) -> std::ops::Range<usize> {
+        let n = self.n_panels();
+        (n * t / threads)..(n * (t + 1) / threads)
+    }
+}
+
+/// `out[m, n] = Σ_k x[m, k] · w[k, n]` for a constant `w` (a linear layer's weights):
+/// `w` packed once in [`NR`]-column panels; `x` is read in place, [`MR`] rows at a time.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct PackedLinear {
+    pub m: usize,
+    pub k: usize,
+    pub n: usize,
+    /// `n_panels × k × NR` as bits, columns past `n` zero.
+    b: Vec<u32>,
+}
+
+impl PackedLinear {
+    /// `w` row-major `k × n`.
+    pub fn new(m: usize, k: usize, n: usize, w: &[f32]) -> Result<PackedLinear, String> {
+        if w.len() != k * n {
+            return Err(format!(
+                "weights have {} values, {k}×{n} needs {}",
+                w.len(),
+                k * n
+            ));
+        }
+        if m == 0 || k == 0 || n == 0 {
+            return Err("empty product".into());
+        }
+        let mut b = vec![0u32; n.div_ceil(NR) * k * NR];
+        for kk in 0..k {
+            for j in 0..n {
+                b[((j / NR) * k + kk) * NR + j % NR] = w[kk * n + j].to_bits();
+            }
+        }
+        Ok(PackedLinear { m, k, n, b })
+    }
+
+    pub fn m_panels(&self) -> usize {
+        self.m.div_ceil(MR)
+    }
+
+    pub fn macs(&self) -> usize {
+        self.m * self.k * self.n
+    }
+
+    /// Row panels `panels` of `out` (`m × n`, row-major) from `x` (`m × k`, row-major).
+    ///
+    /// # Safety
+    /// `x` must hold `m · k` floats, `out` point at `m · n` writable floats no other thread
+    /// writes in these panels' rows, and [`supported`] must be true.
+    pub unsafe fn run_panels(&self, x: &[f32], panels: std::ops::Range<usize>, out: *mut f32) {
+        debug_assert_eq!(x.len(), self.m * self.k);
+        static ZERO_BIAS: [f32; MR] = [0.0; MR];
+        for p in panels {
+            let rows = (self.m - p * MR).min(MR);
+            let a = x.as_ptr().add(p * MR * self.k);
+            for q in 0..self.n.div_ceil(NR) {
+                let cols = (self.n - q * NR).min(NR);
+                let b = self.b.as_ptr().add(q * self.k * NR) as *const f32;
+                kernel(
+                    self.k,
+                    a,
+                    (self.k, 1),
+                    b,
+                    ZERO_BIAS.as_ptr(),
+                    out.add(p * MR * self.n + q * NR),
+                    self.n,
+                    rows,
+                    cols,
+                );
+            }
+        }
+    }
+
+    /// Single-threaded run (`out.len() == m · n`).
+    pub fn run(&self, x: &[f32], out: &mut [f32]) {
+        assert!(supported(), "PackedLinear::run needs AVX-512F");
+        assert_eq!(x.len(), self.m * self.k);
+        assert_eq!(out.len(), self.m * self.n);
+        // SAFETY: sizes checked, `out` exclusively borrowed, AVX-512F checked.
+        unsafe { self.run_panels(x, 0..self.m_panels(), out.as_mut_ptr()) }
+    }
+
+    /// Row panels for thread `t` of `threads`.
+    pub fn panels_of(&self, t: usize, threads: usize) -> std::ops::Range<usize> {
+        let n = self.m_panels();
+        (n * t / threads)..(n * (t + 1) / threads)
+    }
+}
+
+/// Gathers one panel's im2col columns: `scratch[k][dst..dst + len]` from the padded input
+/// at `src + deltas[k]` (stride `sw` along the row), with masked 16-lane copies.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn pack_panel(
+    deltas: &[u32],
+    segs: &[Segment],
+    sw: usize,
+    padded: &[f32],
+    scratch: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    let mask = |n: usize| -> __mmask16 {
+        if n >= 16 {
+            0xffff
+        } else {
+            ((1u32 << n) - 1) as u16
+        }
+    };
+    // Even lanes of two registers: the stride-2 gather.
+    let evens = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+    let base = padded.as_ptr();
+    let end = padded.len();
+    for (kk, &d) in deltas.iter().enumerate() {
+        let row = scratch.as_mut_ptr().add(kk * NR);
+        for s in segs {
+            let src = (s.src + d) as usize;
+            let (dst, len) = (s.dst as usize, s.len as usize);
+            debug_assert!(src + (len - 1) * sw < end);
+            let mut t = 0;
+            while t < len {
+                let n = (len - t).min(16);
+                let m = mask(n);
+                let at = src + t * sw;
+                let v = match sw {
+                    1 => _mm512_maskz_loadu_ps(m, base.add(at)),
+                    2 => {
+                        // Lanes 0..2n-1 of the 32 from `at`, never past the buffer's end.
+                        let avail = end - at;
+                        let lo = _mm512_maskz_loadu_ps(mask(avail), base.add(at));
+                        let hi = if avail > 16 {
+                            _mm512_maskz_loadu_ps(mask(avail - 16), base.add(at + 16))
+                        } else {
+                            _mm512_setzero_ps()
+                        };
+                        _mm512_permutex2var_ps(lo, evens, hi)
+                    }
+                    _ => {
+                        let mut lanes = [0f32; 16];
+                        for (i, l) in lanes.iter_mut().enumerate().take(n) {
+                            *l = *base.add(at + i * sw);
+                        }
+                        _mm512_loadu_ps(lanes.as_ptr())
+                    }
+                };
+                _mm512_mask_storeu_ps(row.add(dst + t), m, v);
+                t += n;
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn pack_panel(_: &[u32], _: &[Segment], _: usize, _: &[f32], _: &mut [f32]) {
+    unreachable!("PackedConv is only built where supported() is true")
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel(
+    k: usize,
+    a: *const f32,
+    (rs_a, cs_a): (usize, usize),
+    b: *const f32,
+    bias: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+) {
+    use std::arch::x86_64::*;
+    // Row r of the A tile at a + r·rs_a, its k-th value cs_a further per k; rows past
+    // `rows` read the last valid row (their results are never stored).
+    let ar: [*const f32; MR] = std::array::from_fn(|r| a.add(r.min(rows - 1) * rs_a));
+    let mut acc = [[_mm512_setzero_ps(); 2]; MR];
+    for kk in 0..k {
+        let b0 = _mm512_loadu_ps(b.add(kk * NR));
+        let b1 = _mm512_loadu_ps(b.add(kk * NR + 16));
+        for r in 0..MR {
+            let av = _mm512_set1_ps(*ar[r].add(kk * cs_a));
+            acc[r][0] = _mm512_fmadd_ps(av, b0, acc[r][0]);
+            acc[r][1] = _mm512_fmadd_ps(av, b1, acc[r][1]);
+        }
+    }
+    let m0: __mmask16 = if cols >= 16 {
+        0xffff
+    } else {
+        ((1u32 << cols) - 1) as u16
+    };
+    let m1: __mmask16 = if cols >= 32 {
+        0xffff
+    } else if cols > 16 {
+        ((1u32 << (cols - 16)) - 1) as u16
+    } else {
+        0
+    };
+    for (r, acc) in acc.iter().enumerate().take(rows) {
+        let bv = _mm512_set1_ps(*bias.add(r));
+        let row = c.add(r * ldc);
+        _mm512_mask_storeu_ps(row, m0, _mm512_add_ps(acc[0], bv));
+        _mm512_mask_storeu_ps(row.add(16), m1, _mm512_add_ps(acc[1], bv));
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel(
+    _: usize,
+    _: *const f32,
+    _: (usize, usize),
+    _: *const f32,
+    _: *const f32,
+    _: *mut f32,
+    _: usize,
+    _: usize,
+    _: usize,
+) {
+    unreachable!("PackedConv is only built where supported() is true")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn reference(g: &ConvGeometry, x: &[f32], w: &[f32], bias: &[f32]) -> Vec<f32> {
+        let mut out = vec![0f64; g.c_out * g.n()];
+        for m in 0..g.c_out {
+            for oy in 0..g.h_out {
+                for ox in 0..g.w_out {
+                    let mut s = bias.get(m).copied().unwrap_or(0.0) as f64;
+                    for ci in 0..g.c_in {
+                        for ky in 0..g.kh {
+                            for kx in 0..g.kw {
+                                let iy = (oy * g.stride.0 + ky * g.dilation.0) as isize
+                                    - g.pad_before.0 as isize;
+                                let ix = (ox * g.stride.1 + kx * g.dilation.1) as isize
+                                    - g.pad_before.1 as isize;
+                                if iy < 0 || ix < 0 || iy >= g.h as isize || ix >= g.w as isize {
+                                    continue;
+                                }
+                                let xv = x[(ci * g.h + iy as usize) * g.w + ix as usize] as f64;
+                                s += xv * w[((m * g.c_in + ci) * g.kh + ky) * g.kw + kx] as f64;
+                            }
+                        }
+                    }
+                    out[m * g.n() + oy * g.w_out + ox] = s;
+                }
+            }
+        }
+        out.into_iter().map(|v| v as f32).collect()
+    }
+
+    fn values(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed.wrapping_mul(0x9e3779b97f4a7c15) | 1;
+        (0..n)
+            .map(|_| {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    fn geo(
+        c_in: usize,
+        hw: usize,
+        c_out: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+    ) -> ConvGeometry {
+        let out = (hw + 2 * pad - k) / stride + 1;
+        ConvGeometry {
+            c_in,
+            h: hw,
+            w: hw,
+            c_out,
+            kh: k,
+            kw: k,
+            stride: (stride, stride),
+            dilation: (1, 1),
+            pad_before: (pad, pad),
+            h_out: out,
+            w_out: out,
+        }
+    }
+
+    fn check(g: ConvGeometry) {
+        let x = values(g.c_in * g.h * g.w, 1);
+        let w = values(g.c_out * g.k(), 2);
+        let bias = values(g.c_out, 3);
+        let want = reference(&g, &x, &w, &bias);
+        let conv = PackedConv::new(g.clone(), &w, &bias).unwrap();
+        let mut got = vec![f32::NAN; want.len()];
+        conv.run(&x, &mut got, &mut Vec::new(), &mut Vec::new());
+        let worst = want
+            .iter()
+            .zip(&got)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        let tol = 1e-5 * (g.k() as f32).sqrt();
+        assert!(worst <= tol, "{g:?}: max |diff| {worst} > {tol}");
+    }
+
+    #[test]
+    fn matches_a_direct_convolution_on_the_students_shapes_and_edges() {
+        if !supported() {
+            eprintln!("skipped: no AVX-512F on this CPU");
+            return;
+        }
+        check(geo(3, 32, 16, 7, 2, 3)); // stem-like: 7×7 stride 2
+        check(geo(16, 16, 16, 3, 1, 1)); // 3×3, one panel per 16-wide... two rows per panel
+        check(geo(16, 8, 24, 3, 1, 1)); // 8-wide rows: four segments per panel
+        check(geo(8, 9, 13, 3, 2, 1)); // odd sizes: partial m panel, partial n panel
+        check(geo(8, 8, 8, 1, 2, 0)); // 1×1 stride-2 downsample
+        check(geo(5, 7, 3, 3, 1, 0)); // no padding, c_out < MR
+        let mut g = geo(4, 11, 9, 3, 1, 2);
+        g.dilation = (2, 2);
+        g.h_out = 11;
+        g.w_out = 11;
+        check(g); // dilated
+    }
+
+    #[test]
+    fn linear_matches_a_direct_product_with_partial_panels() {
+        if !supported() {
+            eprintln!("skipped: no AVX-512F on this CPU");
+            return;
+        }
+        for (m, k, n) in [(257, 256, 256), (9, 33, 70), (1, 5, 1), (8, 64, 32)] {
+            let x = values(m * k, 5);
+            let w = values(k * n, 6);
+            let lin = PackedLinear::new(m, k, n, &w).unwrap();
+            let mut got = vec![f32::NAN; m * n];
+            lin.run(&x, &mut got);
+            for i in 0..m {
+                for j in 0..n {
+                    let want: f64 = (0..k)
+                        .map(|kk| x[i * k + kk] as f64 * w[kk * n + j] as f64)
+                        .sum();
+                    let d = (want as f32 - got[i * n + j]).abs();
+                    assert!(
+                        d <= 1e-5 * (k as f32).sqrt(),
+                        "({m},{k},{n}) at ({i},{j}): {want} vs {}",
+                        got[i * n + j]
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn thread_split_covers_every_panel_once() {
+        let conv = PackedConv::new(geo(2, 20, 2, 3, 1, 1), &values(36, 4), &[]).unwrap();
+        for threads in 1..5 {
+            let mut next = 0;
+            for t in 0..threads {
+                let r = conv.panels_of(t, threads);
+                assert_eq!(r.start, next);
+                next = r.end;
+            }
+            assert_eq!(next, conv.n_panels());
+        }
+    }
+
+    #[test]
+    fn refuses_a_kernel_of_the_wrong_size() {
+        let err = PackedConv::new(geo(2, 8, 4, 3, 1, 1), &[0.0; 10], &[]).unwrap_err();
+        assert!(err.contains("kernel has 10 values"), "{err}");
+    }
+}
