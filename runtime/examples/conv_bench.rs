@@ -102,13 +102,14 @@ fn main() {
         }
         println!();
     }
-    bench_linear(runs, threads);
+    for shape in [(257, 256, 256), (9, 256, 256), (9, 256, 1024), (9, 1024, 256)] {
+        bench_linear(runs, threads, shape);
+    }
 }
 
 /// The temporal model's cross-attention K/V projection: 257 memory tokens × 256 → 256.
-fn bench_linear(runs: usize, threads: usize) {
+fn bench_linear(runs: usize, threads: usize, (m, k, n): (usize, usize, usize)) {
     use monolift_runtime::backend::conv::PackedLinear;
-    let (m, k, n) = (257, 256, 256);
     let w: Vec<f32> = (0..k * n)
         .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
         .collect();
@@ -126,7 +127,7 @@ fn bench_linear(runs: usize, threads: usize) {
         let out = Out(y.as_mut_ptr());
         let out = &out;
         let t = Instant::now();
-        pool.run(&|th| unsafe { lin.run_panels(&x, lin.panels_of(th, threads), out.0) });
+        pool.run(&|th| unsafe { lin.run_tiles(&x, lin.tiles_of(th, threads), out.0) });
         let b = t.elapsed().as_secs_f64();
         if i >= 3 {
             t1.push(a);
@@ -139,7 +140,7 @@ fn bench_linear(runs: usize, threads: usize) {
     let gf = |t: f64| 2.0 * lin.macs() as f64 / t / 1e9;
     println!(
         "{:<14} m={m:<4} k={k:<5} n={n:<5} 1 thread {:7.3} ms {:6.1} GFLOP/s | {threads} threads {:7.3} ms {:6.1} GFLOP/s ({:.2}x)",
-        "linear K/V",
+        "linear",
         m1 * 1e3,
         gf(m1),
         mn * 1e3,

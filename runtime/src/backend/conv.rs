@@ -23,6 +23,8 @@
 pub const MR: usize = 8;
 /// Output positions per kernel tile (two zmm registers).
 pub const NR: usize = 32;
+/// Rows of the wider tile for products of at most this many rows (24 accumulators).
+pub const MR_FEW: usize = 12;
 
 /// Shape of one 2-D convolution (group 1, NCHW, batch 1).
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
@@ -236,7 +238,7 @@ impl PackedConv {
                 let a = self.a.as_ptr().add(p * k * MR) as *const f32;
                 let bias = self.bias.as_ptr().add(p * MR) as *const f32;
                 let c = out.add(p * MR * n + q * NR);
-                kernel(k, a, (1, MR), scratch.as_ptr(), bias, c, n, rows, cols);
+                kernel::<MR>(k, a, (1, MR), scratch.as_ptr(), bias, c, n, rows, cols);
             }
         }
     }
@@ -267,6 +269,9 @@ pub struct PackedLinear {
     pub m: usize,
     pub k: usize,
     pub n: usize,
+    /// Rows per kernel tile: [`MR`], or [`MR_FEW`] when all of `m` fits one such tile (the
+    /// few-token products, memory-bound, then read the weights once instead of twice).
+    tile: usize,
     /// `n_panels × k × NR` as bits, columns past `n` zero.
     b: Vec<u32>,
 }
@@ -290,42 +295,45 @@ impl PackedLinear {
                 b[((j / NR) * k + kk) * NR + j % NR] = w[kk * n + j].to_bits();
             }
         }
-        Ok(PackedLinear { m, k, n, b })
+        let tile = if m <= MR_FEW { MR_FEW } else { MR };
+        Ok(PackedLinear { m, k, n, tile, b })
     }
 
     pub fn m_panels(&self) -> usize {
-        self.m.div_ceil(MR)
+        self.m.div_ceil(self.tile)
+    }
+
+    /// Column panels of [`NR`].
+    pub fn n_panels(&self) -> usize {
+        self.n.div_ceil(NR)
     }
 
     pub fn macs(&self) -> usize {
         self.m * self.k * self.n
     }
 
-    /// Row panels `panels` of `out` (`m × n`, row-major) from `x` (`m × k`, row-major).
+    /// Tiles `tiles` of `out` (`m × n`, row-major) from `x` (`m × k`, row-major); tile `u`
+    /// is row panel `u / n_panels`, column panel `u % n_panels`.
     ///
     /// # Safety
     /// `x` must hold `m · k` floats, `out` point at `m · n` writable floats no other thread
-    /// writes in these panels' rows, and [`supported`] must be true.
-    pub unsafe fn run_panels(&self, x: &[f32], panels: std::ops::Range<usize>, out: *mut f32) {
+    /// writes in these tiles, and [`supported`] must be true.
+    pub unsafe fn run_tiles(&self, x: &[f32], tiles: std::ops::Range<usize>, out: *mut f32) {
         debug_assert_eq!(x.len(), self.m * self.k);
-        static ZERO_BIAS: [f32; MR] = [0.0; MR];
-        for p in panels {
-            let rows = (self.m - p * MR).min(MR);
-            let a = x.as_ptr().add(p * MR * self.k);
-            for q in 0..self.n.div_ceil(NR) {
-                let cols = (self.n - q * NR).min(NR);
-                let b = self.b.as_ptr().add(q * self.k * NR) as *const f32;
-                kernel(
-                    self.k,
-                    a,
-                    (self.k, 1),
-                    b,
-                    ZERO_BIAS.as_ptr(),
-                    out.add(p * MR * self.n + q * NR),
-                    self.n,
-                    rows,
-                    cols,
-                );
+        static ZERO_BIAS: [f32; MR_FEW] = [0.0; MR_FEW];
+        let (t, np) = (self.tile, self.n_panels());
+        for u in tiles {
+            let (p, q) = (u / np, u % np);
+            let rows = (self.m - p * t).min(t);
+            let a = x.as_ptr().add(p * t * self.k);
+            let cols = (self.n - q * NR).min(NR);
+            let b = self.b.as_ptr().add(q * self.k * NR) as *const f32;
+            let c = out.add(p * t * self.n + q * NR);
+            let (ab, z) = ((self.k, 1), ZERO_BIAS.as_ptr());
+            if t == MR_FEW {
+                kernel::<MR_FEW>(self.k, a, ab, b, z, c, self.n, rows, cols);
+            } else {
+                kernel::<MR>(self.k, a, ab, b, z, c, self.n, rows, cols);
             }
         }
     }
@@ -336,12 +344,13 @@ impl PackedLinear {
         assert_eq!(x.len(), self.m * self.k);
         assert_eq!(out.len(), self.m * self.n);
         // SAFETY: sizes checked, `out` exclusively borrowed, AVX-512F checked.
-        unsafe { self.run_panels(x, 0..self.m_panels(), out.as_mut_ptr()) }
+        unsafe { self.run_tiles(x, 0..self.m_panels() * self.n_panels(), out.as_mut_ptr()) }
     }
 
-    /// Row panels for thread `t` of `threads`.
-    pub fn panels_of(&self, t: usize, threads: usize) -> std::ops::Range<usize> {
-        let n = self.m_panels();
+    /// Tiles for thread `t` of `threads`: contiguous runs, row panel by row panel, so a
+    /// tall product splits its rows and a few-row one its columns (half the weights each).
+    pub fn tiles_of(&self, t: usize, threads: usize) -> std::ops::Range<usize> {
+        let n = self.m_panels() * self.n_panels();
         (n * t / threads)..(n * (t + 1) / threads)
     }
 }
@@ -416,7 +425,7 @@ unsafe fn pack_panel(_: &[u32], _: &[Segment], _: usize, _: &[f32], _: &mut [f32
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn kernel(
+unsafe fn kernel<const R: usize>(
     k: usize,
     a: *const f32,
     (rs_a, cs_a): (usize, usize),
@@ -430,12 +439,14 @@ unsafe fn kernel(
     use std::arch::x86_64::*;
     // Row r of the A tile at a + r·rs_a, its k-th value cs_a further per k; rows past
     // `rows` read the last valid row (their results are never stored).
-    let ar: [*const f32; MR] = std::array::from_fn(|r| a.add(r.min(rows - 1) * rs_a));
-    let mut acc = [[_mm512_setzero_ps(); 2]; MR];
+    let ar: [*const f32; R] = std::array::from_fn(|r| a.add(r.min(rows - 1) * rs_a));
+    let mut acc = [[_mm512_setzero_ps(); 2]; R];
     for kk in 0..k {
+        _mm_prefetch::<_MM_HINT_T0>(b.add(kk * NR + 16 * NR) as *const i8);
+        _mm_prefetch::<_MM_HINT_T0>(b.add(kk * NR + 16 * NR + 16) as *const i8);
         let b0 = _mm512_loadu_ps(b.add(kk * NR));
         let b1 = _mm512_loadu_ps(b.add(kk * NR + 16));
-        for r in 0..MR {
+        for r in 0..R {
             let av = _mm512_set1_ps(*ar[r].add(kk * cs_a));
             acc[r][0] = _mm512_fmadd_ps(av, b0, acc[r][0]);
             acc[r][1] = _mm512_fmadd_ps(av, b1, acc[r][1]);
@@ -463,7 +474,7 @@ unsafe fn kernel(
 
 #[cfg(not(target_arch = "x86_64"))]
 #[allow(clippy::too_many_arguments)]
-unsafe fn kernel(
+unsafe fn kernel<const R: usize>(
     _: usize,
     _: *const f32,
     _: (usize, usize),
@@ -593,6 +604,14 @@ mod tests {
             let lin = PackedLinear::new(m, k, n, &w).unwrap();
             let mut got = vec![f32::NAN; m * n];
             lin.run(&x, &mut got);
+            for threads in 2..4 {
+                let mut split = vec![f32::NAN; m * n];
+                for t in 0..threads {
+                    // SAFETY: sizes as run() checks; the tiles of different t are disjoint.
+                    unsafe { lin.run_tiles(&x, lin.tiles_of(t, threads), split.as_mut_ptr()) };
+                }
+                assert_eq!(split, got, "({m},{k},{n}) split over {threads}");
+            }
             for i in 0..m {
                 for j in 0..n {
                     let want: f64 = (0..k)

@@ -6,8 +6,8 @@
 //! tract folded into it (a preceding `Pad`, a following per-channel scale or bias), and
 //! they only take what they run exactly: f32, group 1, NCHW, two spatial
 //! axes, OIHW constant weights, a constant bias, concrete shapes; products `x · w` with a
-//! constant `w` of at least [`MIN_LINEAR_MACS`] multiply-adds (the temporal model's
-//! cross-attention K/V projections over the memory tokens). Anything else stays tract's.
+//! constant `w` (any rank, its contracted axes first) of at least [`MIN_LINEAR_MACS`]
+//! multiply-adds (all of the temporal model's projections). Anything else stays tract's.
 //! `MONOLIFT_TRACT_KERNELS=tract` keeps every op tract's own (for A/B runs), as does a CPU
 //! without AVX-512F.
 
@@ -301,8 +301,8 @@ impl EvalOp for PackedLinearOp {
         );
         let (threads, ptr) = (self.pool.threads(), &ptr);
         self.pool.run(&|t| {
-            // SAFETY: panels_of splits the row panels disjointly; the pass checked AVX-512F.
-            unsafe { lin.run_panels(x, lin.panels_of(t, threads), ptr.0) };
+            // SAFETY: tiles_of splits the tiles disjointly; the pass checked AVX-512F.
+            unsafe { lin.run_tiles(x, lin.tiles_of(t, threads), ptr.0) };
         });
         Ok(tvec!(out.into_tvalue()))
     }
@@ -324,9 +324,14 @@ impl TypedOp for PackedLinearOp {
     as_op!();
 }
 
-/// Products below this many multiply-adds stay tract's: the query-side projections of the
-/// temporal model (9 rows) would waste most of an [`super::conv::MR`]-row tile.
-const MIN_LINEAR_MACS: usize = 4 << 20;
+/// Products below this many multiply-adds stay tract's (the pool dispatch and the op's
+/// own output would outweigh them). Every constant-weight product of the student's
+/// temporal model is above it: the K/V projections over the 257 memory tokens (16.8M) and
+/// the few-token ones (9 rows: q/k/v/out 0.59M, feed-forward 2.4M). The few-token ones read
+/// each weight matrix once per step and are memory-bound; the kernel prefetches its
+/// weight panel ahead, and with it they beat tract's (temporal model 7.8–8.6 vs 8.7–12.4 ms
+/// on one thread, 7.4 vs 9.3 ms on two, alternated runs of tract_profile).
+const MIN_LINEAR_MACS: usize = 256 << 10;
 
 /// The op for an `EinSum` that is a plain `x · w` with `w` constant: every axis but m, k
 /// and n of size 1, `x`'s non-unit axes (m, k) and the output's (m, n), in that order.
@@ -352,42 +357,56 @@ fn linear_for(
     ) else {
         return Ok(None);
     };
-    if xf.datum_type != f32::datum_type() || w.datum_type() != f32::datum_type() || w.rank() != 2 {
+    if xf.datum_type != f32::datum_type() || w.datum_type() != f32::datum_type() {
         return Ok(None);
     }
-    let (mut k_ax, mut n_ax) = (None, None);
+    let ws = w.shape();
+    // Each non-unit axis is an m axis (x and output), a contracted k axis (x and w) or an
+    // n axis (w and output); axes of size 1 may sit anywhere in x or the output.
+    // (position in x, in w, in output) per kind.
+    let (mut ms, mut ks, mut ns) = (vec![], vec![], vec![]);
     for axis in op.axes.iter_all_axes() {
-        let (i0, i1, o) = (&axis.inputs[0], &axis.inputs[1], &axis.outputs[0]);
-        match (i0.len(), i1.as_slice(), o.len()) {
-            (1, [0], 0) => k_ax = Some(i0[0]),
-            (0, [1], 1) => n_ax = Some(o[0]),
-            (_, [], _) => {}
+        let (i0, i1, o) = (axis.inputs[0].as_slice(), axis.inputs[1].as_slice(), axis.outputs[0].as_slice());
+        let dim = i0.first().map(|&p| xs[p]).or(i1.first().map(|&p| ws[p])).or(o.first().map(|&p| os[p]));
+        match (i0, i1, o) {
+            (&[x], &[], &[y]) => ms.push((x, y)),
+            (&[x], &[v], &[]) => ks.push((x, v)),
+            (&[], &[v], &[y]) => ns.push((v, y)),
+            (_, &[], _) if dim == Some(1) && i0.len() <= 1 && o.len() <= 1 => {}
             _ => return Ok(None),
         }
     }
-    let (Some(k_at), Some(n_at)) = (k_ax, n_ax) else {
-        return Ok(None);
+    let dims = |shape: &[usize], at: &mut dyn Iterator<Item = usize>| at.map(|p| shape[p]).product::<usize>();
+    let (m, k, n) = (
+        dims(xs, &mut ms.iter().map(|a| a.0)),
+        dims(xs, &mut ks.iter().map(|a| a.0)),
+        dims(ws, &mut ns.iter().map(|a| a.0)),
+    );
+    // In memory x must be m × k, w k × n and the output m × n. Only non-unit axes count:
+    // sorted by their place in the first tensor, their places in the second must rise too
+    // (the same order), and every axis of the first group must precede every one of the
+    // second in the tensor holding both.
+    let big = |pairs: &[(usize, usize)], shape: &[usize]| -> Vec<(usize, usize)> {
+        let mut v: Vec<(usize, usize)> = pairs.iter().copied().filter(|a| shape[a.0] != 1).collect();
+        v.sort();
+        v
     };
-    let non_unit = |shape: &[usize]| {
-        shape
-            .iter()
-            .enumerate()
-            .filter(|(_, d)| **d != 1)
-            .map(|(i, _)| i)
-            .collect::<Vec<_>>()
+    let rising = |v: &[(usize, usize)]| v.windows(2).all(|p| p[0].1 < p[1].1);
+    let before = |a: &[usize], b: &[usize]| match (a.iter().max(), b.iter().min()) {
+        (Some(x), Some(y)) => x < y,
+        _ => true,
     };
-    let (k, n) = (w.shape()[0], w.shape()[1]);
-    let m = xs.iter().product::<usize>() / k.max(1);
-    // x is m × k in memory: k its last axis, every non-unit axis before it is m's.
-    let xn = non_unit(xs);
-    if xs[k_at] != k || k_at != xs.len() - 1 || xn.len() > 2 || (xn.len() == 2 && xn[1] != k_at) {
-        return Ok(None);
-    }
-    let on = non_unit(os);
-    if os[n_at] != n
-        || n_at != os.len() - 1
-        || os.iter().product::<usize>() != m * n
-        || (on.len() == 2 && on[1] != n_at)
+    let (bm, bk, bn) = (big(&ms, xs), big(&ks, xs), big(&ns, ws));
+    let firsts = |v: &[(usize, usize)]| v.iter().map(|a| a.0).collect::<Vec<_>>();
+    let seconds = |v: &[(usize, usize)]| v.iter().map(|a| a.1).collect::<Vec<_>>();
+    if ks.is_empty()
+        || ns.is_empty()
+        || !rising(&bm)
+        || !rising(&bk)
+        || !rising(&bn)
+        || !before(&firsts(&bm), &firsts(&bk))
+        || !before(&seconds(&bk), &firsts(&bn))
+        || !before(&seconds(&bm), &seconds(&bn))
     {
         return Ok(None);
     }
@@ -597,15 +616,11 @@ mod tests {
         assert_eq!(replace_convolutions(&mut m, 1).unwrap(), 0);
     }
 
-    fn linear_model(x_shape: &[usize], expr: &str, w_shape: [usize; 2]) -> TypedModel {
+    fn linear_model(x_shape: &[usize], expr: &str, w_shape: &[usize]) -> TypedModel {
         let mut m = TypedModel::default();
         let x = m.add_source("x", f32::fact(x_shape)).unwrap();
-        let w = m
-            .add_const(
-                "w",
-                TTensor::from_shape(&w_shape, &values(w_shape[0] * w_shape[1], 3)).unwrap(),
-            )
-            .unwrap();
+        let w = TTensor::from_shape(w_shape, &values(w_shape.iter().product(), 3)).unwrap();
+        let w = m.add_const("w", w).unwrap();
         let op = EinSum::new(expr.parse().unwrap(), f32::datum_type());
         let y = m.wire_node("mm", op, &[x, w]).unwrap();
         m.select_output_outlets(&y).unwrap();
@@ -618,29 +633,31 @@ mod tests {
             eprintln!("skipped: no AVX-512F on this CPU");
             return;
         }
-        // The temporal model's K/V projection, and the same product without the unit axis.
-        for (xs, expr) in [
-            (vec![1, 257, 256], "amk,kn->mn"),
-            (vec![257, 256], "mk,kn->amn"),
-        ] {
-            let input = TTensor::from_shape(&xs, &values(xs.iter().product(), 4)).unwrap();
+        // The temporal model's K/V projection, the same without the unit axis, a few-token
+        // projection, and the attention output projection (heads × head size contracted
+        // against a 3-D weight).
+        let cases: [(&[usize], &str, &[usize]); 4] = [
+            (&[1, 257, 256], "amk,kn->mn", &[256, 256]),
+            (&[257, 256], "mk,kn->amn", &[256, 256]),
+            (&[1, 9, 256], "amk,kn->mn", &[256, 1024]),
+            (&[9, 8, 32], "mbk,bkn->amn", &[8, 32, 256]),
+        ];
+        for (xs, expr, ws) in cases {
+            let input = TTensor::from_shape(xs, &values(xs.iter().product(), 4)).unwrap();
             for threads in [1, 2] {
-                let (n, diff) =
-                    ours_vs_tract(linear_model(&xs, expr, [256, 256]), input.clone(), threads);
+                let (n, diff) = ours_vs_tract(linear_model(xs, expr, ws), input.clone(), threads);
                 assert_eq!(n, 1, "{expr}: not replaced");
-                assert!(
-                    diff < 1e-4,
-                    "{expr} with {threads} thread(s): max |diff| {diff}"
-                );
+                assert!(diff < 1e-4, "{expr} with {threads} thread(s): max |diff| {diff}");
             }
         }
-        // Too small to be worth it (the 9-query projections): left to tract.
-        let mut m = linear_model(&[1, 9, 256], "amk,kn->mn", [256, 256])
-            .into_decluttered()
-            .unwrap();
+        // Too small to be worth a dispatch: left to tract.
+        let mut m = linear_model(&[1, 4, 64], "amk,kn->mn", &[64, 64]).into_decluttered().unwrap();
+        assert_eq!(replace_linears(&mut m, 1).unwrap(), 0);
+        // The contracted axes of x in another order than w's: not a plain x · w.
+        let mut m = linear_model(&[9, 8, 32], "mbk,kbn->mn", &[32, 8, 1024]).into_decluttered().unwrap();
         assert_eq!(replace_linears(&mut m, 1).unwrap(), 0);
         // A transposed weight (`nk`) is not `x · w`: left to tract.
-        let mut m = linear_model(&[257, 256], "mk,nk->mn", [256, 256])
+        let mut m = linear_model(&[257, 256], "mk,nk->mn", &[256, 256])
             .into_decluttered()
             .unwrap();
         assert_eq!(replace_linears(&mut m, 1).unwrap(), 0);
