@@ -62,6 +62,8 @@ impl TractBackend {
         if packed {
             super::tract_packed::replace_convolutions(&mut typed, opts.threads).map_err(err)?;
             super::tract_packed::replace_linears(&mut typed, opts.threads).map_err(err)?;
+            super::tract_packed::replace_mean_var(&mut typed, opts.threads).map_err(err)?;
+            super::tract_packed::replace_max_pools(&mut typed, opts.threads).map_err(err)?;
         }
         typed.optimize().map_err(err)?;
         let mut run_opts = RunOptions::default();

@@ -7,7 +7,10 @@
 //! they only take what they run exactly: f32, group 1, NCHW, two spatial
 //! axes, OIHW constant weights, a constant bias, concrete shapes; products `x · w` with a
 //! constant `w` (any rank, its contracted axes first) of at least [`MIN_LINEAR_MACS`]
-//! multiply-adds (all of the temporal model's projections). Anything else stays tract's.
+//! multiply-adds (all of the temporal model's projections). Two more passes take the
+//! serial work left around the convolutions: GroupNorm's statistics (`ReduceMean`, the
+//! centred copy, the mean of squares) become one two-pass [`MeanVarOp`], and max pooling
+//! a [`MaxPoolOp`]; both split over the pool too. Anything else stays tract's.
 //! `MONOLIFT_TRACT_KERNELS=tract` keeps every op tract's own (for A/B runs), as does a CPU
 //! without AVX-512F.
 
@@ -440,6 +443,317 @@ pub fn replace_linears(model: &mut TypedModel, threads: usize) -> TractResult<us
     Ok(replaced)
 }
 
+/// `mean` and `var` over the last axis of a `rows × len` tensor: what GroupNorm's
+/// `ReduceMean → Sub → ReduceMean(square)` computes, in two read-only passes where tract
+/// makes three and a full-size centred copy. Two-pass like tract's (centred squares, not
+/// E[x²] − E[x]²), summed in 16 lanes; rows split over the pool.
+#[derive(Debug, Clone)]
+pub struct MeanVarOp {
+    shape: TVec<usize>,
+    pool: Arc<SpinPool>,
+}
+
+impl PartialEq for MeanVarOp {
+    fn eq(&self, other: &Self) -> bool {
+        self.shape == other.shape
+    }
+}
+impl Eq for MeanVarOp {}
+
+impl Op for MeanVarOp {
+    fn name(&self) -> StaticName {
+        "MonoLiftMeanVar".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!("over the last axis of {:?}", self.shape)])
+    }
+
+    op_as_typed_op!();
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn mean_var_row(x: &[f32]) -> (f32, f32) {
+    let mut lanes = [0f32; 16];
+    let chunks = x.chunks_exact(16);
+    let tail: f32 = chunks.remainder().iter().sum();
+    for c in chunks {
+        for (l, v) in lanes.iter_mut().zip(c) {
+            *l += v;
+        }
+    }
+    let mean = (lanes.iter().sum::<f32>() + tail) / x.len() as f32;
+    let mut lanes = [0f32; 16];
+    let chunks = x.chunks_exact(16);
+    let tail: f32 = chunks.remainder().iter().map(|v| (v - mean) * (v - mean)).sum();
+    for c in chunks {
+        for (l, v) in lanes.iter_mut().zip(c) {
+            *l += (v - mean) * (v - mean);
+        }
+    }
+    (mean, (lanes.iter().sum::<f32>() + tail) / x.len() as f32)
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn mean_var_row(_: &[f32]) -> (f32, f32) {
+    unreachable!("the passes run only where supported() is true")
+}
+
+impl EvalOp for MeanVarOp {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let x = inputs[0].try_as_plain_ram()?.as_slice::<f32>()?;
+        let len = *self.shape.last().unwrap_or(&1);
+        ensure!(len > 0 && x.len() % len == 0, "MonoLiftMeanVar: input of {} values", x.len());
+        let rows = x.len() / len;
+        let mut stat_shape = self.shape.clone();
+        *stat_shape.last_mut().unwrap() = 1;
+        // SAFETY: every row's mean and variance is written below.
+        let (mut mean, mut var) = unsafe {
+            (TTensor::uninitialized::<f32>(&stat_shape)?, TTensor::uninitialized::<f32>(&stat_shape)?)
+        };
+        let pm = OutPtr(mean.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr());
+        let pv = OutPtr(var.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr());
+        let (threads, pm, pv) = (self.pool.threads(), &pm, &pv);
+        self.pool.run(&|t| {
+            for r in (rows * t / threads)..(rows * (t + 1) / threads) {
+                // SAFETY: the pass runs only with AVX-512F; row r is this thread's alone.
+                unsafe {
+                    let (m, v) = mean_var_row(&x[r * len..(r + 1) * len]);
+                    *pm.0.add(r) = m;
+                    *pv.0.add(r) = v;
+                }
+            }
+        });
+        Ok(tvec!(mean.into_tvalue(), var.into_tvalue()))
+    }
+}
+
+impl TypedOp for MeanVarOp {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        ensure!(inputs.len() == 1 && inputs[0].datum_type == f32::datum_type());
+        let mut shape = self.shape.clone();
+        *shape.last_mut().unwrap() = 1;
+        Ok(tvec!(f32::fact(&*shape), f32::fact(&*shape)))
+    }
+
+    as_op!();
+}
+
+/// Replaces each `m = ReduceMean(x); v = ReduceMeanOfSquares(x − m)` over the last axis of
+/// a concrete f32 tensor, where the centred `x − m` feeds nothing else, by one
+/// [`MeanVarOp`]; returns how many.
+pub fn replace_mean_var(model: &mut TypedModel, threads: usize) -> TractResult<usize> {
+    use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
+    let last_axis_reduce = |node: &TypedNode, reducer: Reducer, model: &TypedModel| -> Option<TVec<usize>> {
+        let r = node.op_as::<Reduce>()?;
+        let fact = model.outlet_fact(node.inputs[0]).ok()?;
+        let shape = fact.shape.as_concrete()?;
+        (r.reducer == reducer && fact.datum_type == f32::datum_type() && r.axes.as_slice() == [shape.len() - 1])
+            .then(|| shape.into())
+    };
+    let mut replaced = 0;
+    for id in model.eval_order()? {
+        let mean = &model.nodes[id];
+        let Some(shape) = last_axis_reduce(mean, Reducer::Mean, model) else { continue };
+        let x = mean.inputs[0];
+        // The Sub(x, mean) whose only consumer is the mean of squares.
+        let found = model.outlet_successors(OutletId::new(id, 0)).iter().find_map(|s| {
+            let sub = &model.nodes[s.node];
+            let ok = sub.op.name() == "Sub" && sub.inputs.as_slice() == [x, OutletId::new(id, 0)];
+            let succ = model.outlet_successors(OutletId::new(sub.id, 0));
+            (ok && succ.len() == 1).then(|| succ[0].node)
+        });
+        let Some(sq) = found else { continue };
+        if last_axis_reduce(&model.nodes[sq], Reducer::MeanOfSquares, model).as_ref() != Some(&shape) {
+            continue;
+        }
+        let mut patch = TypedModelPatch::default();
+        let tap = patch.tap_model(model, x)?;
+        let op = MeanVarOp { shape, pool: shared_pool(threads) };
+        let outs = patch.wire_node(format!("{}.mean_var", mean.name), op, &[tap])?;
+        patch.shunt_outside(model, OutletId::new(id, 0), outs[0])?;
+        patch.shunt_outside(model, OutletId::new(sq, 0), outs[1])?;
+        patch.apply(model)?;
+        replaced += 1;
+    }
+    REPLACED.fetch_add(replaced, Ordering::Relaxed);
+    Ok(replaced)
+}
+
+/// 2-D max pooling over NCHW f32 (padding never wins: padded taps are skipped), planes
+/// split over the pool. tract's took 0.5–0.8 ms for the stem's 3×3/2 pooling of
+/// 64 × 64 × 64 here.
+#[derive(Debug, Clone)]
+pub struct MaxPoolOp {
+    /// n, c, h, w of the input; h_out, w_out.
+    input: [usize; 4],
+    out_hw: [usize; 2],
+    kernel: [usize; 2],
+    stride: [usize; 2],
+    pad_before: [usize; 2],
+    /// Input rows / columns `[start, end)` each output row / column covers (padding cut).
+    row_spans: Vec<(u32, u32)>,
+    col_spans: Vec<(u32, u32)>,
+    pool: Arc<SpinPool>,
+}
+
+impl PartialEq for MaxPoolOp {
+    fn eq(&self, o: &Self) -> bool {
+        (self.input, self.out_hw, self.kernel, self.stride, self.pad_before)
+            == (o.input, o.out_hw, o.kernel, o.stride, o.pad_before)
+    }
+}
+impl Eq for MaxPoolOp {}
+
+impl Op for MaxPoolOp {
+    fn name(&self) -> StaticName {
+        "MonoLiftMaxPool".into()
+    }
+
+    fn info(&self) -> TractResult<Vec<String>> {
+        Ok(vec![format!(
+            "{:?} kernel {:?} stride {:?} pad {:?} → {:?}",
+            self.input, self.kernel, self.stride, self.pad_before, self.out_hw
+        )])
+    }
+
+    op_as_typed_op!();
+}
+
+/// `max` that keeps a NaN (as tract's and onnxruntime's pooling do), so a NaN upstream
+/// still reaches the runtime's non-finite check.
+#[inline(always)]
+fn nan_max(a: f32, b: f32) -> f32 {
+    if b > a || b.is_nan() {
+        b
+    } else {
+        a
+    }
+}
+
+impl MaxPoolOp {
+    /// One input plane (`h × w`) into one output plane: the maximum along each input row
+    /// for every output column into `rows` (`h × w_out`), then down the kernel's rows.
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
+    fn plane(&self, x: &[f32], out: &mut [f32], rows: &mut [f32]) {
+        let [_, _, h, w] = self.input;
+        let wo = self.out_hw[1];
+        let kw = self.kernel[1];
+        for y in 0..h {
+            let src = &x[y * w..(y + 1) * w];
+            let dst = &mut rows[y * wo..(y + 1) * wo];
+            for (d, &(x0, x1)) in dst.iter_mut().zip(&self.col_spans) {
+                let (x0, x1) = (x0 as usize, x1 as usize);
+                *d = if kw == 3 && x1 - x0 == 3 {
+                    // The stem's 3-wide window, away from the border.
+                    nan_max(nan_max(src[x0], src[x0 + 1]), src[x0 + 2])
+                } else {
+                    src[x0..x1].iter().fold(f32::NEG_INFINITY, |m, &v| nan_max(m, v))
+                };
+            }
+        }
+        for (oy, &(y0, y1)) in self.row_spans.iter().enumerate() {
+            let (y0, y1) = (y0 as usize, y1 as usize);
+            let o = &mut out[oy * wo..(oy + 1) * wo];
+            o.fill(f32::NEG_INFINITY);
+            for y in y0..y1 {
+                for (a, &b) in o.iter_mut().zip(&rows[y * wo..(y + 1) * wo]) {
+                    *a = nan_max(*a, b);
+                }
+            }
+        }
+    }
+}
+
+impl EvalOp for MaxPoolOp {
+    op_out_of_plan!();
+
+    fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
+        let x = inputs[0].try_as_plain_ram()?.as_slice::<f32>()?;
+        let [n, c, h, w] = self.input;
+        let [ho, wo] = self.out_hw;
+        ensure!(x.len() == n * c * h * w, "MonoLiftMaxPool: input of {} values", x.len());
+        let planes = n * c;
+        // SAFETY: every plane is written below.
+        let mut out = unsafe { TTensor::uninitialized::<f32>(&[n, c, ho, wo])? };
+        let ptr = OutPtr(out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr());
+        let (threads, ptr) = (self.pool.threads(), &ptr);
+        self.pool.run(&|t| {
+            let mut rows = vec![0f32; h * wo];
+            for p in (planes * t / threads)..(planes * (t + 1) / threads) {
+                // SAFETY: plane p of the output is this thread's alone.
+                let o = unsafe { std::slice::from_raw_parts_mut(ptr.0.add(p * ho * wo), ho * wo) };
+                // SAFETY: the passes run only where AVX-512F is present.
+                unsafe { self.plane(&x[p * h * w..(p + 1) * h * w], o, &mut rows) };
+            }
+        });
+        Ok(tvec!(out.into_tvalue()))
+    }
+}
+
+impl TypedOp for MaxPoolOp {
+    fn output_facts(&self, inputs: &[&TypedFact]) -> TractResult<TVec<TypedFact>> {
+        ensure!(inputs.len() == 1 && inputs[0].datum_type == f32::datum_type());
+        let [n, c, _, _] = self.input;
+        Ok(tvec!(f32::fact([n, c, self.out_hw[0], self.out_hw[1]])))
+    }
+
+    as_op!();
+}
+
+/// Replaces every f32 NCHW 2-D max pooling without index output or dilation; returns how
+/// many.
+pub fn replace_max_pools(model: &mut TypedModel, threads: usize) -> TractResult<usize> {
+    use tract_onnx::tract_core::ops::cnn::MaxPool;
+    let mut replaced = 0;
+    for id in model.eval_order()? {
+        let node = &model.nodes[id];
+        let Some(mp) = node.op_as::<MaxPool>() else { continue };
+        let ps = &mp.pool_spec;
+        let fact = model.outlet_fact(node.inputs[0])?;
+        let Some(shape) = fact.shape.as_concrete() else { continue };
+        if mp.with_index_outputs.is_some()
+            || ps.data_format != DataFormat::NCHW
+            || ps.rank() != 2
+            || shape.len() != 4
+            || fact.datum_type != f32::datum_type()
+            || ps.dilation(0) != 1
+            || ps.dilation(1) != 1
+        {
+            continue;
+        }
+        let pads = ps.computed_padding(&shape[2..]);
+        let spans = |axis: usize| -> Vec<(u32, u32)> {
+            let len = shape[2 + axis] as isize;
+            (0..pads[axis].convoluted)
+                .map(|o| {
+                    let start = (o * ps.stride(axis)) as isize - pads[axis].pad_before as isize;
+                    let end = (start + ps.kernel_shape[axis] as isize).min(len);
+                    (start.clamp(0, len) as u32, end.max(start.clamp(0, len)) as u32)
+                })
+                .collect()
+        };
+        let op = MaxPoolOp {
+            row_spans: spans(0),
+            col_spans: spans(1),
+            input: [shape[0], shape[1], shape[2], shape[3]],
+            out_hw: [pads[0].convoluted, pads[1].convoluted],
+            kernel: [ps.kernel_shape[0], ps.kernel_shape[1]],
+            stride: [ps.stride(0), ps.stride(1)],
+            pad_before: [pads[0].pad_before, pads[1].pad_before],
+            pool: shared_pool(threads),
+        };
+        let patch = TypedModelPatch::replace_single_op(model, node, &node.inputs[..1], op)?;
+        patch.apply(model)?;
+        replaced += 1;
+    }
+    REPLACED.fetch_add(replaced, Ordering::Relaxed);
+    Ok(replaced)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -466,17 +780,16 @@ mod tests {
                 .unwrap()
                 .run(tvec!(input.clone().into_tvalue()))
                 .unwrap();
-            out[0]
-                .try_as_plain_ram()
-                .unwrap()
-                .as_slice::<f32>()
-                .unwrap()
-                .to_vec()
+            out.iter()
+                .flat_map(|o| o.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().to_vec())
+                .collect()
         };
         let want = run(model.clone().into_optimized().unwrap());
         let mut ours = model.into_decluttered().unwrap();
         let n = replace_convolutions(&mut ours, threads).unwrap()
-            + replace_linears(&mut ours, threads).unwrap();
+            + replace_linears(&mut ours, threads).unwrap()
+            + replace_mean_var(&mut ours, threads).unwrap()
+            + replace_max_pools(&mut ours, threads).unwrap();
         ours.optimize().unwrap();
         let got = run(ours);
         assert_eq!(want.len(), got.len());
@@ -661,5 +974,98 @@ mod tests {
             .into_decluttered()
             .unwrap();
         assert_eq!(replace_linears(&mut m, 1).unwrap(), 0);
+    }
+
+    #[test]
+    fn groupnorm_statistics_match_tracts_own() {
+        if !supported() {
+            eprintln!("skipped: no AVX-512F on this CPU");
+            return;
+        }
+        use tract_onnx::tract_core::ops::math::sub;
+        use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
+        // A GroupNorm's statistics: 8 groups of 64 channels × 5 × 7 (a 16-lane tail).
+        let shape = [1usize, 8, 64 * 35];
+        let mut m = TypedModel::default();
+        let x = m.add_source("x", f32::fact(shape)).unwrap();
+        let mean = m.wire_node("mean", Reduce::new(tvec![2], Reducer::Mean), &[x]).unwrap();
+        let centred = m.wire_node("centred", sub(), &[x, mean[0]]).unwrap();
+        let var = m.wire_node("var", Reduce::new(tvec![2], Reducer::MeanOfSquares), &centred).unwrap();
+        m.select_output_outlets(&[mean[0], var[0]]).unwrap();
+        // Offset values: a one-pass E[x²] − E[x]² would lose digits here, two passes do not.
+        let v: Vec<f32> = values(shape.iter().product(), 5).iter().map(|v| 100.0 + v).collect();
+        let input = TTensor::from_shape(&shape, &v).unwrap();
+        // Against a float64 reference (the two f32 summation orders differ by a few ulp of
+        // the sums, 2e-4 on a mean of 100 between ours and tract's).
+        let mut want = vec![];
+        let len = shape[2];
+        for row in v.chunks(len) {
+            let mean = row.iter().map(|&x| x as f64).sum::<f64>() / len as f64;
+            let var = row.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / len as f64;
+            want.push((mean, var));
+        }
+        for threads in [1, 2] {
+            let mut ours = m.clone().into_decluttered().unwrap();
+            assert_eq!(replace_mean_var(&mut ours, threads).unwrap(), 1);
+            let plan = ours.into_optimized().unwrap().into_runnable().unwrap();
+            let out = plan.run(tvec!(input.clone().into_tvalue())).unwrap();
+            let got: Vec<Vec<f32>> =
+                out.iter().map(|o| o.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().to_vec()).collect();
+            for (r, (mean, var)) in want.iter().enumerate() {
+                assert!((got[0][r] as f64 - mean).abs() <= 1e-6 * mean.abs(), "row {r} mean {} vs {mean}", got[0][r]);
+                assert!((got[1][r] as f64 - var).abs() <= 1e-4 * var, "row {r} var {} vs {var}", got[1][r]);
+            }
+        }
+        let (n, diff) = ours_vs_tract(m, input, 2);
+        assert_eq!(n, 1);
+        assert!(diff < 1e-3, "ours vs tract's: max |diff| {diff}");
+    }
+
+    fn max_pool_model(shape: [usize; 4], k: usize, s: usize, padding: PaddingSpec) -> TypedModel {
+        use tract_onnx::tract_core::ops::cnn::MaxPool;
+        let mut m = TypedModel::default();
+        let x = m.add_source("x", f32::fact(shape)).unwrap();
+        let spec = PoolSpec {
+            data_format: DataFormat::NCHW,
+            kernel_shape: tvec![k, k],
+            padding,
+            dilations: None,
+            strides: Some(tvec![s, s]),
+            input_channels: shape[1],
+            output_channels: shape[1],
+        };
+        let y = m.wire_node("pool", MaxPool { pool_spec: spec, with_index_outputs: None }, &[x]).unwrap();
+        m.select_output_outlets(&y).unwrap();
+        m
+    }
+
+    #[test]
+    fn max_pooling_matches_tracts_own_and_keeps_a_nan() {
+        if !supported() {
+            eprintln!("skipped: no AVX-512F on this CPU");
+            return;
+        }
+        let cases = [
+            ([1, 4, 16, 16], 3, 2, PaddingSpec::Explicit(tvec![1, 1], tvec![1, 1])),
+            ([2, 3, 9, 7], 3, 2, PaddingSpec::SameUpper),
+            ([1, 2, 8, 8], 2, 2, PaddingSpec::Valid),
+            ([1, 2, 7, 7], 3, 1, PaddingSpec::Explicit(tvec![0, 2], tvec![2, 0])),
+        ];
+        for (shape, k, s, pad) in cases {
+            let input = TTensor::from_shape(&shape, &values(shape.iter().product(), 6)).unwrap();
+            for threads in [1, 2] {
+                let (n, diff) = ours_vs_tract(max_pool_model(shape, k, s, pad.clone()), input.clone(), threads);
+                assert_eq!(n, 1, "{shape:?} {pad:?}: not replaced");
+                assert_eq!(diff, 0.0, "{shape:?} {k} {s} {pad:?} with {threads} thread(s)");
+            }
+        }
+        let mut m = max_pool_model([1, 1, 4, 4], 2, 2, PaddingSpec::Valid).into_decluttered().unwrap();
+        assert_eq!(replace_max_pools(&mut m, 1).unwrap(), 1);
+        let mut x = vec![0f32; 16];
+        x[5] = f32::NAN;
+        let plan = m.into_optimized().unwrap().into_runnable().unwrap();
+        let out = plan.run(tvec!(TTensor::from_shape(&[1, 1, 4, 4], &x).unwrap().into_tvalue())).unwrap();
+        let y = out[0].try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().to_vec();
+        assert!(y[0].is_nan() && y[1..].iter().all(|v| *v == 0.0), "{y:?}");
     }
 }
