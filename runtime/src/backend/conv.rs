@@ -238,7 +238,7 @@ impl PackedConv {
                 let a = self.a.as_ptr().add(p * k * MR) as *const f32;
                 let bias = self.bias.as_ptr().add(p * MR) as *const f32;
                 let c = out.add(p * MR * n + q * NR);
-                kernel::<MR>(k, a, (1, MR), scratch.as_ptr(), bias, c, n, rows, cols);
+                kernel::<MR>(k, a, (1, MR), scratch.as_ptr(), (bias, std::ptr::null()), c, n, rows, cols);
             }
         }
     }
@@ -274,6 +274,8 @@ pub struct PackedLinear {
     tile: usize,
     /// `n_panels × k × NR` as bits, columns past `n` zero.
     b: Vec<u32>,
+    /// Per-column bias (`n_panels × NR` as bits), added after the product.
+    bias: Option<Vec<u32>>,
 }
 
 impl PackedLinear {
@@ -296,7 +298,20 @@ impl PackedLinear {
             }
         }
         let tile = if m <= MR_FEW { MR_FEW } else { MR };
-        Ok(PackedLinear { m, k, n, tile, b })
+        Ok(PackedLinear { m, k, n, tile, b, bias: None })
+    }
+
+    /// Adds `bias[j]` to every row's column `j` (`bias.len() == n`).
+    pub fn with_bias(mut self, bias: &[f32]) -> Result<PackedLinear, String> {
+        if bias.len() != self.n {
+            return Err(format!("bias has {} values for {} columns", bias.len(), self.n));
+        }
+        let mut b = vec![0u32; self.n_panels() * NR];
+        for (d, v) in b.iter_mut().zip(bias) {
+            *d = v.to_bits();
+        }
+        self.bias = Some(b);
+        Ok(self)
     }
 
     pub fn m_panels(&self) -> usize {
@@ -329,7 +344,11 @@ impl PackedLinear {
             let cols = (self.n - q * NR).min(NR);
             let b = self.b.as_ptr().add(q * self.k * NR) as *const f32;
             let c = out.add(p * t * self.n + q * NR);
-            let (ab, z) = ((self.k, 1), ZERO_BIAS.as_ptr());
+            let col_bias = match &self.bias {
+                Some(b) => b.as_ptr().add(q * NR) as *const f32,
+                None => std::ptr::null(),
+            };
+            let (ab, z) = ((self.k, 1), (ZERO_BIAS.as_ptr(), col_bias));
             if t == MR_FEW {
                 kernel::<MR_FEW>(self.k, a, ab, b, z, c, self.n, rows, cols);
             } else {
@@ -430,7 +449,7 @@ unsafe fn kernel<const R: usize>(
     a: *const f32,
     (rs_a, cs_a): (usize, usize),
     b: *const f32,
-    bias: *const f32,
+    (bias, col_bias): (*const f32, *const f32),
     c: *mut f32,
     ldc: usize,
     rows: usize,
@@ -464,11 +483,17 @@ unsafe fn kernel<const R: usize>(
     } else {
         0
     };
+    // A per-column bias (a linear layer's), when there is one, after the per-row one.
+    let (cb0, cb1) = if col_bias.is_null() {
+        (_mm512_setzero_ps(), _mm512_setzero_ps())
+    } else {
+        (_mm512_maskz_loadu_ps(m0, col_bias), _mm512_maskz_loadu_ps(m1, col_bias.add(16)))
+    };
     for (r, acc) in acc.iter().enumerate().take(rows) {
         let bv = _mm512_set1_ps(*bias.add(r));
         let row = c.add(r * ldc);
-        _mm512_mask_storeu_ps(row, m0, _mm512_add_ps(acc[0], bv));
-        _mm512_mask_storeu_ps(row.add(16), m1, _mm512_add_ps(acc[1], bv));
+        _mm512_mask_storeu_ps(row, m0, _mm512_add_ps(_mm512_add_ps(acc[0], bv), cb0));
+        _mm512_mask_storeu_ps(row.add(16), m1, _mm512_add_ps(_mm512_add_ps(acc[1], bv), cb1));
     }
 }
 
@@ -479,7 +504,7 @@ unsafe fn kernel<const R: usize>(
     _: *const f32,
     _: (usize, usize),
     _: *const f32,
-    _: *const f32,
+    _: (*const f32, *const f32),
     _: *mut f32,
     _: usize,
     _: usize,
@@ -601,7 +626,8 @@ mod tests {
         for (m, k, n) in [(257, 256, 256), (9, 33, 70), (1, 5, 1), (8, 64, 32)] {
             let x = values(m * k, 5);
             let w = values(k * n, 6);
-            let lin = PackedLinear::new(m, k, n, &w).unwrap();
+            let bias = values(n, 7);
+            let lin = PackedLinear::new(m, k, n, &w).unwrap().with_bias(&bias).unwrap();
             let mut got = vec![f32::NAN; m * n];
             lin.run(&x, &mut got);
             for threads in 2..4 {
@@ -614,9 +640,8 @@ mod tests {
             }
             for i in 0..m {
                 for j in 0..n {
-                    let want: f64 = (0..k)
-                        .map(|kk| x[i * k + kk] as f64 * w[kk * n + j] as f64)
-                        .sum();
+                    let want: f64 = bias[j] as f64
+                        + (0..k).map(|kk| x[i * k + kk] as f64 * w[kk * n + j] as f64).sum::<f64>();
                     let d = (want as f32 - got[i * n + j]).abs();
                     assert!(
                         d <= 1e-5 * (k as f32).sqrt(),

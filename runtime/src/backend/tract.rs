@@ -64,6 +64,7 @@ impl TractBackend {
             super::tract_packed::replace_linears(&mut typed, opts.threads).map_err(err)?;
             super::tract_packed::replace_mean_var(&mut typed, opts.threads).map_err(err)?;
             super::tract_packed::replace_max_pools(&mut typed, opts.threads).map_err(err)?;
+            super::tract_packed::replace_softmaxes(&mut typed, opts.threads).map_err(err)?;
         }
         typed.optimize().map_err(err)?;
         let mut run_opts = RunOptions::default();
