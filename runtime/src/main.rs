@@ -57,7 +57,8 @@ enum Cmd {
 struct EngineArgs {
     #[arg(long, value_enum, default_value_t = BackendKind::Tract)]
     backend: BackendKind,
-    /// Intra-op threads for the backend (tract: multithreaded matrix products); the models of
+    /// Intra-op threads for the backend (tract on AVX-512: our convolution/product kernels
+    /// over a spinning pool; elsewhere tract's multithreaded matrix products); the models of
     /// a streaming policy share one pool of them.
     #[arg(long, default_value_t = 1)]
     threads: usize,
