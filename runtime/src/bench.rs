@@ -112,6 +112,7 @@ fn time_one(dir: &Path, art: &Artifact, frames: &[Frame], o: &BenchOptions, labe
     let instruction = art.manifest.instructions.keys().next().cloned().unwrap_or_default();
     let t0 = Instant::now();
     let mut policy = Policy::new(art, &instruction, o.backend, o.mode, &BackendOptions { threads: o.threads.max(1) }).map_err(perr)?;
+    crate::recycle::start();
     let load_s = t0.elapsed().as_secs_f64();
     eprintln!("bench: {label}: loaded in {load_s:.1} s; {} warm-up + {} timed steps", o.warmup, o.iters);
     let mut times = Vec::with_capacity(o.iters);

@@ -31,6 +31,7 @@ pub mod frame;
 pub mod manifest;
 pub mod npz;
 pub mod policy;
+pub mod recycle;
 pub mod sink;
 pub mod source;
 pub mod tensor;

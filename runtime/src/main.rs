@@ -13,6 +13,12 @@ use monolift_runtime::policy::{Mode, Policy, PolicyError};
 use monolift_runtime::source::{self, SourceError};
 use monolift_runtime::sink;
 
+/// Every Rust allocation of the runtime goes through free lists: after the first step the
+/// control loop's allocations (tract's per-node tensors among them) are recycled blocks,
+/// not system allocations (`monolift_runtime::recycle`).
+#[global_allocator]
+static ALLOCATOR: monolift_runtime::recycle::Recycling = monolift_runtime::recycle::Recycling;
+
 const AFTER_HELP: &str = "\
 Backends: tract (default, pure Rust). ort needs a build with `--features ort` and the
 onnxruntime library at run time: ORT_DYLIB_PATH=.venv/lib/python3.11/site-packages/
@@ -99,6 +105,12 @@ struct RunArgs {
     /// Retries of a failing camera before the safe action and exit code 4.
     #[arg(long, default_value_t = 5)]
     retries: u32,
+    /// Keep freed blocks once the policy is loaded, so the loop's allocations (tract's
+    /// per-node tensors) never reach the system allocator after the first step (same peak
+    /// RSS here: 80 MB for the mt15 student either way). `false`: the system allocator
+    /// throughout (for heap-debugging tools).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    recycle_heap: bool,
     /// Write the exit summary as JSON here too.
     #[arg(long)]
     summary_json: Option<PathBuf>,
@@ -176,6 +188,10 @@ fn run(a: RunArgs) -> ExitCode {
         Err(e @ PolicyError::Backend(_)) => return fail(exit::INFERENCE, e),
         Err(e) => return fail(exit::BAD_INPUT, e),
     };
+    // Loaded: from here on freed blocks are recycled (the loop's allocations repeat).
+    if a.recycle_heap {
+        monolift_runtime::recycle::start();
+    }
     let m = &art.manifest;
     let mut src = match source::open(&a.source, (m.image.width, m.image.height)) {
         Ok(s) => s,

@@ -1,11 +1,12 @@
-//! Heap traffic of the per-step path, measured with a counting global allocator (this test
-//! binary only). What it shows, for every backend in the build: after warm-up each step
-//! makes the same allocations, and the heap in use does not grow over 100 steps (nothing
-//! accumulates on the robot). It also prints allocations and bytes per step: tract
-//! allocates every intermediate tensor on each run, so the step is not allocation-free
-//! (README, "Runtime targets").
+//! Heap traffic of the per-step path, measured with a counting global allocator over the
+//! recycling allocator monolift-run installs (`monolift_runtime::recycle`). What it shows,
+//! for every backend in the build: after warm-up each step makes the same allocator calls,
+//! the heap in use does not grow over 100 steps (nothing accumulates on the robot), and
+//! none of those calls reaches the system allocator: tract allocates every node's output
+//! tensor on each run, and every one of them is a recycled block (README, "Runtime
+//! targets").
 
-use std::alloc::{GlobalAlloc, Layout, System};
+use std::alloc::{GlobalAlloc, Layout};
 use std::sync::atomic::{AtomicI64, AtomicU64, Ordering::Relaxed};
 use std::sync::Mutex;
 
@@ -16,6 +17,7 @@ use monolift_runtime::artifact::Artifact;
 use monolift_runtime::backend::BackendOptions;
 use monolift_runtime::frame::Frame;
 use monolift_runtime::policy::{Mode, Policy};
+use monolift_runtime::recycle::{system_allocations, Recycling};
 
 struct Counting;
 
@@ -28,17 +30,17 @@ unsafe impl GlobalAlloc for Counting {
         ALLOCS.fetch_add(1, Relaxed);
         BYTES.fetch_add(l.size() as u64, Relaxed);
         LIVE.fetch_add(l.size() as i64, Relaxed);
-        System.alloc(l)
+        Recycling.alloc(l)
     }
     unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
         LIVE.fetch_sub(l.size() as i64, Relaxed);
-        System.dealloc(p, l)
+        Recycling.dealloc(p, l)
     }
     unsafe fn realloc(&self, p: *mut u8, l: Layout, new: usize) -> *mut u8 {
         ALLOCS.fetch_add(1, Relaxed);
         BYTES.fetch_add(new as u64, Relaxed);
         LIVE.fetch_add(new as i64 - l.size() as i64, Relaxed);
-        System.realloc(p, l, new)
+        Recycling.realloc(p, l, new)
     }
 }
 
@@ -66,24 +68,30 @@ fn the_step_reaches_a_steady_state_heap() {
         .collect();
     let _g = ONE_AT_A_TIME.lock().unwrap();
     for kind in backends() {
-        for mode in [Mode::Streaming, Mode::Full] {
-            let mut p = Policy::new(&art, "reach the red block", kind, mode, &BackendOptions::default()).unwrap();
-            for fr in frames.iter().cycle().take(20) {
-                p.step(fr).unwrap(); // warm-up: the window fills, every buffer is sized
-            }
-            let mut per_step = Vec::with_capacity(100);
-            let live0 = LIVE.load(Relaxed);
-            for fr in frames.iter().cycle().take(100) {
+        for (mode, threads) in [(Mode::Streaming, 1), (Mode::Full, 1), (Mode::Streaming, 2)] {
+            let mut p = Policy::new(&art, "reach the red block", kind, mode, &BackendOptions { threads }).unwrap();
+            monolift_runtime::recycle::start(); // as monolift-run does once the policy is loaded
+            // One loop, the same body for warm-up and measurement: 20 steps fill the window
+            // and size every buffer, the next 100 are measured.
+            let mut per_step = Vec::with_capacity(120);
+            let (mut live0, mut sys0) = (0, 0);
+            for (i, fr) in frames.iter().cycle().take(120).enumerate() {
+                if i == 20 {
+                    (live0, sys0) = (LIVE.load(Relaxed), system_allocations());
+                }
                 let (a0, b0) = (ALLOCS.load(Relaxed), BYTES.load(Relaxed));
                 let out = p.step(fr).unwrap();
                 assert!(out.mean.iter().all(|x| x.is_finite()));
                 drop(out);
                 per_step.push((ALLOCS.load(Relaxed) - a0, BYTES.load(Relaxed) - b0));
             }
+            let per_step = &per_step[20..];
             let growth = LIVE.load(Relaxed) - live0;
+            let system = system_allocations() - sys0;
             let (lo, hi) = (per_step.iter().map(|s| s.0).min().unwrap(), per_step.iter().map(|s| s.0).max().unwrap());
             let bytes = per_step.iter().map(|s| s.1).sum::<u64>() / per_step.len() as u64;
-            eprintln!("{kind:?} {mode:?}: {lo}..{hi} allocations per step, {bytes} bytes per step, live heap {growth:+} bytes over 100 steps");
+            eprintln!("{kind:?} {mode:?} {threads} thread(s): {lo}..{hi} allocator calls per step, {bytes} bytes per step, live heap {growth:+} bytes over 100 steps, {system} system allocations");
+            assert_eq!(system, 0, "{kind:?} {mode:?} {threads} thread(s): {system} allocations reached the system allocator after warm-up");
             assert!(growth.abs() <= 256, "{kind:?} {mode:?}: the heap in use grew by {growth} bytes over 100 steps");
             assert!(hi - lo <= hi / 10 + 2, "{kind:?} {mode:?}: allocations per step vary from {lo} to {hi}");
         }
