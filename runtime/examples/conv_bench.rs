@@ -38,20 +38,7 @@ fn main() {
         ("down 1x1/2", 128, 16, 256, 1, 2, 0),
     ];
     for (name, c_in, hw, c_out, k, s, p) in shapes {
-        let out = (hw + 2 * p - k) / s + 1;
-        let geo = ConvGeometry {
-            c_in,
-            h: hw,
-            w: hw,
-            c_out,
-            kh: k,
-            kw: k,
-            stride: (s, s),
-            dilation: (1, 1),
-            pad_before: (p, p),
-            h_out: out,
-            w_out: out,
-        };
+        let geo = ConvGeometry::square(c_in, hw, c_out, k, s, p);
         let w: Vec<f32> = (0..c_out * geo.k())
             .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
             .collect();
@@ -102,7 +89,12 @@ fn main() {
         }
         println!();
     }
-    for shape in [(257, 256, 256), (9, 256, 256), (9, 256, 1024), (9, 1024, 256)] {
+    for shape in [
+        (257, 256, 256),
+        (9, 256, 256),
+        (9, 256, 1024),
+        (9, 1024, 256),
+    ] {
         bench_linear(runs, threads, shape);
     }
 }

@@ -54,11 +54,18 @@ unsafe impl<T> Sync for Locked<T> {}
 
 impl<T> Locked<T> {
     const fn new(value: T) -> Locked<T> {
-        Locked { lock: AtomicBool::new(false), value: UnsafeCell::new(value) }
+        Locked {
+            lock: AtomicBool::new(false),
+            value: UnsafeCell::new(value),
+        }
     }
 
     fn with<R>(&self, f: impl FnOnce(&mut T) -> R) -> R {
-        while self.lock.compare_exchange_weak(false, true, Ordering::Acquire, Ordering::Relaxed).is_err() {
+        while self
+            .lock
+            .compare_exchange_weak(false, true, Ordering::Acquire, Ordering::Relaxed)
+            .is_err()
+        {
             std::hint::spin_loop();
         }
         // SAFETY: the lock is held.
@@ -73,7 +80,8 @@ struct Head(*mut u8);
 // SAFETY: a head is only reached through its `Locked`.
 unsafe impl Send for Head {}
 
-static SMALL: [Locked<Head>; CLASSES] = [const { Locked::new(Head(std::ptr::null_mut())) }; CLASSES];
+static SMALL: [Locked<Head>; CLASSES] =
+    [const { Locked::new(Head(std::ptr::null_mut())) }; CLASSES];
 /// (size, align, head) per exact large size seen; size 0 = unused slot.
 static LARGE: Locked<[(usize, usize, Head); LARGE_SLOTS]> =
     Locked::new([const { (0, 0, Head(std::ptr::null_mut())) }; LARGE_SLOTS]);
@@ -129,7 +137,10 @@ unsafe impl GlobalAlloc for Recycling {
         } else if large(&layout) {
             let (size, align) = (layout.size(), layout.align());
             let p = LARGE.with(|slots| {
-                slots.iter_mut().find(|s| s.0 == size && s.1 == align).map_or(std::ptr::null_mut(), |s| pop(&mut s.2))
+                slots
+                    .iter_mut()
+                    .find(|s| s.0 == size && s.1 == align)
+                    .map_or(std::ptr::null_mut(), |s| pop(&mut s.2))
             });
             if !p.is_null() {
                 return p;
@@ -151,7 +162,10 @@ unsafe impl GlobalAlloc for Recycling {
         } else if large(&layout) {
             let (size, align) = (layout.size(), layout.align());
             LARGE.with(|slots| {
-                slots.iter_mut().find(|s| s.0 == size && s.1 == align).map_or(std::ptr::null_mut(), |s| pop(&mut s.2))
+                slots
+                    .iter_mut()
+                    .find(|s| s.0 == size && s.1 == align)
+                    .map_or(std::ptr::null_mut(), |s| pop(&mut s.2))
             })
         } else {
             std::ptr::null_mut()
@@ -162,7 +176,10 @@ unsafe impl GlobalAlloc for Recycling {
         }
         SYSTEM.fetch_add(1, Ordering::Relaxed);
         if small(&layout) {
-            System.alloc_zeroed(Layout::from_size_align_unchecked(class(layout.size()).1, ALIGN))
+            System.alloc_zeroed(Layout::from_size_align_unchecked(
+                class(layout.size()).1,
+                ALIGN,
+            ))
         } else {
             System.alloc_zeroed(layout)
         }
@@ -228,9 +245,18 @@ mod tests {
         let mut last = (0, MIN);
         for size in 1..=MAX_SMALL {
             let (i, block) = class(size);
-            assert!(block >= size && i < CLASSES, "{size}: class {i} of {block} bytes");
-            assert!(size <= MIN || (block - size) * 4 < block, "{size}: {block} bytes");
-            assert!(i >= last.0 && (i > last.0 || block == last.1), "classes must rise with the size");
+            assert!(
+                block >= size && i < CLASSES,
+                "{size}: class {i} of {block} bytes"
+            );
+            assert!(
+                size <= MIN || (block - size) * 4 < block,
+                "{size}: {block} bytes"
+            );
+            assert!(
+                i >= last.0 && (i > last.0 || block == last.1),
+                "classes must rise with the size"
+            );
             last = (i, block);
         }
         assert_eq!(class(MAX_SMALL), (CLASSES - 1, MAX_SMALL));

@@ -44,6 +44,32 @@ pub struct ConvGeometry {
 }
 
 impl ConvGeometry {
+    /// A square `k × k` convolution of a square `hw × hw` input, the same stride and zero
+    /// padding on both axes, no dilation.
+    pub fn square(
+        c_in: usize,
+        hw: usize,
+        c_out: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+    ) -> ConvGeometry {
+        let out = (hw + 2 * pad - k) / stride + 1;
+        ConvGeometry {
+            c_in,
+            h: hw,
+            w: hw,
+            c_out,
+            kh: k,
+            kw: k,
+            stride: (stride, stride),
+            dilation: (1, 1),
+            pad_before: (pad, pad),
+            h_out: out,
+            w_out: out,
+        }
+    }
+
     pub fn k(&self) -> usize {
         self.c_in * self.kh * self.kw
     }
@@ -176,7 +202,8 @@ impl PackedConv {
         })
     }
 
-    fn n_panels(&self) -> usize {
+    /// Panels of [`NR`] output positions.
+    pub fn n_panels(&self) -> usize {
         self.seg_start.len() - 1
     }
 
@@ -238,7 +265,17 @@ impl PackedConv {
                 let a = self.a.as_ptr().add(p * k * MR) as *const f32;
                 let bias = self.bias.as_ptr().add(p * MR) as *const f32;
                 let c = out.add(p * MR * n + q * NR);
-                kernel::<MR>(k, a, (1, MR), scratch.as_ptr(), (bias, std::ptr::null()), c, n, rows, cols);
+                kernel::<MR>(
+                    k,
+                    a,
+                    (1, MR),
+                    scratch.as_ptr(),
+                    (bias, std::ptr::null()),
+                    c,
+                    n,
+                    rows,
+                    cols,
+                );
             }
         }
     }
@@ -298,13 +335,24 @@ impl PackedLinear {
             }
         }
         let tile = if m <= MR_FEW { MR_FEW } else { MR };
-        Ok(PackedLinear { m, k, n, tile, b, bias: None })
+        Ok(PackedLinear {
+            m,
+            k,
+            n,
+            tile,
+            b,
+            bias: None,
+        })
     }
 
     /// Adds `bias[j]` to every row's column `j` (`bias.len() == n`).
     pub fn with_bias(mut self, bias: &[f32]) -> Result<PackedLinear, String> {
         if bias.len() != self.n {
-            return Err(format!("bias has {} values for {} columns", bias.len(), self.n));
+            return Err(format!(
+                "bias has {} values for {} columns",
+                bias.len(),
+                self.n
+            ));
         }
         let mut b = vec![0u32; self.n_panels() * NR];
         for (d, v) in b.iter_mut().zip(bias) {
@@ -487,13 +535,20 @@ unsafe fn kernel<const R: usize>(
     let (cb0, cb1) = if col_bias.is_null() {
         (_mm512_setzero_ps(), _mm512_setzero_ps())
     } else {
-        (_mm512_maskz_loadu_ps(m0, col_bias), _mm512_maskz_loadu_ps(m1, col_bias.add(16)))
+        (
+            _mm512_maskz_loadu_ps(m0, col_bias),
+            _mm512_maskz_loadu_ps(m1, col_bias.add(16)),
+        )
     };
     for (r, acc) in acc.iter().enumerate().take(rows) {
         let bv = _mm512_set1_ps(*bias.add(r));
         let row = c.add(r * ldc);
         _mm512_mask_storeu_ps(row, m0, _mm512_add_ps(_mm512_add_ps(acc[0], bv), cb0));
-        _mm512_mask_storeu_ps(row.add(16), m1, _mm512_add_ps(_mm512_add_ps(acc[1], bv), cb1));
+        _mm512_mask_storeu_ps(
+            row.add(16),
+            m1,
+            _mm512_add_ps(_mm512_add_ps(acc[1], bv), cb1),
+        );
     }
 }
 
@@ -514,7 +569,7 @@ unsafe fn kernel<const R: usize>(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     fn reference(g: &ConvGeometry, x: &[f32], w: &[f32], bias: &[f32]) -> Vec<f32> {
@@ -545,7 +600,8 @@ mod tests {
         out.into_iter().map(|v| v as f32).collect()
     }
 
-    fn values(n: usize, seed: u64) -> Vec<f32> {
+    /// Seeded values in [-1, 1) (xorshift), shared with `tract_packed`'s tests.
+    pub(crate) fn values(n: usize, seed: u64) -> Vec<f32> {
         let mut s = seed.wrapping_mul(0x9e3779b97f4a7c15) | 1;
         (0..n)
             .map(|_| {
@@ -555,30 +611,6 @@ mod tests {
                 ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
             })
             .collect()
-    }
-
-    fn geo(
-        c_in: usize,
-        hw: usize,
-        c_out: usize,
-        k: usize,
-        stride: usize,
-        pad: usize,
-    ) -> ConvGeometry {
-        let out = (hw + 2 * pad - k) / stride + 1;
-        ConvGeometry {
-            c_in,
-            h: hw,
-            w: hw,
-            c_out,
-            kh: k,
-            kw: k,
-            stride: (stride, stride),
-            dilation: (1, 1),
-            pad_before: (pad, pad),
-            h_out: out,
-            w_out: out,
-        }
     }
 
     fn check(g: ConvGeometry) {
@@ -604,13 +636,13 @@ mod tests {
             eprintln!("skipped: no AVX-512F on this CPU");
             return;
         }
-        check(geo(3, 32, 16, 7, 2, 3)); // stem-like: 7×7 stride 2
-        check(geo(16, 16, 16, 3, 1, 1)); // 3×3, one panel per 16-wide... two rows per panel
-        check(geo(16, 8, 24, 3, 1, 1)); // 8-wide rows: four segments per panel
-        check(geo(8, 9, 13, 3, 2, 1)); // odd sizes: partial m panel, partial n panel
-        check(geo(8, 8, 8, 1, 2, 0)); // 1×1 stride-2 downsample
-        check(geo(5, 7, 3, 3, 1, 0)); // no padding, c_out < MR
-        let mut g = geo(4, 11, 9, 3, 1, 2);
+        check(ConvGeometry::square(3, 32, 16, 7, 2, 3)); // stem-like: 7×7 stride 2
+        check(ConvGeometry::square(16, 16, 16, 3, 1, 1)); // 3×3, one panel per 16-wide... two rows per panel
+        check(ConvGeometry::square(16, 8, 24, 3, 1, 1)); // 8-wide rows: four segments per panel
+        check(ConvGeometry::square(8, 9, 13, 3, 2, 1)); // odd sizes: partial m panel, partial n panel
+        check(ConvGeometry::square(8, 8, 8, 1, 2, 0)); // 1×1 stride-2 downsample
+        check(ConvGeometry::square(5, 7, 3, 3, 1, 0)); // no padding, c_out < MR
+        let mut g = ConvGeometry::square(4, 11, 9, 3, 1, 2);
         g.dilation = (2, 2);
         g.h_out = 11;
         g.w_out = 11;
@@ -627,7 +659,10 @@ mod tests {
             let x = values(m * k, 5);
             let w = values(k * n, 6);
             let bias = values(n, 7);
-            let lin = PackedLinear::new(m, k, n, &w).unwrap().with_bias(&bias).unwrap();
+            let lin = PackedLinear::new(m, k, n, &w)
+                .unwrap()
+                .with_bias(&bias)
+                .unwrap();
             let mut got = vec![f32::NAN; m * n];
             lin.run(&x, &mut got);
             for threads in 2..4 {
@@ -641,7 +676,9 @@ mod tests {
             for i in 0..m {
                 for j in 0..n {
                     let want: f64 = bias[j] as f64
-                        + (0..k).map(|kk| x[i * k + kk] as f64 * w[kk * n + j] as f64).sum::<f64>();
+                        + (0..k)
+                            .map(|kk| x[i * k + kk] as f64 * w[kk * n + j] as f64)
+                            .sum::<f64>();
                     let d = (want as f32 - got[i * n + j]).abs();
                     assert!(
                         d <= 1e-5 * (k as f32).sqrt(),
@@ -655,7 +692,8 @@ mod tests {
 
     #[test]
     fn thread_split_covers_every_panel_once() {
-        let conv = PackedConv::new(geo(2, 20, 2, 3, 1, 1), &values(36, 4), &[]).unwrap();
+        let conv =
+            PackedConv::new(ConvGeometry::square(2, 20, 2, 3, 1, 1), &values(36, 4), &[]).unwrap();
         for threads in 1..5 {
             let mut next = 0;
             for t in 0..threads {
@@ -669,7 +707,8 @@ mod tests {
 
     #[test]
     fn refuses_a_kernel_of_the_wrong_size() {
-        let err = PackedConv::new(geo(2, 8, 4, 3, 1, 1), &[0.0; 10], &[]).unwrap_err();
+        let err =
+            PackedConv::new(ConvGeometry::square(2, 8, 4, 3, 1, 1), &[0.0; 10], &[]).unwrap_err();
         assert!(err.contains("kernel has 10 values"), "{err}");
     }
 }

@@ -29,33 +29,69 @@ use super::pool::{shared_pool, SpinPool};
 
 /// Per-model scratch: the padded input and one column buffer per thread.
 #[derive(Debug, Default)]
-struct Scratch {
+struct Buffers {
     padded: Vec<f32>,
     /// One per pool thread; the mutex only hands each thread its own buffer.
     columns: Vec<Mutex<Vec<f32>>>,
 }
 
-#[derive(Debug, Clone)]
+/// An op's [`Buffers`], shared by its clones; not part of what makes two ops equal.
+#[derive(Debug, Default, Clone)]
+struct Scratch(Arc<Mutex<Buffers>>);
+
+impl PartialEq for Scratch {
+    fn eq(&self, _: &Scratch) -> bool {
+        true
+    }
+}
+impl Eq for Scratch {}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct PackedConvOp {
     conv: Arc<PackedConv>,
     /// Images in the batch, each convolved in turn.
     batch: usize,
-    scratch: Arc<Mutex<Scratch>>,
-    pool: Arc<SpinPool>,
+    scratch: Scratch,
+    pool: Pool,
 }
-
-impl PartialEq for PackedConvOp {
-    fn eq(&self, other: &Self) -> bool {
-        self.conv == other.conv && self.batch == other.batch
-    }
-}
-impl Eq for PackedConvOp {}
 
 /// The output pointer, shared by the threads that write disjoint panels of it.
 struct OutPtr(*mut f32);
 // SAFETY: every thread writes only the columns of its own panels (`PackedConv::panels_of`).
 unsafe impl Send for OutPtr {}
 unsafe impl Sync for OutPtr {}
+
+/// The process's [`SpinPool`] for an op's thread count. Ops compare equal whatever their
+/// pool (tract compares ops when it dedups the graph; the pool is how they run, not what).
+#[derive(Debug, Clone)]
+struct Pool(Arc<SpinPool>);
+
+impl Pool {
+    fn new(threads: usize) -> Pool {
+        Pool(shared_pool(threads))
+    }
+
+    fn threads(&self) -> usize {
+        self.0.threads()
+    }
+
+    /// `f(t, items)` for each thread `t`, the items `0..n` split in contiguous runs.
+    fn each(&self, n: usize, f: &(dyn Fn(usize, std::ops::Range<usize>) + Sync)) {
+        let threads = self.threads();
+        if threads == 1 {
+            return f(0, 0..n);
+        }
+        self.0
+            .run(&|t| f(t, (n * t / threads)..(n * (t + 1) / threads)));
+    }
+}
+
+impl PartialEq for Pool {
+    fn eq(&self, _: &Pool) -> bool {
+        true
+    }
+}
+impl Eq for Pool {}
 
 impl Op for PackedConvOp {
     fn name(&self) -> StaticName {
@@ -105,8 +141,8 @@ impl EvalOp for PackedConvOp {
             .try_as_plain_ram_mut()?
             .as_slice_mut::<f32>()?
             .as_mut_ptr();
-        let mut guard = self.scratch.lock().unwrap_or_else(|p| p.into_inner());
-        let Scratch { padded, columns } = &mut *guard;
+        let mut guard = self.scratch.0.lock().unwrap_or_else(|p| p.into_inner());
+        let Buffers { padded, columns } = &mut *guard;
         let threads = self.pool.threads();
         if columns.len() < threads {
             columns.resize_with(threads, || Mutex::new(vec![0.0; conv.scratch_len()]));
@@ -117,10 +153,10 @@ impl EvalOp for PackedConvOp {
             // SAFETY: image b's output starts b · image_out floats in.
             let ptr = OutPtr(unsafe { base.add(b * image_out) });
             let (padded, columns, ptr) = (&*padded, &*columns, &ptr);
-            self.pool.run(&|t| {
+            self.pool.each(conv.n_panels(), &|t, panels| {
                 let mut cols = columns[t].lock().unwrap_or_else(|p| p.into_inner());
-                // SAFETY: panels_of splits the panels disjointly; the pass checked AVX-512F.
-                unsafe { conv.run_panels(padded, conv.panels_of(t, threads), &mut cols, ptr.0) };
+                // SAFETY: the threads' panels are disjoint; the pass checked AVX-512F.
+                unsafe { conv.run_panels(padded, panels, &mut cols, ptr.0) };
             });
         }
         Ok(tvec!(out.into_tvalue()))
@@ -234,17 +270,26 @@ fn packed_for(
         conv: Arc::new(conv),
         batch: shape[0],
         scratch: Default::default(),
-        pool: shared_pool(threads),
+        pool: Pool::new(threads),
     }))
 }
 
 /// Replaces every convolution [`packed_for`] accepts, to run on `threads` threads of the
 /// process's [`shared_pool`]; returns how many it replaced.
 pub fn replace_convolutions(model: &mut TypedModel, threads: usize) -> TractResult<usize> {
+    replace_each(model, |m, node| packed_for(m, node, threads))
+}
+
+/// Puts `op_for`'s op, fed by the node's first input, in place of every node it gives one
+/// for; returns how many.
+fn replace_each<O: TypedOp>(
+    model: &mut TypedModel,
+    op_for: impl Fn(&TypedModel, &TypedNode) -> TractResult<Option<O>>,
+) -> TractResult<usize> {
     let mut replaced = 0;
     for id in model.eval_order()? {
         let node = &model.nodes[id];
-        let Some(op) = packed_for(model, node, threads)? else {
+        let Some(op) = op_for(model, node)? else {
             continue;
         };
         let patch = TypedModelPatch::replace_single_op(model, node, &node.inputs[..1], op)?;
@@ -256,19 +301,12 @@ pub fn replace_convolutions(model: &mut TypedModel, threads: usize) -> TractResu
 }
 
 /// A product with a constant right-hand side, `x (m × k) · w (k × n)`, on the pool.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct PackedLinearOp {
     lin: Arc<PackedLinear>,
     out_shape: TVec<usize>,
-    pool: Arc<SpinPool>,
+    pool: Pool,
 }
-
-impl PartialEq for PackedLinearOp {
-    fn eq(&self, other: &Self) -> bool {
-        self.lin == other.lin && self.out_shape == other.out_shape
-    }
-}
-impl Eq for PackedLinearOp {}
 
 impl Op for PackedLinearOp {
     fn name(&self) -> StaticName {
@@ -303,11 +341,12 @@ impl EvalOp for PackedLinearOp {
                 .as_slice_mut::<f32>()?
                 .as_mut_ptr(),
         );
-        let (threads, ptr) = (self.pool.threads(), &ptr);
-        self.pool.run(&|t| {
-            // SAFETY: tiles_of splits the tiles disjointly; the pass checked AVX-512F.
-            unsafe { lin.run_tiles(x, lin.tiles_of(t, threads), ptr.0) };
-        });
+        let ptr = &ptr;
+        self.pool
+            .each(lin.m_panels() * lin.n_panels(), &|_, tiles| {
+                // SAFETY: the threads' tiles are disjoint; the pass checked AVX-512F.
+                unsafe { lin.run_tiles(x, tiles, ptr.0) };
+            });
         Ok(tvec!(out.into_tvalue()))
     }
 }
@@ -370,8 +409,16 @@ fn linear_for(
     // (position in x, in w, in output) per kind.
     let (mut ms, mut ks, mut ns) = (vec![], vec![], vec![]);
     for axis in op.axes.iter_all_axes() {
-        let (i0, i1, o) = (axis.inputs[0].as_slice(), axis.inputs[1].as_slice(), axis.outputs[0].as_slice());
-        let dim = i0.first().map(|&p| xs[p]).or(i1.first().map(|&p| ws[p])).or(o.first().map(|&p| os[p]));
+        let (i0, i1, o) = (
+            axis.inputs[0].as_slice(),
+            axis.inputs[1].as_slice(),
+            axis.outputs[0].as_slice(),
+        );
+        let dim = i0
+            .first()
+            .map(|&p| xs[p])
+            .or(i1.first().map(|&p| ws[p]))
+            .or(o.first().map(|&p| os[p]));
         match (i0, i1, o) {
             (&[x], &[], &[y]) => ms.push((x, y)),
             (&[x], &[v], &[]) => ks.push((x, v)),
@@ -380,7 +427,9 @@ fn linear_for(
             _ => return Ok(None),
         }
     }
-    let dims = |shape: &[usize], at: &mut dyn Iterator<Item = usize>| at.map(|p| shape[p]).product::<usize>();
+    let dims = |shape: &[usize], at: &mut dyn Iterator<Item = usize>| {
+        at.map(|p| shape[p]).product::<usize>()
+    };
     let (m, k, n) = (
         dims(xs, &mut ms.iter().map(|a| a.0)),
         dims(xs, &mut ks.iter().map(|a| a.0)),
@@ -391,7 +440,8 @@ fn linear_for(
     // (the same order), and every axis of the first group must precede every one of the
     // second in the tensor holding both.
     let big = |pairs: &[(usize, usize)], shape: &[usize]| -> Vec<(usize, usize)> {
-        let mut v: Vec<(usize, usize)> = pairs.iter().copied().filter(|a| shape[a.0] != 1).collect();
+        let mut v: Vec<(usize, usize)> =
+            pairs.iter().copied().filter(|a| shape[a.0] != 1).collect();
         v.sort();
         v
     };
@@ -424,7 +474,7 @@ fn linear_for(
     Ok(Some(PackedLinearOp {
         lin: Arc::new(lin),
         out_shape: os.into(),
-        pool: shared_pool(threads),
+        pool: Pool::new(threads),
     }))
 }
 
@@ -439,7 +489,10 @@ pub fn replace_linears(model: &mut TypedModel, threads: usize) -> TractResult<us
         // The bias Add that follows a projection: folded into the product's store.
         let mut last = OutletId::new(id, 0);
         if let Some((add, bias)) = bias_add_after(model, last, op.lin.n, &op.out_shape) {
-            let lin = (*op.lin).clone().with_bias(&bias).map_err(|e| format_err!("{e}"))?;
+            let lin = (*op.lin)
+                .clone()
+                .with_bias(&bias)
+                .map_err(|e| format_err!("{e}"))?;
             op.lin = Arc::new(lin);
             last = OutletId::new(add, 0);
         }
@@ -456,7 +509,12 @@ pub fn replace_linears(model: &mut TypedModel, threads: usize) -> TractResult<us
 
 /// The node adding a constant per-column bias (`n` values, every other axis 1) to `outlet`,
 /// its only consumer, with the same output shape; and the bias.
-fn bias_add_after(model: &TypedModel, outlet: OutletId, n: usize, shape: &[usize]) -> Option<(usize, Vec<f32>)> {
+fn bias_add_after(
+    model: &TypedModel,
+    outlet: OutletId,
+    n: usize,
+    shape: &[usize],
+) -> Option<(usize, Vec<f32>)> {
     let succ = model.outlet_successors(outlet);
     if succ.len() != 1 || model.outputs.contains(&outlet) {
         return None;
@@ -477,25 +535,25 @@ fn bias_add_after(model: &TypedModel, outlet: OutletId, n: usize, shape: &[usize
     {
         return None;
     }
-    Some((add.id, bias.try_as_plain_ram().ok()?.as_slice::<f32>().ok()?.to_vec()))
+    Some((
+        add.id,
+        bias.try_as_plain_ram()
+            .ok()?
+            .as_slice::<f32>()
+            .ok()?
+            .to_vec(),
+    ))
 }
 
 /// `mean` and `var` over the last axis of a `rows × len` tensor: what GroupNorm's
 /// `ReduceMean → Sub → ReduceMean(square)` computes, in two read-only passes where tract
 /// makes three and a full-size centred copy. Two-pass like tract's (centred squares, not
 /// E[x²] − E[x]²), summed in 16 lanes; rows split over the pool.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct MeanVarOp {
     shape: TVec<usize>,
-    pool: Arc<SpinPool>,
+    pool: Pool,
 }
-
-impl PartialEq for MeanVarOp {
-    fn eq(&self, other: &Self) -> bool {
-        self.shape == other.shape
-    }
-}
-impl Eq for MeanVarOp {}
 
 impl Op for MeanVarOp {
     fn name(&self) -> StaticName {
@@ -523,7 +581,11 @@ fn mean_var_row(x: &[f32]) -> (f32, f32) {
     let mean = (lanes.iter().sum::<f32>() + tail) / x.len() as f32;
     let mut lanes = [0f32; 16];
     let chunks = x.chunks_exact(16);
-    let tail: f32 = chunks.remainder().iter().map(|v| (v - mean) * (v - mean)).sum();
+    let tail: f32 = chunks
+        .remainder()
+        .iter()
+        .map(|v| (v - mean) * (v - mean))
+        .sum();
     for c in chunks {
         for (l, v) in lanes.iter_mut().zip(c) {
             *l += (v - mean) * (v - mean);
@@ -543,19 +605,34 @@ impl EvalOp for MeanVarOp {
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         let x = inputs[0].try_as_plain_ram()?.as_slice::<f32>()?;
         let len = *self.shape.last().unwrap_or(&1);
-        ensure!(len > 0 && x.len() % len == 0, "MonoLiftMeanVar: input of {} values", x.len());
+        ensure!(
+            len > 0 && x.len() % len == 0,
+            "MonoLiftMeanVar: input of {} values",
+            x.len()
+        );
         let rows = x.len() / len;
         let mut stat_shape = self.shape.clone();
         *stat_shape.last_mut().unwrap() = 1;
         // SAFETY: every row's mean and variance is written below.
         let (mut mean, mut var) = unsafe {
-            (TTensor::uninitialized::<f32>(&stat_shape)?, TTensor::uninitialized::<f32>(&stat_shape)?)
+            (
+                TTensor::uninitialized::<f32>(&stat_shape)?,
+                TTensor::uninitialized::<f32>(&stat_shape)?,
+            )
         };
-        let pm = OutPtr(mean.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr());
-        let pv = OutPtr(var.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr());
-        let (threads, pm, pv) = (self.pool.threads(), &pm, &pv);
-        self.pool.run(&|t| {
-            for r in (rows * t / threads)..(rows * (t + 1) / threads) {
+        let pm = OutPtr(
+            mean.try_as_plain_ram_mut()?
+                .as_slice_mut::<f32>()?
+                .as_mut_ptr(),
+        );
+        let pv = OutPtr(
+            var.try_as_plain_ram_mut()?
+                .as_slice_mut::<f32>()?
+                .as_mut_ptr(),
+        );
+        let (pm, pv) = (&pm, &pv);
+        self.pool.each(rows, &|_, range| {
+            for r in range {
                 // SAFETY: the pass runs only with AVX-512F; row r is this thread's alone.
                 unsafe {
                     let (m, v) = mean_var_row(&x[r * len..(r + 1) * len]);
@@ -584,32 +661,46 @@ impl TypedOp for MeanVarOp {
 /// [`MeanVarOp`]; returns how many.
 pub fn replace_mean_var(model: &mut TypedModel, threads: usize) -> TractResult<usize> {
     use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
-    let last_axis_reduce = |node: &TypedNode, reducer: Reducer, model: &TypedModel| -> Option<TVec<usize>> {
-        let r = node.op_as::<Reduce>()?;
-        let fact = model.outlet_fact(node.inputs[0]).ok()?;
-        let shape = fact.shape.as_concrete()?;
-        (r.reducer == reducer && fact.datum_type == f32::datum_type() && r.axes.as_slice() == [shape.len() - 1])
+    let last_axis_reduce =
+        |node: &TypedNode, reducer: Reducer, model: &TypedModel| -> Option<TVec<usize>> {
+            let r = node.op_as::<Reduce>()?;
+            let fact = model.outlet_fact(node.inputs[0]).ok()?;
+            let shape = fact.shape.as_concrete()?;
+            (r.reducer == reducer
+                && fact.datum_type == f32::datum_type()
+                && r.axes.as_slice() == [shape.len() - 1])
             .then(|| shape.into())
-    };
+        };
     let mut replaced = 0;
     for id in model.eval_order()? {
         let mean = &model.nodes[id];
-        let Some(shape) = last_axis_reduce(mean, Reducer::Mean, model) else { continue };
+        let Some(shape) = last_axis_reduce(mean, Reducer::Mean, model) else {
+            continue;
+        };
         let x = mean.inputs[0];
         // The Sub(x, mean) whose only consumer is the mean of squares.
-        let found = model.outlet_successors(OutletId::new(id, 0)).iter().find_map(|s| {
-            let sub = &model.nodes[s.node];
-            let ok = sub.op.name() == "Sub" && sub.inputs.as_slice() == [x, OutletId::new(id, 0)];
-            let succ = model.outlet_successors(OutletId::new(sub.id, 0));
-            (ok && succ.len() == 1).then(|| succ[0].node)
-        });
+        let found = model
+            .outlet_successors(OutletId::new(id, 0))
+            .iter()
+            .find_map(|s| {
+                let sub = &model.nodes[s.node];
+                let ok =
+                    sub.op.name() == "Sub" && sub.inputs.as_slice() == [x, OutletId::new(id, 0)];
+                let succ = model.outlet_successors(OutletId::new(sub.id, 0));
+                (ok && succ.len() == 1).then(|| succ[0].node)
+            });
         let Some(sq) = found else { continue };
-        if last_axis_reduce(&model.nodes[sq], Reducer::MeanOfSquares, model).as_ref() != Some(&shape) {
+        if last_axis_reduce(&model.nodes[sq], Reducer::MeanOfSquares, model).as_ref()
+            != Some(&shape)
+        {
             continue;
         }
         let mut patch = TypedModelPatch::default();
         let tap = patch.tap_model(model, x)?;
-        let op = MeanVarOp { shape, pool: shared_pool(threads) };
+        let op = MeanVarOp {
+            shape,
+            pool: Pool::new(threads),
+        };
         let outs = patch.wire_node(format!("{}.mean_var", mean.name), op, &[tap])?;
         patch.shunt_outside(model, OutletId::new(id, 0), outs[0])?;
         patch.shunt_outside(model, OutletId::new(sq, 0), outs[1])?;
@@ -623,7 +714,7 @@ pub fn replace_mean_var(model: &mut TypedModel, threads: usize) -> TractResult<u
 /// 2-D max pooling over NCHW f32 (padding never wins: padded taps are skipped), planes
 /// split over the pool. tract's took 0.5–0.8 ms for the stem's 3×3/2 pooling of
 /// 64 × 64 × 64 here.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct MaxPoolOp {
     /// n, c, h, w of the input; h_out, w_out.
     input: [usize; 4],
@@ -634,16 +725,8 @@ pub struct MaxPoolOp {
     /// Input rows / columns `[start, end)` each output row / column covers (padding cut).
     row_spans: Vec<(u32, u32)>,
     col_spans: Vec<(u32, u32)>,
-    pool: Arc<SpinPool>,
+    pool: Pool,
 }
-
-impl PartialEq for MaxPoolOp {
-    fn eq(&self, o: &Self) -> bool {
-        (self.input, self.out_hw, self.kernel, self.stride, self.pad_before)
-            == (o.input, o.out_hw, o.kernel, o.stride, o.pad_before)
-    }
-}
-impl Eq for MaxPoolOp {}
 
 impl Op for MaxPoolOp {
     fn name(&self) -> StaticName {
@@ -688,7 +771,9 @@ impl MaxPoolOp {
                     // The stem's 3-wide window, away from the border.
                     nan_max(nan_max(src[x0], src[x0 + 1]), src[x0 + 2])
                 } else {
-                    src[x0..x1].iter().fold(f32::NEG_INFINITY, |m, &v| nan_max(m, v))
+                    src[x0..x1]
+                        .iter()
+                        .fold(f32::NEG_INFINITY, |m, &v| nan_max(m, v))
                 };
             }
         }
@@ -712,15 +797,23 @@ impl EvalOp for MaxPoolOp {
         let x = inputs[0].try_as_plain_ram()?.as_slice::<f32>()?;
         let [n, c, h, w] = self.input;
         let [ho, wo] = self.out_hw;
-        ensure!(x.len() == n * c * h * w, "MonoLiftMaxPool: input of {} values", x.len());
+        ensure!(
+            x.len() == n * c * h * w,
+            "MonoLiftMaxPool: input of {} values",
+            x.len()
+        );
         let planes = n * c;
         // SAFETY: every plane is written below.
         let mut out = unsafe { TTensor::uninitialized::<f32>(&[n, c, ho, wo])? };
-        let ptr = OutPtr(out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr());
-        let (threads, ptr) = (self.pool.threads(), &ptr);
-        self.pool.run(&|t| {
+        let ptr = OutPtr(
+            out.try_as_plain_ram_mut()?
+                .as_slice_mut::<f32>()?
+                .as_mut_ptr(),
+        );
+        let ptr = &ptr;
+        self.pool.each(planes, &|_, range| {
             let mut rows = vec![0f32; h * wo];
-            for p in (planes * t / threads)..(planes * (t + 1) / threads) {
+            for p in range {
                 // SAFETY: plane p of the output is this thread's alone.
                 let o = unsafe { std::slice::from_raw_parts_mut(ptr.0.add(p * ho * wo), ho * wo) };
                 // SAFETY: the passes run only where AVX-512F is present.
@@ -744,68 +837,68 @@ impl TypedOp for MaxPoolOp {
 /// Replaces every f32 NCHW 2-D max pooling without index output or dilation; returns how
 /// many.
 pub fn replace_max_pools(model: &mut TypedModel, threads: usize) -> TractResult<usize> {
+    replace_each(model, |model, node| max_pool_for(model, node, threads))
+}
+
+fn max_pool_for(
+    model: &TypedModel,
+    node: &TypedNode,
+    threads: usize,
+) -> TractResult<Option<MaxPoolOp>> {
     use tract_onnx::tract_core::ops::cnn::MaxPool;
-    let mut replaced = 0;
-    for id in model.eval_order()? {
-        let node = &model.nodes[id];
-        let Some(mp) = node.op_as::<MaxPool>() else { continue };
-        let ps = &mp.pool_spec;
-        let fact = model.outlet_fact(node.inputs[0])?;
-        let Some(shape) = fact.shape.as_concrete() else { continue };
-        if mp.with_index_outputs.is_some()
-            || ps.data_format != DataFormat::NCHW
-            || ps.rank() != 2
-            || shape.len() != 4
-            || fact.datum_type != f32::datum_type()
-            || ps.dilation(0) != 1
-            || ps.dilation(1) != 1
-        {
-            continue;
-        }
-        let pads = ps.computed_padding(&shape[2..]);
-        let spans = |axis: usize| -> Vec<(u32, u32)> {
-            let len = shape[2 + axis] as isize;
-            (0..pads[axis].convoluted)
-                .map(|o| {
-                    let start = (o * ps.stride(axis)) as isize - pads[axis].pad_before as isize;
-                    let end = (start + ps.kernel_shape[axis] as isize).min(len);
-                    (start.clamp(0, len) as u32, end.max(start.clamp(0, len)) as u32)
-                })
-                .collect()
-        };
-        let op = MaxPoolOp {
-            row_spans: spans(0),
-            col_spans: spans(1),
-            input: [shape[0], shape[1], shape[2], shape[3]],
-            out_hw: [pads[0].convoluted, pads[1].convoluted],
-            kernel: [ps.kernel_shape[0], ps.kernel_shape[1]],
-            stride: [ps.stride(0), ps.stride(1)],
-            pad_before: [pads[0].pad_before, pads[1].pad_before],
-            pool: shared_pool(threads),
-        };
-        let patch = TypedModelPatch::replace_single_op(model, node, &node.inputs[..1], op)?;
-        patch.apply(model)?;
-        replaced += 1;
+    let Some(mp) = node.op_as::<MaxPool>() else {
+        return Ok(None);
+    };
+    let ps = &mp.pool_spec;
+    let fact = model.outlet_fact(node.inputs[0])?;
+    let Some(shape) = fact.shape.as_concrete() else {
+        return Ok(None);
+    };
+    if mp.with_index_outputs.is_some()
+        || ps.data_format != DataFormat::NCHW
+        || ps.rank() != 2
+        || shape.len() != 4
+        || fact.datum_type != f32::datum_type()
+        || ps.dilation(0) != 1
+        || ps.dilation(1) != 1
+    {
+        return Ok(None);
     }
-    REPLACED.fetch_add(replaced, Ordering::Relaxed);
-    Ok(replaced)
+    let pads = ps.computed_padding(&shape[2..]);
+    let spans = |axis: usize| -> Vec<(u32, u32)> {
+        let len = shape[2 + axis] as isize;
+        (0..pads[axis].convoluted)
+            .map(|o| {
+                let start = (o * ps.stride(axis)) as isize - pads[axis].pad_before as isize;
+                let end = (start + ps.kernel_shape[axis] as isize).min(len);
+                (
+                    start.clamp(0, len) as u32,
+                    end.max(start.clamp(0, len)) as u32,
+                )
+            })
+            .collect()
+    };
+    let op = MaxPoolOp {
+        row_spans: spans(0),
+        col_spans: spans(1),
+        input: [shape[0], shape[1], shape[2], shape[3]],
+        out_hw: [pads[0].convoluted, pads[1].convoluted],
+        kernel: [ps.kernel_shape[0], ps.kernel_shape[1]],
+        stride: [ps.stride(0), ps.stride(1)],
+        pad_before: [pads[0].pad_before, pads[1].pad_before],
+        pool: Pool::new(threads),
+    };
+    Ok(Some(op))
 }
 
 /// Softmax over the last axis of an f32 tensor, with a 16-lane exponential; rows split
 /// over the pool when there are enough of them. tract's x86 softmax is scalar (its fast
 /// row kernel exists for arm64 and wasm only): 0.7–0.9 ms of the temporal model here.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct SoftmaxOp {
     shape: TVec<usize>,
-    pool: Arc<SpinPool>,
+    pool: Pool,
 }
-
-impl PartialEq for SoftmaxOp {
-    fn eq(&self, other: &Self) -> bool {
-        self.shape == other.shape
-    }
-}
-impl Eq for SoftmaxOp {}
 
 impl Op for SoftmaxOp {
     fn name(&self) -> StaticName {
@@ -828,17 +921,26 @@ fn exp16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
     use std::arch::x86_64::*;
     let x = _mm512_min_ps(_mm512_set1_ps(88.376_26), x);
     let x = _mm512_max_ps(_mm512_set1_ps(-87.336_55), x);
-    let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(
-        x,
-        _mm512_set1_ps(std::f32::consts::LOG2_E),
-    ));
+    let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+        _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)),
+    );
     let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_359_4), x);
     let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.121_944_4e-4), r);
     let mut p = _mm512_set1_ps(1.987_569_1e-4);
-    for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5] {
+    for c in [
+        1.398_199_9e-3,
+        8.333_452e-3,
+        4.166_579_6e-2,
+        0.166_666_65,
+        0.5,
+    ] {
         p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
     }
-    let p = _mm512_fmadd_ps(_mm512_mul_ps(p, r), r, _mm512_add_ps(r, _mm512_set1_ps(1.0)));
+    let p = _mm512_fmadd_ps(
+        _mm512_mul_ps(p, r),
+        r,
+        _mm512_add_ps(r, _mm512_set1_ps(1.0)),
+    );
     _mm512_scalef_ps(p, n)
 }
 
@@ -846,7 +948,13 @@ fn exp16(x: std::arch::x86_64::__m512) -> std::arch::x86_64::__m512 {
 #[target_feature(enable = "avx512f")]
 fn softmax_row(x: &[f32], out: &mut [f32]) {
     use std::arch::x86_64::*;
-    let mask = |n: usize| -> __mmask16 { if n >= 16 { 0xffff } else { ((1u32 << n) - 1) as u16 } };
+    let mask = |n: usize| -> __mmask16 {
+        if n >= 16 {
+            0xffff
+        } else {
+            ((1u32 << n) - 1) as u16
+        }
+    };
     let len = x.len();
     // SAFETY: every access is masked to the row's `len` values.
     unsafe {
@@ -858,11 +966,18 @@ fn softmax_row(x: &[f32], out: &mut [f32]) {
             nan |= _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(v, v) != 0;
             mx = _mm512_max_ps(mx, v);
         }
-        let max = if nan { f32::NAN } else { _mm512_reduce_max_ps(mx) };
+        let max = if nan {
+            f32::NAN
+        } else {
+            _mm512_reduce_max_ps(mx)
+        };
         let (mv, mut sum) = (_mm512_set1_ps(max), _mm512_setzero_ps());
         for i in (0..len).step_by(16) {
             let m = mask(len - i);
-            let e = exp16(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, x.as_ptr().add(i)), mv));
+            let e = exp16(_mm512_sub_ps(
+                _mm512_maskz_loadu_ps(m, x.as_ptr().add(i)),
+                mv,
+            ));
             sum = _mm512_mask_add_ps(sum, m, sum, e);
             _mm512_mask_storeu_ps(out.as_mut_ptr().add(i), m, e);
         }
@@ -886,14 +1001,22 @@ impl EvalOp for SoftmaxOp {
     fn eval(&self, _ctx: &EvalContext, inputs: TVec<TValue>) -> TractResult<TVec<TValue>> {
         let x = inputs[0].try_as_plain_ram()?.as_slice::<f32>()?;
         let len = *self.shape.last().unwrap_or(&1);
-        ensure!(len > 0 && x.len() % len == 0, "MonoLiftSoftmax: input of {} values", x.len());
+        ensure!(
+            len > 0 && x.len() % len == 0,
+            "MonoLiftSoftmax: input of {} values",
+            x.len()
+        );
         let rows = x.len() / len;
         // SAFETY: every row is written below.
         let mut out = unsafe { TTensor::uninitialized::<f32>(&self.shape)? };
-        let ptr = OutPtr(out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr());
+        let ptr = OutPtr(
+            out.try_as_plain_ram_mut()?
+                .as_slice_mut::<f32>()?
+                .as_mut_ptr(),
+        );
         let ptr = &ptr;
-        let part = |t: usize, threads: usize| {
-            for r in (rows * t / threads)..(rows * (t + 1) / threads) {
+        let part = |_: usize, range: std::ops::Range<usize>| {
+            for r in range {
                 // SAFETY: row r of the output is this share's alone; AVX-512F checked.
                 unsafe {
                     let o = std::slice::from_raw_parts_mut(ptr.0.add(r * len), len);
@@ -903,10 +1026,9 @@ impl EvalOp for SoftmaxOp {
         };
         // A few hundred values are not worth waking the second core for.
         if x.len() < 4096 {
-            part(0, 1);
+            part(0, 0..rows);
         } else {
-            let threads = self.pool.threads();
-            self.pool.run(&|t| part(t, threads));
+            self.pool.each(rows, &part);
         }
         Ok(tvec!(out.into_tvalue()))
     }
@@ -924,27 +1046,27 @@ impl TypedOp for SoftmaxOp {
 /// Replaces every f32 softmax over the last axis of a concrete shape; returns how many.
 pub fn replace_softmaxes(model: &mut TypedModel, threads: usize) -> TractResult<usize> {
     use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
-    let mut replaced = 0;
-    for id in model.eval_order()? {
-        let node = &model.nodes[id];
-        let Some(sm) = node.op_as::<Softmax>() else { continue };
+    replace_each(model, |model, node| {
+        let Some(sm) = node.op_as::<Softmax>() else {
+            return Ok(None);
+        };
         let fact = model.outlet_fact(node.inputs[0])?;
-        let Some(shape) = fact.shape.as_concrete() else { continue };
+        let Some(shape) = fact.shape.as_concrete() else {
+            return Ok(None);
+        };
         if sm.kind != SoftmaxKind::Softmax
             || sm.quant_output_dt.is_some()
             || fact.datum_type != f32::datum_type()
             || shape.is_empty()
             || sm.axes.as_slice() != [shape.len() - 1]
         {
-            continue;
+            return Ok(None);
         }
-        let op = SoftmaxOp { shape: shape.into(), pool: shared_pool(threads) };
-        let patch = TypedModelPatch::replace_single_op(model, node, &node.inputs[..1], op)?;
-        patch.apply(model)?;
-        replaced += 1;
-    }
-    REPLACED.fetch_add(replaced, Ordering::Relaxed);
-    Ok(replaced)
+        Ok(Some(SoftmaxOp {
+            shape: shape.into(),
+            pool: Pool::new(threads),
+        }))
+    })
 }
 
 #[cfg(test)]
@@ -952,17 +1074,7 @@ mod tests {
     use super::*;
     use tract_onnx::tract_core::ops::cnn::{PaddingSpec, PoolSpec};
 
-    fn values(n: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(0x9e3779b97f4a7c15) | 1;
-        (0..n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-            })
-            .collect()
-    }
+    use crate::backend::conv::tests::values;
 
     /// Runs `model` once lowered by tract alone and once with our passes (`threads`), on
     /// the same input; returns (how many ops ours replaced, max |difference|).
@@ -974,7 +1086,13 @@ mod tests {
                 .run(tvec!(input.clone().into_tvalue()))
                 .unwrap();
             out.iter()
-                .flat_map(|o| o.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().to_vec())
+                .flat_map(|o| {
+                    o.try_as_plain_ram()
+                        .unwrap()
+                        .as_slice::<f32>()
+                        .unwrap()
+                        .to_vec()
+                })
                 .collect()
         };
         let want = run(model.clone().into_optimized().unwrap());
@@ -1154,30 +1272,54 @@ mod tests {
             for threads in [1, 2] {
                 let (n, diff) = ours_vs_tract(linear_model(xs, expr, ws), input.clone(), threads);
                 assert_eq!(n, 1, "{expr}: not replaced");
-                assert!(diff < 1e-4, "{expr} with {threads} thread(s): max |diff| {diff}");
+                assert!(
+                    diff < 1e-4,
+                    "{expr} with {threads} thread(s): max |diff| {diff}"
+                );
             }
         }
         // A projection with its bias: the Add is folded into the product.
         let mut m = linear_model(&[1, 9, 256], "amk,kn->mn", &[256, 1024]);
         let y = m.outputs[0];
-        let b = m.add_const("bias", TTensor::from_shape(&[1, 1024], &values(1024, 8)).unwrap()).unwrap();
-        let z = m.wire_node("bias_add", tract_onnx::tract_core::ops::math::add(), &[y, b]).unwrap();
+        let b = m
+            .add_const(
+                "bias",
+                TTensor::from_shape(&[1, 1024], &values(1024, 8)).unwrap(),
+            )
+            .unwrap();
+        let z = m
+            .wire_node(
+                "bias_add",
+                tract_onnx::tract_core::ops::math::add(),
+                &[y, b],
+            )
+            .unwrap();
         m.select_output_outlets(&z).unwrap();
         let input = TTensor::from_shape(&[1, 9, 256], &values(9 * 256, 4)).unwrap();
         for threads in [1, 2] {
             let (n, diff) = ours_vs_tract(m.clone(), input.clone(), threads);
             assert_eq!(n, 1);
-            assert!(diff < 1e-4, "with bias, {threads} thread(s): max |diff| {diff}");
+            assert!(
+                diff < 1e-4,
+                "with bias, {threads} thread(s): max |diff| {diff}"
+            );
         }
         let mut fused = m.into_decluttered().unwrap();
         replace_linears(&mut fused, 1).unwrap();
         let fused = fused.into_compact().unwrap();
-        assert!(fused.nodes.iter().all(|n| n.op.name() != "Add"), "the bias Add is still there");
+        assert!(
+            fused.nodes.iter().all(|n| n.op.name() != "Add"),
+            "the bias Add is still there"
+        );
         // Too small to be worth a dispatch: left to tract.
-        let mut m = linear_model(&[1, 4, 64], "amk,kn->mn", &[64, 64]).into_decluttered().unwrap();
+        let mut m = linear_model(&[1, 4, 64], "amk,kn->mn", &[64, 64])
+            .into_decluttered()
+            .unwrap();
         assert_eq!(replace_linears(&mut m, 1).unwrap(), 0);
         // The contracted axes of x in another order than w's: not a plain x · w.
-        let mut m = linear_model(&[9, 8, 32], "mbk,kbn->mn", &[32, 8, 1024]).into_decluttered().unwrap();
+        let mut m = linear_model(&[9, 8, 32], "mbk,kbn->mn", &[32, 8, 1024])
+            .into_decluttered()
+            .unwrap();
         assert_eq!(replace_linears(&mut m, 1).unwrap(), 0);
         // A transposed weight (`nk`) is not `x · w`: left to tract.
         let mut m = linear_model(&[257, 256], "mk,nk->mn", &[256, 256])
@@ -1198,12 +1340,23 @@ mod tests {
         let shape = [1usize, 8, 64 * 35];
         let mut m = TypedModel::default();
         let x = m.add_source("x", f32::fact(shape)).unwrap();
-        let mean = m.wire_node("mean", Reduce::new(tvec![2], Reducer::Mean), &[x]).unwrap();
+        let mean = m
+            .wire_node("mean", Reduce::new(tvec![2], Reducer::Mean), &[x])
+            .unwrap();
         let centred = m.wire_node("centred", sub(), &[x, mean[0]]).unwrap();
-        let var = m.wire_node("var", Reduce::new(tvec![2], Reducer::MeanOfSquares), &centred).unwrap();
+        let var = m
+            .wire_node(
+                "var",
+                Reduce::new(tvec![2], Reducer::MeanOfSquares),
+                &centred,
+            )
+            .unwrap();
         m.select_output_outlets(&[mean[0], var[0]]).unwrap();
         // Offset values: a one-pass E[x²] − E[x]² would lose digits here, two passes do not.
-        let v: Vec<f32> = values(shape.iter().product(), 5).iter().map(|v| 100.0 + v).collect();
+        let v: Vec<f32> = values(shape.iter().product(), 5)
+            .iter()
+            .map(|v| 100.0 + v)
+            .collect();
         let input = TTensor::from_shape(&shape, &v).unwrap();
         // Against a float64 reference (the two f32 summation orders differ by a few ulp of
         // the sums, 2e-4 on a mean of 100 between ours and tract's).
@@ -1219,11 +1372,27 @@ mod tests {
             assert_eq!(replace_mean_var(&mut ours, threads).unwrap(), 1);
             let plan = ours.into_optimized().unwrap().into_runnable().unwrap();
             let out = plan.run(tvec!(input.clone().into_tvalue())).unwrap();
-            let got: Vec<Vec<f32>> =
-                out.iter().map(|o| o.try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().to_vec()).collect();
+            let got: Vec<Vec<f32>> = out
+                .iter()
+                .map(|o| {
+                    o.try_as_plain_ram()
+                        .unwrap()
+                        .as_slice::<f32>()
+                        .unwrap()
+                        .to_vec()
+                })
+                .collect();
             for (r, (mean, var)) in want.iter().enumerate() {
-                assert!((got[0][r] as f64 - mean).abs() <= 1e-6 * mean.abs(), "row {r} mean {} vs {mean}", got[0][r]);
-                assert!((got[1][r] as f64 - var).abs() <= 1e-4 * var, "row {r} var {} vs {var}", got[1][r]);
+                assert!(
+                    (got[0][r] as f64 - mean).abs() <= 1e-6 * mean.abs(),
+                    "row {r} mean {} vs {mean}",
+                    got[0][r]
+                );
+                assert!(
+                    (got[1][r] as f64 - var).abs() <= 1e-4 * var,
+                    "row {r} var {} vs {var}",
+                    got[1][r]
+                );
             }
         }
         let (n, diff) = ours_vs_tract(m, input, 2);
@@ -1244,7 +1413,16 @@ mod tests {
             input_channels: shape[1],
             output_channels: shape[1],
         };
-        let y = m.wire_node("pool", MaxPool { pool_spec: spec, with_index_outputs: None }, &[x]).unwrap();
+        let y = m
+            .wire_node(
+                "pool",
+                MaxPool {
+                    pool_spec: spec,
+                    with_index_outputs: None,
+                },
+                &[x],
+            )
+            .unwrap();
         m.select_output_outlets(&y).unwrap();
         m
     }
@@ -1256,26 +1434,54 @@ mod tests {
             return;
         }
         let cases = [
-            ([1, 4, 16, 16], 3, 2, PaddingSpec::Explicit(tvec![1, 1], tvec![1, 1])),
+            (
+                [1, 4, 16, 16],
+                3,
+                2,
+                PaddingSpec::Explicit(tvec![1, 1], tvec![1, 1]),
+            ),
             ([2, 3, 9, 7], 3, 2, PaddingSpec::SameUpper),
             ([1, 2, 8, 8], 2, 2, PaddingSpec::Valid),
-            ([1, 2, 7, 7], 3, 1, PaddingSpec::Explicit(tvec![0, 2], tvec![2, 0])),
+            (
+                [1, 2, 7, 7],
+                3,
+                1,
+                PaddingSpec::Explicit(tvec![0, 2], tvec![2, 0]),
+            ),
         ];
         for (shape, k, s, pad) in cases {
             let input = TTensor::from_shape(&shape, &values(shape.iter().product(), 6)).unwrap();
             for threads in [1, 2] {
-                let (n, diff) = ours_vs_tract(max_pool_model(shape, k, s, pad.clone()), input.clone(), threads);
+                let (n, diff) = ours_vs_tract(
+                    max_pool_model(shape, k, s, pad.clone()),
+                    input.clone(),
+                    threads,
+                );
                 assert_eq!(n, 1, "{shape:?} {pad:?}: not replaced");
-                assert_eq!(diff, 0.0, "{shape:?} {k} {s} {pad:?} with {threads} thread(s)");
+                assert_eq!(
+                    diff, 0.0,
+                    "{shape:?} {k} {s} {pad:?} with {threads} thread(s)"
+                );
             }
         }
-        let mut m = max_pool_model([1, 1, 4, 4], 2, 2, PaddingSpec::Valid).into_decluttered().unwrap();
+        let mut m = max_pool_model([1, 1, 4, 4], 2, 2, PaddingSpec::Valid)
+            .into_decluttered()
+            .unwrap();
         assert_eq!(replace_max_pools(&mut m, 1).unwrap(), 1);
         let mut x = vec![0f32; 16];
         x[5] = f32::NAN;
         let plan = m.into_optimized().unwrap().into_runnable().unwrap();
-        let out = plan.run(tvec!(TTensor::from_shape(&[1, 1, 4, 4], &x).unwrap().into_tvalue())).unwrap();
-        let y = out[0].try_as_plain_ram().unwrap().as_slice::<f32>().unwrap().to_vec();
+        let out = plan
+            .run(tvec!(TTensor::from_shape(&[1, 1, 4, 4], &x)
+                .unwrap()
+                .into_tvalue()))
+            .unwrap();
+        let y = out[0]
+            .try_as_plain_ram()
+            .unwrap()
+            .as_slice::<f32>()
+            .unwrap()
+            .to_vec();
         assert!(y[0].is_nan() && y[1..].iter().all(|v| *v == 0.0), "{y:?}");
     }
 
@@ -1288,18 +1494,32 @@ mod tests {
         use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
         // The cross-attention scores (8 heads × 9 queries × 257 keys), the self-attention
         // ones (9 keys), and wide logits with a large spread.
-        for (shape, scale) in [(vec![8, 9, 257], 4.0), (vec![8, 9, 9], 4.0), (vec![3, 1000], 60.0)] {
+        for (shape, scale) in [
+            (vec![8, 9, 257], 4.0),
+            (vec![8, 9, 9], 4.0),
+            (vec![3, 1000], 60.0),
+        ] {
             let mut m = TypedModel::default();
             let x = m.add_source("x", f32::fact(&shape)).unwrap();
-            let op = Softmax { axes: tvec![shape.len() - 1], quant_output_dt: None, kind: SoftmaxKind::Softmax };
+            let op = Softmax {
+                axes: tvec![shape.len() - 1],
+                quant_output_dt: None,
+                kind: SoftmaxKind::Softmax,
+            };
             let y = m.wire_node("softmax", op, &[x]).unwrap();
             m.select_output_outlets(&y).unwrap();
-            let v: Vec<f32> = values(shape.iter().product(), 11).iter().map(|v| v * scale).collect();
+            let v: Vec<f32> = values(shape.iter().product(), 11)
+                .iter()
+                .map(|v| v * scale)
+                .collect();
             let input = TTensor::from_shape(&shape, &v).unwrap();
             for threads in [1, 2] {
                 let (n, diff) = ours_vs_tract(m.clone(), input.clone(), threads);
                 assert_eq!(n, 1, "{shape:?}: not replaced");
-                assert!(diff < 2e-6, "{shape:?} with {threads} thread(s): max |diff| {diff}");
+                assert!(
+                    diff < 2e-6,
+                    "{shape:?} with {threads} thread(s): max |diff| {diff}"
+                );
             }
         }
         let mut out = vec![0f32; 20];
