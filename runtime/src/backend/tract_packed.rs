@@ -1,14 +1,15 @@
 //! The packed AVX-512 kernels of [`super::conv`] as tract ops, and the passes that put them
 //! in place of tract's `Conv` and of its large constant-weight `EinSum`s before tract
-//! lowers the model. Both run on the process's [`SpinPool`] for the backend's thread count.
+//! lowers the model. They all run on the process's [`SpinPool`] for the backend's thread
+//! count.
 //!
 //! The passes run on the decluttered model, so a convolution already carries whatever
 //! tract folded into it (a preceding `Pad`, a following per-channel scale or bias), and
 //! they only take what they run exactly: f32, group 1, NCHW, two spatial
 //! axes, OIHW constant weights, a constant bias, concrete shapes; products `x · w` with a
 //! constant `w` (any rank, its contracted axes first) of at least [`MIN_LINEAR_MACS`]
-//! multiply-adds (all of the temporal model's projections). Two more passes take the
-//! serial work left around the convolutions: GroupNorm's statistics (`ReduceMean`, the
+//! multiply-adds (all of the temporal model's projections). Further passes take the
+//! serial work left around them: GroupNorm's statistics (`ReduceMean`, the
 //! centred copy, the mean of squares) become one two-pass [`MeanVarOp`], max pooling a
 //! [`MaxPoolOp`], softmax a [`SoftmaxOp`] with a vectorised exponential, and the bias Add
 //! after a projection folds into its product. Anything else stays tract's.
