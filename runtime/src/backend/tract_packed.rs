@@ -758,8 +758,11 @@ fn nan_max(a: f32, b: f32) -> f32 {
 impl MaxPoolOp {
     /// One input plane (`h × w`) into one output plane: the maximum along each input row
     /// for every output column into `rows` (`h × w_out`), then down the kernel's rows.
+    ///
+    /// # Safety
+    /// On x86-64 the CPU must have AVX-512F (the passes run only where it does).
     #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx512f"))]
-    fn plane(&self, x: &[f32], out: &mut [f32], rows: &mut [f32]) {
+    unsafe fn plane(&self, x: &[f32], out: &mut [f32], rows: &mut [f32]) {
         let [_, _, h, w] = self.input;
         let wo = self.out_hw[1];
         let kw = self.kernel[1];
