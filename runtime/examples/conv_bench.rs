@@ -1,13 +1,16 @@
-//! Time the packed AVX-512 convolution on the student encoder's convolution shapes:
-//! median ms and GFLOP/s of each, one thread.
+//! Time the packed AVX-512 kernels on the student's shapes (encoder convolutions, temporal
+//! projections): median ms and GFLOP/s of each on one thread, and on THREADS threads of the
+//! spinning pool alternated run by run (`RAYON=1`: the convolutions' threads on tract's rayon
+//! executor instead, the comparison README quotes).
 //!
 //! ```text
-//! cargo run --release -p monolift-runtime --example conv_bench -- [RUNS]
+//! cargo run --release -p monolift-runtime --example conv_bench -- [RUNS] [THREADS]
 //! ```
 
 use std::time::Instant;
 
 use monolift_runtime::backend::conv::{supported, ConvGeometry, PackedConv};
+use monolift_runtime::backend::pool::share;
 
 fn main() {
     let runs: usize = std::env::args()
@@ -119,7 +122,7 @@ fn bench_linear(runs: usize, threads: usize, (m, k, n): (usize, usize, usize)) {
         let out = Out(y.as_mut_ptr());
         let out = &out;
         let t = Instant::now();
-        pool.run(&|th| unsafe { lin.run_tiles(&x, lin.tiles_of(th, threads), out.0) });
+        pool.run(&|th| unsafe { lin.run_tiles(&x, share(lin.m_panels() * lin.n_panels(), th, threads), out.0) });
         let b = t.elapsed().as_secs_f64();
         if i >= 3 {
             t1.push(a);
@@ -162,7 +165,7 @@ fn run_threads(
         tract_linalg::multithread::multithread_tract_scope(exec.clone(), || {
             tract_linalg::multithread::par_chunks_mut(cols, 1, conv.geo.macs(), |first, chunk| {
                 for (i, c) in chunk.iter_mut().enumerate() {
-                    unsafe { conv.run_panels(pad, conv.panels_of(first + i, threads), c, out.0) };
+                    unsafe { conv.run_panels(pad, share(conv.n_panels(), first + i, threads), c, out.0) };
                 }
                 Ok(())
             })
@@ -174,7 +177,7 @@ fn run_threads(
             cols.iter_mut().map(std::sync::Mutex::new).collect();
         pool.run(&|t| {
             let mut c = cols[t].lock().unwrap();
-            unsafe { conv.run_panels(pad, conv.panels_of(t, threads), &mut c, out.0) };
+            unsafe { conv.run_panels(pad, share(conv.n_panels(), t, threads), &mut c, out.0) };
         });
     }
 }

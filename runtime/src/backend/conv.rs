@@ -1,5 +1,6 @@
-//! A direct f32 NCHW convolution with an AVX-512 register-blocked kernel, for the tract
-//! backend's convolutions (see `tract.rs`, which swaps it in for tract's own lowering).
+//! A direct f32 NCHW convolution and a constant-weight product on one AVX-512
+//! register-blocked kernel, for the tract backend (`tract_packed.rs` swaps them in for
+//! tract's own lowering).
 //!
 //! Why it exists: tract 0.23 lowers these convolutions to a lazy im2col feeding its matrix
 //! kernel and reaches 73–88 GFLOP/s on the student's 3×3 convolutions on one core, where
@@ -291,12 +292,6 @@ impl PackedConv {
         // SAFETY: `out` is exclusively borrowed and has c_out·n floats; AVX-512F checked.
         unsafe { self.run_panels(padded, 0..self.n_panels(), scratch, out.as_mut_ptr()) }
     }
-
-    /// Panels for thread `t` of `threads`: contiguous, as even as whole panels allow.
-    pub fn panels_of(&self, t: usize, threads: usize) -> std::ops::Range<usize> {
-        let n = self.n_panels();
-        (n * t / threads)..(n * (t + 1) / threads)
-    }
 }
 
 /// `out[m, n] = Σ_k x[m, k] · w[k, n]` for a constant `w` (a linear layer's weights):
@@ -412,13 +407,6 @@ impl PackedLinear {
         assert_eq!(out.len(), self.m * self.n);
         // SAFETY: sizes checked, `out` exclusively borrowed, AVX-512F checked.
         unsafe { self.run_tiles(x, 0..self.m_panels() * self.n_panels(), out.as_mut_ptr()) }
-    }
-
-    /// Tiles for thread `t` of `threads`: contiguous runs, row panel by row panel, so a
-    /// tall product splits its rows and a few-row one its columns (half the weights each).
-    pub fn tiles_of(&self, t: usize, threads: usize) -> std::ops::Range<usize> {
-        let n = self.m_panels() * self.n_panels();
-        (n * t / threads)..(n * (t + 1) / threads)
     }
 }
 
@@ -571,6 +559,7 @@ unsafe fn kernel<const R: usize>(
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::backend::pool::share;
 
     fn reference(g: &ConvGeometry, x: &[f32], w: &[f32], bias: &[f32]) -> Vec<f32> {
         let mut out = vec![0f64; g.c_out * g.n()];
@@ -665,11 +654,12 @@ pub(crate) mod tests {
                 .unwrap();
             let mut got = vec![f32::NAN; m * n];
             lin.run(&x, &mut got);
+            let tiles = lin.m_panels() * lin.n_panels();
             for threads in 2..4 {
                 let mut split = vec![f32::NAN; m * n];
                 for t in 0..threads {
                     // SAFETY: sizes as run() checks; the tiles of different t are disjoint.
-                    unsafe { lin.run_tiles(&x, lin.tiles_of(t, threads), split.as_mut_ptr()) };
+                    unsafe { lin.run_tiles(&x, share(tiles, t, threads), split.as_mut_ptr()) };
                 }
                 assert_eq!(split, got, "({m},{k},{n}) split over {threads}");
             }
@@ -697,7 +687,7 @@ pub(crate) mod tests {
         for threads in 1..5 {
             let mut next = 0;
             for t in 0..threads {
-                let r = conv.panels_of(t, threads);
+                let r = share(conv.n_panels(), t, threads);
                 assert_eq!(r.start, next);
                 next = r.end;
             }

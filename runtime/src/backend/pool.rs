@@ -155,6 +155,11 @@ fn worker(s: &Shared, index: usize) {
     }
 }
 
+/// Share `t` of `threads` of the items `0..n`: contiguous, as even as whole items allow.
+pub fn share(n: usize, t: usize, threads: usize) -> std::ops::Range<usize> {
+    (n * t / threads)..(n * (t + 1) / threads)
+}
+
 /// One pool per thread count for the whole process (workers live as long as it does).
 pub fn shared_pool(threads: usize) -> Arc<SpinPool> {
     static POOLS: OnceLock<Mutex<HashMap<usize, Arc<SpinPool>>>> = OnceLock::new();

@@ -26,7 +26,7 @@ use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
 use super::conv::{supported, ConvGeometry, PackedConv, PackedLinear};
-use super::pool::{shared_pool, SpinPool};
+use super::pool::{share, shared_pool, SpinPool};
 
 /// Per-model scratch: the padded input and one column buffer per thread.
 #[derive(Debug, Default)]
@@ -58,7 +58,7 @@ pub struct PackedConvOp {
 
 /// The output pointer, shared by the threads that write disjoint panels of it.
 struct OutPtr(*mut f32);
-// SAFETY: every thread writes only the columns of its own panels (`PackedConv::panels_of`).
+// SAFETY: every thread writes only the columns of its own panels (`Pool::each`).
 unsafe impl Send for OutPtr {}
 unsafe impl Sync for OutPtr {}
 
@@ -82,8 +82,7 @@ impl Pool {
         if threads == 1 {
             return f(0, 0..n);
         }
-        self.0
-            .run(&|t| f(t, (n * t / threads)..(n * (t + 1) / threads)));
+        self.0.run(&|t| f(t, share(n, t, threads)));
     }
 }
 
