@@ -176,6 +176,18 @@ def cmd_export(args) -> None:
     print(json.dumps(report, indent=2))
 
 
+def cmd_validate(args) -> None:
+    from .validate import validate
+
+    r = validate(args.checkpoint, args.data, args.batch_size)
+    if args.json:
+        print(json.dumps(r, indent=2))
+        return
+    paths = [p for p in ("student", "teacher") if p in r]
+    print(f"validate: {r['checkpoint']} (step {r['step']}) on {r['windows']} held-out windows of {r['data']}: "
+          + "; ".join(f"{p} NLL {r[p]['nll']:.4f} MSE {r[p]['mse']:.4f}" for p in paths))
+
+
 def cmd_params(args) -> None:
     from .model import MonoLift, format_breakdown, parameter_breakdown
 
@@ -287,6 +299,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="output directory")
     s.set_defaults(fn=cmd_export)
 
+    s = sub.add_parser("validate", help="open-loop actor loss (NLL) and action MSE of both paths on held-out "
+                       "demonstrations (collect them with another --seed)")
+    s.add_argument("--checkpoint", required=True)
+    s.add_argument("--data", required=True, help="held-out HDF5 (with heatmaps if the variant has a teacher)")
+    s.add_argument("--batch-size", type=int, default=64)
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=cmd_validate)
+
     s = with_config(sub.add_parser("params", help="parameter count per module"))
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_params)
@@ -303,11 +323,12 @@ def main(argv: list[str] | None = None) -> int:
     from .evaluate import EvalError
     from .render import RenderError
     from .study import StudyError
+    from .train import TrainingError
 
     try:
         args.fn(args)
     except (config_mod.ConfigError, DatasetError, ckpt_io.CheckpointError, ExportError, RenderError, EvalError,
-            StudyError) as e:
+            StudyError, TrainingError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

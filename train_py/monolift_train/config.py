@@ -19,6 +19,7 @@ from pathlib import Path
 VARIANTS = ("trikd", "rgb-only", "rgbd")
 SPATIAL_NORMS = ("none", "frame")
 HEADS = ("gaussian", "discrete")
+PRECISIONS = ("fp32", "bf16")
 
 
 class ConfigError(ValueError):
@@ -267,7 +268,37 @@ class TrainConfig:
     device: str = "auto"
     """``auto`` (CUDA when present), ``cpu`` or ``cuda``."""
 
+    # --- speed: each option keeps the maths; only rounding differs (benches/train_throughput.py) ---
+    precision: str = "bf16"
+    """``fp32`` or ``bf16``: autocast to bfloat16 (AMX / AVX-512-BF16 convolutions and
+    products); master weights, the optimiser and the loss stay fp32. On a device without
+    bf16 support the run warns once and trains in fp32 (``precision_strict`` refuses)."""
+    precision_strict: bool = False
+    """Refuse to start instead of falling back to fp32 when bf16 is not supported."""
+    fused_stem: bool = True
+    """Train the encoder stem's GroupNorm + ReLU + max-pool as one op (``fused.py``): the
+    same values and gradients to float rounding, 1.5x less time on the largest feature
+    map. Export and inference use the plain modules either way."""
+    channels_last: bool = True
+    """Encoder weights and activations in channels-last memory format (oneDNN's preferred
+    layout for convolution and pooling on the CPU)."""
+    one_encoder_call: bool = False
+    """TriKD: the student's RGB frames and the teacher's heatmaps through the shared encoder
+    in one call of 2x the frames, instead of two calls."""
+    compile: bool = False
+    """``torch.compile`` the forward pass and the loss (inductor). A compile failure warns
+    and trains eagerly. The simulator must not share the process (Mesa's LLVM and
+    inductor's clash), and training never renders."""
+    threads: int = 0
+    """Intra-op threads (``torch.set_num_threads``); 0 keeps torch's default (the cores)."""
+    interop_threads: int = 0
+    """Inter-op threads; 0 keeps torch's default."""
+
     def validate(self, where: str) -> None:
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"{where}: train.precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.threads < 0 or self.interop_threads < 0:
+            raise ConfigError(f"{where}: train.threads and train.interop_threads must be >= 0")
         for name in ("steps", "batch_size", "log_every", "checkpoint_every"):
             _positive(where, f"train.{name}", getattr(self, name))
         if self.lr <= 0:
@@ -335,6 +366,18 @@ class Config:
             else:
                 d[sec] = values
         return from_dict(d, self.source)
+
+
+def changed_keys(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """The dotted keys whose values differ between two ``Config.to_dict()`` results."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += changed_keys(va, vb, f"{prefix}{k}.")
+        elif va != vb:
+            out.append(f"{prefix}{k}")
+    return out
 
 
 def _positive(where: str, name: str, value) -> None:

@@ -122,11 +122,13 @@ def action_distillation(mean_t, std_t, mean_s, std_s) -> torch.Tensor:
     return kl.sum(-1).mean()
 
 
-def monolift_loss(out: dict, target: torch.Tensor, lc: LossConfig, history: int, step: int | None = None):
+def monolift_loss(out: dict, target: torch.Tensor, lc: LossConfig, history: int, step: int | None = None,
+                  scale: float | torch.Tensor | None = None):
     """Total loss for the configured variant at training step ``step``.
 
     out: MonoLift.forward's dict ({"student": ..., "teacher": ...}); target [B, A].
-    The distillation weights are scaled by ``lc.distill_scale(step)`` (the warm-up).
+    The distillation weights are scaled by ``lc.distill_scale(step)`` (the warm-up), or by
+    ``scale`` when given (the training step passes it as a tensor).
     Returns (loss, parts) where parts maps each term's name to its (undetached, unweighted)
     value.
     """
@@ -142,7 +144,7 @@ def monolift_loss(out: dict, target: torch.Tensor, lc: LossConfig, history: int,
     if s is None or t is None:
         return loss, parts
 
-    k = lc.distill_scale(step)
+    k = lc.distill_scale(step) if scale is None else scale
 
     def tgt(x: torch.Tensor) -> torch.Tensor:
         return x.detach() if lc.detach_teacher else x

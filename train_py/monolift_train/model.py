@@ -23,6 +23,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .config import Config, ModelConfig
+from .fused import group_norm_relu_max_pool
 
 
 # --------------------------------------------------------------------------------------
@@ -117,11 +118,26 @@ class SpatialEncoder(nn.Module):
                 if mod.bias is not None:
                     nn.init.zeros_(mod.bias)
 
+    fused_stem = False
+    """Training only (``train.fused_stem``): the stem's GroupNorm + ReLU + max-pool as one op."""
+    channels_last = False
+    """Training only (``train.channels_last``): the float frames in channels-last layout."""
+
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         s = self.image_size
         x = frames.reshape(-1, s, s, 3)  # (F, h, w, 3): -1 keeps the frame count free
         x = x.permute(0, 3, 1, 2).to(torch.float32) * (1.0 / 127.5) - 1.0  # (F, 3, h, w)
-        x = self.proj(self.stages(self.stem(x)))  # (F, D, h/s, w/s)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        if self.fused_stem and self.training and not torch.onnx.is_in_onnx_export():
+            conv, norm = self.stem[0], self.stem[1]
+            # The stem convolution stays fp32 under bf16 autocast: its output is the map the
+            # fused op reads twice, and fp32 reads are faster there than bf16 ones.
+            with torch.autocast(x.device.type, enabled=False):
+                x = group_norm_relu_max_pool(conv(x), norm.num_groups, norm.weight, norm.bias, norm.eps)
+        else:
+            x = self.stem(x)
+        x = self.proj(self.stages(x))  # (F, D, h/s, w/s)
         return x.flatten(2).transpose(1, 2)  # (F, N, D)
 
 
@@ -384,10 +400,20 @@ class MonoLift(nn.Module):
             res["logits"], res["centres"] = out[2], self.head.centres
         return res
 
+    one_encoder_call = False
+    """Training only (``train.one_encoder_call``): TriKD's RGB frames and heatmaps through
+    the encoder in one call."""
+
     def forward(self, rgb, depth_heatmap, instruction):
         """Both paths as the variant needs them: {"student": {...}, "teacher": {...}}."""
         out: dict[str, dict[str, torch.Tensor]] = {}
         f_rgb = None
+        if self.one_encoder_call and self.cfg.loss.has_student and self.cfg.loss.has_teacher:
+            f = self.encoder(torch.cat([rgb, depth_heatmap], 0))  # (2*B*H, N, D): RGB frames, then heatmaps
+            f_rgb, f_dep = f.chunk(2, 0)
+            out["student"] = self._tail(f_rgb, instruction)
+            out["teacher"] = self._tail(self.fusion(f_rgb, f_dep), instruction)
+            return out
         if self.cfg.loss.has_student:
             out["student"] = self.student(rgb, instruction)
             f_rgb = out["student"]["spa"]

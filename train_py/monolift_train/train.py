@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from . import checkpoint as ckpt_io
 from . import language
-from .config import Config, from_dict
+from .config import Config, changed_keys, from_dict
 from .data import DatasetError, Windows, read_dataset, write_heatmaps
 from .losses import monolift_loss
 from .model import MonoLift, format_breakdown, parameter_breakdown
@@ -39,6 +39,13 @@ def resolve(path: str) -> Path:
     """Config paths are relative to the repository root unless absolute."""
     p = Path(path)
     return p if p.is_absolute() else repo_root() / p
+
+
+def _get(cfg: Config, dotted: str):
+    v = cfg.to_dict()
+    for part in dotted.split("."):
+        v = v.get(part) if isinstance(v, dict) else None
+    return v
 
 
 def select_device(name: str) -> torch.device:
@@ -64,7 +71,8 @@ def lr_lambda(cfg: Config):
 
 def random_shift(frames: list[np.ndarray], pad: int, rng: np.random.Generator) -> list[np.ndarray]:
     """Pad by ``pad`` (edge) and crop back at one random offset per sample, the same for
-    every frame of the window and for every stream in ``frames`` ([B, H, h, w, 3] each)."""
+    every frame of the window and for every stream in ``frames`` ([B, H, h, w, 3] each).
+    (A single clamped fancy-indexing gather gives the same bytes but took 5x longer.)"""
     b, _, h, w, _ = frames[0].shape
     dy, dx = rng.integers(0, 2 * pad + 1, size=(2, b))
     out = []
@@ -72,6 +80,114 @@ def random_shift(frames: list[np.ndarray], pad: int, rng: np.random.Generator) -
         xp = np.pad(x, ((0, 0), (0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
         out.append(np.stack([xp[i, :, dy[i]:dy[i] + h, dx[i]:dx[i] + w] for i in range(b)]))
     return out
+
+
+def draw_batch(cfg: Config, windows: Windows, rank: int, step: int):
+    """The batch of ``step`` on ``rank`` (augmented), drawn from its own generator."""
+    rng = np.random.default_rng([cfg.train.seed, rank, step])
+    idx = rng.integers(0, len(windows), size=cfg.train.batch_size)
+    rgb, heat, instr, target = windows.batch(idx, cfg.loss.has_teacher)
+    if cfg.train.augment_shift:
+        streams = random_shift([rgb] + ([heat] if heat is not None else []), cfg.train.augment_shift, rng)
+        rgb, heat = streams[0], (streams[1] if heat is not None else None)
+    return rgb, heat, instr, target
+
+
+class TrainingError(RuntimeError):
+    """A training setting this machine cannot honour (e.g. strict bf16 without support)."""
+
+
+def bf16_supported(device: torch.device) -> bool:
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def resolve_precision(cfg: Config, device: torch.device, supported=bf16_supported) -> str:
+    """The precision the run really uses: ``train.precision``, or fp32 with one warning line
+    when bf16 is asked for on a device without it (an error if ``precision_strict``)."""
+    want = cfg.train.precision
+    if want == "bf16" and not supported(device):
+        if cfg.train.precision_strict:
+            raise TrainingError(f"train.precision = 'bf16' but {device} has no bf16 support "
+                                f"(train.precision_strict = true; {cfg.source})")
+        print(f"warning: train.precision = 'bf16' but {device} has no bf16 support; training in fp32",
+              file=sys.stderr)
+        return "fp32"
+    return want
+
+
+def apply_threads(cfg: Config) -> None:
+    if cfg.train.threads:
+        torch.set_num_threads(cfg.train.threads)
+    if cfg.train.interop_threads:
+        try:
+            torch.set_num_interop_threads(cfg.train.interop_threads)
+        except RuntimeError as e:  # only settable before the first parallel work of the process
+            print(f"warning: train.interop_threads not applied ({e})", file=sys.stderr)
+
+
+def speed_options(cfg: Config, model: MonoLift) -> MonoLift:
+    """Set the training-only layout and fusion switches of ``cfg.train`` on ``model``."""
+    model.encoder.fused_stem = cfg.train.fused_stem
+    model.encoder.channels_last = cfg.train.channels_last
+    model.one_encoder_call = cfg.train.one_encoder_call
+    if cfg.train.channels_last:
+        model.encoder.to(memory_format=torch.channels_last)
+    return model
+
+
+class Step:
+    """One optimiser step: forward (autocast if bf16), the loss, backward, clipping, AdamW.
+
+    With ``train.compile`` the forward pass and the loss run through ``torch.compile``; if
+    compiling or running the compiled code raises, the step warns once, is redone eagerly
+    (no optimiser state has changed yet) and the run stays eager."""
+
+    def __init__(self, cfg: Config, net: torch.nn.Module, model: MonoLift, opt, device: torch.device,
+                 precision: str):
+        self.cfg, self.net, self.model, self.opt, self.device = cfg, net, model, opt, device
+        self.dtype = torch.bfloat16 if precision == "bf16" else None
+        self.compiled = None
+        if cfg.train.compile:
+            try:
+                self.compiled = torch.compile(self._loss)
+            except Exception as e:  # e.g. no C++ compiler, unsupported Python
+                print(f"warning: torch.compile unavailable ({type(e).__name__}: {e}); training eagerly",
+                      file=sys.stderr)
+
+    def _loss(self, rgb, heat, instr, target, k: float):
+        with torch.autocast(self.device.type, dtype=self.dtype or torch.float32, enabled=self.dtype is not None):
+            out = self.net(rgb, heat, instr)
+        if self.dtype is not None:  # the loss in fp32, whatever the forward pass computed in
+            out = {p: {n: v.float() for n, v in o.items()} for p, o in out.items()}
+        return monolift_loss(out, target, self.cfg.loss, self.cfg.model.history, scale=k)
+
+    def __call__(self, rgb, heat, instr, target, step: int):
+        k = self.cfg.loss.distill_scale(step)
+        if self.compiled is not None:
+            try:
+                # k as a tensor: a compiled graph would specialise on (recompile for) each float
+                loss, parts = self.compiled(rgb, heat, instr, target, torch.tensor(k, device=self.device))
+                self.opt.zero_grad(set_to_none=True)
+                loss.backward()
+            except Exception as e:
+                print(f"warning: compiled step failed ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); "
+                      f"training eagerly from step {step}", file=sys.stderr)
+                self.compiled = None
+        if self.compiled is None:
+            loss, parts = self._loss(rgb, heat, instr, target, k)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"step {step}: non-finite loss {loss.item()} "
+                                         f"({ {n: v.item() for n, v in parts.items()} })")
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+        elif not torch.isfinite(loss):
+            raise FloatingPointError(f"step {step}: non-finite loss {loss.item()} "
+                                     f"({ {n: v.item() for n, v in parts.items()} })")
+        gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)
+        self.opt.step()
+        return loss, parts, gnorm
 
 
 class MetricsLog:
@@ -155,13 +271,15 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
     torch.manual_seed(cfg.train.seed)
     if device.type == "cpu":
         torch.use_deterministic_algorithms(True)
+    apply_threads(cfg)
+    precision = resolve_precision(cfg, device)
 
     demos, windows = load_training_data(cfg, rank, world)
     model = MonoLift(cfg)
     if cfg.model.head == "discrete":  # bins over the action bounds, in the normalised space
         model.head.set_action_range((demos.action_low - demos.action_mean) / demos.action_std,
                                     (demos.action_high - demos.action_mean) / demos.action_std)
-    model = model.to(device)
+    model = speed_options(cfg, model.to(device))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
     start = 0
@@ -183,8 +301,11 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
     if state is not None:
         saved = from_dict(state["config"], str(last))
         if saved.to_dict() != cfg.to_dict():
+            diff = ", ".join(f"{k} {_get(saved, k)!r} -> {_get(cfg, k)!r}"
+                             for k in changed_keys(saved.to_dict(), cfg.to_dict()))
             raise ckpt_io.CheckpointError(f"{last}: was trained with another config "
-                                          f"(sha {saved.sha256()[:12]} vs {cfg.sha256()[:12]} of {cfg.source})")
+                                          f"(sha {saved.sha256()[:12]} vs {cfg.sha256()[:12]} of {cfg.source}; "
+                                          f"changed: {diff}); pass --restart-if-changed to start over")
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
@@ -194,7 +315,8 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "config.json").write_text(cfg.to_json())
         print(f"monolift train: {cfg.name} variant={cfg.loss.variant} device={device} world={world} "
-              f"samples={len(windows)} demos={len(demos.demo_names)} steps {start}->{cfg.train.steps}",
+              f"samples={len(windows)} demos={len(demos.demo_names)} steps {start}->{cfg.train.steps} "
+              f"precision={precision} compile={cfg.train.compile} threads={torch.get_num_threads()}",
               file=sys.stderr)
         print(format_breakdown(parameter_breakdown(model)), file=sys.stderr)
     net = model
@@ -225,25 +347,14 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
     bar = tqdm(total=cfg.train.steps, initial=start, disable=not main, desc="train", mininterval=1.0,
                dynamic_ncols=True, file=sys.stderr)
     net.train()
+    step_fn = Step(cfg, net, model, opt, device, precision)
     t0 = time.perf_counter()
     for step in range(start, end):
-        rng = np.random.default_rng([cfg.train.seed, rank, step])
-        idx = rng.integers(0, len(windows), size=cfg.train.batch_size)
-        rgb, heat, instr, target = windows.batch(idx, cfg.loss.has_teacher)
-        if cfg.train.augment_shift:
-            streams = random_shift([rgb] + ([heat] if heat is not None else []), cfg.train.augment_shift, rng)
-            rgb, heat = streams[0], (streams[1] if heat is not None else None)
+        rgb, heat, instr, target = draw_batch(cfg, windows, rank, step)
         rgb_t = torch.from_numpy(rgb).to(device)
         heat_t = torch.from_numpy(heat).to(device) if heat is not None else None
-        out = net(rgb_t, heat_t, torch.from_numpy(instr).to(device))
-        loss, parts = monolift_loss(out, torch.from_numpy(target).to(device), cfg.loss, cfg.model.history, step)
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"step {step}: non-finite loss {loss.item()} "
-                                     f"({ {k: v.item() for k, v in parts.items()} })")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
-        opt.step()
+        loss, parts, gnorm = step_fn(rgb_t, heat_t, torch.from_numpy(instr).to(device),
+                                     torch.from_numpy(target).to(device), step)
         sched.step()
         done = step + 1
         if main:
