@@ -8,7 +8,7 @@ of the same variant and size.
 
 Configurations: `today` (train.precision fp32, fused_stem/channels_last/one_encoder_call/
 compile off), `defaults` (TrainConfig's defaults), and for the `--ablate` variant and size
-each option switched on alone from `today` and off alone from `defaults`.
+each option switched on alone from `today` and switched over alone from `defaults`.
 
 Then `--profile`: where one TriKD step's time goes at the `--profile-size`, with the
 defaults and with `today`: the batch draw, the encoder forward+backward on the RGB frames
@@ -108,7 +108,10 @@ def configurations(base, variants, sizes, ablate, with_compile):
             if k == "one_encoder_call" and v != "trikd":
                 continue
             out.append((v, s, f"today + {k}={on}", {**TODAY, k: on}))
-            out.append((v, s, f"defaults - {k} ({k}={off})", {**defaults, k: off}))
+            if defaults[k] == on:
+                out.append((v, s, f"defaults - {k} ({k}={off})", {**defaults, k: off}))
+            else:
+                out.append((v, s, f"defaults + {k}={on}", {**defaults, k: on}))
     seen, uniq = set(), []
     for v, s, name, train in out:
         key = (v, s, json.dumps(train, sort_keys=True))

@@ -131,10 +131,9 @@ class SpatialEncoder(nn.Module):
             x = x.contiguous(memory_format=torch.channels_last)
         if self.fused_stem and self.training and not torch.onnx.is_in_onnx_export():
             conv, norm = self.stem[0], self.stem[1]
-            # The stem convolution stays fp32 under bf16 autocast: its output is the map the
-            # fused op reads twice, and fp32 reads are faster there than bf16 ones.
-            with torch.autocast(x.device.type, enabled=False):
-                x = group_norm_relu_max_pool(conv(x), norm.num_groups, norm.weight, norm.bias, norm.eps)
+            # The fused op reads its input twice, and fp32 reads are faster there than bf16
+            # ones: under bf16 autocast the convolution runs in bf16, then one cast.
+            x = group_norm_relu_max_pool(conv(x).float(), norm.num_groups, norm.weight, norm.bias, norm.eps)
         else:
             x = self.stem(x)
         x = self.proj(self.stages(x))  # (F, D, h/s, w/s)
@@ -404,22 +403,27 @@ class MonoLift(nn.Module):
     """Training only (``train.one_encoder_call``): TriKD's RGB frames and heatmaps through
     the encoder in one call."""
 
+    def encode(self, rgb, depth_heatmap):
+        """(f_rgb, f_dep): spatial tokens [B*H, N, D] of the frames and, for the variants with
+        a teacher, of the heatmaps (else None). The encoder's weights are shared."""
+        if not self.cfg.loss.has_teacher:
+            return self.encoder(rgb), None
+        if self.one_encoder_call:
+            return self.encoder(torch.cat([rgb, depth_heatmap], 0)).chunk(2, 0)  # RGB frames, then heatmaps
+        return self.encoder(rgb), self.encoder(depth_heatmap)
+
+    def from_tokens(self, f_rgb, f_dep, instruction):
+        """Both paths from the encoder's tokens (:meth:`encode`): fusion, decoder, head."""
+        out: dict[str, dict[str, torch.Tensor]] = {}
+        if self.cfg.loss.has_student:
+            out["student"] = self._tail(f_rgb, instruction)
+        if self.cfg.loss.has_teacher:
+            out["teacher"] = self._tail(self.fusion(f_rgb, f_dep), instruction)
+        return out
+
     def forward(self, rgb, depth_heatmap, instruction):
         """Both paths as the variant needs them: {"student": {...}, "teacher": {...}}."""
-        out: dict[str, dict[str, torch.Tensor]] = {}
-        f_rgb = None
-        if self.one_encoder_call and self.cfg.loss.has_student and self.cfg.loss.has_teacher:
-            f = self.encoder(torch.cat([rgb, depth_heatmap], 0))  # (2*B*H, N, D): RGB frames, then heatmaps
-            f_rgb, f_dep = f.chunk(2, 0)
-            out["student"] = self._tail(f_rgb, instruction)
-            out["teacher"] = self._tail(self.fusion(f_rgb, f_dep), instruction)
-            return out
-        if self.cfg.loss.has_student:
-            out["student"] = self.student(rgb, instruction)
-            f_rgb = out["student"]["spa"]
-        if self.cfg.loss.has_teacher:
-            out["teacher"] = self.teacher(rgb, depth_heatmap, instruction, f_rgb)
-        return out
+        return self.from_tokens(*self.encode(rgb, depth_heatmap), instruction)
 
 
 def parameter_breakdown(model: MonoLift) -> dict[str, int]:

@@ -140,7 +140,10 @@ def speed_options(cfg: Config, model: MonoLift) -> MonoLift:
 class Step:
     """One optimiser step: forward (autocast if bf16), the loss, backward, clipping, AdamW.
 
-    With ``train.compile`` the forward pass and the loss run through ``torch.compile``; if
+    With ``train.compile``, ``torch.compile`` takes the part of the step made of many small
+    ops: fusion, decoder, head and the loss (the encoder's convolutions are oneDNN calls
+    either way, and inductor's code for its GroupNorms was slower than eager's here). Under
+    DDP the whole forward is compiled instead (the wrapper must see the forward call). If
     compiling or running the compiled code raises, the step warns once, is redone eagerly
     (no optimiser state has changed yet) and the run stays eager."""
 
@@ -151,24 +154,43 @@ class Step:
         self.compiled = None
         if cfg.train.compile:
             try:
-                self.compiled = torch.compile(self._loss)
+                self.compiled = torch.compile(self._tail_loss if net is model else self._loss)
             except Exception as e:  # e.g. no C++ compiler, unsupported Python
                 print(f"warning: torch.compile unavailable ({type(e).__name__}: {e}); training eagerly",
                       file=sys.stderr)
 
-    def _loss(self, rgb, heat, instr, target, k: float):
-        with torch.autocast(self.device.type, dtype=self.dtype or torch.float32, enabled=self.dtype is not None):
-            out = self.net(rgb, heat, instr)
+    def _autocast(self):
+        return torch.autocast(self.device.type, dtype=self.dtype or torch.float32, enabled=self.dtype is not None)
+
+    def _tail_loss(self, f_rgb, f_dep, instr, target, k):
+        with self._autocast():
+            out = self.model.from_tokens(f_rgb, f_dep, instr)
+        return self._objective(out, target, k)
+
+    def _objective(self, out, target, k):
         if self.dtype is not None:  # the loss in fp32, whatever the forward pass computed in
             out = {p: {n: v.float() for n, v in o.items()} for p, o in out.items()}
         return monolift_loss(out, target, self.cfg.loss, self.cfg.model.history, scale=k)
+
+    def _loss(self, rgb, heat, instr, target, k):
+        with self._autocast():
+            out = self.net(rgb, heat, instr)
+        return self._objective(out, target, k)
+
+    def _compiled_loss(self, rgb, heat, instr, target, k):
+        # k as a tensor: a compiled graph would specialise on (recompile for) each float
+        k = torch.tensor(k, device=self.device)
+        if self.net is not self.model:
+            return self.compiled(rgb, heat, instr, target, k)
+        with self._autocast():
+            f_rgb, f_dep = self.model.encode(rgb, heat)
+        return self.compiled(f_rgb, f_dep, instr, target, k)
 
     def __call__(self, rgb, heat, instr, target, step: int):
         k = self.cfg.loss.distill_scale(step)
         if self.compiled is not None:
             try:
-                # k as a tensor: a compiled graph would specialise on (recompile for) each float
-                loss, parts = self.compiled(rgb, heat, instr, target, torch.tensor(k, device=self.device))
+                loss, parts = self._compiled_loss(rgb, heat, instr, target, k)
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
             except Exception as e:
