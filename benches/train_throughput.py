@@ -112,13 +112,14 @@ def configurations(base, variants, sizes, ablate, with_compile):
                 out.append((v, s, f"defaults - {k} ({k}={off})", {**defaults, k: off}))
             else:
                 out.append((v, s, f"defaults + {k}={on}", {**defaults, k: on}))
-    seen, uniq = set(), []
+    uniq: dict[tuple, list] = {}  # one runner per distinct setting; its names joined
     for v, s, name, train in out:
         key = (v, s, json.dumps(train, sort_keys=True))
-        if key not in seen:
-            seen.add(key)
-            uniq.append((v, s, name, train))
-    return uniq
+        if key in uniq:
+            uniq[key][2] += f" = {name}"
+        else:
+            uniq[key] = [v, s, name, train]
+    return [tuple(x) for x in uniq.values()]
 
 
 def region_profile(base, size: int, train: dict, windows: Windows, reps: int) -> dict:
@@ -219,7 +220,7 @@ def main():
                      "repeats_ms": [round(1e3 * t, 1) for t in times[i]]})
     for row in rows:
         ref = next(x for x in rows if x["variant"] == row["variant"] and x["size"] == row["size"]
-                   and x["config"] == "today")
+                   and x["config"].startswith("today"))
         row["x_today"] = ref["step_ms"] / row["step_ms"]
     lines = [f"Training throughput (`benches/train_throughput.py --config {a.config}`), batch "
              f"{base.train.batch_size}, H {base.model.history}, {torch.get_num_threads()} threads, median of "
@@ -230,7 +231,7 @@ def main():
                      f"{row['samples_per_s']:.0f} | {row['x_today']:.2f} |")
     result = {"rows": rows, "threads": torch.get_num_threads(), "config": a.config}
     if a.profile:
-        defaults = next(t for v, s, n, t, _ in runners if n == "defaults")
+        defaults = next(t for v, s, n, t, _ in runners if n.startswith("defaults"))
         for name, train in (("defaults", defaults), ("today", TODAY)):
             reg = region_profile(base, a.profile_size, train, data[a.profile_size], a.repeats)
             result[f"regions_{name}"] = reg

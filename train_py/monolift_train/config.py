@@ -277,18 +277,20 @@ class TrainConfig:
     """Refuse to start instead of falling back to fp32 when bf16 is not supported."""
     fused_stem: bool = True
     """Train the encoder stem's GroupNorm + ReLU + max-pool as one op (``fused.py``): the
-    same values and gradients to float rounding, 1.5x less time on the largest feature
+    same values and gradients to float rounding, ~1.5x less time on the largest feature
     map. Export and inference use the plain modules either way."""
-    channels_last: bool = True
-    """Encoder weights and activations in channels-last memory format (oneDNN's preferred
-    layout for convolution and pooling on the CPU)."""
+    channels_last: bool = False
+    """Encoder weights and activations in channels-last memory format. Off: measured level
+    with the default layout here (the float frames come out of the uint8 HWC permute
+    channels-last-strided already, and torch's channels-last GroupNorm is slow)."""
     one_encoder_call: bool = False
     """TriKD: the student's RGB frames and the teacher's heatmaps through the shared encoder
     in one call of 2x the frames, instead of two calls."""
     compile: bool = False
-    """``torch.compile`` the forward pass and the loss (inductor). A compile failure warns
-    and trains eagerly. The simulator must not share the process (Mesa's LLVM and
-    inductor's clash), and training never renders."""
+    """``torch.compile`` the fusion, decoder, head and loss (inductor): ~1.1x more at 96x96
+    here, after ~30 s of compiling at the start of every process (off: the quickstart and
+    the tests train for minutes). A compile failure warns and trains eagerly. The simulator
+    must not share the process (Mesa's LLVM and inductor's clash); training never renders."""
     threads: int = 0
     """Intra-op threads (``torch.set_num_threads``); 0 keeps torch's default (the cores)."""
     interop_threads: int = 0
