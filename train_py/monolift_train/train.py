@@ -186,27 +186,29 @@ class Step:
             f_rgb, f_dep = self.model.encode(rgb, heat)
         return self.compiled(f_rgb, f_dep, instr, target, k)
 
-    def __call__(self, rgb, heat, instr, target, step: int):
-        k = self.cfg.loss.distill_scale(step)
-        if self.compiled is not None:
-            try:
-                loss, parts = self._compiled_loss(rgb, heat, instr, target, k)
-                self.opt.zero_grad(set_to_none=True)
-                loss.backward()
-            except Exception as e:
-                print(f"warning: compiled step failed ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); "
-                      f"training eagerly from step {step}", file=sys.stderr)
-                self.compiled = None
-        if self.compiled is None:
-            loss, parts = self._loss(rgb, heat, instr, target, k)
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"step {step}: non-finite loss {loss.item()} "
-                                         f"({ {n: v.item() for n, v in parts.items()} })")
-            self.opt.zero_grad(set_to_none=True)
-            loss.backward()
-        elif not torch.isfinite(loss):
+    def _forward_backward(self, loss_fn, rgb, heat, instr, target, step: int, k: float):
+        loss, parts = loss_fn(rgb, heat, instr, target, k)
+        if not torch.isfinite(loss):
             raise FloatingPointError(f"step {step}: non-finite loss {loss.item()} "
                                      f"({ {n: v.item() for n, v in parts.items()} })")
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        return loss, parts
+
+    def __call__(self, rgb, heat, instr, target, step: int):
+        k = self.cfg.loss.distill_scale(step)
+        done = None
+        if self.compiled is not None:
+            try:
+                done = self._forward_backward(self._compiled_loss, rgb, heat, instr, target, step, k)
+            except FloatingPointError:
+                raise
+            except Exception as e:  # compiling (forward or the lazily compiled backward) failed
+                first = str(e).splitlines()[0] if str(e) else ""
+                print(f"warning: compiled step failed ({type(e).__name__}: {first}); training eagerly from "
+                      f"step {step}", file=sys.stderr)
+                self.compiled = None
+        loss, parts = done or self._forward_backward(self._loss, rgb, heat, instr, target, step, k)
         gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)
         self.opt.step()
         return loss, parts, gnorm

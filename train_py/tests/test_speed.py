@@ -152,3 +152,19 @@ def test_a_compile_failure_trains_eagerly_to_the_same_weights(tiny, monkeypatch,
     a, b = ckpt_io.load(tmp / "eager" / "last.pt"), ckpt_io.load(tmp / "comp" / "last.pt")
     for k in a["model"]:
         assert torch.equal(a["model"][k], b["model"][k]), k
+
+
+def test_compiled_training_matches_eager_training(tiny, capsys):
+    cfg, tmp = tiny
+    runs = {}
+    for compiled in (False, True):
+        c = cfg.replace(train={"steps": 3, "compile": compiled, "precision": "fp32",
+                               "out_dir": str(tmp / f"compile-{compiled}")})
+        runs[compiled] = ckpt_io.load(train(c))["model"]
+    assert "compiled step failed" not in capsys.readouterr().err  # it really ran compiled
+    for k in runs[False]:
+        if k.endswith(".k.bias"):
+            # A key bias adds the same q.b to every logit of a query row: softmax cancels it,
+            # so its gradient is rounding noise, and AdamW turns any noise into lr-sized steps.
+            continue
+        torch.testing.assert_close(runs[True][k], runs[False][k], rtol=1e-4, atol=1e-5, msg=k)
