@@ -364,6 +364,9 @@ class DiscreteHead(nn.Module):
 # --------------------------------------------------------------------------------------
 
 
+TEACHER_SEED_OFFSET = 7_919  # seed of the teacher-only fusion: the run's seed + this
+
+
 class MonoLift(nn.Module):
     """Encoder, fusion (teacher variants only), decoder and head, shared by both paths."""
 
@@ -372,9 +375,16 @@ class MonoLift(nn.Module):
         m = cfg.model
         self.cfg = cfg
         self.encoder = SpatialEncoder(m)
-        self.fusion = DualPathFusion(m.d_model, m.fusion_heads) if cfg.loss.has_teacher else None
+        self.add_module("fusion", None)  # its place in the state_dict's order; built last (below)
         self.decoder = TemporalDecoder(m)
         self.head = DiscreteHead(m) if m.head == "discrete" else GaussianHead(m)
+        if cfg.loss.has_teacher:
+            # The teacher-only fusion draws from a generator of its own, and the global one is
+            # left as it was: for one seed, every variant starts with the same encoder,
+            # decoder and head weights (RGB-only, TriKD, RGB+Depth pair exactly).
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(torch.initial_seed() + TEACHER_SEED_OFFSET)
+                self.fusion = DualPathFusion(m.d_model, m.fusion_heads)
 
     def student(self, rgb: torch.Tensor, instruction: torch.Tensor) -> dict[str, torch.Tensor]:
         f_spa = self.encoder(rgb)  # (B*H, N, D)

@@ -171,3 +171,25 @@ def test_the_exported_group_norm_is_f_group_norm():
     assert (got - want).abs().max() < 2e-5
     # And it is not the ungrouped (per-channel) or unscaled form.
     assert (group_norm_edge(x, 16, w, b, 1e-5) - want).abs().max() > 0.1
+
+
+def test_for_one_seed_every_variant_starts_from_the_same_shared_weights(tmp_path):
+    from conftest import tiny_dict
+    from monolift_train.config import from_dict
+
+    models, after = {}, {}
+    for v in ("rgb-only", "trikd", "rgbd"):
+        torch.manual_seed(5)
+        models[v] = MonoLift(from_dict(tiny_dict(tmp_path, loss={"variant": v})))
+        after[v] = torch.rand(3)  # the global generator is left where RGB-only leaves it
+    ref = dict(models["rgb-only"].named_parameters())
+    for v in ("trikd", "rgbd"):
+        named = dict(models[v].named_parameters())
+        for k, p in ref.items():
+            assert torch.equal(named[k], p), (v, k)
+        assert torch.equal(after[v], after["rgb-only"]), v
+    fusion = {k: p for k, p in models["trikd"].named_parameters() if k.startswith("fusion.")}
+    assert fusion and all(torch.equal(p, dict(models["rgbd"].named_parameters())[k]) for k, p in fusion.items())
+    # the state_dict keeps its order: encoder, fusion, decoder, head
+    keys = [k.split(".")[0] for k in models["trikd"].state_dict()]
+    assert list(dict.fromkeys(keys)) == ["encoder", "fusion", "decoder", "head"]
