@@ -370,15 +370,16 @@ class Config:
         return from_dict(d, self.source)
 
 
-def changed_keys(a: dict, b: dict, prefix: str = "") -> list[str]:
-    """The dotted keys whose values differ between two ``Config.to_dict()`` results."""
+def changed_keys(a: dict, b: dict, prefix: str = "") -> list[tuple[str, object, object]]:
+    """(dotted key, value in a, value in b) for every key whose value differs between two
+    ``Config.to_dict()`` results."""
     out = []
     for k in sorted(set(a) | set(b)):
         va, vb = a.get(k), b.get(k)
         if isinstance(va, dict) and isinstance(vb, dict):
             out += changed_keys(va, vb, f"{prefix}{k}.")
         elif va != vb:
-            out.append(f"{prefix}{k}")
+            out.append((f"{prefix}{k}", va, vb))
     return out
 
 

@@ -391,7 +391,8 @@ class MonoLift(nn.Module):
         return self._tail(f_spa, instruction)
 
     def teacher(self, rgb, depth_heatmap, instruction, f_rgb: torch.Tensor | None = None):
-        """Teacher path. ``f_rgb`` lets training reuse E(rgb) from the student path."""
+        """Teacher path. ``f_rgb`` reuses E(rgb) already computed for the student path (the
+        export does; training goes through :meth:`encode` and :meth:`from_tokens`)."""
         if self.fusion is None:
             raise RuntimeError("this variant (rgb-only) has no teacher")
         if f_rgb is None:

@@ -41,13 +41,6 @@ def resolve(path: str) -> Path:
     return p if p.is_absolute() else repo_root() / p
 
 
-def _get(cfg: Config, dotted: str):
-    v = cfg.to_dict()
-    for part in dotted.split("."):
-        v = v.get(part) if isinstance(v, dict) else None
-    return v
-
-
 def select_device(name: str) -> torch.device:
     if name == "cuda" or (name == "auto" and torch.cuda.is_available()):
         if not torch.cuda.is_available():
@@ -325,8 +318,7 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
     if state is not None:
         saved = from_dict(state["config"], str(last))
         if saved.to_dict() != cfg.to_dict():
-            diff = ", ".join(f"{k} {_get(saved, k)!r} -> {_get(cfg, k)!r}"
-                             for k in changed_keys(saved.to_dict(), cfg.to_dict()))
+            diff = ", ".join(f"{k} {a!r} -> {b!r}" for k, a, b in changed_keys(saved.to_dict(), cfg.to_dict()))
             raise ckpt_io.CheckpointError(f"{last}: was trained with another config "
                                           f"(sha {saved.sha256()[:12]} vs {cfg.sha256()[:12]} of {cfg.source}; "
                                           f"changed: {diff}); pass --restart-if-changed to start over")
