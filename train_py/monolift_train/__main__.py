@@ -68,16 +68,23 @@ def cmd_eval(args) -> None:
 
 
 def cmd_study(args) -> None:
-    from .study import run_study
+    from pathlib import Path
 
+    from .study import run_pilot, run_study
+
+    if args.study == "pilot":
+        cfg = _cfg(args)
+        out = Path(args.out or f"results/{cfg.name}-pilot")
+        r = run_pilot(args.config, out, args.set, args.compiler, args.runtime, args.workers)
+        print((out / "pilot.md").read_text())
+        print(f"pilot: {r['seconds']} s; chosen {r['chosen']} at {r['steps']} steps")
+        return
     seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
     variants = [v for v in args.variants.split(",") if v] if args.variants else None
     cfg = _cfg(args)
     r = run_study(args.study, args.config, args.out or f"results/{cfg.name}-{args.study}", seeds,
                   args.episodes or cfg.data.demos_per_task, variants, args.set, args.compiler, args.runtime,
-                  args.workers, depth_weights=args.depth_weights)
-    from pathlib import Path
-
+                  args.workers, depth_weights=args.depth_weights, allow_mixed=args.allow_mixed)
     print((Path(args.out or f"results/{cfg.name}-{args.study}") / "study.md").read_text())
     print(f"study: {r['seconds']} s")
 
@@ -247,8 +254,10 @@ def build_parser() -> argparse.ArgumentParser:
                                    "several seeds (ablation: TriKD, w/o spatial/temporal/action, RGB-only; "
                                    "transfer: an RT-1-style discretised head with and without spatial + temporal; "
                                    "rgbd: the RGB+Depth baseline, depth at inference, beside TriKD and RGB-only; "
-                                   "depth-quality: TriKD on simulator depth vs Depth Anything V2 heatmaps)"))
-    s.add_argument("study", choices=["ablation", "transfer", "rgbd", "depth-quality"])
+                                   "depth-quality: TriKD on simulator depth vs Depth Anything V2 heatmaps; "
+                                   "hard: RGB-only, RGB+Depth, TriKD and joint (no distillation) on models/hard.toml; "
+                                   "pilot: choose the hard study's tasks with RGB-only alone, seed 100)"))
+    s.add_argument("study", choices=["ablation", "transfer", "rgbd", "depth-quality", "hard", "pilot"])
     s.add_argument("--seeds", default="0,1,2", help="training seeds, comma-separated (default 0,1,2)")
     s.add_argument("--episodes", type=int, help="evaluation episodes per task and run (default: data.demos_per_task)")
     s.add_argument("--variants", help="a subset, comma-separated (default: all of the study's)")
@@ -256,6 +265,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--compiler", help="monolift-compile binary (default: target/release/monolift-compile)")
     s.add_argument("--runtime", help="monolift-run binary (default: target/release/monolift-run)")
     s.add_argument("--workers", type=int, help="evaluation processes")
+    s.add_argument("--allow-mixed", action="store_true", help="tabulate runs trained from different commits or a "
+                   "dirty tree (refused otherwise); the table says so")
     s.add_argument("--depth-weights", help="depth-quality: a directory with vits/, vitb/, vitl/ local Depth "
                    "Anything V2 checkpoints (Hugging Face format); variants without one are skipped")
     s.set_defaults(fn=cmd_study)

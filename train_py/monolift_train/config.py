@@ -295,6 +295,11 @@ class TrainConfig:
     """Intra-op threads (``torch.set_num_threads``); 0 keeps torch's default (the cores)."""
     interop_threads: int = 0
     """Inter-op threads; 0 keeps torch's default."""
+    grad_norms: bool = True
+    """Every ``log_every`` steps, log in ``metrics.csv`` the gradient norm that each weighted
+    loss term sends to the shared encoder and decoder (``gn_encoder_spatial``, ...): one
+    extra backward per term on those steps (~5% of a TriKD run at log_every 50). A
+    logging step runs eagerly under ``train.compile``; not logged under torchrun."""
 
     def validate(self, where: str) -> None:
         if self.precision not in PRECISIONS:

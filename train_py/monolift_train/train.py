@@ -12,6 +12,7 @@ have, and on the CPU ends with the same weights.
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
 import sys
@@ -29,6 +30,9 @@ from .config import Config, changed_keys, from_dict
 from .data import DatasetError, Windows, read_dataset, write_heatmaps
 from .losses import monolift_loss
 from .model import MonoLift, format_breakdown, parameter_breakdown
+from .provenance import git_state
+
+PROVENANCE = "provenance.json"
 
 
 def repo_root() -> Path:
@@ -179,21 +183,27 @@ class Step:
             f_rgb, f_dep = self.model.encode(rgb, heat)
         return self.compiled(f_rgb, f_dep, instr, target, k)
 
-    def _forward_backward(self, loss_fn, rgb, heat, instr, target, step: int, k: float):
+    def _forward_backward(self, loss_fn, rgb, heat, instr, target, step: int, k: float, norms: dict | None):
         loss, parts = loss_fn(rgb, heat, instr, target, k)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"step {step}: non-finite loss {loss.item()} "
                                      f"({ {n: v.item() for n, v in parts.items()} })")
+        if norms is not None:
+            norms.update(term_grad_norms(self.model, parts, term_weights(self.cfg.loss, k)))
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         return loss, parts
 
-    def __call__(self, rgb, heat, instr, target, step: int):
+    def __call__(self, rgb, heat, instr, target, step: int, grad_norms: bool = False):
+        """One step; with ``grad_norms`` (an eager step only: the compiled graph's backward
+        runs once) also each loss term's gradient norm on the shared modules, in
+        ``self.last_norms``."""
         k = self.cfg.loss.distill_scale(step)
         done = None
-        if self.compiled is not None:
+        self.last_norms = {}
+        if self.compiled is not None and not grad_norms:
             try:
-                done = self._forward_backward(self._compiled_loss, rgb, heat, instr, target, step, k)
+                done = self._forward_backward(self._compiled_loss, rgb, heat, instr, target, step, k, None)
             except FloatingPointError:
                 raise
             except Exception as e:  # compiling (forward or the lazily compiled backward) failed
@@ -201,10 +211,42 @@ class Step:
                 print(f"warning: compiled step failed ({type(e).__name__}: {first}); training eagerly from "
                       f"step {step}", file=sys.stderr)
                 self.compiled = None
-        loss, parts = done or self._forward_backward(self._loss, rgb, heat, instr, target, step, k)
+        loss, parts = done or self._forward_backward(self._loss, rgb, heat, instr, target, step, k,
+                                                     self.last_norms if grad_norms else None)
         gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)
         self.opt.step()
         return loss, parts, gnorm
+
+
+def term_weights(lc, k: float) -> dict[str, float]:
+    """Each loss term's weight in the total at distillation scale ``k``."""
+    return {"actor_student": 1.0, "actor_teacher": 1.0, "spatial": k * lc.lambda_spatial,
+            "temporal": k * lc.lambda_temporal, "action": k * lc.lambda_action}
+
+
+SHARED_MODULES = ("encoder", "decoder")
+
+
+def term_grad_norms(model: MonoLift, parts: dict, weights: dict[str, float]) -> dict[str, float]:
+    """``gn_<module>_<term>``: the L2 norm of the gradient that each weighted loss term
+    (as it enters the total) sends to the shared encoder and the shared decoder. One
+    ``autograd.grad`` per term through the retained graph; nothing accumulates into
+    ``.grad``, so the step that follows is unchanged."""
+    params = {m: [p for p in getattr(model, m).parameters() if p.requires_grad] for m in SHARED_MODULES}
+    flat = [p for m in SHARED_MODULES for p in params[m]]
+    out = {}
+    for name, value in parts.items():
+        w = weights.get(name, 1.0)
+        grads = torch.autograd.grad(w * value, flat, retain_graph=True, allow_unused=True) if w else [None] * len(flat)
+        i = 0
+        for m in SHARED_MODULES:
+            sq = 0.0
+            for g in grads[i:i + len(params[m])]:
+                if g is not None:
+                    sq += float(g.float().pow(2).sum())
+            out[f"gn_{m}_{name}"] = math.sqrt(sq)
+            i += len(params[m])
+    return out
 
 
 class MetricsLog:
@@ -327,9 +369,18 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
         sched.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["rng_torch"])
         start = int(state["step"])
+    # Which code built the run: one segment per (commit, clean) it was trained under.
+    segments = [dict(x) for x in state.get("provenance", [])] if state is not None else []
+    here = git_state()
+    if not segments or (segments[-1]["commit"], segments[-1]["clean"]) != (here["commit"], here["clean"]):
+        segments.append({"from_step": start, "commit": here["commit"], "clean": here["clean"]})
     if main:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "config.json").write_text(cfg.to_json())
+        (out_dir / PROVENANCE).write_text(json.dumps({"segments": segments, "dirty": here["dirty"]}, indent=2))
+        if not here["clean"]:
+            print(f"train: the tree is dirty ({', '.join(here['dirty'][:5])}"
+                  f"{' ...' if len(here['dirty']) > 5 else ''}); the run records it", file=sys.stderr)
         print(f"monolift train: {cfg.name} variant={cfg.loss.variant} device={device} world={world} "
               f"samples={len(windows)} demos={len(demos.demo_names)} steps {start}->{cfg.train.steps} "
               f"precision={precision} compile={cfg.train.compile} threads={torch.get_num_threads()}",
@@ -357,6 +408,7 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
             "action_high": torch.from_numpy(demos.action_high),
             "instructions": demos.unique_instructions(),
             "instruction_embeddings": torch.from_numpy(windows.instr_table),
+            "provenance": segments,
         }, last)
 
     end = cfg.train.steps if stop_after is None else min(cfg.train.steps, start + stop_after)
@@ -369,17 +421,21 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
         rgb, heat, instr, target = draw_batch(cfg, windows, rank, step)
         rgb_t = torch.from_numpy(rgb).to(device)
         heat_t = torch.from_numpy(heat).to(device) if heat is not None else None
-        loss, parts, gnorm = step_fn(rgb_t, heat_t, torch.from_numpy(instr).to(device),
-                                     torch.from_numpy(target).to(device), step)
-        sched.step()
         done = step + 1
+        logged = main and (done % cfg.train.log_every == 0 or done == end)
+        loss, parts, gnorm = step_fn(rgb_t, heat_t, torch.from_numpy(instr).to(device),
+                                     torch.from_numpy(target).to(device), step,
+                                     grad_norms=logged and cfg.train.grad_norms and world == 1)
+        sched.step()
         if main:
             bar.update(1)
-            if done % cfg.train.log_every == 0 or done == end:
+            if logged:
                 dt = time.perf_counter() - t0
                 row = {"step": done, "loss": f"{loss.item():.6f}",
                        **{k: f"{v.item():.6f}" for k, v in parts.items()},
                        "lr": f"{sched.get_last_lr()[0]:.3e}", "grad_norm": f"{gnorm.item():.4f}",
+                       "distill_scale": f"{cfg.loss.distill_scale(step):.4f}",
+                       **{k: f"{v:.6g}" for k, v in step_fn.last_norms.items()},
                        "samples_per_s": f"{cfg.train.batch_size * world * (done - start) / dt:.1f}"}
                 log.append(row)
                 bar.set_postfix(loss=f"{loss.item():.3f}")
