@@ -407,8 +407,9 @@ PILOT_MAX_STEPS = 14000
 
 
 def closest(rates: dict[str, float], tasks: list[str], keep: int, target: float = PILOT_TARGET) -> list[str]:
-    """The ``keep`` tasks whose rate is closest to ``target``; ties in the order of ``tasks``."""
-    return sorted(tasks, key=lambda t: (abs(rates[t] - target), tasks.index(t)))[:keep]
+    """The ``keep`` tasks whose rate is closest to ``target``; ties (to 1e-9: 0.6 and 0.2 are
+    equally far from 0.4 though floating point says otherwise) in the order of ``tasks``."""
+    return sorted(tasks, key=lambda t: (round(abs(rates[t] - target), 9), tasks.index(t)))[:keep]
 
 
 def choose_tasks(rates: dict[str, float], tasks: list[str], final: bool, keep: int = PILOT_KEEP) -> tuple[list[str] | None, str]:

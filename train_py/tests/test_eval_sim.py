@@ -10,6 +10,8 @@ import pytest
 
 from monolift_train.config import from_dict
 from monolift_train.evaluate import EvalError, evaluate
+from monolift_train.provenance import git_state, sha256_file
+from monolift_train.study import StudyError
 
 from conftest import PYTHON, REPO, tiny_dict, write_toml
 
@@ -106,13 +108,21 @@ def test_ablation_study_trains_compiles_and_evaluates_each_variant_and_seed(buil
 
     cfg, _, tmp = built
     log = tmp_path / "log.jsonl"
+    # allow_mixed: a developer's tree may be dirty; what the runs recorded is checked below
     r = run_study("ablation", cfg.source, tmp_path / "study", seeds=[0, 1], episodes=1,
-                  variants=["trikd", "rgb-only"], log=log)
-    assert [(x["variant"], x["seed"]) for x in r["runs"]] == [("trikd", 0), ("trikd", 1), ("rgb-only", 0), ("rgb-only", 1)]
+                  variants=["trikd", "rgb-only", "joint"], log=log, allow_mixed=True)
+    assert [(x["variant"], x["seed"]) for x in r["runs"]] == [(v, s) for v in ("trikd", "rgb-only", "joint") for s in (0, 1)]
     assert all("data.seed=0" in x["sets"] for x in r["runs"]), "the same demonstrations for every run"
-    for v in ("trikd", "rgb-only"):
+    here = git_state()
+    for x in r["runs"]:
+        assert x["commit"] == here["commit"] and x["clean"] == here["clean"]
+        assert x["checkpoint_sha256"] == sha256_file(tmp_path / f"study/{x['variant']}-seed{x['seed']}/run/last.pt")
+        assert len(x["outcomes"]) == 1 and len(x["outcomes"][0]) == 1  # one task, one episode
+    assert list(r["paired"]) == ["trikd - rgb-only", "joint - rgb-only", "trikd - joint"]
+    assert r["provenance"]["mixed"] == (not here["clean"])
+    for v in ("trikd", "rgb-only", "joint"):
         m = json.loads((tmp_path / f"study/{v}-seed1/artifact/manifest.json").read_text())
-        assert m["provenance"]["variant"] == v
+        assert m["provenance"]["variant"] == {"joint": "trikd"}.get(v, v)  # joint: TriKD with no distillation
         s = r["summary"][v]
         assert s["episodes"] == 2 and len(s["seed_rates"]) == 2 and 0 <= s["ci95"][0] <= s["pooled"] <= s["ci95"][1]
     # The two seeds trained different networks from the same data.
@@ -122,6 +132,15 @@ def test_ablation_study_trains_compiles_and_evaluates_each_variant_and_seed(buil
         assert (tmp_path / "study" / f).stat().st_size > 0
     row = json.loads(log.read_text().splitlines()[-1])
     assert row["study"] == "ablation" and row["config_sha256"] == r["config_sha256"] and row["git_commit"]
+    assert [x["artifact_sha256"] for x in row["runs"]] == [x["artifact_sha256"] for x in r["runs"]]
+    # the joint control trains the teacher beside the student with no distillation term
+    with open(tmp_path / "study/joint-seed0/run/metrics.csv") as f:
+        cols = f.readline().strip().split(",")
+    assert "actor_teacher" in cols and not {"spatial", "temporal", "action"} & set(cols)
+    # a resumed study with another protocol is refused, naming the change
+    with pytest.raises(StudyError, match=r"seeds: \[0, 1\] -> \[0\]"):
+        run_study("ablation", cfg.source, tmp_path / "study", seeds=[0], episodes=1,
+                  variants=["trikd", "rgb-only", "joint"], log=log, allow_mixed=True)
     assert "MonoLift (TriKD)" in (tmp_path / "study/study.md").read_text()
 
 
@@ -133,7 +152,7 @@ def test_the_rgbd_study_deploys_the_baseline_on_simulator_depth(built, tmp_path)
 
     cfg, _, _ = built
     r = run_study("rgbd", cfg.source, tmp_path / "study", seeds=[0], episodes=2, variants=["rgbd"],
-                  log=tmp_path / "log.jsonl")
+                  log=tmp_path / "log.jsonl", allow_mixed=True)
     m = json.loads((tmp_path / "study/rgbd-seed0/artifact/manifest.json").read_text())
     assert m["target"] == "rgbd-sensor" and m["tensors"]["depth"] == "depth"
     rows = [json.loads(x) for x in (tmp_path / "study/rgbd-seed0/eval/episodes.jsonl").read_text().splitlines()]
@@ -179,7 +198,7 @@ DepthAnythingForDepthEstimation(da).save_pretrained({str(tmp_path / "weights/vit
     monkeypatch.setenv("MONOLIFT_DA_SIZE", "28")  # the tiny model's input side (inherited by the stages)
     cfg, _, _ = built
     r = run_study("depth-quality", cfg.source, tmp_path / "study", seeds=[0], episodes=1,
-                  log=tmp_path / "log.jsonl", depth_weights=tmp_path / "weights")
+                  log=tmp_path / "log.jsonl", depth_weights=tmp_path / "weights", allow_mixed=True)
     assert [x["variant"] for x in r["runs"]] == ["depth-sim", "depth-vits"]
     assert set(r["skipped"]) == {"depth-vitb", "depth-vitl"}
     md = (tmp_path / "study/study.md").read_text()
@@ -189,3 +208,15 @@ DepthAnythingForDepthEstimation(da).save_pretrained({str(tmp_path / "weights/vit
         assert demo["obs"][cfg.data.camera + "_heatmap"].attrs["source"].startswith("depth-anything-v2:")
     a, b = (json.loads((tmp_path / f"study/depth-{v}-seed0/artifact/manifest.json").read_text()) for v in ("sim", "vits"))
     assert a["files"]["student.onnx"]["sha256"] != b["files"]["student.onnx"]["sha256"]
+
+
+def test_goal_check_finds_what_shows_each_goal():
+    from monolift_train.goals import goal_check
+
+    push = goal_check("push-v3", "corner2", 64, variations=4)
+    assert push["verdict"] == "shown" and push["goal_spread_m"] > 0.05 and push["carriers"]["site:goal"] >= 1
+    assert goal_check("hammer-v3", "corner2", 64, variations=3)["verdict"] == "fixed"
+    basket = goal_check("basketball-v3", "corner2", 64, variations=4)
+    assert basket["verdict"] == "shown" and basket["carriers"]["body:basket_goal"] > 5, basket
+    # a marker too small to count at this size (here: a threshold no carrier meets) is hidden
+    assert goal_check("push-v3", "corner2", 64, variations=2, min_pixels=10**6)["verdict"] == "hidden"
