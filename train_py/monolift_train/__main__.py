@@ -132,20 +132,23 @@ def cmd_data(args) -> None:
     from .train import resolve
 
     cfg = _cfg(args)
-    out = resolve(cfg.data.path)
-    if cfg.data.synthetic:
-        from .synth import make_dataset
+    files = [(resolve(cfg.data.path), cfg.data_seed, None)]
+    if cfg.data.heldout_path:  # validation during training: other task variations, other attempts
+        files.append((resolve(cfg.data.heldout_path), cfg.data.heldout_seed, cfg.data.heldout_demos))
+    for out, seed, demos in files:
+        if cfg.data.synthetic:
+            from .synth import make_dataset
 
-        make_dataset(out, cfg.model.image_size, cfg.data.synthetic_episodes, cfg.data.synthetic_steps,
-                     cfg.data_seed, cfg.data.camera)
-        print(f"data: synthetic dataset {out}")
-    else:
-        from .collect import collect_config
+            make_dataset(out, cfg.model.image_size, demos or cfg.data.synthetic_episodes, cfg.data.synthetic_steps,
+                         seed, cfg.data.camera)
+            print(f"data: synthetic dataset {out}")
+        else:
+            from .collect import collect_config
 
-        collect_config(cfg, out)
-    if cfg.loss.has_teacher:
-        n = write_heatmaps(out, cfg.data.camera, cfg.data.depth_source)
-        print(f"data: heatmaps written for {n} demos")
+            collect_config(cfg, out, demos=demos, seed=seed)
+        if cfg.loss.has_teacher:
+            n = write_heatmaps(out, cfg.data.camera, cfg.data.depth_source)
+            print(f"data: heatmaps written for {n} demos of {out}")
 
 
 def cmd_heatmaps(args) -> None:
@@ -190,9 +193,25 @@ def cmd_validate(args) -> None:
     if args.json:
         print(json.dumps(r, indent=2))
         return
-    paths = [p for p in ("student", "teacher") if p in r]
+    paths = [p for p in ("student", "teacher", "teacher_shuffled") if p in r]
     print(f"validate: {r['checkpoint']} (step {r['step']}) on {r['windows']} held-out windows of {r['data']}: "
-          + "; ".join(f"{p} NLL {r[p]['nll']:.4f} MSE {r[p]['mse']:.4f}" for p in paths))
+          + "; ".join(f"{p} NLL {r[p]['nll']:.4f} MSE {r[p]['mse']:.4f}" for p in paths)
+          + (f"; the teacher's action moves {r['heatmap_shift']:.4f} (RMS, normalised) with shuffled heatmaps"
+             if "heatmap_shift" in r else ""))
+
+
+def cmd_probe(args) -> None:
+    from .probe import probe
+
+    r = probe(args.checkpoint, args.data, args.frames)
+    if args.json:
+        print(json.dumps(r, indent=2))
+        return
+    print(f"probe: {r['checkpoint']} ({r['variant']}, step {r['step']}) on {r['data']}: "
+          f"{r['frames_fit']} frames fit, {r['frames_test']} test; held-out R^2")
+    print(f"  {'tokens':<10}" + "".join(f"{t:>9}" for t in r["targets"]))
+    for kind, x in r["r2"].items():
+        print(f"  {kind:<10}" + "".join(f"{x[t]:>9.3f}" for t in r["targets"]))
 
 
 def cmd_params(args) -> None:
@@ -317,6 +336,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--batch-size", type=int, default=64)
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_validate)
+
+    s = sub.add_parser("probe", help="ridge probe of frozen tokens (RGB, heatmap, fused; raw pixels as a floor): "
+                       "held-out R^2 of the end-effector height and the object's x, y, z")
+    s.add_argument("--checkpoint", required=True)
+    s.add_argument("--data", required=True, help="held-out HDF5 with obs/proprio and obs/object_pos (and heatmaps "
+                   "for a variant with a teacher)")
+    s.add_argument("--frames", type=int, default=4000, help="frames sampled from the file (default 4000)")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(fn=cmd_probe)
 
     s = with_config(sub.add_parser("params", help="parameter count per module"))
     s.add_argument("--json", action="store_true")

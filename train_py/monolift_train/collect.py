@@ -58,12 +58,13 @@ def rollout(task: str, seed: int, k: int, camera: str, size: int, max_steps: int
     env.set_task(variations[int(rng.integers(len(variations)))])
     obs, _ = env.reset(seed=int(rng.integers(2**31 - 1)))
     expert = expert_for(task)
-    rgbs, depths, acts, props = [], [], [], []
+    rgbs, depths, acts, props, objs = [], [], [], [], []
     for t in range(max_steps):
         if record:
             rgbs.append(cam.rgb())
             depths.append(cam.depth())
             props.append(np.asarray(obs[:4], np.float32))
+            objs.append(np.asarray(obs[4:7], np.float32))  # Meta-World: hand xyz, gripper, object xyz, ...
         a = np.clip(expert.get_action(obs), -1.0, 1.0).astype(np.float32)
         acts.append(a)
         obs, _, _, truncated, info = env.step(a)
@@ -71,7 +72,8 @@ def rollout(task: str, seed: int, k: int, camera: str, size: int, max_steps: int
             if not record:
                 return True, None, t + 1
             ep = Episode(task=task, instruction=instruction_for(task), rgb=np.stack(rgbs),
-                         actions=np.stack(acts), depth=np.stack(depths), proprio=np.stack(props))
+                         actions=np.stack(acts), depth=np.stack(depths), proprio=np.stack(props),
+                         object_pos=np.stack(objs))
             return True, ep, t + 1
         if truncated:
             break
@@ -110,7 +112,10 @@ class Shard:
                 for key in list(g.keys()):
                     del g[key]
                 g.attrs["instruction"] = ep.instruction
-                for name, arr in (("rgb", ep.rgb), ("depth", ep.depth), ("actions", ep.actions), ("proprio", ep.proprio)):
+                for name, arr in (("rgb", ep.rgb), ("depth", ep.depth), ("actions", ep.actions), ("proprio", ep.proprio),
+                                  ("object_pos", ep.object_pos)):
+                    if arr is None:
+                        continue
                     g.create_dataset(name, data=arr, compression="gzip", compression_opts=1, track_times=False)
             self.done[k] = ok
             f.attrs["attempts"] = json.dumps({str(a): b for a, b in sorted(self.done.items())})
@@ -122,7 +127,8 @@ class Shard:
             for k in ks:
                 g = f[f"attempt_{k}"]
                 out.append(Episode(task=task, instruction=str(g.attrs["instruction"]), rgb=g["rgb"][()],
-                                   actions=g["actions"][()], depth=g["depth"][()], proprio=g["proprio"][()]))
+                                   actions=g["actions"][()], depth=g["depth"][()], proprio=g["proprio"][()],
+                                   object_pos=g["object_pos"][()] if "object_pos" in g else None))
         return out
 
 

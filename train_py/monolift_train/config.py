@@ -44,6 +44,14 @@ class DataConfig:
     seed: int | None = None
     """Seed of the demonstrations (and of the evaluation episodes, offset from it); unset:
     ``train.seed``. Studies fix it so training seeds vary on the same data."""
+    heldout_path: str = ""
+    """Held-out demonstrations for validation during training (empty: none): the data stage
+    collects them from ``heldout_seed`` (task variations and attempts disjoint from the
+    training and the evaluation episodes), and training writes their NLL and MSE per path to
+    ``validation.csv`` at every checkpoint."""
+    heldout_seed: int = 2000003
+    heldout_demos: int = 8
+    """Demonstrations per task in the held-out file."""
     synthetic: bool = False
     """Use the built-in synthetic generator instead of a simulator (CI, no MuJoCo)."""
     synthetic_episodes: int = 8
@@ -55,6 +63,7 @@ class DataConfig:
         _positive(where, "data.demos_per_task", self.demos_per_task)
         _positive(where, "data.max_episode_steps", self.max_episode_steps)
         _positive(where, "data.synthetic_episodes", self.synthetic_episodes)
+        _positive(where, "data.heldout_demos", self.heldout_demos)
         if self.synthetic_steps < 2:
             raise ConfigError(f"{where}: data.synthetic_steps must be >= 2, got {self.synthetic_steps}")
         if not (self.depth_source == "sim" or self.depth_source.startswith("depth-anything-v2:")):

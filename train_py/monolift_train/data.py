@@ -48,6 +48,7 @@ class Episode:
     actions: np.ndarray  # (T, A) float32
     depth: np.ndarray | None = None  # (T, h, w) float32 metres
     proprio: np.ndarray | None = None  # (T, P) float32
+    object_pos: np.ndarray | None = None  # (T, 3) float32: the task object's position (probes)
 
 
 def action_stats(actions: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -84,6 +85,8 @@ def write_dataset(path: str | Path, episodes: list[Episode], camera: str, *, env
                 _ds(obs, camera + names.DS_DEPTH_SUFFIX, ep.depth.astype(np.float32))
             if ep.proprio is not None:
                 _ds(obs, names.DS_PROPRIO, ep.proprio.astype(np.float32))
+            if ep.object_pos is not None:
+                _ds(obs, names.DS_OBJECT_POS, ep.object_pos.astype(np.float32))
     tmp.replace(path)
 
 
@@ -108,7 +111,7 @@ def _check_episode(ep: Episode, where: str) -> None:
     t = len(ep.actions)
     if ep.rgb.ndim != 4 or ep.rgb.shape[-1] != 3 or ep.rgb.dtype != np.uint8:
         raise DatasetError(f"{where}: rgb must be (T, h, w, 3) uint8, got {ep.rgb.shape} {ep.rgb.dtype}")
-    for name, arr in (("rgb", ep.rgb), ("depth", ep.depth), ("proprio", ep.proprio)):
+    for name, arr in (("rgb", ep.rgb), ("depth", ep.depth), ("proprio", ep.proprio), ("object_pos", ep.object_pos)):
         if arr is not None and len(arr) != t:
             raise DatasetError(f"{where}: {name} has {len(arr)} frames but actions has {t} steps")
 

@@ -72,6 +72,7 @@ DS_DEMO_PREFIX = "demo_"
 DS_OBS = "obs"
 DS_ACTIONS = "actions"
 DS_PROPRIO = "proprio"  # inside obs/
+DS_OBJECT_POS = "object_pos"  # inside obs/: (T, 3) the task object's position (Meta-World obs[4:7])
 DS_HEATMAP_SUFFIX = "_heatmap"  # obs/<camera>_heatmap, written by the depth stage
 DS_RGB_SUFFIX = "_rgb"
 DS_DEPTH_SUFFIX = "_depth"

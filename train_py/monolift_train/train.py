@@ -33,6 +33,7 @@ from .model import MonoLift, format_breakdown, parameter_breakdown
 from .provenance import git_state
 
 PROVENANCE = "provenance.json"
+VALIDATION = "validation.csv"
 
 
 def repo_root() -> Path:
@@ -260,6 +261,7 @@ class MetricsLog:
             with open(path, newline="") as f:
                 self.rows = [r for r in csv.DictReader(f) if int(r["step"]) <= start_step]
         self.fields: list[str] | None = list(self.rows[0].keys()) if self.rows else None
+        self.last_step = int(self.rows[-1]["step"]) if self.rows else None
         self._rewrite()
 
     def _rewrite(self):
@@ -272,6 +274,7 @@ class MetricsLog:
         tmp.replace(self.path)
 
     def append(self, row: dict):
+        self.last_step = int(row["step"])
         if self.fields is None:
             self.fields = list(row.keys())
             self.rows.append(row)
@@ -386,14 +389,27 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
               f"precision={precision} compile={cfg.train.compile} threads={torch.get_num_threads()}",
               file=sys.stderr)
         print(format_breakdown(parameter_breakdown(model)), file=sys.stderr)
+    held = None
+    if main and cfg.data.heldout_path:
+        from .validate import held_out
+
+        held = held_out(cfg, resolve(cfg.data.heldout_path), demos.action_mean, demos.action_std,
+                        f"the run ({cfg.source})")
     net = model
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
     log = MetricsLog(out_dir / "metrics.csv", start) if main else None
+    vlog = MetricsLog(out_dir / VALIDATION, start) if held is not None else None
 
     def save(step: int):
         if not main:
             return
+        if held is not None and vlog.last_step != step:  # eval mode, no RNG drawn: the run goes on as without
+            from .validate import flat, measure
+
+            model.eval()
+            vlog.append({"step": step, **{k: f"{v:.6f}" for k, v in flat(measure(model, *held)).items()}})
+            model.train()
         ckpt_io.save_atomic({
             "format": ckpt_io.CHECKPOINT_FORMAT,
             "step": step,
