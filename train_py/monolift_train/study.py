@@ -124,9 +124,15 @@ def _lock_protocol(out: Path, protocol: dict) -> None:
     """Write OUT/protocol.json, or check that a resumed study keeps it."""
     path = out / "protocol.json"
     if path.exists():
-        old = json.loads(path.read_text())
-        if old != protocol:
-            diff = "; ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in config_mod.changed_keys(old, protocol))
+        old, new = json.loads(path.read_text()), dict(protocol)
+        for p in (old, new):  # keys added since, at their defaults, are not a change (as a training resume)
+            if isinstance(p.get("config"), dict):
+                try:
+                    p["config"] = config_mod.from_dict(p["config"], str(path)).to_dict()
+                except config_mod.ConfigError:
+                    pass
+        if old != new:
+            diff = "; ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in config_mod.changed_keys(old, new))
             raise StudyError(f"{path}: this study was started with another protocol (changed: {diff}); "
                              f"give another --out for a new study")
         return

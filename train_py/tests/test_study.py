@@ -72,6 +72,16 @@ def test_a_resumed_study_with_another_protocol_is_refused(tmp_path):
         _lock_protocol(tmp_path, {**p, "config": {"train": {"steps": 7000}}})
     with pytest.raises(StudyError, match=r"seeds: \[0, 1\] -> \[0, 1, 2\]"):
         _lock_protocol(tmp_path, {**p, "seeds": [0, 1, 2]})
+    # a config key added to the code since the study started, at its default, is no change
+    from monolift_train.config import from_dict
+
+    full = from_dict({"train": {"steps": 3500}}).to_dict()
+    older = json.loads(json.dumps(full))
+    del older["data"]["heldout_path"]
+    (tmp_path / "protocol.json").write_text(json.dumps({**p, "config": older}))
+    _lock_protocol(tmp_path, {**p, "config": full})
+    with pytest.raises(StudyError, match=r"data\.heldout_path: '' -> 'x\.hdf5'"):
+        _lock_protocol(tmp_path, {**p, "config": {**full, "data": {**full["data"], "heldout_path": "x.hdf5"}}})
 
 
 def _run(variant, seed, outcomes, commit="c1", clean=True):
