@@ -1,13 +1,41 @@
 //! Loading an edge artifact: the manifest format version and the sha256 of every file
 //! are checked before anything runs. A tampered, incomplete or mismatched artifact is
 //! refused with an error naming the file.
+//!
+//! The self-hash guards against accidents only: whoever edits a manifest can re-seal it.
+//! So nothing the manifest says is trusted further than this module checks it, before
+//! anything is allocated from it: every size has an upper bound ([`limits`]), every model
+//! file is hashed, and every model file's own declared interface (decoded from the file,
+//! [`crate::declared`]) must be the one the manifest lists, whose shapes must in turn agree
+//! with the manifest's image size, H, action and instruction dimensions.
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use sha2::{Digest, Sha256};
 
-use crate::manifest::{Manifest, ModelSpec, FORMAT_VERSION, MANIFEST_FILE};
+use crate::manifest::{Dim, Manifest, ModelSpec, TensorSpec, FORMAT_VERSION, MANIFEST_FILE};
+
+/// Upper bounds on what a manifest may ask for; anything above is refused at load.
+pub mod limits {
+    /// Image height and width (a 4096 x 4096 RGB frame is 48 MiB).
+    pub const MAX_IMAGE_SIDE: u32 = 4096;
+    /// H, frames in the window.
+    pub const MAX_HISTORY: usize = 256;
+    pub const MAX_ACTION_DIM: usize = 256;
+    pub const MAX_INSTRUCTION_DIM: usize = 4096;
+    /// Entries of the instruction table.
+    pub const MAX_INSTRUCTIONS: usize = 65_536;
+    /// Files listed in the manifest.
+    pub const MAX_FILES: usize = 64;
+    /// One model file (Depth Anything V2 vitl in an rgbd artifact is ~1.3 GB).
+    pub const MAX_MODEL_BYTES: u64 = 4 << 30;
+    /// The control rate, Hz.
+    pub const MAX_CONTROL_RATE_HZ: f64 = 10_000.0;
+}
+
+/// The targets this runtime runs.
+pub const TARGETS: [&str; 3] = ["student", "rgbd", "rgbd-sensor"];
 
 #[derive(Debug, thiserror::Error)]
 pub enum ArtifactError {
@@ -86,6 +114,9 @@ impl Artifact {
         if found != manifest.manifest_sha256 {
             return Err(ArtifactError::Hash { path: mpath.clone(), expected: manifest.manifest_sha256.clone(), found });
         }
+        // Bounds and internal consistency first: nothing below is sized from an unchecked field.
+        check_manifest(&manifest).map_err(|detail| ArtifactError::Inconsistent { path: mpath.clone(), detail })?;
+        let models: std::collections::BTreeMap<&str, &ModelSpec> = manifest.models.all().into_iter().map(|(_, m)| (m.file.as_str(), m)).collect();
         for (name, entry) in &manifest.files {
             if name.contains('/') || name.contains('\\') || name == ".." || name == MANIFEST_FILE {
                 return Err(ArtifactError::Inconsistent {
@@ -101,44 +132,37 @@ impl Artifact {
             if meta.len() != entry.bytes {
                 return Err(ArtifactError::Size { path: p, expected: entry.bytes, found: meta.len() });
             }
-            let found = sha256_file(&p).map_err(|source| ArtifactError::Io { path: p.clone(), source })?;
+            let Some(spec) = models.get(name.as_str()) else {
+                let found = sha256_file(&p).map_err(|source| ArtifactError::Io { path: p.clone(), source })?;
+                if found != entry.sha256 {
+                    return Err(ArtifactError::Hash { path: p, expected: entry.sha256.clone(), found });
+                }
+                continue;
+            };
+            // A model file: read once (its size is bounded above), hashed, then its own
+            // declared interface compared with the manifest's.
+            if entry.bytes > limits::MAX_MODEL_BYTES {
+                return Err(ArtifactError::Inconsistent { path: p, detail: format!("{} bytes, above the limit of {}", entry.bytes, limits::MAX_MODEL_BYTES) });
+            }
+            let bytes = std::fs::read(&p).map_err(|source| ArtifactError::Io { path: p.clone(), source })?;
+            let found = sha256_bytes(&bytes);
             if found != entry.sha256 {
                 return Err(ArtifactError::Hash { path: p, expected: entry.sha256.clone(), found });
             }
+            let (inputs, outputs) = crate::declared::interface(&bytes).map_err(|detail| ArtifactError::Inconsistent { path: p.clone(), detail })?;
+            drop(bytes);
+            for (what, listed, declared) in [("inputs", &spec.inputs, &inputs), ("outputs", &spec.outputs, &outputs)] {
+                if listed != declared {
+                    return Err(ArtifactError::Inconsistent {
+                        path: p,
+                        detail: format!("the manifest lists the {what} {}, the model declares {}", show(listed), show(declared)),
+                    });
+                }
+            }
         }
         let a = Artifact { dir: dir.into(), manifest };
-        a.check_consistency(&mpath)?;
+        check_shapes(&a.manifest).map_err(|detail| ArtifactError::Inconsistent { path: mpath.clone(), detail })?;
         Ok(a)
-    }
-
-    fn check_consistency(&self, mpath: &Path) -> Result<(), ArtifactError> {
-        let m = &self.manifest;
-        let bad = |detail: String| ArtifactError::Inconsistent { path: mpath.into(), detail };
-        let specs = [Some(&m.models.full), m.models.encoder.as_ref(), m.models.temporal.as_ref()];
-        for spec in specs.into_iter().flatten() {
-            if !m.files.contains_key(&spec.file) {
-                return Err(bad(format!("model file {} is not hashed in 'files'", spec.file)));
-            }
-        }
-        if m.models.encoder.is_some() != m.models.temporal.is_some() {
-            return Err(bad("the streaming pair needs both 'encoder' and 'temporal'".into()));
-        }
-        let a = &m.action;
-        if [a.mean.len(), a.std.len(), a.low.len(), a.high.len()].iter().any(|&n| n != a.dim) {
-            return Err(bad(format!("action statistics and bounds must all have {} entries", a.dim)));
-        }
-        if a.low.iter().zip(&a.high).any(|(l, h)| !(l <= h)) || a.std.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
-            return Err(bad("action bounds must satisfy low <= high and std > 0".into()));
-        }
-        if m.history == 0 || m.image.channels != 3 || !(m.control_rate_hz > 0.0) {
-            return Err(bad("history must be >= 1, channels 3 and the control rate > 0".into()));
-        }
-        for (text, e) in &m.instructions {
-            if e.len() != m.instruction_dim {
-                return Err(bad(format!("instruction {text:?} has a {}-d embedding, expected {}", e.len(), m.instruction_dim)));
-            }
-        }
-        Ok(())
     }
 
     pub fn path_of(&self, spec: &ModelSpec) -> PathBuf {
@@ -156,4 +180,131 @@ impl Artifact {
             }
         })
     }
+}
+
+fn show(specs: &[TensorSpec]) -> String {
+    let one = |t: &TensorSpec| {
+        let dims: Vec<String> = t.shape.iter().map(|d| match d {
+            Dim::Fixed(n) => n.to_string(),
+            Dim::Symbol(s) => s.clone(),
+        }).collect();
+        format!("{} {} [{}]", t.name, t.dtype, dims.join(", "))
+    };
+    format!("({})", specs.iter().map(one).collect::<Vec<_>>().join("; "))
+}
+
+/// Bounds and the manifest's internal consistency (no file is read).
+fn check_manifest(m: &Manifest) -> Result<(), String> {
+    use limits::*;
+    if !TARGETS.contains(&m.target.as_str()) {
+        return Err(format!("target {:?} is not one this runtime runs ({})", m.target, TARGETS.join(", ")));
+    }
+    if (m.target == "rgbd-sensor") != m.tensors.depth.is_some() {
+        return Err(format!("target {:?} {} a sensor depth tensor ('tensors.depth')", m.target,
+                           if m.target == "rgbd-sensor" { "needs" } else { "must not have" }));
+    }
+    let img = &m.image;
+    if img.height == 0 || img.width == 0 || img.height > MAX_IMAGE_SIDE || img.width > MAX_IMAGE_SIDE {
+        return Err(format!("image {}x{} is outside 1..={MAX_IMAGE_SIDE} per side", img.width, img.height));
+    }
+    if img.channels != 3 {
+        return Err(format!("image.channels is {}, the runtime takes RGB (3)", img.channels));
+    }
+    if m.history == 0 || m.history > MAX_HISTORY {
+        return Err(format!("history {} is outside 1..={MAX_HISTORY}", m.history));
+    }
+    let a = &m.action;
+    if a.dim == 0 || a.dim > MAX_ACTION_DIM {
+        return Err(format!("action.dim {} is outside 1..={MAX_ACTION_DIM}", a.dim));
+    }
+    if [a.mean.len(), a.std.len(), a.low.len(), a.high.len()].iter().any(|&n| n != a.dim) {
+        return Err(format!("action statistics and bounds must all have {} entries", a.dim));
+    }
+    let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
+    if !(finite(&a.mean) && finite(&a.low) && finite(&a.high)) {
+        return Err("action mean and bounds must be finite".into());
+    }
+    if a.low.iter().zip(&a.high).any(|(l, h)| !(l <= h)) || a.std.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+        return Err("action bounds must satisfy low <= high and std > 0".into());
+    }
+    if !(m.control_rate_hz > 0.0 && m.control_rate_hz <= MAX_CONTROL_RATE_HZ) {
+        return Err(format!("control rate {} Hz is outside (0, {MAX_CONTROL_RATE_HZ}]", m.control_rate_hz));
+    }
+    if m.instruction_dim == 0 || m.instruction_dim > MAX_INSTRUCTION_DIM {
+        return Err(format!("instruction_dim {} is outside 1..={MAX_INSTRUCTION_DIM}", m.instruction_dim));
+    }
+    if m.instructions.len() > MAX_INSTRUCTIONS {
+        return Err(format!("{} instructions, above the limit of {MAX_INSTRUCTIONS}", m.instructions.len()));
+    }
+    for (text, e) in &m.instructions {
+        if e.len() != m.instruction_dim {
+            return Err(format!("instruction {text:?} has a {}-d embedding, expected {}", e.len(), m.instruction_dim));
+        }
+        if !finite(e) {
+            return Err(format!("instruction {text:?} has a non-finite embedding"));
+        }
+    }
+    if m.files.len() > MAX_FILES {
+        return Err(format!("{} files listed, above the limit of {MAX_FILES}", m.files.len()));
+    }
+    for (role, spec) in m.models.all() {
+        if !m.files.contains_key(&spec.file) {
+            return Err(format!("model file {} ({role}) is not hashed in 'files'", spec.file));
+        }
+    }
+    if m.models.encoder.is_some() != m.models.temporal.is_some() {
+        return Err("the streaming pair needs both 'encoder' and 'temporal'".into());
+    }
+    if m.models.depth.is_some() != m.models.teacher.is_some() {
+        return Err("the RGB+Depth streaming pair needs both 'depth' and 'teacher'".into());
+    }
+    Ok(())
+}
+
+/// The models' shapes (now known to be the files' own) against the manifest's sizes.
+fn check_shapes(m: &Manifest) -> Result<(), String> {
+    let t = &m.tensors;
+    let (h, w) = (m.image.height as u64, m.image.width as u64);
+    for (role, spec) in m.models.all() {
+        // the encoder and depth models take one new frame; the others the H-frame window
+        let frames = if matches!(role, "encoder" | "depth") { 1 } else { m.history as u64 };
+        for x in spec.inputs.iter().chain(&spec.outputs) {
+            let n = x.name.as_str();
+            let want: Vec<(u64, &str)> = if n == t.rgb || Some(n) == t.depth_heatmap.as_deref() {
+                vec![(frames, "history"), (h, "image.height"), (w, "image.width"), (3, "image.channels")]
+            } else if Some(n) == t.depth.as_deref() {
+                vec![(frames, "history"), (h, "image.height"), (w, "image.width")]
+            } else if n == t.instruction {
+                vec![(m.instruction_dim as u64, "instruction_dim")]
+            } else if n == t.action_mean || n == t.action_std {
+                vec![(m.action.dim as u64, "action.dim")]
+            } else {
+                continue;
+            };
+            if x.shape.len() < want.len() {
+                return Err(format!("{}: '{n}' has rank {}, expected at least {}", spec.file, x.shape.len(), want.len()));
+            }
+            let tail = &x.shape[x.shape.len() - want.len()..];
+            for (d, (value, field)) in tail.iter().zip(&want) {
+                if let Dim::Fixed(k) = d {
+                    if k != value {
+                        let shown = if *field == "history" && frames == 1 { "1 (one frame)".to_string() } else { value.to_string() };
+                        return Err(format!("{field} is {shown} in the manifest but {} declares {k} in '{n}'", spec.file));
+                    }
+                }
+            }
+        }
+    }
+    let full = &m.models.full;
+    for name in [&t.rgb, &t.instruction] {
+        if !full.inputs.iter().any(|x| &x.name == name) {
+            return Err(format!("{} has no input '{name}'", full.file));
+        }
+    }
+    for name in [&t.action_mean, &t.action_std] {
+        if !full.outputs.iter().any(|x| &x.name == name) {
+            return Err(format!("{} has no output '{name}'", full.file));
+        }
+    }
+    Ok(())
 }

@@ -4,7 +4,8 @@
 //! - [`tensor`]: the owned tensor passed between the pieces below;
 //! - [`manifest`]: the artifact's `manifest.json` schema (the converter writes it with
 //!   these same types);
-//! - [`artifact`]: loading and verifying an artifact (format version, sha256 of every file);
+//! - [`artifact`]: loading and verifying an artifact (format version, sha256 of every file,
+//!   size bounds, the models' own declared interfaces against the manifest: [`declared`]);
 //! - [`npz`]: reading `golden.npz` samples;
 //! - [`backend`]: inference behind one trait — tract (default) and ort (feature `ort`);
 //! - [`frame`], [`source`]: frames and where they come from (images, stdin, and with the
@@ -27,6 +28,7 @@ pub mod bench;
 pub mod camera;
 pub mod chart;
 pub mod control;
+pub mod declared;
 pub mod frame;
 pub mod manifest;
 pub mod npz;

@@ -435,3 +435,92 @@ fn a_video_file_through_opencv() {
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("/nonexistent.avi"), "{err}");
 }
+
+/// Rewrite a copy of the fixture's manifest with `edit`, fix the hashes of the files it
+/// lists and re-seal it: what someone who can write the artifact can always do.
+fn resealed(name: &str, edit: impl FnOnce(&mut serde_json::Value, &Path)) -> PathBuf {
+    use monolift_runtime::manifest::Manifest;
+    let f = fixture();
+    let copy = copy_artifact(&f.artifact, &f.dir.join(format!("hostile-{name}")));
+    let mpath = copy.join("manifest.json");
+    let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&mpath).unwrap()).unwrap();
+    edit(&mut v, &copy);
+    let files: Vec<String> = v["files"].as_object().unwrap().keys().cloned().collect();
+    for file in files {
+        if let Ok(b) = std::fs::read(copy.join(&file)) {
+            v["files"][&file] = serde_json::json!({"sha256": monolift_runtime::artifact::sha256_bytes(&b), "bytes": b.len()});
+        }
+    }
+    let bytes = match serde_json::from_value::<Manifest>(v.clone()) {
+        Ok(mut m) => {
+            m.seal();
+            serde_json::to_vec_pretty(&m).unwrap()
+        }
+        Err(_) => serde_json::to_vec_pretty(&v).unwrap(), // not even the schema: written as is
+    };
+    std::fs::write(&mpath, bytes).unwrap();
+    copy
+}
+
+#[test]
+fn hostile_artifacts_are_refused_at_load_with_exit_2() {
+    let f = fixture();
+    type Edit = Box<dyn FnOnce(&mut serde_json::Value, &Path)>;
+    let cases: Vec<(&str, Edit, &str)> = vec![
+        ("huge-image", Box::new(|v, _| { v["image"]["height"] = 1_000_000.into(); v["image"]["width"] = 1_000_000.into(); }),
+         "image 1000000x1000000 is outside 1..=4096 per side"),
+        ("huge-history", Box::new(|v, _| v["history"] = 1_000_000_000u64.into()), "history 1000000000 is outside 1..=256"),
+        ("other-history", Box::new(|v, _| v["history"] = 4.into()), "history is 4 in the manifest but student.onnx declares 3 in 'rgb'"),
+        ("other-image", Box::new(|v, _| { v["image"]["height"] = 32.into(); v["image"]["width"] = 32.into(); }),
+         "image.height is 32 in the manifest but"),
+        ("other-action-dim", Box::new(|v, _| {
+            v["action"]["dim"] = 5.into();
+            for k in ["mean", "low"] { v["action"][k] = serde_json::json!([0.0, 0.0, 0.0, 0.0, 0.0]); }
+            for k in ["std", "high"] { v["action"][k] = serde_json::json!([1.0, 1.0, 1.0, 1.0, 1.0]); }
+        }), "action.dim is 5 in the manifest but"),
+        ("other-instruction-dim", Box::new(|v, _| {
+            v["instruction_dim"] = 8.into();
+            for (_, e) in v["instructions"].as_object_mut().unwrap() { *e = serde_json::json!(vec![0.0f32; 8]); }
+        }), "instruction_dim is 8 in the manifest but"),
+        ("nan-bound", Box::new(|v, _| v["action"]["low"][0] = serde_json::Value::Null), "not a valid manifest"),
+        // (an untrained export packages without a table; such an artifact loads, but runs nothing)
+        ("empty-instructions", Box::new(|v, _| v["instructions"] = serde_json::json!({})), "this artifact has no instruction table"),
+        ("lying-interface", Box::new(|v, _| v["models"]["full"]["inputs"][0]["shape"][1] = 7.into()),
+         "the manifest lists the inputs (rgb uint8 [batch, 7,"),
+        ("swapped-model", Box::new(|_, dir| std::fs::copy(dir.join("temporal.onnx"), dir.join("encoder.onnx")).map(|_| ()).unwrap()),
+         "encoder.onnx: the manifest lists the inputs (rgb"),
+        ("truncated-model", Box::new(|_, dir| {
+            let b = std::fs::read(dir.join("encoder.onnx")).unwrap();
+            std::fs::write(dir.join("encoder.onnx"), &b[..b.len() / 2]).unwrap();
+        }), "encoder.onnx: not an ONNX model"),
+        ("unhashed-model", Box::new(|v, _| { v["files"].as_object_mut().unwrap().remove("temporal.onnx"); }),
+         "model file temporal.onnx (temporal) is not hashed"),
+        ("traversal", Box::new(|v, _| { let e = v["files"]["encoder.onnx"].clone(); v["files"]["../encoder.onnx"] = e; }),
+         "is not a plain file name"),
+        ("unknown-target", Box::new(|v, _| v["target"] = "teacher".into()), "target \"teacher\" is not one this runtime runs"),
+        ("sensor-without-depth", Box::new(|v, _| v["target"] = "rgbd-sensor".into()), "needs a sensor depth tensor"),
+    ];
+    for (name, edit, want) in cases {
+        let art = resealed(name, edit);
+        for args in [vec!["run", "--rate", "0", "--artifact", art.to_str().unwrap(), "--source", "stdin", "--instruction", &f.instruction],
+                     vec!["info", "--artifact", art.to_str().unwrap()]] {
+            if name == "empty-instructions" && args[0] == "info" {
+                continue;
+            }
+            let (code, _, err) = run_bin(&args, Some(frame_bytes(16, 16, 2)));
+            assert_eq!(code, 2, "{name} ({}): {err}", args[0]);
+            assert!(err.contains(want), "{name}: wanted {want:?} in: {err}");
+        }
+    }
+    // A symlinked model file is not a regular file of the artifact.
+    let art = resealed("symlink", |_, _| {});
+    std::fs::rename(art.join("encoder.onnx"), f.dir.join("elsewhere.onnx")).unwrap();
+    std::os::unix::fs::symlink(f.dir.join("elsewhere.onnx"), art.join("encoder.onnx")).unwrap();
+    let (code, _, err) = run_bin(&["info", "--artifact", art.to_str().unwrap()], None);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("not a regular file"), "{err}");
+    // And the untouched copy still loads.
+    let ok = resealed("untouched", |_, _| {});
+    let (code, _, err) = run_bin(&["info", "--artifact", ok.to_str().unwrap()], None);
+    assert_eq!(code, 0, "{err}");
+}
