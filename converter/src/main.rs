@@ -87,6 +87,16 @@ enum Cmd {
         /// e.g. from `python -m monolift_train export-depth`.
         #[arg(long)]
         depth_model: Option<PathBuf>,
+        /// Sign the sealed manifest with this ed25519 secret key (`keygen`): writes
+        /// OUT/signature.json, which `monolift-run --trusted-key` checks.
+        #[arg(long, value_name = "KEY")]
+        sign: Option<PathBuf>,
+    },
+    /// A new ed25519 key pair for signing artifacts: OUT (secret, mode 0600) and OUT.pub
+    /// (the public key to give `monolift-run --trusted-key`). Never overwrites.
+    Keygen {
+        #[arg(short = 'o', long = "out")]
+        out: PathBuf,
     },
     /// Run golden.npz through an artifact with tract: max |diff| <= tolerance against the
     /// torch outputs, and the streaming pair equal to the full-window student.
@@ -182,7 +192,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             proto::write_model(&tmp, &out.join(package::TEMPORAL_FILE), Some(&model))?;
             println!("{}", serde_json::to_string_pretty(&rep)?);
         }
-        Cmd::Package { joint, out, golden, no_verify, target, depth_model } => {
+        Cmd::Keygen { out } => {
+            let pk = monolift_runtime::signature::keygen(&out).map_err(Error::Invalid)?;
+            println!("{}", serde_json::json!({"secret_key": out, "public_key_file": format!("{}.pub", out.display()), "public_key": pk}));
+        }
+        Cmd::Package { joint, out, golden, no_verify, target, depth_model, sign } => {
             let root = pipeline::find_root().unwrap_or_else(|| PathBuf::from("."));
             let target = match (target.as_str(), depth_model) {
                 ("rgbd", Some(d)) => package::Target::Rgbd { depth_model: d },
@@ -192,8 +206,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 _ => package::Target::Student,
             };
             let opts = package::PackageOptions { git_commit: pipeline::git_commit(&root), max_bytes: cli.max_bytes, target };
+            if let Some(key) = &sign {
+                // read the key before packaging: a bad key file fails before anything is written
+                monolift_runtime::signature::sign(b"", key).map_err(Error::Invalid)?;
+            }
             let rep = package::package(&joint, &out, &opts)?;
             println!("{}", serde_json::to_string_pretty(&rep)?);
+            if let Some(key) = &sign {
+                let mpath = out.join(monolift_runtime::manifest::MANIFEST_FILE);
+                let bytes = std::fs::read(&mpath).map_err(|source| Error::Read { path: mpath.clone(), source })?;
+                let sig = monolift_runtime::signature::sign(&bytes, key).map_err(Error::Invalid)?;
+                let text = serde_json::to_vec_pretty(&sig)?;
+                proto::write_atomic(&out.join(monolift_runtime::signature::SIGNATURE_FILE), &text)?;
+                eprintln!("[package] signed with ed25519 key {}", sig.public_key);
+            }
             if !no_verify {
                 let golden = golden.unwrap_or_else(|| joint.with_file_name("golden.npz"));
                 report_verify(verify::verify(&out, &golden, 1e-4)?, false)?;

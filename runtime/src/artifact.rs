@@ -55,6 +55,8 @@ pub enum ArtifactError {
     Size { path: PathBuf, expected: u64, found: u64 },
     #[error("{path}: {detail}")]
     Inconsistent { path: PathBuf, detail: String },
+    #[error("{path}: {detail}")]
+    Signature { path: PathBuf, detail: String },
 }
 
 /// A loaded, verified artifact.
@@ -62,6 +64,8 @@ pub enum ArtifactError {
 pub struct Artifact {
     pub dir: PathBuf,
     pub manifest: Manifest,
+    /// Hex public key of the valid signature beside the manifest, if there is one.
+    pub signer: Option<String>,
 }
 
 /// sha256 of a file, hex.
@@ -160,9 +164,24 @@ impl Artifact {
                 }
             }
         }
-        let a = Artifact { dir: dir.into(), manifest };
+        let sig_path = dir.join(crate::signature::SIGNATURE_FILE);
+        let signer = crate::signature::check(dir, text.as_bytes()).map_err(|detail| ArtifactError::Signature { path: sig_path, detail })?;
+        let a = Artifact { dir: dir.into(), manifest, signer };
         check_shapes(&a.manifest).map_err(|detail| ArtifactError::Inconsistent { path: mpath.clone(), detail })?;
         Ok(a)
+    }
+
+    /// With trusted keys given (`--trusted-key`), the artifact must be signed by one of them.
+    pub fn require_trusted(&self, keys: &[String]) -> Result<(), ArtifactError> {
+        if keys.is_empty() {
+            return Ok(());
+        }
+        let path = self.dir.join(crate::signature::SIGNATURE_FILE);
+        match &self.signer {
+            None => Err(ArtifactError::Signature { path, detail: "unsigned artifact, and only artifacts signed by a trusted key may run".into() }),
+            Some(k) if !keys.contains(k) => Err(ArtifactError::Signature { path, detail: format!("signed by {k}, which is not a trusted key") }),
+            Some(_) => Ok(()),
+        }
     }
 
     pub fn path_of(&self, spec: &ModelSpec) -> PathBuf {

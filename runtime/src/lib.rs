@@ -6,6 +6,7 @@
 //!   these same types);
 //! - [`artifact`]: loading and verifying an artifact (format version, sha256 of every file,
 //!   size bounds, the models' own declared interfaces against the manifest: [`declared`]);
+//! - [`signature`]: ed25519 signatures of artifacts and the trusted keys;
 //! - [`npz`]: reading `golden.npz` samples;
 //! - [`backend`]: inference behind one trait — tract (default) and ort (feature `ort`);
 //! - [`frame`], [`source`]: frames and where they come from (images, stdin, and with the
@@ -34,6 +35,7 @@ pub mod manifest;
 pub mod npz;
 pub mod policy;
 pub mod recycle;
+pub mod signature;
 pub mod sink;
 pub mod source;
 pub mod tensor;

@@ -79,6 +79,11 @@ struct RunArgs {
     /// Artifact directory made by `monolift-compile package`.
     #[arg(long)]
     artifact: PathBuf,
+    /// Run only artifacts signed by this key: a file with a hex ed25519 public key (from
+    /// `monolift-compile keygen`) or a directory of `*.pub` files; repeatable. Without it,
+    /// unsigned artifacts run too (a present signature must still verify).
+    #[arg(long = "trusted-key", value_name = "PUB")]
+    trusted_keys: Vec<PathBuf>,
     /// images:DIR | video:PATH | camera:INDEX | stdin
     #[arg(long)]
     source: String,
@@ -182,6 +187,14 @@ fn run(a: RunArgs) -> ExitCode {
         Ok(x) => x,
         Err(e) => return fail(exit::BAD_INPUT, e),
     };
+    match monolift_runtime::signature::trusted_keys(&a.trusted_keys) {
+        Ok(keys) => {
+            if let Err(e) = art.require_trusted(&keys) {
+                return fail(exit::BAD_INPUT, e);
+            }
+        }
+        Err(e) => return fail(exit::BAD_INPUT, format!("--trusted-key: {e}")),
+    }
     let opts = BackendOptions { threads: a.engine.threads.max(1) };
     let mut policy = match Policy::new(&art, &a.instruction, a.engine.backend, a.engine.mode, &opts) {
         Ok(p) => p,
@@ -243,6 +256,10 @@ fn main() -> ExitCode {
                 println!("artifact {} (format {}, target {}, variant {})", artifact.display(), m.format_version, m.target, m.provenance.variant);
                 println!("image {}x{}, history {}, action dim {}, control {} Hz", m.image.width, m.image.height, m.history, m.action.dim, m.control_rate_hz);
                 println!("parameters: student {}{}", m.models.full.parameters, m.models.encoder.as_ref().map(|e| format!(", encoder {}", e.parameters)).unwrap_or_default());
+                match &a.signer {
+                    Some(k) => println!("signed: ed25519 key {k}"),
+                    None => println!("signed: no"),
+                }
                 println!("instructions:");
                 for k in m.instructions.keys() {
                     println!("  {k}");

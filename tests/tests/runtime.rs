@@ -524,3 +524,74 @@ fn hostile_artifacts_are_refused_at_load_with_exit_2() {
     let (code, _, err) = run_bin(&["info", "--artifact", ok.to_str().unwrap()], None);
     assert_eq!(code, 0, "{err}");
 }
+
+fn compile_bin(args: &[&str]) -> (i32, String, String) {
+    let out = Command::new(root().join("target/release/monolift-compile")).args(args).output().unwrap();
+    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+#[test]
+fn signed_artifacts_run_only_under_their_trusted_keys() {
+    let f = fixture();
+    let d = f.dir.join("signing");
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    let (k1, k2) = (d.join("ops.key"), d.join("other.key"));
+    for k in [&k1, &k2] {
+        let (code, out, err) = compile_bin(&["keygen", "-o", k.to_str().unwrap()]);
+        assert_eq!(code, 0, "{err}");
+        assert!(out.contains("public_key"), "{out}");
+    }
+    use std::os::unix::fs::PermissionsExt;
+    assert_eq!(std::fs::metadata(&k1).unwrap().permissions().mode() & 0o777, 0o600);
+    let (code, _, err) = compile_bin(&["keygen", "-o", k1.to_str().unwrap()]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("not overwriting"), "{err}");
+    let pub1 = std::fs::read_to_string(format!("{}.pub", k1.display())).unwrap().trim().to_string();
+    let art = d.join("artifact");
+    let joint = f.dir.join("joint.onnx");
+    let (code, _, err) = compile_bin(&["package", joint.to_str().unwrap(), "-o", art.to_str().unwrap(), "--sign", k1.to_str().unwrap()]);
+    assert_eq!(code, 0, "{err}");
+    let (code, out, _) = run_bin(&["info", "--artifact", art.to_str().unwrap()], None);
+    assert_eq!(code, 0);
+    assert!(out.contains(&format!("signed: ed25519 key {pub1}")), "{out}");
+    let run = |artifact: &Path, keys: &[String]| {
+        let mut args = vec!["run".to_string(), "--rate".into(), "0".into(), "--artifact".into(), artifact.display().to_string(),
+                            "--source".into(), "stdin".into(), "--instruction".into(), f.instruction.clone()];
+        for k in keys {
+            args.extend(["--trusted-key".to_string(), k.clone()]);
+        }
+        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+        run_bin(&refs, Some(frame_bytes(16, 16, 2)))
+    };
+    let p1 = format!("{}.pub", k1.display());
+    let p2 = format!("{}.pub", k2.display());
+    // its own key (a file, or the directory of keys), no key at all: it runs
+    for keys in [vec![p1.clone()], vec![p2.clone(), p1.clone()], vec![d.display().to_string()], vec![]] {
+        let (code, out, err) = run(&art, &keys);
+        assert_eq!(code, 0, "{keys:?}: {err}");
+        assert_eq!(out.lines().count(), 2, "{out}");
+    }
+    // another key only: refused; an unsigned artifact under a trusted key: refused
+    let (code, out, err) = run(&art, &[p2.clone()]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains(&format!("signed by {pub1}, which is not a trusted key")) && out.is_empty(), "{err}");
+    let (code, _, err) = run(&f.artifact, &[p1.clone()]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("unsigned artifact"), "{err}");
+    // a manifest edited and re-sealed after signing: the signature no longer verifies, even untrusted
+    let copy = copy_artifact(&art, &d.join("edited"));
+    let mpath = copy.join("manifest.json");
+    let mut m: monolift_runtime::manifest::Manifest = serde_json::from_slice(&std::fs::read(&mpath).unwrap()).unwrap();
+    m.action.high = vec![5.0; m.action.dim];
+    m.seal();
+    std::fs::write(&mpath, serde_json::to_vec_pretty(&m).unwrap()).unwrap();
+    let (code, _, err) = run(&copy, &[]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("signature.json: the signature does not match manifest.json"), "{err}");
+    // a bad key file is a clear error
+    std::fs::write(d.join("bad.pub"), "not hex\n").unwrap();
+    let (code, _, err) = run(&art, &[d.join("bad.pub").display().to_string()]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--trusted-key") && err.contains("expected 64 hex digits"), "{err}");
+}
