@@ -594,4 +594,80 @@ fn signed_artifacts_run_only_under_their_trusted_keys() {
     let (code, _, err) = run(&art, &[d.join("bad.pub").display().to_string()]);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--trusted-key") && err.contains("expected 64 hex digits"), "{err}");
+    let empty = d.join("no-keys");
+    std::fs::create_dir_all(&empty).unwrap();
+    let (code, _, err) = run(&art, &[empty.display().to_string()]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("no-keys: no *.pub key files in this directory"), "{err}");
+    // a secret key of the wrong size: package refuses before writing anything
+    std::fs::write(d.join("short.key"), "abcd\n").unwrap();
+    let out2 = d.join("never");
+    let (code, _, err) = compile_bin(&["package", joint.to_str().unwrap(), "-o", out2.to_str().unwrap(), "--sign", d.join("short.key").to_str().unwrap()]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("short.key: expected 64 hex digits") && !out2.exists(), "{err}");
+}
+
+fn rss_kb(pid: u32) -> u64 {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    s.lines().find(|l| l.starts_with("VmRSS:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse().ok()).unwrap_or(0)
+}
+
+/// 100,000 steps of stdin frames through tract: every action finite and within bounds, and
+/// the resident set flat after warm-up (sampled every 10,000 steps; printed for README).
+#[test]
+fn soak_100k_steps_flat_memory_and_bounded_actions() {
+    use std::io::BufRead;
+    const STEPS: usize = 100_000;
+    let f = fixture();
+    let art = Artifact::load(&f.artifact).unwrap();
+    let (low, high) = (art.manifest.action.low.clone(), art.manifest.action.high.clone());
+    let exe = root().join("target/release/monolift-run");
+    let mut child = Command::new(&exe)
+        .args(["run", "--artifact", f.artifact.to_str().unwrap(), "--source", "stdin", "--instruction", &f.instruction, "--rate", "0"])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pid = child.id();
+    let mut si = child.stdin.take().unwrap();
+    let writer = std::thread::spawn(move || {
+        // frames that change every step (a moving bright bar), written as a camera would
+        for i in 0..STEPS {
+            let mut rgb = vec![40u8; 16 * 16 * 3];
+            for y in 0..16 {
+                let x = i % 16;
+                rgb[(y * 16 + x) * 3..(y * 16 + x) * 3 + 3].copy_from_slice(&[250, 200, (i % 251) as u8]);
+            }
+            if si.write_all(&encode_stdin_frame(&Frame::new(16, 16, rgb))).is_err() {
+                return;
+            }
+        }
+    });
+    let out = std::io::BufReader::new(child.stdout.take().unwrap());
+    let mut rss = Vec::new();
+    let mut n = 0usize;
+    for line in out.lines() {
+        let line = line.unwrap();
+        let v: serde_json::Value = serde_json::from_str(&line).unwrap();
+        let a = v["action"].as_array().unwrap();
+        assert_eq!(v["safe"], serde_json::Value::Bool(false), "step {n}: {line}");
+        for (k, x) in a.iter().enumerate() {
+            let x = x.as_f64().unwrap();
+            assert!(x.is_finite() && x >= low[k] as f64 && x <= high[k] as f64, "step {n}: {line}");
+        }
+        n += 1;
+        if n % 10_000 == 0 {
+            rss.push(rss_kb(pid));
+        }
+    }
+    writer.join().unwrap();
+    let status = child.wait().unwrap();
+    assert!(status.success());
+    assert_eq!(n, STEPS);
+    eprintln!("soak: RSS (kB) every 10,000 steps: {rss:?}");
+    // after the first 10,000 steps (warm-up), the resident set moves by less than 256 kB
+    let after = &rss[1..];
+    let (lo, hi) = (after.iter().min().unwrap(), after.iter().max().unwrap());
+    assert!(hi - lo < 256, "RSS not flat after warm-up: {rss:?}");
 }
