@@ -235,8 +235,8 @@ def run_study(name: str, config_path: str, out: Path, seeds: list[int], episodes
               "episodes_per_task": episodes, "tasks": base.data.tasks, "runs": runs, "summary": summary,
               "paired": paired(runs, order, seeds), "provenance": prov, "skipped": skipped,
               "git_commit": _git_commit(), "seconds": round(time.time() - t0)}
-    if name == "hard":
-        result["decision"] = decide(result["paired"])
+    if name == "hard" and all(k in result["paired"] for k in ("rgbd - rgb-only", "trikd - rgb-only", "trikd - joint")):
+        result["decision"] = decide(result["paired"])  # only on the whole pre-registered table
     (out / "study.json").write_text(json.dumps(result, indent=2))
     (out / "study.md").write_text(markdown(result))
     plot(result, out / "study.png")
