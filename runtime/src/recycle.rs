@@ -49,8 +49,9 @@ struct Locked<T> {
     value: UnsafeCell<T>,
 }
 
-// SAFETY: `value` is only touched while `lock` is held.
-unsafe impl<T> Sync for Locked<T> {}
+// SAFETY: `value` is only touched while `lock` is held, so sharing a `Locked<T>` hands the
+// `T` from thread to thread: that needs `T: Send`.
+unsafe impl<T: Send> Sync for Locked<T> {}
 
 impl<T> Locked<T> {
     const fn new(value: T) -> Locked<T> {

@@ -412,6 +412,12 @@ impl PackedLinear {
 
 /// Gathers one panel's im2col columns: `scratch[k][dst..dst + len]` from the padded input
 /// at `src + deltas[k]` (stride `sw` along the row), with masked 16-lane copies.
+///
+/// # Safety
+/// The CPU has AVX-512F. `scratch` holds `deltas.len() * NR` values; for every segment and
+/// every delta, the `len` input positions it reads (`src + delta + i * sw`, `i < len`) are
+/// inside `input`, and `dst + len <= NR`: the padding computed when the op was built
+/// guarantees both for inputs of the shape it was built for.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn pack_panel(
@@ -477,6 +483,15 @@ unsafe fn pack_panel(_: &[u32], _: &[Segment], _: usize, _: &[f32], _: &mut [f32
     unreachable!("PackedConv is only built where supported() is true")
 }
 
+/// One R x 32 tile of C = A·B + bias (+ col_bias), k deep.
+///
+/// # Safety
+/// The CPU has AVX-512F. `a` points to `rows` rows (`rows >= 1`, `rows <= R`) of `k`
+/// readable values at stride `rs_a` between rows and `cs_a` between values; `b` to `k * NR`
+/// readable values (a packed panel); `bias` to `rows` values; `col_bias` is null or points
+/// to `cols` values; `c` points to `rows` rows of `cols` writable values at stride `ldc`
+/// (`1 <= cols <= 32`), not aliased by the inputs. Lanes past `cols` are neither read nor
+/// written (masked), and their addresses are only formed with `wrapping_add`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
@@ -497,8 +512,11 @@ unsafe fn kernel<const R: usize>(
     let ar: [*const f32; R] = std::array::from_fn(|r| a.add(r.min(rows - 1) * rs_a));
     let mut acc = [[_mm512_setzero_ps(); 2]; R];
     for kk in 0..k {
-        _mm_prefetch::<_MM_HINT_T0>(b.add(kk * NR + 16 * NR) as *const i8);
-        _mm_prefetch::<_MM_HINT_T0>(b.add(kk * NR + 16 * NR + 16) as *const i8);
+        // 16 k-steps ahead: past the end of B for the last 16, so wrapping_add (an
+        // out-of-allocation `add` is undefined behaviour even if never dereferenced; a
+        // prefetch of any address does not fault)
+        _mm_prefetch::<_MM_HINT_T0>(b.wrapping_add(kk * NR + 16 * NR) as *const i8);
+        _mm_prefetch::<_MM_HINT_T0>(b.wrapping_add(kk * NR + 16 * NR + 16) as *const i8);
         let b0 = _mm512_loadu_ps(b.add(kk * NR));
         let b1 = _mm512_loadu_ps(b.add(kk * NR + 16));
         for r in 0..R {
@@ -525,7 +543,8 @@ unsafe fn kernel<const R: usize>(
     } else {
         (
             _mm512_maskz_loadu_ps(m0, col_bias),
-            _mm512_maskz_loadu_ps(m1, col_bias.add(16)),
+            // with cols <= 16 this lane group is masked off (m1 = 0) and may lie past the end
+            _mm512_maskz_loadu_ps(m1, col_bias.wrapping_add(16)),
         )
     };
     for (r, acc) in acc.iter().enumerate().take(rows) {
@@ -533,7 +552,7 @@ unsafe fn kernel<const R: usize>(
         let row = c.add(r * ldc);
         _mm512_mask_storeu_ps(row, m0, _mm512_add_ps(_mm512_add_ps(acc[0], bv), cb0));
         _mm512_mask_storeu_ps(
-            row.add(16),
+            row.wrapping_add(16), // masked off (m1 = 0) where it would lie past the row's end
             m1,
             _mm512_add_ps(_mm512_add_ps(acc[1], bv), cb1),
         );
