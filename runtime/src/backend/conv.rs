@@ -115,6 +115,20 @@ pub struct PackedConv {
     seg_start: Vec<u32>,
 }
 
+/// Proof that this CPU has AVX-512F: [`Avx512::detect`] is the only way to make one, and
+/// the passes that put our packed ops into a graph (`tract_packed::replace_*`) each take
+/// one, so no op with AVX-512 kernels can be built into a model on a CPU without them.
+#[derive(Clone, Copy, Debug)]
+pub struct Avx512 {
+    _private: (),
+}
+
+impl Avx512 {
+    pub fn detect() -> Option<Avx512> {
+        supported().then_some(Avx512 { _private: () })
+    }
+}
+
 /// Whether this CPU can run [`PackedConv`]; the caller keeps tract's own convolution
 /// where it cannot.
 pub fn supported() -> bool {

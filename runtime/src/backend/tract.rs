@@ -58,13 +58,14 @@ impl TractBackend {
         // Our packed kernels take the convolutions and the large products and run them on
         // a spinning pool; tract's own ops then stay on the calling thread (its rayon pool
         // sleeps between ops and its wake-ups cost more than the second core gave).
-        let packed = super::tract_packed::enabled();
-        if packed {
-            super::tract_packed::replace_convolutions(&mut typed, opts.threads).map_err(err)?;
-            super::tract_packed::replace_linears(&mut typed, opts.threads).map_err(err)?;
-            super::tract_packed::replace_mean_var(&mut typed, opts.threads).map_err(err)?;
-            super::tract_packed::replace_max_pools(&mut typed, opts.threads).map_err(err)?;
-            super::tract_packed::replace_softmaxes(&mut typed, opts.threads).map_err(err)?;
+        let cpu = super::tract_packed::enabled();
+        let packed = cpu.is_some();
+        if let Some(cpu) = cpu {
+            super::tract_packed::replace_convolutions(&mut typed, opts.threads, cpu).map_err(err)?;
+            super::tract_packed::replace_linears(&mut typed, opts.threads, cpu).map_err(err)?;
+            super::tract_packed::replace_mean_var(&mut typed, opts.threads, cpu).map_err(err)?;
+            super::tract_packed::replace_max_pools(&mut typed, opts.threads, cpu).map_err(err)?;
+            super::tract_packed::replace_softmaxes(&mut typed, opts.threads, cpu).map_err(err)?;
         }
         typed.optimize().map_err(err)?;
         let mut run_opts = RunOptions::default();

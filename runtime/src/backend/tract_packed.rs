@@ -25,7 +25,7 @@ use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
 use tract_onnx::tract_core::ops::einsum::EinSum;
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
-use super::conv::{supported, ConvGeometry, PackedConv, PackedLinear};
+use super::conv::{Avx512, ConvGeometry, PackedConv, PackedLinear};
 use super::pool::{share, shared_pool, SpinPool};
 
 /// Per-model scratch: the padded input and one column buffer per thread.
@@ -188,12 +188,15 @@ pub fn replaced_total() -> usize {
     REPLACED.load(Ordering::Relaxed)
 }
 
-/// Whether the pass is on: AVX-512F present and not turned off by `MONOLIFT_TRACT_KERNELS=tract`.
-pub fn enabled() -> bool {
-    supported()
-        && std::env::var("MONOLIFT_TRACT_KERNELS")
+/// The passes' proof of AVX-512F, if they are on: AVX-512F present and not turned off by
+/// `MONOLIFT_TRACT_KERNELS=tract`. Every `replace_*` takes it, so no packed op can be put
+/// into a graph on a CPU without the instructions its kernels use.
+pub fn enabled() -> Option<Avx512> {
+    Avx512::detect().filter(|_| {
+        std::env::var("MONOLIFT_TRACT_KERNELS")
             .map(|v| v != "tract")
             .unwrap_or(true)
+    })
 }
 
 /// The op for one node, or `None` where the convolution is outside what it runs exactly.
@@ -276,7 +279,7 @@ fn packed_for(
 
 /// Replaces every convolution [`packed_for`] accepts, to run on `threads` threads of the
 /// process's [`shared_pool`]; returns how many it replaced.
-pub fn replace_convolutions(model: &mut TypedModel, threads: usize) -> TractResult<usize> {
+pub fn replace_convolutions(model: &mut TypedModel, threads: usize, _cpu: Avx512) -> TractResult<usize> {
     replace_each(model, |m, node| packed_for(m, node, threads))
 }
 
@@ -479,7 +482,7 @@ fn linear_for(
 }
 
 /// Replaces every large constant-weight product [`linear_for`] accepts; returns how many.
-pub fn replace_linears(model: &mut TypedModel, threads: usize) -> TractResult<usize> {
+pub fn replace_linears(model: &mut TypedModel, threads: usize, _cpu: Avx512) -> TractResult<usize> {
     let mut replaced = 0;
     for id in model.eval_order()? {
         let node = &model.nodes[id];
@@ -659,7 +662,7 @@ impl TypedOp for MeanVarOp {
 /// Replaces each `m = ReduceMean(x); v = ReduceMeanOfSquares(x − m)` over the last axis of
 /// a concrete f32 tensor, where the centred `x − m` feeds nothing else, by one
 /// [`MeanVarOp`]; returns how many.
-pub fn replace_mean_var(model: &mut TypedModel, threads: usize) -> TractResult<usize> {
+pub fn replace_mean_var(model: &mut TypedModel, threads: usize, _cpu: Avx512) -> TractResult<usize> {
     use tract_onnx::tract_core::ops::nn::{Reduce, Reducer};
     let last_axis_reduce =
         |node: &TypedNode, reducer: Reducer, model: &TypedModel| -> Option<TVec<usize>> {
@@ -839,7 +842,7 @@ impl TypedOp for MaxPoolOp {
 
 /// Replaces every f32 NCHW 2-D max pooling without index output or dilation; returns how
 /// many.
-pub fn replace_max_pools(model: &mut TypedModel, threads: usize) -> TractResult<usize> {
+pub fn replace_max_pools(model: &mut TypedModel, threads: usize, _cpu: Avx512) -> TractResult<usize> {
     replace_each(model, |model, node| max_pool_for(model, node, threads))
 }
 
@@ -1047,7 +1050,7 @@ impl TypedOp for SoftmaxOp {
 }
 
 /// Replaces every f32 softmax over the last axis of a concrete shape; returns how many.
-pub fn replace_softmaxes(model: &mut TypedModel, threads: usize) -> TractResult<usize> {
+pub fn replace_softmaxes(model: &mut TypedModel, threads: usize, _cpu: Avx512) -> TractResult<usize> {
     use tract_onnx::tract_core::ops::nn::{Softmax, SoftmaxKind};
     replace_each(model, |model, node| {
         let Some(sm) = node.op_as::<Softmax>() else {
@@ -1077,11 +1080,13 @@ mod tests {
     use super::*;
     use tract_onnx::tract_core::ops::cnn::{PaddingSpec, PoolSpec};
 
+    use crate::backend::conv::supported;
     use crate::backend::conv::tests::values;
 
     /// Runs `model` once lowered by tract alone and once with our passes (`threads`), on
     /// the same input; returns (how many ops ours replaced, max |difference|).
     fn ours_vs_tract(model: TypedModel, input: TTensor, threads: usize) -> (usize, f32) {
+        let cpu = Avx512::detect().expect("callers skip on a CPU without AVX-512F");
         let run = |m: TypedModel| -> Vec<f32> {
             let out = m
                 .into_runnable()
@@ -1100,11 +1105,11 @@ mod tests {
         };
         let want = run(model.clone().into_optimized().unwrap());
         let mut ours = model.into_decluttered().unwrap();
-        let n = replace_convolutions(&mut ours, threads).unwrap()
-            + replace_linears(&mut ours, threads).unwrap()
-            + replace_mean_var(&mut ours, threads).unwrap()
-            + replace_max_pools(&mut ours, threads).unwrap()
-            + replace_softmaxes(&mut ours, threads).unwrap();
+        let n = replace_convolutions(&mut ours, threads, cpu).unwrap()
+            + replace_linears(&mut ours, threads, cpu).unwrap()
+            + replace_mean_var(&mut ours, threads, cpu).unwrap()
+            + replace_max_pools(&mut ours, threads, cpu).unwrap()
+            + replace_softmaxes(&mut ours, threads, cpu).unwrap();
         ours.optimize().unwrap();
         let got = run(ours);
         assert_eq!(want.len(), got.len());
@@ -1212,6 +1217,7 @@ mod tests {
 
     #[test]
     fn a_grouped_convolution_stays_tracts() {
+        let Some(cpu) = Avx512::detect() else { return };
         let mut m = TypedModel::default();
         let x = m.add_source("x", f32::fact([1, 4, 8, 8])).unwrap();
         let w = m
@@ -1241,7 +1247,7 @@ mod tests {
             .unwrap();
         m.select_output_outlets(&y).unwrap();
         let mut m = m.into_decluttered().unwrap();
-        assert_eq!(replace_convolutions(&mut m, 1).unwrap(), 0);
+        assert_eq!(replace_convolutions(&mut m, 1, cpu).unwrap(), 0);
     }
 
     fn linear_model(x_shape: &[usize], expr: &str, w_shape: &[usize]) -> TypedModel {
@@ -1257,6 +1263,7 @@ mod tests {
 
     #[test]
     fn large_products_with_constant_weights_match_tracts_own() {
+        let Some(cpu) = Avx512::detect() else { return };
         if !supported() {
             eprintln!("skipped: no AVX-512F on this CPU");
             return;
@@ -1308,7 +1315,7 @@ mod tests {
             );
         }
         let mut fused = m.into_decluttered().unwrap();
-        replace_linears(&mut fused, 1).unwrap();
+        replace_linears(&mut fused, 1, cpu).unwrap();
         let fused = fused.into_compact().unwrap();
         assert!(
             fused.nodes.iter().all(|n| n.op.name() != "Add"),
@@ -1318,21 +1325,22 @@ mod tests {
         let mut m = linear_model(&[1, 4, 64], "amk,kn->mn", &[64, 64])
             .into_decluttered()
             .unwrap();
-        assert_eq!(replace_linears(&mut m, 1).unwrap(), 0);
+        assert_eq!(replace_linears(&mut m, 1, cpu).unwrap(), 0);
         // The contracted axes of x in another order than w's: not a plain x · w.
         let mut m = linear_model(&[9, 8, 32], "mbk,kbn->mn", &[32, 8, 1024])
             .into_decluttered()
             .unwrap();
-        assert_eq!(replace_linears(&mut m, 1).unwrap(), 0);
+        assert_eq!(replace_linears(&mut m, 1, cpu).unwrap(), 0);
         // A transposed weight (`nk`) is not `x · w`: left to tract.
         let mut m = linear_model(&[257, 256], "mk,nk->mn", &[256, 256])
             .into_decluttered()
             .unwrap();
-        assert_eq!(replace_linears(&mut m, 1).unwrap(), 0);
+        assert_eq!(replace_linears(&mut m, 1, cpu).unwrap(), 0);
     }
 
     #[test]
     fn groupnorm_statistics_match_tracts_own() {
+        let Some(cpu) = Avx512::detect() else { return };
         if !supported() {
             eprintln!("skipped: no AVX-512F on this CPU");
             return;
@@ -1372,7 +1380,7 @@ mod tests {
         }
         for threads in [1, 2] {
             let mut ours = m.clone().into_decluttered().unwrap();
-            assert_eq!(replace_mean_var(&mut ours, threads).unwrap(), 1);
+            assert_eq!(replace_mean_var(&mut ours, threads, cpu).unwrap(), 1);
             let plan = ours.into_optimized().unwrap().into_runnable().unwrap();
             let out = plan.run(tvec!(input.clone().into_tvalue())).unwrap();
             let got: Vec<Vec<f32>> = out
@@ -1432,6 +1440,7 @@ mod tests {
 
     #[test]
     fn max_pooling_matches_tracts_own_and_keeps_a_nan() {
+        let Some(cpu) = Avx512::detect() else { return };
         if !supported() {
             eprintln!("skipped: no AVX-512F on this CPU");
             return;
@@ -1470,7 +1479,7 @@ mod tests {
         let mut m = max_pool_model([1, 1, 4, 4], 2, 2, PaddingSpec::Valid)
             .into_decluttered()
             .unwrap();
-        assert_eq!(replace_max_pools(&mut m, 1).unwrap(), 1);
+        assert_eq!(replace_max_pools(&mut m, 1, cpu).unwrap(), 1);
         let mut x = vec![0f32; 16];
         x[5] = f32::NAN;
         let plan = m.into_optimized().unwrap().into_runnable().unwrap();
