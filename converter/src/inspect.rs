@@ -3,8 +3,6 @@
 
 use std::collections::BTreeMap;
 
-use onnx_protobuf::tensor_shape_proto::dimension::Value as DimValue;
-use onnx_protobuf::type_proto::Value as TypeValue;
 use onnx_protobuf::{ModelProto, TensorProto, ValueInfoProto};
 use serde::Serialize;
 
@@ -57,28 +55,7 @@ pub fn tensor_elements(t: &TensorProto) -> u64 {
 /// A value's declared tensor type: element type and dims (an unknown dim is
 /// `Dim::Symbol("?")`, no shape at all is an empty list). `None` for a non-tensor or
 /// missing type.
-pub fn declared(v: &ValueInfoProto) -> Option<(i32, Vec<Dim>)> {
-    match v.type_.as_ref().and_then(|t| t.value.as_ref()) {
-        Some(TypeValue::TensorType(tt)) => {
-            let dims = tt
-                .shape
-                .as_ref()
-                .map(|s| {
-                    s.dim
-                        .iter()
-                        .map(|d| match &d.value {
-                            Some(DimValue::DimValue(n)) if *n >= 0 => Dim::Fixed(*n as u64),
-                            Some(DimValue::DimParam(p)) => Dim::Symbol(p.clone()),
-                            _ => Dim::Symbol("?".into()),
-                        })
-                        .collect()
-                })
-                .unwrap_or_default();
-            Some((tt.elem_type, dims))
-        }
-        _ => None,
-    }
-}
+pub use monolift_runtime::declared::declared;
 
 pub fn io_info(v: &ValueInfoProto) -> IoInfo {
     let (dtype, shape) = match declared(v) {

@@ -28,30 +28,38 @@ pub fn interface(bytes: &[u8]) -> Result<Interface, String> {
     Ok((inputs, outputs))
 }
 
+/// A graph value's element type and declared dims (a dim with neither a value nor a
+/// name is `?`), or `None` if it is not a tensor. The converter's inspect uses it too.
+pub fn declared(v: &ValueInfoProto) -> Option<(i32, Vec<Dim>)> {
+    match v.type_.as_ref().and_then(|t| t.value.as_ref()) {
+        Some(TypeValue::TensorType(tt)) => {
+            let dims = tt
+                .shape
+                .as_ref()
+                .map(|s| {
+                    s.dim
+                        .iter()
+                        .map(|d| match &d.value {
+                            Some(DimValue::DimValue(n)) if *n >= 0 => Dim::Fixed(*n as u64),
+                            Some(DimValue::DimParam(p)) => Dim::Symbol(p.clone()),
+                            _ => Dim::Symbol("?".into()),
+                        })
+                        .collect()
+                })
+                .unwrap_or_default();
+            Some((tt.elem_type, dims))
+        }
+        _ => None,
+    }
+}
+
 fn spec(v: &ValueInfoProto) -> Result<TensorSpec, String> {
-    let tt = match v.type_.as_ref().and_then(|t| t.value.as_ref()) {
-        Some(TypeValue::TensorType(tt)) => tt,
-        _ => return Err(format!("graph value '{}' is not a tensor", v.name)),
-    };
-    let dtype = match tt.elem_type {
+    let (et, shape) = declared(v).ok_or_else(|| format!("graph value '{}' is not a tensor", v.name))?;
+    let dtype = match et {
         1 => DType::Float32,
         2 => DType::Uint8,
         7 => DType::Int64,
         other => return Err(format!("'{}' has ONNX element type {other}, not float32, uint8 or int64", v.name)),
     };
-    let shape = tt
-        .shape
-        .as_ref()
-        .map(|s| {
-            s.dim
-                .iter()
-                .map(|d| match &d.value {
-                    Some(DimValue::DimValue(n)) if *n >= 0 => Dim::Fixed(*n as u64),
-                    Some(DimValue::DimParam(p)) => Dim::Symbol(p.clone()),
-                    _ => Dim::Symbol("?".into()),
-                })
-                .collect()
-        })
-        .unwrap_or_default();
     Ok(TensorSpec { name: v.name.clone(), dtype, shape })
 }

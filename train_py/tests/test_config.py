@@ -100,3 +100,10 @@ def test_depth_quality_study_runs_the_estimators_with_local_weights_and_lists_th
     assert config.override(base, table[1][1]).data.depth_source.endswith("/vitb")
     table, skipped = depth_quality_table(None)
     assert [v for v, _ in table] == ["depth-sim"] and len(skipped) == 3
+
+
+def test_every_config_in_models_loads():
+    names = sorted(p.name for p in (REPO / "models").glob("*.toml"))
+    assert {"hard.toml", "hard-pilot.toml", "reduced.toml", "quickstart.toml"} <= set(names)
+    for n in names:
+        config.load(REPO / "models" / n)  # validates

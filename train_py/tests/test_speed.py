@@ -145,7 +145,9 @@ def test_a_compile_failure_trains_eagerly_to_the_same_weights(tiny, monkeypatch,
         return run
 
     monkeypatch.setattr(torch, "compile", broken_compile)
-    comp = cfg.replace(train={"steps": 4, "compile": True, "out_dir": str(tmp / "comp")})
+    # grad_norms off: a logged step runs eagerly (its per-term backward needs the eager
+    # graph), and this config logs every step
+    comp = cfg.replace(train={"steps": 4, "compile": True, "grad_norms": False, "out_dir": str(tmp / "comp")})
     train(comp)
     err = capsys.readouterr().err
     assert err.count("compiled step failed") == 1 and "training eagerly from step 0" in err
@@ -158,7 +160,7 @@ def test_compiled_training_matches_eager_training(tiny, capsys):
     cfg, tmp = tiny
     runs = {}
     for compiled in (False, True):
-        c = cfg.replace(train={"steps": 3, "compile": compiled, "precision": "fp32",
+        c = cfg.replace(train={"steps": 3, "compile": compiled, "precision": "fp32", "grad_norms": False,
                                "out_dir": str(tmp / f"compile-{compiled}")})
         runs[compiled] = ckpt_io.load(train(c))["model"]
     assert "compiled step failed" not in capsys.readouterr().err  # it really ran compiled
