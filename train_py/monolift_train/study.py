@@ -173,7 +173,8 @@ def build_and_evaluate(config_path, d: Path, all_sets: list[str], eval_cfg, epis
             "successes": {t: [x["success"], x["episodes"]] for t, x in res["per_task"].items()},
             "outcomes": _outcomes(d / "eval", art_id, list(res["per_task"]), episodes),
             "provenance": segments,
-            "commit": segments[0]["commit"] if len(segments) == 1 else "mixed",
+            # no record: trained before runs recorded their commit
+            "commit": segments[0]["commit"] if len(segments) == 1 else ("mixed" if segments else "unknown"),
             "clean": bool(segments) and all(x["clean"] for x in segments) and len(segments) == 1,
             "checkpoint_sha256": sha256_file(d / "run/last.pt"), "artifact_sha256": art_id}
 
