@@ -44,6 +44,14 @@ fn class(size: usize) -> (usize, usize) {
 }
 
 /// A spin-locked value: the allocator cannot take a std mutex (it might allocate).
+///
+/// Under a real-time scheduler (SCHED_FIFO) a spin lock can invert priorities: a
+/// low-priority thread preempted while holding it leaves a high-priority thread spinning on
+/// the same core for as long as the holder is not scheduled. The critical sections here
+/// are a free-list push or pop (a few instructions, no system call), and in `monolift-run`
+/// the threads that allocate are the control loop, the camera reader and the kernels'
+/// pool, which normally share one priority; give them different real-time priorities on one
+/// core and this lock can stall the higher one. Not yet measured against mimalloc (issue 19).
 struct Locked<T> {
     lock: AtomicBool,
     value: UnsafeCell<T>,
