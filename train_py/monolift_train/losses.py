@@ -122,6 +122,13 @@ def action_distillation(mean_t, std_t, mean_s, std_s) -> torch.Tensor:
     return kl.sum(-1).mean()
 
 
+def term_weights(lc: LossConfig, k) -> dict:
+    """Each loss term's weight in the total at distillation scale ``k`` (the one place the
+    total's weighting lives: :func:`monolift_loss` and the gradient-norm log use it)."""
+    return {"actor_student": 1.0, "actor_teacher": 1.0, "spatial": k * lc.lambda_spatial,
+            "temporal": k * lc.lambda_temporal, "action": k * lc.lambda_action}
+
+
 def monolift_loss(out: dict, target: torch.Tensor, lc: LossConfig, history: int, step: int | None = None,
                   scale: float | torch.Tensor | None = None):
     """Total loss for the configured variant at training step ``step``.
@@ -145,17 +152,18 @@ def monolift_loss(out: dict, target: torch.Tensor, lc: LossConfig, history: int,
         return loss, parts
 
     k = lc.distill_scale(step) if scale is None else scale
+    w = term_weights(lc, k)
 
     def tgt(x: torch.Tensor) -> torch.Tensor:
         return x.detach() if lc.detach_teacher else x
 
     if lc.uses_spatial:
         parts["spatial"] = spatial_distillation(s["spa"], tgt(t["spa"]), history, lc.spatial_norm)
-        loss = loss + k * lc.lambda_spatial * parts["spatial"]
+        loss = loss + w["spatial"] * parts["spatial"]
     if lc.uses_temporal:
         parts["temporal"] = temporal_distillation(s["tem"], tgt(t["tem"]))
-        loss = loss + k * lc.lambda_temporal * parts["temporal"]
+        loss = loss + w["temporal"] * parts["temporal"]
     if lc.uses_action:
         parts["action"] = action_distillation(tgt(t["mean"]), tgt(t["std"]), s["mean"], s["std"])
-        loss = loss + k * lc.lambda_action * parts["action"]
+        loss = loss + w["action"] * parts["action"]
     return loss, parts

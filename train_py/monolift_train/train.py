@@ -28,7 +28,7 @@ from . import checkpoint as ckpt_io
 from . import language
 from .config import Config, changed_keys, from_dict
 from .data import DatasetError, Windows, read_dataset, write_heatmaps
-from .losses import monolift_loss
+from .losses import monolift_loss, term_weights
 from .model import MonoLift, format_breakdown, parameter_breakdown
 from .provenance import git_state
 
@@ -217,12 +217,6 @@ class Step:
         gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)
         self.opt.step()
         return loss, parts, gnorm
-
-
-def term_weights(lc, k: float) -> dict[str, float]:
-    """Each loss term's weight in the total at distillation scale ``k``."""
-    return {"actor_student": 1.0, "actor_teacher": 1.0, "spatial": k * lc.lambda_spatial,
-            "temporal": k * lc.lambda_temporal, "action": k * lc.lambda_action}
 
 
 SHARED_MODULES = ("encoder", "decoder")
