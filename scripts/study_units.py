@@ -46,7 +46,7 @@ from monolift_train.provenance import sha256_file
 
 # Expected minutes of a unit (build + 30x4 episodes) before any of that variant is recorded;
 # afterwards the slowest recorded unit of the variant, plus 10%.
-DEFAULT_MINUTES = {"rgb-only": 60, "rgbd": 65, "trikd": 95, "joint": 95}
+DEFAULT_MINUTES = {"rgb-only": 70, "rgbd": 85, "trikd": 105, "joint": 105}
 COPIED = ["run/metrics.csv", "run/validation.csv", "run/provenance.json", "eval/episodes.jsonl",
           "artifact/manifest.json"]
 

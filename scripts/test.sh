@@ -6,6 +6,8 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 bash scripts/system-deps.sh
 bash scripts/setup.sh
+# LeRobot's own environment: the import-lerobot tests write their datasets with it.
+bash scripts/setup-lerobot.sh
 export MONOLIFT_PYTHON_BIN="$root/.venv/bin/python"
 # The onnxruntime the wheel ships: the ort backend loads it at run time.
 ORT_DYLIB_PATH="$(ls "$root"/.venv/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.1.* | head -1)"

@@ -41,6 +41,8 @@ pub const META_DEPTH_WEIGHTS: &str = "monolift.depth.weights";
 pub const META_DEPTH_INPUT: &str = "monolift.depth.input_size";
 /// The PyTorch model's parameter count (the published sizes count this).
 pub const META_DEPTH_ARCH_PARAMS: &str = "monolift.depth.architecture_parameters";
+/// JSON: an imported dataset's origin (data.attrs["source"] of the training file).
+pub const META_DATASET: &str = "monolift.dataset";
 /// The contract version this compiler understands (names.FORMAT_VERSION).
 pub const FORMAT_VERSION: u32 = 1;
 
@@ -77,4 +79,5 @@ pub const ALL: &[(&str, &str)] = &[
     ("META_DEPTH_WEIGHTS", META_DEPTH_WEIGHTS),
     ("META_DEPTH_INPUT", META_DEPTH_INPUT),
     ("META_DEPTH_ARCH_PARAMS", META_DEPTH_ARCH_PARAMS),
+    ("META_DATASET", META_DATASET),
 ];

@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use onnx_protobuf::{ModelProto, ValueInfoProto};
 use monolift_runtime::artifact::sha256_bytes;
 use monolift_runtime::manifest::{
-    ActionSpec, DepthEstimator, FileEntry, ImageSpec, Manifest, ModelSpec, Models, Provenance, TensorNames, TensorSpec,
+    ActionSpec, DatasetSource, DepthEstimator, FileEntry, ImageSpec, Manifest, ModelSpec, Models, Provenance, TensorNames, TensorSpec,
     FORMAT_VERSION, MANIFEST_FILE,
 };
 use monolift_runtime::tensor::DType;
@@ -45,6 +45,7 @@ pub struct ExportMeta {
     pub padding: String,
     pub control_rate_hz: f64,
     pub instructions: BTreeMap<String, Vec<f32>>,
+    pub dataset: Option<DatasetSource>,
 }
 
 fn meta_map(m: &ModelProto) -> BTreeMap<&str, &str> {
@@ -120,6 +121,7 @@ impl ExportMeta {
             padding: get(&meta, c::META_PAD_MODE)?.to_string(),
             control_rate_hz: parse(&meta, c::META_CONTROL_RATE)?,
             instructions: json(&meta, c::META_INSTRUCTIONS)?,
+            dataset: if meta.contains_key(c::META_DATASET) { Some(json(&meta, c::META_DATASET)?) } else { None },
         })
     }
 }
@@ -389,6 +391,7 @@ fn write_artifact(
             compiler,
         },
         depth_estimator,
+        dataset: meta.dataset.clone(),
         manifest_sha256: String::new(),
     };
     manifest.seal();

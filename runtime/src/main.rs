@@ -256,6 +256,9 @@ fn main() -> ExitCode {
                 println!("artifact {} (format {}, target {}, variant {})", artifact.display(), m.format_version, m.target, m.provenance.variant);
                 println!("image {}x{}, history {}, action dim {}, control {} Hz", m.image.width, m.image.height, m.history, m.action.dim, m.control_rate_hz);
                 println!("parameters: student {}{}", m.models.full.parameters, m.models.encoder.as_ref().map(|e| format!(", encoder {}", e.parameters)).unwrap_or_default());
+                if let Some(d) = &m.dataset {
+                    println!("trained on: {} dataset {} ({}, {} fps), camera {}", d.source, d.dataset, d.codebase_version, d.fps, d.camera_key);
+                }
                 match &a.signer {
                     Some(k) => println!("signed: ed25519 key {k}"),
                     None => println!("signed: no"),

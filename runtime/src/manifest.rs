@@ -153,6 +153,25 @@ pub struct DepthEstimator {
     pub architecture_parameters: Option<u64>,
 }
 
+/// Where the training data came from, for a dataset imported from another format
+/// (`import-lerobot`): what `data.attrs["source"]` of the training file recorded.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DatasetSource {
+    /// `lerobot`
+    pub source: String,
+    /// The dataset's name (its `repo_id`, else its directory name).
+    pub dataset: String,
+    /// The format version it was read in (`v3.0`, `v2.1`).
+    pub codebase_version: String,
+    pub fps: f64,
+    /// The camera feature the policy sees (`observation.images.front`).
+    pub camera_key: String,
+    #[serde(default)]
+    pub action_key: String,
+    #[serde(default)]
+    pub depth_key: String,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Manifest {
     pub format_version: u32,
@@ -177,6 +196,9 @@ pub struct Manifest {
     /// rgbd target only: which depth estimator runs inside.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub depth_estimator: Option<DepthEstimator>,
+    /// An imported dataset's origin (name, version, fps, camera key); absent for Meta-World.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dataset: Option<DatasetSource>,
     /// sha256 of this manifest's own JSON (compact, this struct's field order) written with
     /// this field empty: the bounds, statistics and table are checked like the files.
     #[serde(default)]

@@ -385,6 +385,7 @@ mod nan_model {
             files: [("student.onnx".to_string(), FileEntry { sha256: sha256_bytes(&bytes), bytes: bytes.len() as u64 })].into(),
             provenance: Provenance { config_sha256: "-".into(), git_commit: "-".into(), train_step: 0, variant: "test".into(), source_sha256: "-".into(), compiler: "test".into() },
             depth_estimator: None,
+            dataset: None,
             manifest_sha256: String::new(),
         };
         manifest.seal();

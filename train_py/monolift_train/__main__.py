@@ -45,6 +45,30 @@ def cmd_collect(args) -> None:
         raise config_mod.ConfigError(str(e)) from None
 
 
+def cmd_import_lerobot(args) -> None:
+    from pathlib import Path
+
+    from .lerobot import config_snippet, import_lerobot
+
+    def progress(i, n):
+        print(f"\rimport-lerobot: episode {i}/{n}", end="" if i < n else "\n", file=sys.stderr, flush=True)
+
+    r = import_lerobot(args.dataset, args.out, args.camera, episodes=args.episodes, size=args.size,
+                       action_key=args.action_key, state_key=args.state_key, depth_key=args.depth_key,
+                       stats_from_file=args.stats_from_file, progress=progress)
+    print(f"import-lerobot: {r.name} ({r.version}, {r.fps:g} fps): {r.episodes} episodes, {r.frames} frames of "
+          f"{r.camera_key} at {r.image_size[0]}x{r.image_size[1]}" + (f" with depth from {r.depth_key}" if r.depth_key else "")
+          + f"; actions {r.action_key} ({r.action_dim}-D, statistics {r.stats})"
+          + (f", state {r.state_key}" if r.state_key else "") + f"; {len(r.instructions)} instructions -> {Path(r.out)}")
+    snippet = config_snippet(r)
+    if args.config_out:
+        Path(args.config_out).write_text(f"# written by import-lerobot from {args.dataset}\nname = \"{Path(args.out).stem}\"\n\n"
+                                         + snippet + "\n")
+        print(f"import-lerobot: config written to {args.config_out}")
+    else:
+        print("config for this file:\n" + snippet)
+
+
 def cmd_import_libero(args) -> None:
     from pathlib import Path
 
@@ -142,6 +166,15 @@ def cmd_data(args) -> None:
             make_dataset(out, cfg.model.image_size, demos or cfg.data.synthetic_episodes, cfg.data.synthetic_steps,
                          seed, cfg.data.camera)
             print(f"data: synthetic dataset {out}")
+        elif cfg.data.origin == "file":
+            from .data import DatasetError, read_dataset
+
+            if not out.exists():
+                raise DatasetError(f"{out}: data.origin is 'file' but there is no such file; make it with "
+                                   f"`python -m monolift_train import-lerobot DATASET --camera KEY --out {out}` "
+                                   f"(or import-libero)")
+            d = read_dataset(out, cfg.data.camera, cfg.data.tasks or None)
+            print(f"data: {out}: {len(d.demo_names)} demos, {len(d.actions)} frames (data.origin = 'file': not collected)")
         else:
             from .collect import collect_config
 
@@ -249,6 +282,24 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, help="collection seed (default: data.seed, else train.seed)")
     s.add_argument("--out", help="HDF5 path (default: data.path)")
     s.set_defaults(fn=cmd_collect)
+
+    s = sub.add_parser("import-lerobot", help="convert a LeRobot dataset on disk (codebase v3.0 or v2.1) into a "
+                       "MonoLift dataset: one camera, the actions, the instructions, depth if it has a depth video")
+    s.add_argument("dataset", help="the dataset directory (holds meta/info.json)")
+    s.add_argument("--camera", required=True, help="camera feature key, e.g. observation.images.front")
+    s.add_argument("--out", required=True, help="output HDF5 (written to a temporary file, then renamed)")
+    s.add_argument("--episodes", help="episode indices, e.g. 0,2,5-9 (default: all)")
+    s.add_argument("--size", type=int, help="resize frames to SIZE x SIZE (bilinear; depth: nearest); "
+                   "needed when the frames are not square")
+    s.add_argument("--action-key", help="action feature (default: 'action', or the one action feature)")
+    s.add_argument("--state-key", help="state feature stored as obs/proprio (default: 'observation.state' "
+                   "if present; 'none' for none)")
+    s.add_argument("--depth-key", help="depth video for the heatmaps (default: the dataset's one depth video; "
+                   "'none' for none)")
+    s.add_argument("--stats-from-file", action="store_true", help="take the action mean/std/min/max from "
+                   "meta/stats.json instead of recomputing them from the imported episodes")
+    s.add_argument("--config-out", help="write a config that trains on the imported file (else it is printed)")
+    s.set_defaults(fn=cmd_import_lerobot)
 
     s = sub.add_parser("import-libero", help="convert LIBERO task files (e.g. the 8 LIVING_ROOM_SCENE5/6 "
                        "tasks) into one MonoLift dataset")

@@ -31,6 +31,10 @@ class DataConfig:
     # --- where the demonstrations are ---
     path: str = "data/quickstart.hdf5"
     """HDF5 file in the robomimic/LIBERO layout (relative paths: to the repo root)."""
+    origin: str = "metaworld"
+    """Where ``path`` comes from: ``metaworld`` (the data stage collects it with the scripted
+    experts) or ``file`` (it exists already, e.g. from ``import-lerobot`` or
+    ``import-libero``: the data stage only checks it and adds heatmaps)."""
     camera: str = "corner2"
     """Camera whose ``<camera>_rgb`` / ``<camera>_depth`` streams are used."""
     tasks: list[str] = field(default_factory=list)
@@ -66,6 +70,8 @@ class DataConfig:
         _positive(where, "data.heldout_demos", self.heldout_demos)
         if self.synthetic_steps < 2:
             raise ConfigError(f"{where}: data.synthetic_steps must be >= 2, got {self.synthetic_steps}")
+        if self.origin not in ("metaworld", "file"):
+            raise ConfigError(f"{where}: data.origin must be 'metaworld' or 'file', got {self.origin!r}")
         if not (self.depth_source == "sim" or self.depth_source.startswith("depth-anything-v2:")):
             raise ConfigError(
                 f"{where}: data.depth_source must be 'sim' or 'depth-anything-v2:<dir>', "

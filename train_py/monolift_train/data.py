@@ -57,12 +57,25 @@ def action_stats(actions: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def write_dataset(path: str | Path, episodes: list[Episode], camera: str, *, env: str,
-                  action_low: np.ndarray, action_high: np.ndarray) -> None:
-    """Write episodes atomically (temp file + rename) with action statistics."""
+                  action_low: np.ndarray, action_high: np.ndarray,
+                  stats: tuple[np.ndarray, np.ndarray] | None = None, source: dict | None = None) -> None:
+    """Write episodes atomically (temp file + rename) with action statistics (computed
+    from the episodes unless ``stats`` gives (mean, std)); ``source`` describes where an
+    imported dataset came from (``data.attrs["source"]``, JSON; it reaches the manifest)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    mean, std = action_stats([e.actions for e in episodes])
+    mean, std = action_stats([e.actions for e in episodes]) if stats is None else (
+        np.asarray(stats[0], np.float32), np.maximum(np.asarray(stats[1], np.float32), ACTION_STD_FLOOR))
+    try:
+        _write(tmp, path, episodes, camera, env, mean, std, action_low, action_high, source)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    tmp.replace(path)
+
+
+def _write(tmp, path, episodes, camera, env, mean, std, action_low, action_high, source) -> None:
     with h5py.File(tmp, "w", track_order=True) as f:
         data = _group(f, names.DS_DATA)
         data.attrs[names.DS_ATTR_FORMAT] = FORMAT_VERSION
@@ -72,6 +85,8 @@ def write_dataset(path: str | Path, episodes: list[Episode], camera: str, *, env
         data.attrs[names.DS_ATTR_ACTION_STD] = std
         data.attrs[names.DS_ATTR_ACTION_LOW] = np.asarray(action_low, np.float32)
         data.attrs[names.DS_ATTR_ACTION_HIGH] = np.asarray(action_high, np.float32)
+        if source:
+            data.attrs[names.DS_ATTR_SOURCE] = json.dumps(source, sort_keys=True)
         for i, ep in enumerate(episodes):
             _check_episode(ep, f"{path}: episode {i}")
             g = _group(data, f"{names.DS_DEMO_PREFIX}{i}")
@@ -87,7 +102,6 @@ def write_dataset(path: str | Path, episodes: list[Episode], camera: str, *, env
                 _ds(obs, names.DS_PROPRIO, ep.proprio.astype(np.float32))
             if ep.object_pos is not None:
                 _ds(obs, names.DS_OBJECT_POS, ep.object_pos.astype(np.float32))
-    tmp.replace(path)
 
 
 def _group(parent, name: str):
@@ -133,6 +147,7 @@ class Demos:
     action_std: np.ndarray
     action_low: np.ndarray
     action_high: np.ndarray
+    source: dict | None = None  # an imported dataset's origin (data.attrs["source"])
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -247,13 +262,19 @@ def read_dataset(path: str | Path, camera: str, tasks: list[str] | None = None,
         high = np.asarray(data.attrs.get(names.DS_ATTR_ACTION_HIGH, np.ones(a_dim)), np.float32)
         if mean.shape != (a_dim,) or std.shape != (a_dim,):
             raise DatasetError(f"{path}: action statistics have shape {mean.shape}, actions have {a_dim} dims")
+        source = None
+        if names.DS_ATTR_SOURCE in data.attrs:
+            try:
+                source = json.loads(data.attrs[names.DS_ATTR_SOURCE])
+            except ValueError as e:
+                raise DatasetError(f"{path}: data.attrs['{names.DS_ATTR_SOURCE}'] is not JSON ({e})") from None
     lengths = [len(a) for a in acts]
     return Demos(
         path=path, camera=camera, demo_names=demo_names, tasks=demo_tasks, instructions=demo_instr,
         offsets=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
         rgb=np.concatenate(rgbs), heatmap=np.concatenate(heats) if need_heatmap else None,
         actions=np.concatenate(acts), action_mean=mean, action_std=std,
-        action_low=low, action_high=high,
+        action_low=low, action_high=high, source=source,
     )
 
 

@@ -191,6 +191,8 @@ def export(cfg: Config, out_dir: str | Path, checkpoint: str | Path | None = Non
             names.META_INSTRUCTIONS: json.dumps(instr),
             names.META_HEATMAP_LUT: json.dumps(COLORMAP.tolist()),
         }
+        if state is not None and state.get("dataset_source"):
+            meta[names.META_DATASET] = json.dumps(state["dataset_source"], sort_keys=True)
         if cfg.loss.has_student:
             meta[names.META_ENCODER_BOUNDARY] = names.ENCODER_BOUNDARY
             meta[names.META_BOUNDARY_LAYOUT] = "frame-major [B*H, N, D]: row b*H + t is frame t of sample b"

@@ -60,6 +60,8 @@ META_DEPTH_INPUT = "monolift.depth.input_size"  # square input side S
 # few fewer: parameters inference never reads (DINOv2's mask token, one unused convolution
 # of the first fusion stage) are not exported.
 META_DEPTH_ARCH_PARAMS = "monolift.depth.architecture_parameters"
+# JSON: an imported dataset's origin (data.attrs["source"]: name, version, fps, camera key) -> manifest.dataset
+META_DATASET = "monolift.dataset"
 FORMAT_VERSION = 1
 
 # History padding: before H frames exist, the window is filled by repeating the
@@ -85,6 +87,7 @@ DS_ATTR_ACTION_MEAN = "action_mean"
 DS_ATTR_ACTION_STD = "action_std"
 DS_ATTR_ACTION_LOW = "action_low"
 DS_ATTR_ACTION_HIGH = "action_high"
+DS_ATTR_SOURCE = "source"  # JSON: where an imported dataset came from (name, version, fps, camera key)
 
 
 def as_dict() -> dict[str, object]:

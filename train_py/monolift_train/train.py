@@ -419,6 +419,7 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
             "instructions": demos.unique_instructions(),
             "instruction_embeddings": torch.from_numpy(windows.instr_table),
             "provenance": segments,
+            "dataset_source": demos.source,
         }, last)
 
     end = cfg.train.steps if stop_after is None else min(cfg.train.steps, start + stop_after)

@@ -110,9 +110,9 @@ def test_a_record_of_another_protocol_or_a_missing_unit_is_refused(study_setup, 
 def test_no_unit_starts_that_would_end_after_the_deadline(study_setup, capsys):
     tmp, cfg, calls = study_setup
     u = _units()
-    soon = (dt.datetime.now() + dt.timedelta(minutes=61)).isoformat(timespec="minutes")
+    soon = (dt.datetime.now() + dt.timedelta(minutes=71)).isoformat(timespec="minutes")
     assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"), "--deadline", soon)]) == 0
-    # only rgb-only units are expected to fit in 61 minutes (60 before any is recorded); once
+    # only rgb-only units are expected to fit in 71 minutes (70 before any is recorded); once
     # one is recorded its own (fake, ~0 s) duration is the estimate, so the others follow
     assert [v for v, *_ in calls][0] == "rgb-only"
     assert {v for v, *_ in calls} == {"rgb-only"}
