@@ -33,6 +33,7 @@ import hashlib
 import json
 import platform
 import shutil
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -51,17 +52,44 @@ COPIED = ["run/metrics.csv", "run/validation.csv", "run/provenance.json", "eval/
           "artifact/manifest.json"]
 
 
+HEATMAP_SUFFIX = "_heatmap"
+
+
 class UnitError(RuntimeError):
     pass
 
 
+def ensure_same_data(args, base, common: list[str], done: dict) -> None:
+    """Before any unit trains: the data the recorded units trained on is the data here. A
+    fresh checkout has no data; the frozen commit's data stage makes it (as a build would:
+    the collection is seeded, and a file that holds it is kept), then its content hash must
+    equal the records'."""
+    data = Path(base.data.path)
+    if not data.exists():
+        sets = [x for a in common + ["loss.variant=rgb-only"] for x in ("--set", a)]  # no heatmaps: builds add them
+        r = subprocess.run([sys.executable, "-m", "monolift_train", "data", "--config", str(args.config), *sets],
+                           cwd=S.REPO)
+        if r.returncode:
+            raise UnitError(f"the data stage failed (exit {r.returncode})")
+    want = sorted({r["data"]["content_sha256"] for r in done.values()})
+    if not want:
+        return
+    got = h5_content_sha256(data)
+    if want != [got]:
+        raise UnitError(f"{data}: its demonstrations (content sha256 {got[:16]}) are not those the recorded units "
+                        f"trained on ({[w[:16] for w in want]}); a unit trained on them would not pair")
+
+
 def h5_content_sha256(path: Path) -> str:
     """sha256 over every dataset's name, dtype, shape and bytes, in sorted order (HDF5 file
-    bytes can differ between identical collections; this does not)."""
+    bytes can differ between identical collections; this does not). Heatmaps are left out:
+    the data stage of a variant with a teacher adds them to the shared file, computed from
+    its depth, so the demonstrations are what identifies it."""
     h = hashlib.sha256()
     with h5py.File(path, "r") as f:
         names = []
-        f.visititems(lambda n, o: names.append(n) if isinstance(o, h5py.Dataset) else None)
+        f.visititems(lambda n, o: names.append(n)
+                     if isinstance(o, h5py.Dataset) and not n.endswith(HEATMAP_SUFFIX) else None)
         for n in sorted(names):
             a = np.ascontiguousarray(f[n][()])
             h.update(f"{n}|{a.dtype.str}|{a.shape}|".encode())
@@ -109,6 +137,7 @@ def cmd_run(args) -> None:
     compiler = str(S.REPO / "target/release/monolift-compile")
     # Seed-major: each seed's variants together, so that whatever is recorded pairs.
     units = [(v, vsets, s) for s in seeds for v, vsets in table]
+    ensure_same_data(args, base, common, load_records(records, protocol))
     while True:
         done = load_records(records, protocol)
         todo = [u for u in units if (u[0], u[2]) not in done]

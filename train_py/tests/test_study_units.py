@@ -107,6 +107,22 @@ def test_a_record_of_another_protocol_or_a_missing_unit_is_refused(study_setup, 
     assert "1 units not recorded yet: ['rgbd-seed2']" in capsys.readouterr().err
 
 
+def test_a_new_session_refuses_data_other_than_the_records(study_setup, capsys):
+    tmp, cfg, calls = study_setup
+    u = _units()
+    soon = (dt.datetime.now() + dt.timedelta(minutes=71)).isoformat(timespec="minutes")
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"), "--deadline", soon)]) == 0
+    n = len(calls)
+    with h5py.File(tmp / "d.hdf5", "a") as f:  # heatmaps added by a teacher's data stage: the same data
+        f["x_heatmap"] = np.zeros(3)
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"), "--deadline", soon)]) == 0
+    with h5py.File(tmp / "d.hdf5", "a") as f:  # other demonstrations: refused before anything trains
+        f["x"][0] = 5
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"))]) == 2
+    assert "are not those the recorded units trained on" in capsys.readouterr().err
+    assert len(calls) == n
+
+
 def test_no_unit_starts_that_would_end_after_the_deadline(study_setup, capsys):
     tmp, cfg, calls = study_setup
     u = _units()
