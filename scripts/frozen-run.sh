@@ -20,6 +20,7 @@ if [ ! -d "$wt" ]; then
   git -C "$root" worktree add --detach "$wt" "$commit" >&2
 fi
 [ "$(git -C "$wt" rev-parse HEAD)" = "$commit" ] || { echo "frozen-run: $wt is not at $commit" >&2; exit 2; }
+mkdir -p "$root/data"  # a fresh checkout has none yet; the link must not dangle
 for p in .venv data; do
   [ -e "$wt/$p" ] || ln -s "$root/$p" "$wt/$p"
 done
