@@ -122,9 +122,22 @@ def load_records(records: Path, protocol: dict) -> dict:
     return got
 
 
-def expected_minutes(variant: str, done: dict) -> float:
+def expected_minutes(variant: str, done: dict, expect: dict | None = None) -> float:
+    if expect and variant in expect:
+        return expect[variant]
     secs = [r["seconds"] for (v, _), r in done.items() if v == variant]
     return 1.1 * max(secs) / 60 if secs else DEFAULT_MINUTES.get(variant, 100)
+
+
+def parse_expect(items: list[str]) -> dict:
+    out = {}
+    for it in items:
+        v, _, m = it.partition("=")
+        try:
+            out[v] = float(m)
+        except ValueError:
+            raise UnitError(f"--expect {it!r}: give VARIANT=MINUTES") from None
+    return out
 
 
 def cmd_run(args) -> None:
@@ -134,6 +147,7 @@ def cmd_run(args) -> None:
     records.mkdir(parents=True, exist_ok=True)
     S._lock_protocol(out, protocol)
     deadline = dt.datetime.fromisoformat(args.deadline) if args.deadline else None
+    expect = parse_expect(args.expect)
     compiler = str(S.REPO / "target/release/monolift-compile")
     # Seed-major: each seed's variants together, so that whatever is recorded pairs.
     units = [(v, vsets, s) for s in seeds for v, vsets in table]
@@ -146,11 +160,11 @@ def cmd_run(args) -> None:
             return
         now = dt.datetime.now()
         fits = [u for u in todo if deadline is None
-                or now + dt.timedelta(minutes=expected_minutes(u[0], done)) <= deadline]
+                or now + dt.timedelta(minutes=expected_minutes(u[0], done, expect)) <= deadline]
         if not fits:
             print(f"== units: {len(done)}/{len(units)} recorded; none of the {len(todo)} left fits before "
                   f"{deadline:%Y-%m-%dT%H:%M} (next {todo[0][0]} seed {todo[0][2]}, "
-                  f"~{expected_minutes(todo[0][0], done):.0f} min)", flush=True)
+                  f"~{expected_minutes(todo[0][0], done, expect):.0f} min)", flush=True)
             return
         v, vsets, s = fits[0]
         run_unit(v, vsets, s, args, base, common, protocol, out, records, compiler, len(done), len(units))
@@ -264,6 +278,9 @@ def main(argv=None) -> int:
     r = sub.choices["run"]
     r.add_argument("--out", required=True, help="the study's working directory (checkpoints, artifacts)")
     r.add_argument("--deadline", help="start no unit expected to end after this local time (ISO 8601)")
+    r.add_argument("--expect", action="append", default=[], metavar="VARIANT=MINUTES",
+                   help="expected minutes of a unit of VARIANT (default: 1.1x its slowest recorded unit, which "
+                   "counts any pause of the machine, else a built-in guess)")
     t = sub.choices["table"]
     t.add_argument("--out", required=True)
     t.add_argument("--log", required=True, help="results/log.jsonl to append the study's row to")

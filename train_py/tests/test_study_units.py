@@ -133,6 +133,11 @@ def test_no_unit_starts_that_would_end_after_the_deadline(study_setup, capsys):
     assert [v for v, *_ in calls][0] == "rgb-only"
     assert {v for v, *_ in calls} == {"rgb-only"}
     assert "none of the 9 left fits" in capsys.readouterr().out
+    calls.clear()  # a given expectation overrides the recorded one
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"), "--deadline", soon, "--expect", "rgbd=5",
+                           "--expect", "trikd=80")]) == 0
+    assert {v for v, *_ in calls} == {"rgbd"} and "left fits" in capsys.readouterr().out
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"), "--expect", "rgbd")]) == 2
 
 
 def test_h5_content_hash_ignores_file_metadata(tmp_path):
