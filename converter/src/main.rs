@@ -127,7 +127,8 @@ enum Cmd {
         #[arg(long)]
         out: Option<PathBuf>,
     },
-    /// The whole pipeline for a config: Python setup, data, train, export, then package and
+    /// The whole pipeline for a config: Python setup, data (collected; with
+    /// `data.origin = "file"`, an imported file checked), train, export, then package and
     /// verify; stages whose outputs are up to date are skipped. Leaves OUT/joint.onnx,
     /// OUT/golden.npz and the artifact in OUT/artifact/.
     Build {

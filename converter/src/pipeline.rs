@@ -3,7 +3,8 @@
 //!
 //! ```text
 //! setup   scripts/setup.sh                          -> .venv (pinned requirements)
-//! data    python -m monolift_train data             -> the config's data.path (+ heatmaps)
+//! data    python -m monolift_train data             -> the config's data.path (+ heatmaps;
+//!                                                      data.origin = "file": checked, not collected)
 //! train   python -m monolift_train train --resume   -> OUT/run/last.pt
 //! export  python -m monolift_train export           -> OUT/joint.onnx, OUT/golden.npz
 //! package strip + split                             -> OUT/artifact/

@@ -294,8 +294,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--action-key", help="action feature (default: 'action', or the one action feature)")
     s.add_argument("--state-key", help="state feature stored as obs/proprio (default: 'observation.state' "
                    "if present; 'none' for none)")
-    s.add_argument("--depth-key", help="depth video for the heatmaps (default: the dataset's one depth video; "
-                   "'none' for none)")
+    s.add_argument("--depth-key", help="depth video for the heatmaps (default: the one named after the camera, "
+                   "e.g. observation.images.front_depth; 'none' for none)")
     s.add_argument("--stats-from-file", action="store_true", help="take the action mean/std/min/max from "
                    "meta/stats.json instead of recomputing them from the imported episodes")
     s.add_argument("--config-out", help="write a config that trains on the imported file (else it is printed)")

@@ -433,11 +433,12 @@ def import_lerobot(root: str | Path, out: str | Path, camera: str, *, episodes: 
                            + (f" (depth: {depth_keys})" if depth_keys else ""))
     if depth_key == "none":
         depth_key = None
-    elif depth_key is None:
-        depth_key = depth_keys[0] if len(depth_keys) == 1 else None
-        if len(depth_keys) > 1:
-            raise LeRobotError(f"{info_path}: several depth videos {depth_keys}; choose one with --depth-key "
-                               f"(or --depth-key none)")
+    elif depth_key is None:  # the depth video of this camera: named after it (front -> front_depth)
+        mine = [k for k in depth_keys if k.startswith(camera)]
+        depth_key = mine[0] if len(mine) == 1 else None
+        if len(mine) > 1:
+            raise LeRobotError(f"{info_path}: several depth videos for {camera!r}: {mine}; choose one with "
+                               f"--depth-key (or --depth-key none)")
     elif depth_key not in depth_keys:
         raise LeRobotError(f"{info_path}: no depth video {depth_key!r}; the depth videos are {depth_keys}")
     akey = choose_vector_key(ds, action_key, "action")

@@ -115,9 +115,10 @@ def test_v30_second_camera_resized_subset_and_stats_from_file(v30, tmp_path):
     truth = np.load(v30 / "truth.npz")
     out = tmp_path / "wrist.hdf5"
     with pytest.raises(LeRobotError, match=r"24x40; MonoLift trains on square frames: give --size"):
-        import_lerobot(v30 / "dataset", out, "observation.images.wrist", depth_key="none")
+        import_lerobot(v30 / "dataset", out, "observation.images.wrist")
+    # the front camera's depth video is not the wrist's: no depth unless asked for
     r = import_lerobot(v30 / "dataset", out, "observation.images.wrist", episodes="0,2", size=16,
-                       depth_key="none", stats_from_file=True)
+                       stats_from_file=True)
     assert r.episodes == 2 and r.image_size == (16, 16) and r.depth_key is None and r.stats == "meta/stats.json"
     attrs, demos = _demos(out)
     for d, e in zip(demos, (0, 2)):
