@@ -1,7 +1,7 @@
 """Run a pre-registered study one (variant, seed) unit at a time, across sessions.
 
 A session here starts from a fresh checkout: only what is committed survives it, and a
-study of ~27 hours outlives many sessions. So the study runs as units: each unit is the
+study of many hours outlives many sessions. So the study runs as units: each unit is the
 frozen commit's own ``study.build_and_evaluate`` called with exactly the arguments its
 ``run_study`` gives that (variant, seed) — same config, same overrides, same evaluation
 episodes — and its record (the dict ``run_study`` tabulates: per-episode outcomes,
@@ -13,12 +13,24 @@ already recorded are skipped; a unit is started only if its expected duration fi
 table from the records with the frozen commit's ``summarise`` / ``paired`` / ``decide`` /
 ``markdown`` / ``plot``, as ``run_study`` would, once every unit is recorded.
 
-Run it from the frozen checkout, so that ``monolift_train`` is the pre-registered code:
+A unit with a teacher trains longer than a session here, so with ``--carry DIR`` the session's
+tail is not idle: when no unit fits, the next one's build (the frozen commit's own
+``monolift-compile build``) runs until the deadline and is stopped just after a checkpoint that
+lands before it; its run directory (checkpoint, metrics, provenance) is kept under
+``DIR/<variant>-seed<k>/`` (committed), and the next session — on this machine or on a fresh
+checkout — restores it and resumes, which the frozen trainer makes bit-identical to a run that
+was never stopped (its test: kill and resume matches an uninterrupted run). Every record names
+the machine it trained on and the precision the frozen trainer chose there; a host that would
+train at another precision than the recorded units (bf16 where they ran fp32) is refused.
+
+It is one file (~700 lines) and imports only the frozen commit's ``monolift_train``: it runs
+under that package, so nothing of this checkout's Python may leak in. Run it from the frozen
+checkout, so that ``monolift_train`` is the pre-registered code:
 
     bash scripts/frozen-run.sh de9c492 -- .venv/bin/python /work/main/scripts/study_units.py run \\
         --study hard --config models/hard.toml --seeds 0,1,2,3,4,5 --episodes 30 \\
         --out /work/main/results/hard-study --records /work/main/results/hard-study-runs \\
-        --deadline 2026-12-17T05:25
+        --carry /work/main/results/hard-study-carry --deadline 2026-12-17T05:25
     bash scripts/frozen-run.sh de9c492 -- .venv/bin/python /work/main/scripts/study_units.py table \\
         --study hard --config models/hard.toml --seeds 0,1,2,3,4,5 --episodes 30 \\
         --records /work/main/results/hard-study-runs --out /work/main/results/hard-study-result \\
@@ -28,11 +40,15 @@ Run it from the frozen checkout, so that ``monolift_train`` is the pre-registere
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
 import hashlib
+import io
 import json
+import os
 import platform
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -48,8 +64,19 @@ from monolift_train.provenance import sha256_file
 # Expected minutes of a unit (build + 30x4 episodes) before any of that variant is recorded;
 # afterwards the slowest recorded unit of the variant, plus 10%.
 DEFAULT_MINUTES = {"rgb-only": 70, "rgbd": 85, "trikd": 105, "joint": 105}
-COPIED = ["run/metrics.csv", "run/validation.csv", "run/provenance.json", "eval/episodes.jsonl",
-          "artifact/manifest.json"]
+# Minutes of a unit whose build is complete: the closed loop (30 x 4 episodes), held-out
+# validate / probe and the record.
+EVAL_MINUTES = 10
+# The least time left for which a carry-over starts (the data stage and a first checkpoint).
+CARRY_MIN_MINUTES = 15
+CARRIED = ["last.pt", "config.json", "metrics.csv", "validation.csv", "provenance.json"]
+COPIED = [
+    "run/metrics.csv",
+    "run/validation.csv",
+    "run/provenance.json",
+    "eval/episodes.jsonl",
+    "artifact/manifest.json",
+]
 
 
 HEATMAP_SUFFIX = "_heatmap"
@@ -67,8 +94,9 @@ def ensure_same_data(args, base, common: list[str], done: dict) -> None:
     data = Path(base.data.path)
     if not data.exists():
         sets = [x for a in common + ["loss.variant=rgb-only"] for x in ("--set", a)]  # no heatmaps: builds add them
-        r = subprocess.run([sys.executable, "-m", "monolift_train", "data", "--config", str(args.config), *sets],
-                           cwd=S.REPO)
+        r = subprocess.run(
+            [sys.executable, "-m", "monolift_train", "data", "--config", str(args.config), *sets], cwd=S.REPO
+        )
         if r.returncode:
             raise UnitError(f"the data stage failed (exit {r.returncode})")
     want = sorted({r["data"]["content_sha256"] for r in done.values()})
@@ -76,8 +104,10 @@ def ensure_same_data(args, base, common: list[str], done: dict) -> None:
         return
     got = h5_content_sha256(data)
     if want != [got]:
-        raise UnitError(f"{data}: its demonstrations (content sha256 {got[:16]}) are not those the recorded units "
-                        f"trained on ({[w[:16] for w in want]}); a unit trained on them would not pair")
+        raise UnitError(
+            f"{data}: its demonstrations (content sha256 {got[:16]}) are not those the recorded units "
+            f"trained on ({[w[:16] for w in want]}); a unit trained on them would not pair"
+        )
 
 
 def h5_content_sha256(path: Path) -> str:
@@ -88,8 +118,9 @@ def h5_content_sha256(path: Path) -> str:
     h = hashlib.sha256()
     with h5py.File(path, "r") as f:
         names = []
-        f.visititems(lambda n, o: names.append(n)
-                     if isinstance(o, h5py.Dataset) and not n.endswith(HEATMAP_SUFFIX) else None)
+        f.visititems(
+            lambda n, o: names.append(n) if isinstance(o, h5py.Dataset) and not n.endswith(HEATMAP_SUFFIX) else None
+        )
         for n in sorted(names):
             a = np.ascontiguousarray(f[n][()])
             h.update(f"{n}|{a.dtype.str}|{a.shape}|".encode())
@@ -105,19 +136,32 @@ def setup(args):
     base = config_mod.override(config_mod.load(args.config), args.set or [])
     common = list(args.set or []) + [f"data.seed={base.data_seed}"]
     # The protocol run_study locks (OUT/protocol.json): every record carries it.
-    protocol = {"study": args.study, "config": base.to_dict(), "seeds": seeds, "episodes_per_task": args.episodes,
-                "variants": [[v, s] for v, s in table], "sets": list(args.set or [])}
+    protocol = {
+        "study": args.study,
+        "config": base.to_dict(),
+        "seeds": seeds,
+        "episodes_per_task": args.episodes,
+        "variants": [[v, s] for v, s in table],
+        "sets": list(args.set or []),
+    }
     return table, seeds, base, common, protocol
 
 
 def load_records(records: Path, protocol: dict) -> dict:
     """(variant, seed) -> record, each checked to carry this protocol."""
+    return _load_units(records, "record.json", "recorded", protocol)
+
+
+def _load_units(top: Path, name: str, how: str, protocol: dict) -> dict:
+    """(variant, seed) -> the JSON of every ``top/*/name``, each checked to carry ``protocol``."""
     got = {}
-    for p in sorted(records.glob("*/record.json")):
+    for p in sorted(top.glob(f"*/{name}")):
         r = json.loads(p.read_text())
         if r.get("protocol") != protocol:
-            diff = "; ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in config_mod.changed_keys(r.get("protocol", {}), protocol))
-            raise UnitError(f"{p}: recorded under another protocol (changed: {diff})")
+            diff = "; ".join(
+                f"{k}: {a!r} -> {b!r}" for k, a, b in config_mod.changed_keys(r.get("protocol", {}), protocol)
+            )
+            raise UnitError(f"{p}: {how} under another protocol (changed: {diff})")
         got[(r["variant"], r["seed"])] = r
     return got
 
@@ -127,6 +171,77 @@ def expected_minutes(variant: str, done: dict, expect: dict | None = None) -> fl
         return expect[variant]
     secs = [r["seconds"] for (v, _), r in done.items() if v == variant]
     return 1.1 * max(secs) / 60 if secs else DEFAULT_MINUTES.get(variant, 100)
+
+
+def unit_minutes(variant: str, d: Path, steps: int, done: dict, expect: dict | None = None) -> float:
+    """What is left of a unit whose working directory is ``d``: the closed loop alone once
+    it is built, else the untrained fraction of its training on top of that."""
+    if (d / ".stamps/package").exists():
+        return EVAL_MINUTES
+    full = expected_minutes(variant, done, expect)
+    ck = d / "run/last.pt"
+    trained = min(checkpoint_step(ck) / steps, 1.0) if ck.exists() and steps else 0.0
+    return EVAL_MINUTES + max(full - EVAL_MINUTES, 0.0) * (1.0 - trained)
+
+
+def checkpoint_step(path: Path) -> int:
+    from monolift_train import checkpoint as ckpt_io
+
+    return int(ckpt_io.load(path)["step"])
+
+
+def machine_facts(base) -> dict:
+    """The machine a unit trains on, and the precision the frozen trainer resolves there
+    (``train.precision`` falls back to fp32 where the device has no bf16)."""
+    import torch
+
+    from monolift_train import train as T
+
+    dev = T.select_device(base.train.device)
+    bf16 = bool(T.bf16_supported(dev))
+    with contextlib.redirect_stderr(io.StringIO()):  # the fallback's warning line: said below instead
+        precision = T.resolve_precision(base, dev, supported=lambda _d: bf16)
+    cpu = platform.processor()
+    with contextlib.suppress(OSError):
+        cpu = next(
+            (
+                ln.split(":", 1)[1].strip()
+                for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                if ln.startswith("model name")
+            ),
+            cpu,
+        )
+    return {
+        "node": platform.node(),
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "isa": torch.backends.cpu.get_cpu_capability(),
+        "device": str(dev),
+        "bf16": bf16,
+        "precision": precision,
+        "torch": torch.__version__,
+    }
+
+
+def check_machine(here: dict, done: dict, carried: dict) -> None:
+    """A unit trained here must train at the precision of every recorded or carried one."""
+    missing = [f"{v}-seed{s}" for (v, s), r in done.items() if "machine" not in r]
+    if missing:
+        raise UnitError(
+            f"records without the machine they trained on: {missing} (`study_units.py machine` "
+            "adds it, with the evidence)"
+        )
+    seen = {f"{v}-seed{s}": r["machine"]["precision"] for (v, s), r in done.items()}
+    seen.update(
+        {f"{v}-seed{s} (carried)": x["machine"]["precision"] for (v, s), m in carried.items() for x in m["sessions"]}
+    )
+    other = {k: p for k, p in seen.items() if p != here["precision"]}
+    if other:
+        raise UnitError(
+            f"this host would train at {here['precision']} ({here['cpu']}; bf16 "
+            f"{'yes' if here['bf16'] else 'no'}) but these units trained at another precision: "
+            f"{other}; a unit trained here would not be the protocol they ran"
+        )
 
 
 def parse_expect(items: list[str]) -> dict:
@@ -143,15 +258,26 @@ def parse_expect(items: list[str]) -> dict:
 def cmd_run(args) -> None:
     table, seeds, base, common, protocol = setup(args)
     out, records = Path(args.out), Path(args.records)
+    carry = Path(args.carry) if args.carry else None
     out.mkdir(parents=True, exist_ok=True)
     records.mkdir(parents=True, exist_ok=True)
     S._lock_protocol(out, protocol)
     deadline = dt.datetime.fromisoformat(args.deadline) if args.deadline else None
     expect = parse_expect(args.expect)
-    compiler = str(S.REPO / "target/release/monolift-compile")
+    compiler = args.compiler or str(S.REPO / "target/release/monolift-compile")
+    here = machine_facts(base)
+    print(
+        f"== machine: {here['cpu']} ({here['cores']} cores, {here['isa']}, bf16 {'yes' if here['bf16'] else 'no'}): "
+        f"trains at {here['precision']}",
+        flush=True,
+    )
+    carried = load_carry(carry, protocol) if carry else {}
+    check_machine(here, load_records(records, protocol), carried)
     # Seed-major: each seed's variants together, so that whatever is recorded pairs.
     units = [(v, vsets, s) for s in seeds for v, vsets in table]
     ensure_same_data(args, base, common, load_records(records, protocol))
+    for (v, s), meta in carried.items():
+        restore_carry(meta, carry / f"{v}-seed{s}", out / f"{v}-seed{s}")
     while True:
         done = load_records(records, protocol)
         todo = [u for u in units if (u[0], u[2]) not in done]
@@ -159,24 +285,180 @@ def cmd_run(args) -> None:
             print(f"== units: all {len(units)} recorded under {records}", flush=True)
             return
         now = dt.datetime.now()
-        fits = [u for u in todo if deadline is None
-                or now + dt.timedelta(minutes=expected_minutes(u[0], done, expect)) <= deadline]
-        if not fits:
-            print(f"== units: {len(done)}/{len(units)} recorded; none of the {len(todo)} left fits before "
-                  f"{deadline:%Y-%m-%dT%H:%M} (next {todo[0][0]} seed {todo[0][2]}, "
-                  f"~{expected_minutes(todo[0][0], done, expect):.0f} min)", flush=True)
+        left = {(v, s): unit_minutes(v, out / f"{v}-seed{s}", base.train.steps, done, expect) for v, _, s in todo}
+        fits = [u for u in todo if deadline is None or now + dt.timedelta(minutes=left[u[0], u[2]]) <= deadline]
+        if fits:
+            v, vsets, s = fits[0]
+            run_unit(
+                v, vsets, s, args, base, common, protocol, out, records, carry, compiler, here, len(done), len(units)
+            )
+            continue
+        v, vsets, s = todo[0]
+        print(
+            f"== units: {len(done)}/{len(units)} recorded; none of the {len(todo)} left fits before "
+            f"{deadline:%Y-%m-%dT%H:%M} (next {v} seed {s}, ~{left[v, s]:.0f} min)",
+            flush=True,
+        )
+        if carry is None:
             return
-        v, vsets, s = fits[0]
-        run_unit(v, vsets, s, args, base, common, protocol, out, records, compiler, len(done), len(units))
+        if (out / f"{v}-seed{s}/.stamps/package").exists():
+            print(f"== carry-over: {v} seed {s} is built; its closed loop waits for the next session", flush=True)
+            return
+        if now + dt.timedelta(minutes=CARRY_MIN_MINUTES) > deadline:
+            print(f"== carry-over: under {CARRY_MIN_MINUTES} min left; nothing more starts", flush=True)
+            return
+        if not carry_over(
+            v, vsets, s, args, base, common, protocol, out, carry, deadline, here, compiler, poll=args.poll
+        ):
+            return  # stopped at the deadline; its run directory is in the carry
 
 
-def run_unit(v, vsets, s, args, base, common, protocol, out, records, compiler, n_done, n_all) -> None:
+def build_command(config_path, d: Path, all_sets: list[str], compiler: str) -> list[str]:
+    """The build that the frozen ``build_and_evaluate`` runs for a unit (test: the same)."""
+    cmd = [compiler, "build", "--config", str(config_path), "--out", str(d)]
+    for a in all_sets:
+        cmd += ["--set", a]
+    return cmd
+
+
+def stop_due(now: float, end: float, saves: list[float], fresh: bool) -> bool:
+    """Stop training now? At the deadline; or just after a checkpoint (``fresh``) if the next
+    one, as far apart as the last two, would land after it."""
+    if now >= end:
+        return True
+    return fresh and len(saves) >= 2 and now + (saves[-1] - saves[-2]) > end
+
+
+def carry_over(
+    v, vsets, s, args, base, common, protocol, out, carry, deadline, here, compiler, poll: float = 5.0, stop=None
+) -> bool:
+    """Build the unit (train, export, package: no closed loop) until ``deadline``; training is
+    stopped just after the last checkpoint expected to land before it (SIGKILL: the frozen
+    trainer resumes a killed run to the bytes of an uninterrupted one), never inside the data
+    stage (which writes the shared data file) or after training. The run directory goes to the
+    carry. True if the build ended by itself."""
     d = out / f"{v}-seed{s}"
+    ck, stamps = d / "run/last.pt", d / ".stamps"
+    cmd = build_command(args.config, d, common + vsets + [f"train.seed={s}"], compiler)
+    end = deadline.timestamp()
+    print(
+        f"== carry-over: {args.study} {v} seed {s} -> {d} until {deadline:%H:%M} "
+        f"(stopped after the last checkpoint that lands before it)",
+        flush=True,
+    )
+    t0 = time.time()
+    proc = subprocess.Popen(cmd, cwd=S.REPO, start_new_session=True)
+    seen, saves, stopped = _mtime(ck), [], False
+    while proc.poll() is None:
+        time.sleep(poll)
+        now = time.time()
+        m = _mtime(ck)
+        fresh = m is not None and m != seen
+        if fresh:
+            seen = m
+            saves.append(now)
+        if not (stamps / "data").exists() or (stamps / "train").exists():
+            continue  # the data stage, or training is over: let the stage end
+        if (stop or stop_due)(now, end, saves, fresh):
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            stopped = True
+    seconds = round(time.time() - t0)
+    if proc.returncode and not stopped:
+        raise UnitError(f"{d.name}: build failed (exit {proc.returncode}): {' '.join(cmd)}")
+    meta = save_carry(carry, v, s, d, base, protocol, seconds, here)
+    state = "stopped" if stopped else "built"
+    if meta is None:
+        print(f"== carry-over: {v} seed {s} {state} before its first checkpoint; nothing to carry", flush=True)
+    else:
+        print(
+            f"== carry-over: {v} seed {s} {state} at step {meta['step']}/{base.train.steps} after "
+            f"{seconds / 60:.0f} min; run directory kept in {carry / f'{v}-seed{s}'}",
+            flush=True,
+        )
+    return not stopped
+
+
+def _mtime(p: Path) -> float | None:
+    try:
+        return p.stat().st_mtime_ns
+    except FileNotFoundError:
+        return None
+
+
+def load_carry(carry: Path, protocol: dict) -> dict:
+    """(variant, seed) -> carry.json of each unit in progress, checked to carry this protocol."""
+    return _load_units(carry, "carry.json", "carried", protocol)
+
+
+def save_carry(carry: Path, v, s, d: Path, base, protocol, seconds: int, here: dict) -> dict | None:
+    """The unit's run directory into ``carry/<v>-seed<s>/`` (whole or not at all), with the
+    sessions that trained it so far."""
+    run = d / "run"
+    if not (run / "last.pt").exists():
+        return None
+    dst = carry / f"{v}-seed{s}"
+    prev = json.loads((dst / "carry.json").read_text()) if (dst / "carry.json").exists() else None
+    step = checkpoint_step(run / "last.pt")
+    tmp = carry / f".{v}-seed{s}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for name in CARRIED:
+        if (run / name).exists():
+            shutil.copyfile(run / name, tmp / name)
+    meta = {
+        "variant": v,
+        "seed": s,
+        "step": step,
+        "steps": base.train.steps,
+        "protocol": protocol,
+        "config_sha256": base.sha256(),
+        "last_pt_sha256": sha256_file(tmp / "last.pt"),
+        "sessions": (prev["sessions"] if prev else [])
+        + [{"ended": time.strftime("%Y-%m-%dT%H:%M:%S"), "step": step, "seconds": seconds, "machine": here}],
+    }
+    (tmp / "carry.json").write_text(json.dumps(meta, indent=1) + "\n")
+    shutil.rmtree(dst, ignore_errors=True)
+    tmp.rename(dst)
+    return meta
+
+
+def restore_carry(meta: dict, src: Path, d: Path) -> None:
+    """A carried run directory back into the working directory, unless the one here is as far."""
+    ck = d / "run/last.pt"
+    here = checkpoint_step(ck) if ck.exists() else None
+    name = f"{meta['variant']} seed {meta['seed']}"
+    if here is not None and here >= meta["step"]:
+        print(f"== carry: {name} is at step {here} here (carried: {meta['step']}); kept", flush=True)
+        return
+    if sha256_file(src / "last.pt") != meta["last_pt_sha256"]:
+        raise UnitError(f"{src / 'last.pt'}: its sha256 is not the one carry.json recorded")
+    (d / "run").mkdir(parents=True, exist_ok=True)
+    for f in CARRIED:
+        if (src / f).exists():
+            shutil.copyfile(src / f, d / "run" / f)
+        else:
+            (d / "run" / f).unlink(missing_ok=True)
+    print(f"== carry: {name} restored at step {meta['step']}/{meta['steps']} from {src}", flush=True)
+
+
+def run_unit(v, vsets, s, args, base, common, protocol, out, records, carry, compiler, here, n_done, n_all) -> None:
+    d = out / f"{v}-seed{s}"
+    carried = carry / f"{v}-seed{s}" if carry else None
+    before = (
+        json.loads((carried / "carry.json").read_text())["sessions"]
+        if carried and (carried / "carry.json").exists()
+        else []
+    )
     t0 = time.time()
     print(f"== unit {n_done + 1}/{n_all}: {args.study} {v} seed {s} -> {d} ({dt.datetime.now():%H:%M})", flush=True)
     all_sets = common + vsets + [f"train.seed={s}"]  # run_study's arguments for this unit
     rec = S.build_and_evaluate(args.config, d, all_sets, base, args.episodes, compiler, None, None)
     seconds = round(time.time() - t0)
+    sessions = before + [
+        {"ended": time.strftime("%Y-%m-%dT%H:%M:%S"), "step": base.train.steps, "seconds": seconds, "machine": here}
+    ]
+    seconds = sum(x["seconds"] for x in sessions)  # every session's part, stopped work included
     extra = {}
     heldout = Path(base.data.heldout_path) if base.data.heldout_path else None
     for name, fn in (("validate", _validate), ("probe", _probe)):
@@ -194,21 +476,37 @@ def run_unit(v, vsets, s, args, base, common, protocol, out, records, compiler, 
         if src.exists():
             dst = tmp / rel.replace("/", "__")
             shutil.copyfile(src, dst)
-    record = {"variant": v, "seed": s, **rec, "protocol": protocol, "config_sha256": base.sha256(),
-              "seconds": seconds, "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), "host": platform.node(),
-              "python": sys.version.split()[0],
-              "data": {"path": str(data), "content_sha256": h5_content_sha256(data)},
-              "heldout": ({"path": str(heldout), "content_sha256": h5_content_sha256(heldout)}
-                          if heldout and heldout.exists() else None),
-              **extra}
+    record = {
+        "variant": v,
+        "seed": s,
+        **rec,
+        "protocol": protocol,
+        "config_sha256": base.sha256(),
+        "seconds": seconds,
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "host": platform.node(),
+        "python": sys.version.split()[0],
+        "machine": here,
+        "sessions": sessions,
+        "data": {"path": str(data), "content_sha256": h5_content_sha256(data)},
+        "heldout": (
+            {"path": str(heldout), "content_sha256": h5_content_sha256(heldout)}
+            if heldout and heldout.exists()
+            else None
+        ),
+        **extra,
+    }
     (tmp / "record.json").write_text(json.dumps(record, indent=1) + "\n")
     shutil.rmtree(unit_dir, ignore_errors=True)
     tmp.rename(unit_dir)  # a record is whole or absent
+    if carried:
+        shutil.rmtree(carried, ignore_errors=True)  # recorded: nothing is in progress
     print(f"== unit {v} seed {s}: {seconds / 60:.0f} min; recorded in {unit_dir}", flush=True)
 
 
 def _validate(ckpt: Path, heldout: Path | None) -> dict:
     from monolift_train.validate import validate
+
     if heldout is None or not heldout.exists():
         raise UnitError(f"no held-out file ({heldout})")
     return validate(str(ckpt), str(heldout), 64)
@@ -216,6 +514,7 @@ def _validate(ckpt: Path, heldout: Path | None) -> dict:
 
 def _probe(ckpt: Path, heldout: Path | None) -> dict:
     from monolift_train.probe import probe
+
     if heldout is None or not heldout.exists():
         raise UnitError(f"no held-out file ({heldout})")
     return probe(str(ckpt), str(heldout), 4000)
@@ -228,6 +527,12 @@ def cmd_table(args) -> None:
     missing = [f"{v}-seed{s}" for v, _ in table for s in seeds if (v, s) not in done]
     if missing:
         raise UnitError(f"{len(missing)} units not recorded yet: {missing}")
+    no_machine = sorted(f"{v}-seed{s}" for (v, s), r in done.items() if "machine" not in r)
+    if no_machine:
+        raise UnitError(f"records without the machine they trained on: {no_machine}")
+    precisions = sorted({x["machine"]["precision"] for r in done.values() for x in [r, *r.get("sessions", [])]})
+    if len(precisions) != 1:
+        raise UnitError(f"the units trained at {len(precisions)} precisions: {precisions}")
     data_ids = sorted({r["data"]["content_sha256"] for r in done.values()})
     if len(data_ids) != 1:
         raise UnitError(f"the units were trained on {len(data_ids)} different data sets: {data_ids}")
@@ -237,26 +542,62 @@ def cmd_table(args) -> None:
     summary = S.summarise(runs, order)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    result = {"study": args.study, "config": str(args.config), "config_sha256": base.sha256(), "seeds": seeds,
-              "episodes_per_task": args.episodes, "tasks": base.data.tasks, "runs": runs, "summary": summary,
-              "paired": S.paired(runs, order, seeds), "provenance": prov, "skipped": {},
-              "git_commit": S._git_commit(), "seconds": sum(r["seconds"] for r in runs),
-              "units": str(args.records), "data_content_sha256": data_ids[0]}
-    if args.study == "hard" and all(k in result["paired"] for k in ("rgbd - rgb-only", "trikd - rgb-only", "trikd - joint")):
+    result = {
+        "study": args.study,
+        "config": str(args.config),
+        "config_sha256": base.sha256(),
+        "seeds": seeds,
+        "episodes_per_task": args.episodes,
+        "tasks": base.data.tasks,
+        "runs": runs,
+        "summary": summary,
+        "paired": S.paired(runs, order, seeds),
+        "provenance": prov,
+        "skipped": {},
+        "git_commit": S._git_commit(),
+        "seconds": sum(r["seconds"] for r in runs),
+        "units": str(args.records),
+        "data_content_sha256": data_ids[0],
+        "precision": precisions[0],
+        "machines": sorted({f"{r['machine']['cpu']} ({r['machine']['isa']})" for r in done.values()}),
+    }
+    if args.study == "hard" and all(
+        k in result["paired"] for k in ("rgbd - rgb-only", "trikd - rgb-only", "trikd - joint")
+    ):
         result["decision"] = S.decide(result["paired"])
     (out / "study.json").write_text(json.dumps(result, indent=2))
     (out / "study.md").write_text(S.markdown(result))
     S.plot(result, out / "study.png")
-    row = {"time": time.strftime("%Y-%m-%dT%H:%M:%S"), "study": args.study, "command": " ".join(sys.argv),
-           "config": str(args.config), "config_sha256": base.sha256(), "git_commit": result["git_commit"],
-           "run_commits": prov["commits"], "mixed": prov["mixed"], "out": str(out), "units": str(args.records),
-           "summary": {v: {"pooled": x["pooled"], "ci95": x["ci95"], "seed_rates": x["seed_rates"]}
-                       for v, x in summary.items()},
-           "paired": {k: {"mean": x["mean"], "t95": x["t95"], "bootstrap95": x["bootstrap95"],
-                          "mcnemar_p": x["mcnemar"]["p"]} for k, x in result["paired"].items()},
-           "runs": [{"variant": r["variant"], "seed": r["seed"], "commit": r["commit"], "clean": r["clean"],
-                     "checkpoint_sha256": r["checkpoint_sha256"], "artifact_sha256": r["artifact_sha256"]}
-                    for r in runs]}
+    row = {
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "study": args.study,
+        "command": " ".join(sys.argv),
+        "config": str(args.config),
+        "config_sha256": base.sha256(),
+        "git_commit": result["git_commit"],
+        "run_commits": prov["commits"],
+        "mixed": prov["mixed"],
+        "out": str(out),
+        "units": str(args.records),
+        "summary": {
+            v: {"pooled": x["pooled"], "ci95": x["ci95"], "seed_rates": x["seed_rates"]} for v, x in summary.items()
+        },
+        "paired": {
+            k: {"mean": x["mean"], "t95": x["t95"], "bootstrap95": x["bootstrap95"], "mcnemar_p": x["mcnemar"]["p"]}
+            for k, x in result["paired"].items()
+        },
+        "runs": [
+            {
+                "variant": r["variant"],
+                "seed": r["seed"],
+                "commit": r["commit"],
+                "clean": r["clean"],
+                "checkpoint_sha256": r["checkpoint_sha256"],
+                "artifact_sha256": r["artifact_sha256"],
+            }
+            for r in runs
+        ],
+    }
     if "decision" in result:
         row["decision"] = result["decision"]
     with open(args.log, "a") as f:
@@ -264,10 +605,29 @@ def cmd_table(args) -> None:
     print((out / "study.md").read_text())
 
 
+def cmd_machine(args) -> None:
+    """Name the machine in a record written before records named it: this host's facts, noted
+    afterwards, with the evidence that the unit trained on this host."""
+    _table, _seeds, base, _common, protocol = setup(args)
+    p = Path(args.records) / args.unit / "record.json"
+    if not p.exists():
+        raise UnitError(f"{p}: no such record")
+    r = json.loads(p.read_text())
+    if r.get("protocol") != protocol:
+        raise UnitError(f"{p}: recorded under another protocol")
+    if "machine" in r:
+        raise UnitError(f"{p}: already names its machine")
+    r["machine"] = {**machine_facts(base), "noted": time.strftime("%Y-%m-%dT%H:%M:%S"), "evidence": args.evidence}
+    tmp = p.with_suffix(".tmp")
+    tmp.write_text(json.dumps(r, indent=1) + "\n")
+    tmp.rename(p)
+    print(f"{p}: machine {r['machine']['cpu']}, precision {r['machine']['precision']} (noted afterwards)")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name in ("run", "table"):
+    for name in ("run", "table", "machine"):
         s = sub.add_parser(name)
         s.add_argument("--study", default="hard")
         s.add_argument("--config", required=True)
@@ -278,16 +638,31 @@ def main(argv=None) -> int:
     r = sub.choices["run"]
     r.add_argument("--out", required=True, help="the study's working directory (checkpoints, artifacts)")
     r.add_argument("--deadline", help="start no unit expected to end after this local time (ISO 8601)")
-    r.add_argument("--expect", action="append", default=[], metavar="VARIANT=MINUTES",
-                   help="expected minutes of a unit of VARIANT (default: 1.1x its slowest recorded unit, which "
-                   "counts any pause of the machine, else a built-in guess)")
+    r.add_argument(
+        "--expect",
+        action="append",
+        default=[],
+        metavar="VARIANT=MINUTES",
+        help="expected minutes of a unit of VARIANT (default: 1.1x its slowest recorded unit, which "
+        "counts any pause of the machine, else a built-in guess)",
+    )
+    r.add_argument(
+        "--carry",
+        help="directory (committed) for the unit in progress when none fits: its build runs "
+        "until the deadline and the next session resumes it",
+    )
+    r.add_argument("--poll", type=float, default=5.0, help=argparse.SUPPRESS)
+    r.add_argument("--compiler", help=argparse.SUPPRESS)  # tests: a stand-in for monolift-compile
+    m = sub.choices["machine"]
+    m.add_argument("--unit", required=True, help="VARIANT-seedK, a record without its machine")
+    m.add_argument("--evidence", required=True, help="why this host is the one the unit trained on")
     t = sub.choices["table"]
     t.add_argument("--out", required=True)
     t.add_argument("--log", required=True, help="results/log.jsonl to append the study's row to")
     t.add_argument("--allow-mixed", action="store_true")
     args = ap.parse_args(argv)
     try:
-        (cmd_run if args.cmd == "run" else cmd_table)(args)
+        {"run": cmd_run, "table": cmd_table, "machine": cmd_machine}[args.cmd](args)
     except (UnitError, S.StudyError) as e:
         print(f"study_units: {e}", file=sys.stderr)
         return 2

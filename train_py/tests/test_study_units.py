@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime as dt
 import importlib.util
 import json
+import sys
 import time
 
 import h5py
@@ -30,19 +31,36 @@ BASE_RATE = {"rgb-only": 0.3, "rgbd": 0.6, "trikd": 0.4, "joint": 0.35}
 def _fake_build_and_evaluate(calls):
     """Stands in for build + closed loop: outcomes drawn from (variant, seed), as a real
     run's record."""
+
     def fake(config_path, d, all_sets, eval_cfg, episodes, compiler, runtime, workers):
-        variant = ("rgb-only" if "loss.variant=rgb-only" in all_sets else "rgbd" if "loss.variant=rgbd" in all_sets
-                   else "joint" if "loss.spatial=false" in all_sets else "trikd")
+        variant = (
+            "rgb-only"
+            if "loss.variant=rgb-only" in all_sets
+            else "rgbd"
+            if "loss.variant=rgbd" in all_sets
+            else "joint"
+            if "loss.spatial=false" in all_sets
+            else "trikd"
+        )
         seed = int([a for a in all_sets if a.startswith("train.seed=")][0].split("=")[1])
         calls.append((variant, seed, list(all_sets), eval_cfg.sha256(), episodes))
         rng = np.random.default_rng(1000 * seed + list(BASE_RATE).index(variant))
         out = (rng.random((len(TASKS), episodes)) < BASE_RATE[variant] + 0.05 * seed).astype(int).tolist()
         per = {t: float(np.mean(o)) for t, o in zip(TASKS, out)}
         seg = [{"commit": "c0ffee" * 6 + "abcd", "clean": True, "from_step": 0}]
-        return {"sets": all_sets, "average": {"rate": float(np.mean(out))}, "per_task": per,
-                "successes": {t: [int(sum(o)), episodes] for t, o in zip(TASKS, out)}, "outcomes": out,
-                "provenance": seg, "commit": seg[0]["commit"], "clean": True,
-                "checkpoint_sha256": f"ck-{variant}-{seed}", "artifact_sha256": f"art-{variant}-{seed}"}
+        return {
+            "sets": all_sets,
+            "average": {"rate": float(np.mean(out))},
+            "per_task": per,
+            "successes": {t: [int(sum(o)), episodes] for t, o in zip(TASKS, out)},
+            "outcomes": out,
+            "provenance": seg,
+            "commit": seg[0]["commit"],
+            "clean": True,
+            "checkpoint_sha256": f"ck-{variant}-{seed}",
+            "artifact_sha256": f"art-{variant}-{seed}",
+        }
+
     return fake
 
 
@@ -52,8 +70,10 @@ def study_setup(tmp_path, monkeypatch):
     with h5py.File(data, "w") as f:
         f["x"] = np.arange(10)
     cfg = tmp_path / "hard.toml"
-    cfg.write_text(f'name = "t"\n[data]\npath = "{data}"\ntasks = {json.dumps(TASKS)}\n'
-                   f'[train]\nsteps = 10\nout_dir = "{tmp_path / "runs"}"\n')
+    cfg.write_text(
+        f'name = "t"\n[data]\npath = "{data}"\ntasks = {json.dumps(TASKS)}\n'
+        f'[train]\nsteps = 10\nout_dir = "{tmp_path / "runs"}"\n'
+    )
     calls = []
     monkeypatch.setattr(S, "build_and_evaluate", _fake_build_and_evaluate(calls))
     return tmp_path, cfg, calls
@@ -74,7 +94,13 @@ def test_units_give_run_studys_table_and_skip_what_is_recorded(study_setup):
     # the same units, each with run_study's own arguments and evaluation config
     assert sorted((v, s, tuple(a), e, n) for v, s, a, e, n in calls) == whole_calls
     # seed-major: every variant of seed 0 before any of seed 1
-    assert [(v, s) for v, s, *_ in calls][:5] == [("rgb-only", 0), ("rgbd", 0), ("trikd", 0), ("joint", 0), ("rgb-only", 1)]
+    assert [(v, s) for v, s, *_ in calls][:5] == [
+        ("rgb-only", 0),
+        ("rgbd", 0),
+        ("trikd", 0),
+        ("joint", 0),
+        ("rgb-only", 1),
+    ]
     rec = json.loads((tmp / "records/trikd-seed1/record.json").read_text())
     assert rec["data"]["content_sha256"] == u.h5_content_sha256(tmp / "d.hdf5")
     assert "error" in rec["validate"]  # no checkpoint here: recorded, not fatal
@@ -134,8 +160,26 @@ def test_no_unit_starts_that_would_end_after_the_deadline(study_setup, capsys):
     assert {v for v, *_ in calls} == {"rgb-only"}
     assert "none of the 9 left fits" in capsys.readouterr().out
     calls.clear()  # a given expectation overrides the recorded one
-    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"), "--deadline", soon, "--expect", "rgbd=5",
-                           "--expect", "trikd=80")]) == 0
+    assert (
+        u.main(
+            [
+                "run",
+                *_args(
+                    cfg,
+                    tmp,
+                    "--out",
+                    str(tmp / "work"),
+                    "--deadline",
+                    soon,
+                    "--expect",
+                    "rgbd=5",
+                    "--expect",
+                    "trikd=80",
+                ),
+            ]
+        )
+        == 0
+    )
     assert {v for v, *_ in calls} == {"rgbd"} and "left fits" in capsys.readouterr().out
     assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"), "--expect", "rgbd")]) == 2
 
@@ -152,3 +196,197 @@ def test_h5_content_hash_ignores_file_metadata(tmp_path):
     with h5py.File(tmp_path / "b.h5", "a") as f:
         f["actions"][0, 0] = 2.0
     assert u.h5_content_sha256(tmp_path / "a.h5") != u.h5_content_sha256(tmp_path / "b.h5")
+
+
+def _record_units(cfg, tmp, u):
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"))]) == 0
+    return sorted((tmp / "records").glob("*/record.json"))
+
+
+def test_a_record_names_its_machine_and_another_precision_is_refused(study_setup, capsys):
+    tmp, cfg, calls = study_setup
+    u = _units()
+    paths = _record_units(cfg, tmp, u)
+    here = u.machine_facts(u.config_mod.load(str(cfg)))
+    r = json.loads(paths[0].read_text())
+    assert r["machine"] == here and here["precision"] in ("fp32", "bf16") and here["cpu"]
+    assert [x["seconds"] for x in r["sessions"]] == [r["seconds"]]
+    # a unit that trained at the other precision: no unit trains here, and no table is made
+    other = "bf16" if here["precision"] == "fp32" else "fp32"
+    r["machine"]["precision"] = other
+    paths[0].write_text(json.dumps(r))
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"))]) == 2
+    err = capsys.readouterr().err
+    assert f"this host would train at {here['precision']}" in err and f"'{paths[0].parent.name}': '{other}'" in err
+    assert u.main(["table", *_args(cfg, tmp, "--out", str(tmp / "t"), "--log", str(tmp / "l"))]) == 2
+    assert "the units trained at 2 precisions" in capsys.readouterr().err
+    # a record made before records named their machine: refused until `machine` adds it
+    del r["machine"]
+    paths[0].write_text(json.dumps(r))
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"))]) == 2
+    assert "records without the machine they trained on" in capsys.readouterr().err
+    unit = paths[0].parent.name
+    assert u.main(["machine", *_args(cfg, tmp, "--unit", unit, "--evidence", "same boot")]) == 0
+    noted = json.loads(paths[0].read_text())["machine"]
+    assert noted["evidence"] == "same boot" and {k: noted[k] for k in here} == here
+    assert u.main(["machine", *_args(cfg, tmp, "--unit", unit, "--evidence", "again")]) == 2
+    assert "already names its machine" in capsys.readouterr().err
+    n = len(calls)
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"))]) == 0 and len(calls) == n
+
+
+def test_stop_due_at_the_deadline_or_after_the_last_checkpoint_before_it():
+    u = _units()
+    assert not u.stop_due(50, 100, [], False)
+    assert u.stop_due(100, 100, [], False)  # the deadline, with or without a checkpoint
+    assert not u.stop_due(60, 100, [40, 60], True)  # the next one (at ~80) lands before it
+    assert u.stop_due(85, 100, [60, 85], True)  # the next one (at ~110) would not
+    assert not u.stop_due(86, 100, [60, 85], False)  # between checkpoints: go on to the deadline
+    assert not u.stop_due(90, 100, [90], True)  # one checkpoint: no interval known yet
+
+
+def test_carry_over_builds_what_build_and_evaluate_builds(monkeypatch, tmp_path):
+    u = _units()
+    seen = []
+
+    class Ran(Exception):
+        pass
+
+    def fake_run(cmd, cwd=None, **kw):
+        seen.append((cmd, cwd))
+        raise Ran
+
+    monkeypatch.setattr(S.subprocess, "run", fake_run)
+    with pytest.raises(Ran):
+        S.build_and_evaluate("m/hard.toml", tmp_path / "d", ["a.b=1", "c.d=x"], None, 5, "/bin/compile", None, None)
+    assert seen == [(u.build_command("m/hard.toml", tmp_path / "d", ["a.b=1", "c.d=x"], "/bin/compile"), S.REPO)]
+
+
+FAKE_COMPILER = """
+import os, subprocess, sys
+from pathlib import Path
+a = sys.argv[1:]
+assert a[0] == "build", a
+cfg, out = a[a.index("--config") + 1], Path(a[a.index("--out") + 1])
+sets = [x for i, x in enumerate(a) if i and a[i - 1] == "--set"]
+(out / ".stamps").mkdir(parents=True, exist_ok=True)
+(out / ".stamps/data").write_text("data")
+cmd = [sys.executable, "-m", "monolift_train", "train", "--config", cfg, "--out-dir", str(out / "run"),
+       "--resume", "--restart-if-changed"] + [y for x in sets for y in ("--set", x)]
+with open(out / "train.log", "a") as log:
+    r = subprocess.run(cmd, env={**os.environ, "PYTHONPATH": "TRAIN_PY"}, stdout=log, stderr=log)
+if r.returncode:
+    sys.exit(r.returncode)
+for s in ("train", "export", "package"):
+    (out / ".stamps" / s).write_text(s)
+"""
+
+
+def test_a_carried_unit_resumes_on_a_fresh_checkout_to_the_weights_of_an_unstopped_one(tmp_path, monkeypatch):
+    """Carry-over with the real trainer: stopped after a checkpoint, the working directory
+    lost (a fresh checkout), restored from the carry and finished, the unit's checkpoint holds
+    the weights, optimiser state and RNG of a run that was never stopped."""
+    import shutil
+    import subprocess
+
+    import torch
+
+    from monolift_train import checkpoint as ckpt_io
+    from monolift_train.config import from_dict
+    from monolift_train.provenance import sha256_file
+    from monolift_train.synth import make_dataset
+
+    from conftest import tiny_dict, write_toml
+
+    u = _units()
+    d = tiny_dict(tmp_path, train={"steps": 200, "checkpoint_every": 20, "threads": 1, "log_every": 10})
+    cfg = write_toml(tmp_path / "hard.toml", d)
+    c = from_dict(d, "t")
+    make_dataset(c.data.path, c.model.image_size, c.data.synthetic_episodes, c.data.synthetic_steps, 0, c.data.camera)
+    compiler = tmp_path / "compile.py"  # monolift-compile's stand-in: its build runs the real trainer
+    compiler.write_text(FAKE_COMPILER.replace("TRAIN_PY", str(REPO / "train_py")))
+    wrapper = tmp_path / "compile"
+    wrapper.write_text(f'#!/bin/sh\nexec {sys.executable} {compiler} "$@"\n')
+    wrapper.chmod(0o755)
+    sets = [f"data.seed={c.data_seed}", "loss.variant=rgb-only", "train.seed=0"]
+    ref = tmp_path / "ref"
+    assert subprocess.run(u.build_command(cfg, ref, sets, str(wrapper)), cwd=S.REPO).returncode == 0
+
+    saves_at_stop = []
+
+    def after_two(now, end, saves, fresh):
+        if fresh and len(saves) >= 2:
+            saves_at_stop.append(len(saves))
+            return True
+        return False
+
+    monkeypatch.setattr(u, "stop_due", after_two)
+    carry, work = tmp_path / "carry", tmp_path / "work"
+    soon = (dt.datetime.now() + dt.timedelta(minutes=30)).isoformat(timespec="minutes")
+    common = [
+        "--config",
+        str(cfg),
+        "--seeds",
+        "0",
+        "--episodes",
+        "5",
+        "--records",
+        str(tmp_path / "records"),
+        "--out",
+        str(work),
+        "--carry",
+        str(carry),
+        "--compiler",
+        str(wrapper),
+        "--poll",
+        "0.02",
+    ]
+    assert u.main(["run", *common, "--deadline", soon, "--expect", "rgb-only=100"]) == 0
+    meta = json.loads((carry / "rgb-only-seed0/carry.json").read_text())
+    assert saves_at_stop and 0 < meta["step"] < 200 and meta["step"] % 20 == 0
+    assert meta["last_pt_sha256"] == sha256_file(carry / "rgb-only-seed0/last.pt")
+    assert not (tmp_path / "records").exists() or not list((tmp_path / "records").glob("*/record.json"))
+
+    shutil.rmtree(work)  # a fresh checkout: only the committed carry is left
+    monkeypatch.setattr(S, "build_and_evaluate", _building_fake(u))
+    later = (dt.datetime.now() + dt.timedelta(minutes=12)).isoformat(timespec="minutes")
+    assert u.main(["run", *common, "--deadline", later, "--expect", "rgb-only=1"]) == 0
+    rec = json.loads((tmp_path / "records/rgb-only-seed0/record.json").read_text())
+    assert not (carry / "rgb-only-seed0").exists()  # recorded: nothing left in progress
+    assert [x["step"] for x in rec["sessions"]] == [meta["step"], 200]
+    assert rec["seconds"] == sum(x["seconds"] for x in rec["sessions"])
+    assert f"steps {meta['step']}->200 " in (work / "rgb-only-seed0/train.log").read_text()  # resumed, not redone
+    a, b = ckpt_io.load(ref / "run/last.pt"), ckpt_io.load(work / "rgb-only-seed0/run/last.pt")
+    assert a["step"] == b["step"] == 200
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    assert all(torch.equal(x, y) for x, y in zip(a["rng_torch"], b["rng_torch"]))
+    sa, sb = a["optimizer"]["state"], b["optimizer"]["state"]
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[k]["exp_avg_sq"], sb[k]["exp_avg_sq"]) for k in sa)
+    ma = (ref / "run/metrics.csv").read_text().splitlines()
+    mb = (work / "rgb-only-seed0/run/metrics.csv").read_text().splitlines()
+    assert [r.split(",")[:2] for r in ma] == [r.split(",")[:2] for r in mb]  # step, loss: one run
+
+
+def _building_fake(u):
+    from monolift_train.provenance import sha256_file
+
+    def fake(config_path, d, all_sets, eval_cfg, episodes, compiler, runtime, workers):
+        import subprocess
+
+        assert subprocess.run(u.build_command(config_path, d, all_sets, compiler), cwd=S.REPO).returncode == 0
+        seg = json.loads((d / "run/provenance.json").read_text())["segments"]
+        out = [[1, 0, 1, 1, 0] for _ in TASKS]
+        return {
+            "sets": all_sets,
+            "average": {"rate": 0.6},
+            "per_task": {t: 0.6 for t in TASKS},
+            "successes": {t: [3, 5] for t in TASKS},
+            "outcomes": out,
+            "provenance": seg,
+            "commit": seg[0]["commit"],
+            "clean": seg[0]["clean"],
+            "checkpoint_sha256": sha256_file(d / "run/last.pt"),
+            "artifact_sha256": "none",
+        }
+
+    return fake
