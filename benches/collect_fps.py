@@ -13,7 +13,6 @@ import time
 from pathlib import Path
 
 import h5py
-import numpy as np
 
 from monolift_train.collect import collect
 from monolift_train.render import Camera, make_env
@@ -39,7 +38,9 @@ def main():
         cam.rgb()
         cam.depth()
     per = (time.perf_counter() - t0) / n
-    print(f"render only, one process: {per * 1e3:.1f} ms per RGB+depth frame = {1 / per:.1f} frames/s at {a.size}x{a.size}")
+    print(
+        f"render only, one process: {per * 1e3:.1f} ms per RGB+depth frame = {1 / per:.1f} frames/s at {a.size}x{a.size}"
+    )
 
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "bench.hdf5"
@@ -48,8 +49,10 @@ def main():
         dt = time.perf_counter() - t0
         with h5py.File(out) as f:
             frames = sum(len(f["data"][k]["actions"]) for k in f["data"])
-    print(f"collection: {frames} RGB+depth frames in {dt:.1f} s with {a.workers} processes = "
-          f"{frames / dt:.1f} frames/s at {a.size}x{a.size} (startup included)")
+    print(
+        f"collection: {frames} RGB+depth frames in {dt:.1f} s with {a.workers} processes = "
+        f"{frames / dt:.1f} frames/s at {a.size}x{a.size} (startup included)"
+    )
 
 
 if __name__ == "__main__":

@@ -28,8 +28,11 @@ def main():
     a = p.parse_args()
     exe = str(ROOT / "target/release/monolift-compile")
     with tempfile.TemporaryDirectory() as d:
-        subprocess.run([sys.executable, "-m", "monolift_train", "export", "--config", a.config, "--out", d],
-                       check=True, stdout=subprocess.DEVNULL)
+        subprocess.run(
+            [sys.executable, "-m", "monolift_train", "export", "--config", a.config, "--out", d],
+            check=True,
+            stdout=subprocess.DEVNULL,
+        )
         joint, art = Path(d) / "joint.onnx", Path(d) / "artifact"
         pack = [timed([exe, "package", str(joint), "-o", str(art), "--no-verify"]) for _ in range(a.runs)]
         ver = [timed([exe, "verify", str(art)]) for _ in range(a.runs)]

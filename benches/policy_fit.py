@@ -43,6 +43,7 @@ def main():
     rgb, heat, instr, target = w.batch(idx, rgbd)
     perm = rng.permutation(len(idx))
     with torch.inference_mode():
+
         def run(r, i, h=heat):
             if rgbd:
                 return model.teacher(torch.from_numpy(r), torch.from_numpy(h), torch.from_numpy(i))["mean"].numpy()
@@ -58,9 +59,13 @@ def main():
     print(f"{cfg.name} ({cfg.loss.variant}), step {ck['step']}, {len(idx)} training windows")
     print("corr(predicted mean, target) per dim  ", corr(mean, target))
     print("corr(per-task mean action, target)    ", corr(per_task, target))
-    print("mean |change|, frames shuffled        ", [round(float(x), 3) for x in np.abs(mean - frames_shuffled).mean(0)])
+    print(
+        "mean |change|, frames shuffled        ", [round(float(x), 3) for x in np.abs(mean - frames_shuffled).mean(0)]
+    )
     print("mean |change|, instructions shuffled  ", [round(float(x), 3) for x in np.abs(mean - instr_shuffled).mean(0)])
-    print(f"encoder tokens: mean |x| {tokens.abs().mean().item():.3f}, std across frames {tokens.std(0).mean().item():.4f}")
+    print(
+        f"encoder tokens: mean |x| {tokens.abs().mean().item():.3f}, std across frames {tokens.std(0).mean().item():.4f}"
+    )
 
 
 if __name__ == "__main__":

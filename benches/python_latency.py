@@ -107,12 +107,16 @@ def main():
         p50, p99 = stats(ms)
         f = flops["streaming" if "streaming" in label else "full window"]
         rows.append({"runner": label, "threads": threads, "p50_ms": p50, "p99_ms": p99, "gflops": f / p50 / 1e6})
-        print(f"{label:<34} {threads} thread(s): p50 {p50:7.2f} ms  p99 {p99:7.2f} ms  "
-              f"{f / p50 / 1e6:6.1f} GFLOP/s", flush=True)
+        print(
+            f"{label:<34} {threads} thread(s): p50 {p50:7.2f} ms  p99 {p99:7.2f} ms  {f / p50 / 1e6:6.1f} GFLOP/s",
+            flush=True,
+        )
 
     flops = step_flops(model, h, ih, iw, instr)
-    print(f"FLOPs per step: full window {flops['full window'] / 1e9:.3f} G, streaming (1 frame encoded) "
-          f"{flops['streaming'] / 1e9:.3f} G (encoder {flops['encoder'] / 1e9:.3f} G per frame)")
+    print(
+        f"FLOPs per step: full window {flops['full window'] / 1e9:.3f} G, streaming (1 frame encoded) "
+        f"{flops['streaming'] / 1e9:.3f} G (encoder {flops['encoder'] / 1e9:.3f} G per frame)"
+    )
 
     for threads in (1, 2):
         report("pytorch eager, full window", threads, torch_full_window_ms(model, frames, h, instr, threads, a.warmup))
@@ -120,8 +124,11 @@ def main():
         so = ort.SessionOptions()
         so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
         full = ort.InferenceSession(str(art / m["models"]["full"]["file"]), so, providers=["CPUExecutionProvider"])
-        timed("onnxruntime-python, full window", threads,
-              lambda i, f: full.run(None, {names["rgb"]: wins[i], names["instruction"]: instr}))
+        timed(
+            "onnxruntime-python, full window",
+            threads,
+            lambda i, f: full.run(None, {names["rgb"]: wins[i], names["instruction"]: instr}),
+        )
         enc = ort.InferenceSession(str(art / m["models"]["encoder"]["file"]), so, providers=["CPUExecutionProvider"])
         tmp = ort.InferenceSession(str(art / m["models"]["temporal"]["file"]), so, providers=["CPUExecutionProvider"])
         ring = deque(maxlen=h)

@@ -21,18 +21,44 @@ ROOT = Path(__file__).resolve().parents[1]
 def stdin_frames(h, w, steps, seed=0):
     """`steps` random frames in the runtime's stdin framing (MLF1)."""
     g = np.random.default_rng(seed)
-    return b"".join(b"MLF1" + w.to_bytes(4, "little") + h.to_bytes(4, "little")
-                    + g.integers(0, 256, (h, w, 3), dtype=np.uint8).tobytes() for _ in range(steps))
+    return b"".join(
+        b"MLF1"
+        + w.to_bytes(4, "little")
+        + h.to_bytes(4, "little")
+        + g.integers(0, 256, (h, w, 3), dtype=np.uint8).tobytes()
+        for _ in range(steps)
+    )
 
 
 def monolift_run(artifact, frames, instruction, backend, mode, threads):
     """One unpaced monolift-run over `frames`: its summary (p50_ms, p99_ms, ...), or None and
     the error's tail."""
     with tempfile.NamedTemporaryFile(suffix=".json") as s:
-        r = subprocess.run([str(ROOT / "target/release/monolift-run"), "run", "--artifact", str(artifact),
-                            "--source", "stdin", "--instruction", instruction, "--rate", "0", "--mode", mode,
-                            "--backend", backend, "--threads", str(threads), "--summary-json", s.name],
-                           input=frames, capture_output=True, env=os.environ)
+        r = subprocess.run(
+            [
+                str(ROOT / "target/release/monolift-run"),
+                "run",
+                "--artifact",
+                str(artifact),
+                "--source",
+                "stdin",
+                "--instruction",
+                instruction,
+                "--rate",
+                "0",
+                "--mode",
+                mode,
+                "--backend",
+                backend,
+                "--threads",
+                str(threads),
+                "--summary-json",
+                s.name,
+            ],
+            input=frames,
+            capture_output=True,
+            env=os.environ,
+        )
         if r.returncode:
             return None, r.stderr.decode()[-300:]
         return json.loads(Path(s.name).read_text()), None
@@ -63,7 +89,7 @@ def main():
                     continue
                 rows.append((backend, mode, threads, summ["p50_ms"], summ["p99_ms"]))
     base = {t: r[3] for r in rows for t in (1, 2) if r[0] == "ort" and r[1] == "streaming" and r[2] == t}
-    print(f"| backend | mode | threads | p50 ms | p99 ms | p50 / streaming ort |")
+    print("| backend | mode | threads | p50 ms | p99 ms | p50 / streaming ort |")
     print("| --- | --- | --- | --- | --- | --- |")
     for b, mo, t, p50, p99 in rows:
         ratio = f"{p50 / base[t]:.2f}" if t in base else "-"

@@ -23,7 +23,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from python_latency import load_student, stats, step_flops, torch_full_window_ms
 from runtime_latency import first_instruction, monolift_run, stdin_frames
 
@@ -77,8 +76,10 @@ def main():
                 if summ is None:
                     raise SystemExit(f"monolift-run {backend} {mode} x{threads}: {err}")
                 runs[c].append((summ["p50_ms"], summ["p99_ms"]))
-            print(f"repeat {r + 1}/{a.repeats} {backend:<7} {mode:<9} {threads} thread(s): "
-                  f"p50 {runs[c][-1][0]:7.2f} ms", flush=True)
+            print(
+                f"repeat {r + 1}/{a.repeats} {backend:<7} {mode:<9} {threads} thread(s): p50 {runs[c][-1][0]:7.2f} ms",
+                flush=True,
+            )
     med = {c: (float(np.median([x[0] for x in v])), float(np.median([x[1] for x in v]))) for c, v in runs.items()}
 
     peak = {t: matmul_peak_gflops(t) for t in (1, 2)}
@@ -87,9 +88,18 @@ def main():
         backend, mode, threads = c
         f = flops["streaming" if mode == "streaming" else "full window"]
         p50, p99 = med[c]
-        rows.append({"runner": backend, "mode": mode, "threads": threads, "p50_ms": p50, "p99_ms": p99,
-                     "p50_runs": [x[0] for x in runs[c]], "gflops": f / p50 / 1e6,
-                     "of_peak": f / p50 / 1e6 / peak[threads]})
+        rows.append(
+            {
+                "runner": backend,
+                "mode": mode,
+                "threads": threads,
+                "p50_ms": p50,
+                "p99_ms": p99,
+                "p50_runs": [x[0] for x in runs[c]],
+                "gflops": f / p50 / 1e6,
+                "of_peak": f / p50 / 1e6 / peak[threads],
+            }
+        )
 
     def p50(b, mode, t):
         return med[(b, mode, t)][0]
@@ -107,32 +117,51 @@ def main():
             targets.append({"ratio": label, "threads": str(t), "value": r, "target": goal, "met": r <= goal})
         (bn, tn), (bd, td) = best(*num), best(*den)
         r = bn / bd
-        targets.append({"ratio": label, "threads": f"best ({tn} vs {td})", "value": r, "target": goal, "met": r <= goal})
+        targets.append(
+            {"ratio": label, "threads": f"best ({tn} vs {td})", "value": r, "target": goal, "met": r <= goal}
+        )
 
-    lines = [f"Student step, {m['provenance']['variant']} artifact {art} ({h} frames of {ih}x{iw}); "
-             f"{a.steps} steps after {a.warmup}, median of {a.repeats} interleaved runs.",
-             f"FLOPs per step: full window {flops['full window'] / 1e9:.3f} G, streaming "
-             f"{flops['streaming'] / 1e9:.3f} G; fp32 matmul peak here (torch, 4096^2): "
-             f"{peak[1]:.0f} GFLOP/s with 1 thread, {peak[2]:.0f} with 2.", "",
-             "| runner | mode | threads | p50 ms | p99 ms | p50 of each run | GFLOP/s | of peak |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        f"Student step, {m['provenance']['variant']} artifact {art} ({h} frames of {ih}x{iw}); "
+        f"{a.steps} steps after {a.warmup}, median of {a.repeats} interleaved runs.",
+        f"FLOPs per step: full window {flops['full window'] / 1e9:.3f} G, streaming "
+        f"{flops['streaming'] / 1e9:.3f} G; fp32 matmul peak here (torch, 4096^2): "
+        f"{peak[1]:.0f} GFLOP/s with 1 thread, {peak[2]:.0f} with 2.",
+        "",
+        "| runner | mode | threads | p50 ms | p99 ms | p50 of each run | GFLOP/s | of peak |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for r in rows:
         each = " / ".join(f"{x:.2f}" for x in r["p50_runs"])
-        lines.append(f"| {r['runner']} | {r['mode']} | {r['threads']} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | "
-                     f"{each} | {r['gflops']:.0f} | {100 * r['of_peak']:.0f}% |")
+        lines.append(
+            f"| {r['runner']} | {r['mode']} | {r['threads']} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | "
+            f"{each} | {r['gflops']:.0f} | {100 * r['of_peak']:.0f}% |"
+        )
     lines += ["", "| target | threads | ratio of p50 medians | target | met |", "| --- | --- | --- | --- | --- |"]
     for t in targets:
-        lines.append(f"| {t['ratio']} | {t['threads']} | {t['value']:.2f} | <= {t['target']} | "
-                     f"{'yes' if t['met'] else 'no'} |")
+        lines.append(
+            f"| {t['ratio']} | {t['threads']} | {t['value']:.2f} | <= {t['target']} | {'yes' if t['met'] else 'no'} |"
+        )
     text = "\n".join(lines)
     print("\n" + text)
     if a.out:
         out = Path(a.out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "targets.md").write_text(text + "\n")
-        (out / "targets.json").write_text(json.dumps(
-            {"artifact": str(art), "steps": a.steps, "repeats": a.repeats, "flops": flops, "peak_gflops": peak,
-             "rows": rows, "targets": targets}, indent=2))
+        (out / "targets.json").write_text(
+            json.dumps(
+                {
+                    "artifact": str(art),
+                    "steps": a.steps,
+                    "repeats": a.repeats,
+                    "flops": flops,
+                    "peak_gflops": peak,
+                    "rows": rows,
+                    "targets": targets,
+                },
+                indent=2,
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -30,14 +30,19 @@ import numpy as np
 import torch
 
 from monolift_train import config as config_mod
-from monolift_train.data import Demos, Windows
+from monolift_train.dataset import Demos
 from monolift_train.model import MonoLift
 from monolift_train.train import Step, draw_batch, resolve_precision, speed_options
+from monolift_train.windows import Windows
 
-TODAY = {"precision": "fp32", "fused_stem": False, "channels_last": False, "one_encoder_call": False,
-         "compile": False}
-OPTIONS = {"precision": ("fp32", "bf16"), "fused_stem": (False, True), "channels_last": (False, True),
-           "one_encoder_call": (False, True), "compile": (False, True)}
+TODAY = {"precision": "fp32", "fused_stem": False, "channels_last": False, "one_encoder_call": False, "compile": False}
+OPTIONS = {
+    "precision": ("fp32", "bf16"),
+    "fused_stem": (False, True),
+    "channels_last": (False, True),
+    "one_encoder_call": (False, True),
+    "compile": (False, True),
+}
 
 
 def random_windows(size: int, history: int, demos: int = 12, steps: int = 60, seed: int = 0) -> Windows:
@@ -45,14 +50,21 @@ def random_windows(size: int, history: int, demos: int = 12, steps: int = 60, se
     depend on what the pixels show."""
     rng = np.random.default_rng(seed)
     n = demos * steps
-    d = Demos(path=Path("<random>"), camera="bench", demo_names=[f"demo_{i}" for i in range(demos)],
-              tasks=["bench"] * demos, instructions=[f"task {i % 3}" for i in range(demos)],
-              offsets=np.arange(0, n + 1, steps, dtype=np.int64),
-              rgb=rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8),
-              heatmap=rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8),
-              actions=rng.normal(size=(n, 4)).astype(np.float32), action_mean=np.zeros(4, np.float32),
-              action_std=np.ones(4, np.float32), action_low=-np.ones(4, np.float32),
-              action_high=np.ones(4, np.float32))
+    d = Demos(
+        path=Path("<random>"),
+        camera="bench",
+        demo_names=[f"demo_{i}" for i in range(demos)],
+        tasks=["bench"] * demos,
+        instructions=[f"task {i % 3}" for i in range(demos)],
+        offsets=np.arange(0, n + 1, steps, dtype=np.int64),
+        rgb=rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8),
+        heatmap=rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8),
+        actions=rng.normal(size=(n, 4)).astype(np.float32),
+        action_mean=np.zeros(4, np.float32),
+        action_std=np.ones(4, np.float32),
+        action_low=-np.ones(4, np.float32),
+        action_high=np.ones(4, np.float32),
+    )
     emb = {t: rng.normal(size=384).astype(np.float32) for t in set(d.instructions)}
     return Windows(d, history, emb)
 
@@ -72,8 +84,12 @@ class Runner:
 
     def batch(self):
         rgb, heat, instr, target = draw_batch(self.cfg, self.windows, 0, self.k)
-        return (torch.from_numpy(rgb), None if heat is None else torch.from_numpy(heat),
-                torch.from_numpy(instr), torch.from_numpy(target))
+        return (
+            torch.from_numpy(rgb),
+            None if heat is None else torch.from_numpy(heat),
+            torch.from_numpy(instr),
+            torch.from_numpy(target),
+        )
 
     def steps(self, n: int) -> float:
         """Seconds for n steps."""
@@ -126,7 +142,7 @@ def region_profile(base, size: int, train: dict, windows: Windows, reps: int) ->
     """Milliseconds per TriKD step in each region, each timed alone (median of reps)."""
     r = Runner(base, "trikd", size, train, windows)
     r.steps(2)
-    m, cfg = r.model, r.cfg
+    m = r.model
     dtype = torch.bfloat16 if r.step_fn.dtype is not None else torch.float32
 
     def med(f):
@@ -146,6 +162,7 @@ def region_profile(base, size: int, train: dict, windows: Windows, reps: int) ->
                 y = m.encoder(x)
             y.float().sum().backward()
             m.zero_grad(set_to_none=True)
+
         return f
 
     def opt():
@@ -153,13 +170,16 @@ def region_profile(base, size: int, train: dict, windows: Windows, reps: int) ->
             p.grad = torch.zeros_like(p)
         r.opt.step()
 
-    out = {"data (batch draw + augmentation)": med(lambda: r.batch()),
-           "encoder fwd+bwd, RGB frames": med(enc(rgb)),
-           "encoder fwd+bwd, heatmaps": med(enc(heat)),
-           "optimiser (AdamW + zero_grad)": med(opt)}
+    out = {
+        "data (batch draw + augmentation)": med(lambda: r.batch()),
+        "encoder fwd+bwd, RGB frames": med(enc(rgb)),
+        "encoder fwd+bwd, heatmaps": med(enc(heat)),
+        "optimiser (AdamW + zero_grad)": med(opt),
+    }
     out["whole step"] = med(lambda: r.steps(1))
     out["rest (fusion, decoder, head, losses, clipping)"] = out["whole step"] - sum(
-        v for k, v in out.items() if k != "whole step")
+        v for k, v in out.items() if k != "whole step"
+    )
     return out
 
 
@@ -198,8 +218,11 @@ def main():
         ablate = (v, int(s))
     confs = configurations(base, variants, sizes, ablate, a.compile)
     data = {s: random_windows(s, base.model.history) for s in {c[1] for c in confs} | {a.profile_size}}
-    print(f"train_throughput: {len(confs)} configurations, batch {base.train.batch_size}, H {base.model.history}, "
-          f"{torch.get_num_threads()} threads, {a.repeats} repeats x {a.steps} steps", file=sys.stderr)
+    print(
+        f"train_throughput: {len(confs)} configurations, batch {base.train.batch_size}, H {base.model.history}, "
+        f"{torch.get_num_threads()} threads, {a.repeats} repeats x {a.steps} steps",
+        file=sys.stderr,
+    )
     runners = []
     for v, s, name, train in confs:
         t0 = time.perf_counter()
@@ -215,32 +238,60 @@ def main():
     rows = []
     for i, (v, s, name, train, r) in enumerate(runners):
         ms = 1e3 * float(np.median(times[i]))
-        rows.append({"variant": v, "size": s, "config": name, "train": train, "step_ms": ms,
-                     "samples_per_s": base.train.batch_size * 1e3 / ms,
-                     "repeats_ms": [round(1e3 * t, 1) for t in times[i]]})
+        rows.append(
+            {
+                "variant": v,
+                "size": s,
+                "config": name,
+                "train": train,
+                "step_ms": ms,
+                "samples_per_s": base.train.batch_size * 1e3 / ms,
+                "repeats_ms": [round(1e3 * t, 1) for t in times[i]],
+            }
+        )
     for row in rows:
-        ref = next(x for x in rows if x["variant"] == row["variant"] and x["size"] == row["size"]
-                   and x["config"].startswith("today"))
+        ref = next(
+            x
+            for x in rows
+            if x["variant"] == row["variant"] and x["size"] == row["size"] and x["config"].startswith("today")
+        )
         row["x_today"] = ref["step_ms"] / row["step_ms"]
-    lines = [f"Training throughput (`benches/train_throughput.py --config {a.config}`), batch "
-             f"{base.train.batch_size}, H {base.model.history}, {torch.get_num_threads()} threads, median of "
-             f"{a.repeats} interleaved repeats x {a.steps} steps.", "",
-             "| variant | size | configuration | ms / step | samples/s | x today |", "| --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        f"Training throughput (`benches/train_throughput.py --config {a.config}`), batch "
+        f"{base.train.batch_size}, H {base.model.history}, {torch.get_num_threads()} threads, median of "
+        f"{a.repeats} interleaved repeats x {a.steps} steps.",
+        "",
+        "| variant | size | configuration | ms / step | samples/s | x today |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for row in rows:
-        lines.append(f"| {row['variant']} | {row['size']} | {row['config']} | {row['step_ms']:.0f} | "
-                     f"{row['samples_per_s']:.0f} | {row['x_today']:.2f} |")
+        lines.append(
+            f"| {row['variant']} | {row['size']} | {row['config']} | {row['step_ms']:.0f} | "
+            f"{row['samples_per_s']:.0f} | {row['x_today']:.2f} |"
+        )
     result = {"rows": rows, "threads": torch.get_num_threads(), "config": a.config}
     if a.profile:
         defaults = next(t for v, s, n, t, _ in runners if n.startswith("defaults"))
         for name, train in (("defaults", defaults), ("today", TODAY)):
             reg = region_profile(base, a.profile_size, train, data[a.profile_size], a.repeats)
             result[f"regions_{name}"] = reg
-            lines += ["", f"Where a TriKD step's time goes at {a.profile_size}x{a.profile_size}, `{name}` "
-                      f"({label(train)}); each region timed alone, median of {a.repeats}:", "",
-                      "| region | ms |", "| --- | --- |"]
+            lines += [
+                "",
+                f"Where a TriKD step's time goes at {a.profile_size}x{a.profile_size}, `{name}` "
+                f"({label(train)}); each region timed alone, median of {a.repeats}:",
+                "",
+                "| region | ms |",
+                "| --- | --- |",
+            ]
             lines += [f"| {k} | {v:.1f} |" for k, v in reg.items()]
-        lines += ["", f"torch.profiler, 3 TriKD steps at {a.profile_size}x{a.profile_size}, `defaults`:", "", "```",
-                  op_table(base, a.profile_size, defaults, data[a.profile_size]), "```"]
+        lines += [
+            "",
+            f"torch.profiler, 3 TriKD steps at {a.profile_size}x{a.profile_size}, `defaults`:",
+            "",
+            "```",
+            op_table(base, a.profile_size, defaults, data[a.profile_size]),
+            "```",
+        ]
     text = "\n".join(lines) + "\n"
     print(text)
     if a.out:

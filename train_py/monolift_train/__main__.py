@@ -23,19 +23,25 @@ def _cfg(args) -> config_mod.Config:
 
 
 def cmd_synth(args) -> None:
+    from .paths import resolve
     from .synth import make_dataset
-    from .train import resolve
 
     cfg = _cfg(args)
     out = resolve(args.out or cfg.data.path)
-    make_dataset(out, cfg.model.image_size, cfg.data.synthetic_episodes, cfg.data.synthetic_steps,
-                 args.seed if args.seed is not None else cfg.data_seed, cfg.data.camera)
+    make_dataset(
+        out,
+        cfg.model.image_size,
+        cfg.data.synthetic_episodes,
+        cfg.data.synthetic_steps,
+        args.seed if args.seed is not None else cfg.data_seed,
+        cfg.data.camera,
+    )
     print(f"synthetic dataset: {out}")
 
 
 def cmd_collect(args) -> None:
     from .collect import collect_config
-    from .train import resolve
+    from .paths import resolve
 
     cfg = _cfg(args)
     tasks = [t for t in args.tasks.split(",") if t] if args.tasks else None
@@ -53,17 +59,31 @@ def cmd_import_lerobot(args) -> None:
     def progress(i, n):
         print(f"\rimport-lerobot: episode {i}/{n}", end="" if i < n else "\n", file=sys.stderr, flush=True)
 
-    r = import_lerobot(args.dataset, args.out, args.camera, episodes=args.episodes, size=args.size,
-                       action_key=args.action_key, state_key=args.state_key, depth_key=args.depth_key,
-                       stats_from_file=args.stats_from_file, progress=progress)
-    print(f"import-lerobot: {r.name} ({r.version}, {r.fps:g} fps): {r.episodes} episodes, {r.frames} frames of "
-          f"{r.camera_key} at {r.image_size[0]}x{r.image_size[1]}" + (f" with depth from {r.depth_key}" if r.depth_key else "")
-          + f"; actions {r.action_key} ({r.action_dim}-D, statistics {r.stats})"
-          + (f", state {r.state_key}" if r.state_key else "") + f"; {len(r.instructions)} instructions -> {Path(r.out)}")
+    r = import_lerobot(
+        args.dataset,
+        args.out,
+        args.camera,
+        episodes=args.episodes,
+        size=args.size,
+        action_key=args.action_key,
+        state_key=args.state_key,
+        depth_key=args.depth_key,
+        stats_from_file=args.stats_from_file,
+        progress=progress,
+    )
+    print(
+        f"import-lerobot: {r.name} ({r.version}, {r.fps:g} fps): {r.episodes} episodes, {r.frames} frames of "
+        f"{r.camera_key} at {r.image_size[0]}x{r.image_size[1]}"
+        + (f" with depth from {r.depth_key}" if r.depth_key else "")
+        + f"; actions {r.action_key} ({r.action_dim}-D, statistics {r.stats})"
+        + (f", state {r.state_key}" if r.state_key else "")
+        + f"; {len(r.instructions)} instructions -> {Path(r.out)}"
+    )
     snippet = config_snippet(r)
     if args.config_out:
-        Path(args.config_out).write_text(f"# written by import-lerobot from {args.dataset}\nname = \"{Path(args.out).stem}\"\n\n"
-                                         + snippet + "\n")
+        Path(args.config_out).write_text(
+            f'# written by import-lerobot from {args.dataset}\nname = "{Path(args.out).stem}"\n\n' + snippet + "\n"
+        )
         print(f"import-lerobot: config written to {args.config_out}")
     else:
         print("config for this file:\n" + snippet)
@@ -84,11 +104,21 @@ def cmd_eval(args) -> None:
     cfg = _cfg(args)
     tasks = [t for t in args.tasks.split(",") if t] if args.tasks else None
     episodes = args.episodes or cfg.data.demos_per_task
-    r = evaluate(args.artifact, cfg, args.out or f"{args.artifact}/../eval", episodes, tasks, args.runtime,
-                 args.workers, args.backend)
+    r = evaluate(
+        args.artifact,
+        cfg,
+        args.out or f"{args.artifact}/../eval",
+        episodes,
+        tasks,
+        args.runtime,
+        args.workers,
+        args.backend,
+    )
     a = r["average"]
-    print(f"eval: average success {a['rate']:.1%} (95% CI {a['ci95'][0]:.0%}-{a['ci95'][1]:.0%}) over "
-          f"{a['episodes']} episodes")
+    print(
+        f"eval: average success {a['rate']:.1%} (95% CI {a['ci95'][0]:.0%}-{a['ci95'][1]:.0%}) over "
+        f"{a['episodes']} episodes"
+    )
 
 
 def cmd_study(args) -> None:
@@ -106,9 +136,20 @@ def cmd_study(args) -> None:
     seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
     variants = [v for v in args.variants.split(",") if v] if args.variants else None
     cfg = _cfg(args)
-    r = run_study(args.study, args.config, args.out or f"results/{cfg.name}-{args.study}", seeds,
-                  args.episodes or cfg.data.demos_per_task, variants, args.set, args.compiler, args.runtime,
-                  args.workers, depth_weights=args.depth_weights, allow_mixed=args.allow_mixed)
+    r = run_study(
+        args.study,
+        args.config,
+        args.out or f"results/{cfg.name}-{args.study}",
+        seeds,
+        args.episodes or cfg.data.demos_per_task,
+        variants,
+        args.set,
+        args.compiler,
+        args.runtime,
+        args.workers,
+        depth_weights=args.depth_weights,
+        allow_mixed=args.allow_mixed,
+    )
     print((Path(args.out or f"results/{cfg.name}-{args.study}") / "study.md").read_text())
     print(f"study: {r['seconds']} s")
 
@@ -119,8 +160,8 @@ def cmd_frames(args) -> None:
 
     from PIL import Image
 
-    from .data import read_dataset
-    from .train import resolve
+    from .dataset import read_dataset
+    from .paths import resolve
 
     cfg = _cfg(args)
     d = read_dataset(resolve(cfg.data.path), cfg.data.camera)
@@ -131,8 +172,16 @@ def cmd_frames(args) -> None:
     a, b = d.offsets[args.demo], d.offsets[args.demo + 1]
     for i, frame in enumerate(d.rgb[a:b]):
         Image.fromarray(frame).save(out / f"{i:05d}.png")
-    print(json.dumps({"frames": int(b - a), "out": str(out), "instruction": d.instructions[args.demo],
-                      "task": d.tasks[args.demo]}))
+    print(
+        json.dumps(
+            {
+                "frames": int(b - a),
+                "out": str(out),
+                "instruction": d.instructions[args.demo],
+                "task": d.tasks[args.demo],
+            }
+        )
+    )
 
 
 def cmd_export_depth(args) -> None:
@@ -145,15 +194,24 @@ def cmd_export_depth(args) -> None:
         tag = "random (seed 0)"
     n = sum(p.numel() for p in model.parameters())
     de.export_onnx(model, args.out, args.input_size, variant="" if args.weights else args.variant, weights=tag)
-    print(json.dumps({"out": args.out, "variant": None if args.weights else args.variant, "weights": what,
-                      "parameters": n, "input_size": args.input_size}))
+    print(
+        json.dumps(
+            {
+                "out": args.out,
+                "variant": None if args.weights else args.variant,
+                "weights": what,
+                "parameters": n,
+                "input_size": args.input_size,
+            }
+        )
+    )
 
 
 def cmd_data(args) -> None:
     """The data stage of a config: the synthetic generator or the simulator collector,
     then heatmaps when the variant has a teacher."""
-    from .data import write_heatmaps
-    from .train import resolve
+    from .heatmaps import write_heatmaps
+    from .paths import resolve
 
     cfg = _cfg(args)
     files = [(resolve(cfg.data.path), cfg.data_seed, None)]
@@ -163,18 +221,28 @@ def cmd_data(args) -> None:
         if cfg.data.synthetic:
             from .synth import make_dataset
 
-            make_dataset(out, cfg.model.image_size, demos or cfg.data.synthetic_episodes, cfg.data.synthetic_steps,
-                         seed, cfg.data.camera)
+            make_dataset(
+                out,
+                cfg.model.image_size,
+                demos or cfg.data.synthetic_episodes,
+                cfg.data.synthetic_steps,
+                seed,
+                cfg.data.camera,
+            )
             print(f"data: synthetic dataset {out}")
         elif cfg.data.origin == "file":
-            from .data import DatasetError, read_dataset
+            from .dataset import DatasetError, read_dataset
 
             if not out.exists():
-                raise DatasetError(f"{out}: data.origin is 'file' but there is no such file; make it with "
-                                   f"`python -m monolift_train import-lerobot DATASET --camera KEY --out {out}` "
-                                   f"(or import-libero)")
+                raise DatasetError(
+                    f"{out}: data.origin is 'file' but there is no such file; make it with "
+                    f"`python -m monolift_train import-lerobot DATASET --camera KEY --out {out}` "
+                    f"(or import-libero)"
+                )
             d = read_dataset(out, cfg.data.camera, cfg.data.tasks or None)
-            print(f"data: {out}: {len(d.demo_names)} demos, {len(d.actions)} frames (data.origin = 'file': not collected)")
+            print(
+                f"data: {out}: {len(d.demo_names)} demos, {len(d.actions)} frames (data.origin = 'file': not collected)"
+            )
         else:
             from .collect import collect_config
 
@@ -185,8 +253,8 @@ def cmd_data(args) -> None:
 
 
 def cmd_heatmaps(args) -> None:
-    from .data import write_heatmaps
-    from .train import resolve
+    from .heatmaps import write_heatmaps
+    from .paths import resolve
 
     cfg = _cfg(args)
     path = resolve(args.data or cfg.data.path)
@@ -207,8 +275,13 @@ def cmd_train(args) -> None:
         overrides["device"] = args.device
     if overrides:
         cfg = cfg.replace(train=overrides)
-    last = train(cfg, resume=args.resume, fresh=args.fresh, stop_after=args.stop_after,
-                 restart_if_changed=args.restart_if_changed)
+    last = train(
+        cfg,
+        resume=args.resume,
+        fresh=args.fresh,
+        stop_after=args.stop_after,
+        restart_if_changed=args.restart_if_changed,
+    )
     print(f"checkpoint: {last}")
 
 
@@ -227,10 +300,15 @@ def cmd_validate(args) -> None:
         print(json.dumps(r, indent=2))
         return
     paths = [p for p in ("student", "teacher", "teacher_shuffled") if p in r]
-    print(f"validate: {r['checkpoint']} (step {r['step']}) on {r['windows']} held-out windows of {r['data']}: "
-          + "; ".join(f"{p} NLL {r[p]['nll']:.4f} MSE {r[p]['mse']:.4f}" for p in paths)
-          + (f"; the teacher's action moves {r['heatmap_shift']:.4f} (RMS, normalised) with shuffled heatmaps"
-             if "heatmap_shift" in r else ""))
+    print(
+        f"validate: {r['checkpoint']} (step {r['step']}) on {r['windows']} held-out windows of {r['data']}: "
+        + "; ".join(f"{p} NLL {r[p]['nll']:.4f} MSE {r[p]['mse']:.4f}" for p in paths)
+        + (
+            f"; the teacher's action moves {r['heatmap_shift']:.4f} (RMS, normalised) with shuffled heatmaps"
+            if "heatmap_shift" in r
+            else ""
+        )
+    )
 
 
 def cmd_probe(args) -> None:
@@ -240,8 +318,10 @@ def cmd_probe(args) -> None:
     if args.json:
         print(json.dumps(r, indent=2))
         return
-    print(f"probe: {r['checkpoint']} ({r['variant']}, step {r['step']}) on {r['data']}: "
-          f"{r['frames_fit']} frames fit, {r['frames_test']} test; held-out R^2")
+    print(
+        f"probe: {r['checkpoint']} ({r['variant']}, step {r['step']}) on {r['data']}: "
+        f"{r['frames_fit']} frames fit, {r['frames_test']} test; held-out R^2"
+    )
     print(f"  {'tokens':<10}" + "".join(f"{t:>9}" for t in r["targets"]))
     for kind, x in r["r2"].items():
         print(f"  {kind:<10}" + "".join(f"{x[t]:>9.3f}" for t in r["targets"]))
@@ -259,15 +339,20 @@ def cmd_names(args) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m monolift_train", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m monolift_train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = p.add_subparsers(dest="cmd", required=True)
 
     def with_config(sp):
         sp.add_argument("--config", required=True, help="TOML config in models/")
-        sp.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
-                        help="override one config field (repeatable), e.g. --set loss.variant=rgb-only "
-                             "--set train.seed=1; VALUE is TOML, a bare word is a string")
+        sp.add_argument(
+            "--set",
+            action="append",
+            metavar="SECTION.KEY=VALUE",
+            help="override one config field (repeatable), e.g. --set loss.variant=rgb-only "
+            "--set train.seed=1; VALUE is TOML, a bare word is a string",
+        )
         return sp
 
     s = with_config(sub.add_parser("synth", help="write a synthetic dataset in the demo format"))
@@ -275,42 +360,59 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, help="generator seed (default: data.seed, else train.seed)")
     s.set_defaults(fn=cmd_synth)
 
-    s = with_config(sub.add_parser("collect", help="Meta-World scripted-expert demonstrations "
-                                   "with simulator depth"))
+    s = with_config(sub.add_parser("collect", help="Meta-World scripted-expert demonstrations with simulator depth"))
     s.add_argument("--tasks", help="comma-separated tasks (default: data.tasks)")
     s.add_argument("--demos", type=int, help="successful demos per task (default: data.demos_per_task)")
     s.add_argument("--seed", type=int, help="collection seed (default: data.seed, else train.seed)")
     s.add_argument("--out", help="HDF5 path (default: data.path)")
     s.set_defaults(fn=cmd_collect)
 
-    s = sub.add_parser("import-lerobot", help="convert a LeRobot dataset on disk (codebase v3.0 or v2.1) into a "
-                       "MonoLift dataset: one camera, the actions, the instructions, depth if it has a depth video")
+    s = sub.add_parser(
+        "import-lerobot",
+        help="convert a LeRobot dataset on disk (codebase v3.0 or v2.1) into a "
+        "MonoLift dataset: one camera, the actions, the instructions, depth if it has a depth video",
+    )
     s.add_argument("dataset", help="the dataset directory (holds meta/info.json)")
     s.add_argument("--camera", required=True, help="camera feature key, e.g. observation.images.front")
     s.add_argument("--out", required=True, help="output HDF5 (written to a temporary file, then renamed)")
     s.add_argument("--episodes", help="episode indices, e.g. 0,2,5-9 (default: all)")
-    s.add_argument("--size", type=int, help="resize frames to SIZE x SIZE (bilinear; depth: nearest); "
-                   "needed when the frames are not square")
+    s.add_argument(
+        "--size",
+        type=int,
+        help="resize frames to SIZE x SIZE (bilinear; depth: nearest); needed when the frames are not square",
+    )
     s.add_argument("--action-key", help="action feature (default: 'action', or the one action feature)")
-    s.add_argument("--state-key", help="state feature stored as obs/proprio (default: 'observation.state' "
-                   "if present; 'none' for none)")
-    s.add_argument("--depth-key", help="depth video for the heatmaps (default: the one named after the camera, "
-                   "e.g. observation.images.front_depth; 'none' for none)")
-    s.add_argument("--stats-from-file", action="store_true", help="take the action mean/std/min/max from "
-                   "meta/stats.json instead of recomputing them from the imported episodes")
+    s.add_argument(
+        "--state-key",
+        help="state feature stored as obs/proprio (default: 'observation.state' if present; 'none' for none)",
+    )
+    s.add_argument(
+        "--depth-key",
+        help="depth video for the heatmaps (default: the one named after the camera, "
+        "e.g. observation.images.front_depth; 'none' for none)",
+    )
+    s.add_argument(
+        "--stats-from-file",
+        action="store_true",
+        help="take the action mean/std/min/max from "
+        "meta/stats.json instead of recomputing them from the imported episodes",
+    )
     s.add_argument("--config-out", help="write a config that trains on the imported file (else it is printed)")
     s.set_defaults(fn=cmd_import_lerobot)
 
-    s = sub.add_parser("import-libero", help="convert LIBERO task files (e.g. the 8 LIVING_ROOM_SCENE5/6 "
-                       "tasks) into one MonoLift dataset")
+    s = sub.add_parser(
+        "import-libero",
+        help="convert LIBERO task files (e.g. the 8 LIVING_ROOM_SCENE5/6 tasks) into one MonoLift dataset",
+    )
     s.add_argument("files", nargs="+", help="LIBERO *_demo.hdf5 files")
     s.add_argument("--out", required=True)
     s.add_argument("--camera", default="agentview")
     s.add_argument("--size", type=int, help="resize frames to SIZE x SIZE (bilinear)")
     s.set_defaults(fn=cmd_import_libero)
 
-    s = with_config(sub.add_parser("eval", help="closed-loop Meta-World evaluation of a compiled artifact "
-                                   "through monolift-run"))
+    s = with_config(
+        sub.add_parser("eval", help="closed-loop Meta-World evaluation of a compiled artifact through monolift-run")
+    )
     s.add_argument("--artifact", required=True)
     s.add_argument("--episodes", type=int, help="episodes per task (default: data.demos_per_task)")
     s.add_argument("--tasks", help="comma-separated (default: data.tasks)")
@@ -320,13 +422,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--backend", default="tract", choices=["tract", "ort"])
     s.set_defaults(fn=cmd_eval)
 
-    s = with_config(sub.add_parser("study", help="train, compile and evaluate a study's variants over "
-                                   "several seeds (ablation: TriKD, w/o spatial/temporal/action, RGB-only; "
-                                   "transfer: an RT-1-style discretised head with and without spatial + temporal; "
-                                   "rgbd: the RGB+Depth baseline, depth at inference, beside TriKD and RGB-only; "
-                                   "depth-quality: TriKD on simulator depth vs Depth Anything V2 heatmaps; "
-                                   "hard: RGB-only, RGB+Depth, TriKD and joint (no distillation) on models/hard.toml; "
-                                   "pilot: choose the hard study's tasks with RGB-only alone, seed 100)"))
+    s = with_config(
+        sub.add_parser(
+            "study",
+            help="train, compile and evaluate a study's variants over "
+            "several seeds (ablation: TriKD, w/o spatial/temporal/action, RGB-only; "
+            "transfer: an RT-1-style discretised head with and without spatial + temporal; "
+            "rgbd: the RGB+Depth baseline, depth at inference, beside TriKD and RGB-only; "
+            "depth-quality: TriKD on simulator depth vs Depth Anything V2 heatmaps; "
+            "hard: RGB-only, RGB+Depth, TriKD and joint (no distillation) on models/hard.toml; "
+            "pilot: choose the hard study's tasks with RGB-only alone, seed 100)",
+        )
+    )
     s.add_argument("study", choices=["ablation", "transfer", "rgbd", "depth-quality", "hard", "pilot"])
     s.add_argument("--seeds", default="0,1,2", help="training seeds, comma-separated (default 0,1,2)")
     s.add_argument("--episodes", type=int, help="evaluation episodes per task and run (default: data.demos_per_task)")
@@ -335,10 +442,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--compiler", help="monolift-compile binary (default: target/release/monolift-compile)")
     s.add_argument("--runtime", help="monolift-run binary (default: target/release/monolift-run)")
     s.add_argument("--workers", type=int, help="evaluation processes")
-    s.add_argument("--allow-mixed", action="store_true", help="tabulate runs trained from different commits or a "
-                   "dirty tree (refused otherwise); the table says so")
-    s.add_argument("--depth-weights", help="depth-quality: a directory with vits/, vitb/, vitl/ local Depth "
-                   "Anything V2 checkpoints (Hugging Face format); variants without one are skipped")
+    s.add_argument(
+        "--allow-mixed",
+        action="store_true",
+        help="tabulate runs trained from different commits or a dirty tree (refused otherwise); the table says so",
+    )
+    s.add_argument(
+        "--depth-weights",
+        help="depth-quality: a directory with vits/, vitb/, vitl/ local Depth "
+        "Anything V2 checkpoints (Hugging Face format); variants without one are skipped",
+    )
     s.set_defaults(fn=cmd_study)
 
     s = with_config(sub.add_parser("frames", help="write one demo's frames as PNG files"))
@@ -346,16 +459,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True)
     s.set_defaults(fn=cmd_frames)
 
-    s = sub.add_parser("export-depth", help="Depth Anything V2 as ONNX (for monolift-compile package "
-                       "--target rgbd)")
+    s = sub.add_parser("export-depth", help="Depth Anything V2 as ONNX (for monolift-compile package --target rgbd)")
     s.add_argument("--variant", choices=["vits", "vitb", "vitl"], default="vitl")
     s.add_argument("--weights", help="local Hugging Face-format checkpoint dir (default: random weights)")
     s.add_argument("--input-size", type=int, default=518, help="square input side, a multiple of 14")
     s.add_argument("--out", required=True)
     s.set_defaults(fn=cmd_export_depth)
 
-    s = with_config(sub.add_parser("data", help="make the config's dataset (synthetic or collected) "
-                                   "and its heatmaps"))
+    s = with_config(sub.add_parser("data", help="make the config's dataset (synthetic or collected) and its heatmaps"))
     s.set_defaults(fn=cmd_data)
 
     s = with_config(sub.add_parser("heatmaps", help="add pseudo-coloured depth heatmaps to a dataset"))
@@ -365,14 +476,18 @@ def build_parser() -> argparse.ArgumentParser:
     s = with_config(sub.add_parser("train", help="train teacher + student (torchrun-aware)"))
     s.add_argument("--resume", action="store_true", help="continue from OUT_DIR/last.pt if present")
     s.add_argument("--fresh", action="store_true", help="start over even if OUT_DIR/last.pt exists")
-    s.add_argument("--restart-if-changed", action="store_true",
-                   help="with --resume: a checkpoint of another config is moved aside to OUT_DIR.<sha12> "
-                   "and training starts over (instead of an error)")
+    s.add_argument(
+        "--restart-if-changed",
+        action="store_true",
+        help="with --resume: a checkpoint of another config is moved aside to OUT_DIR.<sha12> "
+        "and training starts over (instead of an error)",
+    )
     s.add_argument("--steps", type=int, help="override train.steps")
     s.add_argument("--out-dir", help="override train.out_dir")
     s.add_argument("--device", choices=["auto", "cpu", "cuda"], help="override train.device")
-    s.add_argument("--stop-after", type=int, help="stop after this many steps of this run "
-                   "(checkpoint written); --resume continues")
+    s.add_argument(
+        "--stop-after", type=int, help="stop after this many steps of this run (checkpoint written); --resume continues"
+    )
     s.set_defaults(fn=cmd_train)
 
     s = with_config(sub.add_parser("export", help="write DIR/joint.onnx and DIR/golden.npz"))
@@ -380,19 +495,28 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="output directory")
     s.set_defaults(fn=cmd_export)
 
-    s = sub.add_parser("validate", help="open-loop actor loss (NLL) and action MSE of both paths on held-out "
-                       "demonstrations (collect them with another --seed)")
+    s = sub.add_parser(
+        "validate",
+        help="open-loop actor loss (NLL) and action MSE of both paths on held-out "
+        "demonstrations (collect them with another --seed)",
+    )
     s.add_argument("--checkpoint", required=True)
     s.add_argument("--data", required=True, help="held-out HDF5 (with heatmaps if the variant has a teacher)")
     s.add_argument("--batch-size", type=int, default=64)
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_validate)
 
-    s = sub.add_parser("probe", help="ridge probe of frozen tokens (RGB, heatmap, fused; raw pixels as a floor): "
-                       "held-out R^2 of the end-effector height and the object's x, y, z")
+    s = sub.add_parser(
+        "probe",
+        help="ridge probe of frozen tokens (RGB, heatmap, fused; raw pixels as a floor): "
+        "held-out R^2 of the end-effector height and the object's x, y, z",
+    )
     s.add_argument("--checkpoint", required=True)
-    s.add_argument("--data", required=True, help="held-out HDF5 with obs/proprio and obs/object_pos (and heatmaps "
-                   "for a variant with a teacher)")
+    s.add_argument(
+        "--data",
+        required=True,
+        help="held-out HDF5 with obs/proprio and obs/object_pos (and heatmaps for a variant with a teacher)",
+    )
     s.add_argument("--frames", type=int, default=4000, help="frames sampled from the file (default 4000)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_probe)
@@ -408,17 +532,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from .data import DatasetError
-    from .export import ExportError
+    from .dataset import DatasetError
     from .evaluate import EvalError
+    from .export import ExportError
     from .render import RenderError
     from .study import StudyError
     from .train import TrainingError
 
     try:
         args.fn(args)
-    except (config_mod.ConfigError, DatasetError, ckpt_io.CheckpointError, ExportError, RenderError, EvalError,
-            StudyError, TrainingError) as e:
+    except (
+        config_mod.ConfigError,
+        DatasetError,
+        ckpt_io.CheckpointError,
+        ExportError,
+        RenderError,
+        EvalError,
+        StudyError,
+        TrainingError,
+    ) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

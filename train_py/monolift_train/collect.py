@@ -29,8 +29,8 @@ import numpy as np
 from tqdm import tqdm
 
 from . import names
-from .data import Episode, write_dataset
-from .render import Camera, check_tasks, expert_for, instruction_for, make_env
+from .dataset import Episode, write_dataset
+from .render import cached_scene, check_tasks, expert_for, instruction_for
 
 EVAL_SEED_OFFSET = 1_000_003  # evaluation variations come from seed + this: disjoint from collection
 
@@ -40,20 +40,9 @@ def attempt_rng(seed: int, task: str, k: int) -> np.random.Generator:
     return np.random.default_rng([seed, tid, k])
 
 
-_ENVS: dict = {}
-
-
-def _env(task: str, seed: int, camera: str, size: int):
-    key = (task, seed, camera, size)
-    if key not in _ENVS:
-        env, variations = make_env(task, seed)
-        _ENVS[key] = (env, variations, Camera(env, camera, size))
-    return _ENVS[key]
-
-
 def rollout(task: str, seed: int, k: int, camera: str, size: int, max_steps: int, record: bool = True):
     """Run attempt k. Returns (success, Episode or None, steps)."""
-    env, variations, cam = _env(task, seed, camera, size)
+    env, variations, cam = cached_scene(task, seed, camera, size)
     rng = attempt_rng(seed, task, k)
     env.set_task(variations[int(rng.integers(len(variations)))])
     obs, _ = env.reset(seed=int(rng.integers(2**31 - 1)))
@@ -71,9 +60,15 @@ def rollout(task: str, seed: int, k: int, camera: str, size: int, max_steps: int
         if info.get("success"):
             if not record:
                 return True, None, t + 1
-            ep = Episode(task=task, instruction=instruction_for(task), rgb=np.stack(rgbs),
-                         actions=np.stack(acts), depth=np.stack(depths), proprio=np.stack(props),
-                         object_pos=np.stack(objs))
+            ep = Episode(
+                task=task,
+                instruction=instruction_for(task),
+                rgb=np.stack(rgbs),
+                actions=np.stack(acts),
+                depth=np.stack(depths),
+                proprio=np.stack(props),
+                object_pos=np.stack(objs),
+            )
             return True, ep, t + 1
         if truncated:
             break
@@ -112,8 +107,13 @@ class Shard:
                 for key in list(g.keys()):
                     del g[key]
                 g.attrs["instruction"] = ep.instruction
-                for name, arr in (("rgb", ep.rgb), ("depth", ep.depth), ("actions", ep.actions), ("proprio", ep.proprio),
-                                  ("object_pos", ep.object_pos)):
+                for name, arr in (
+                    ("rgb", ep.rgb),
+                    ("depth", ep.depth),
+                    ("actions", ep.actions),
+                    ("proprio", ep.proprio),
+                    ("object_pos", ep.object_pos),
+                ):
                     if arr is None:
                         continue
                     g.create_dataset(name, data=arr, compression="gzip", compression_opts=1, track_times=False)
@@ -126,14 +126,31 @@ class Shard:
         with h5py.File(self.path, "r") as f:
             for k in ks:
                 g = f[f"attempt_{k}"]
-                out.append(Episode(task=task, instruction=str(g.attrs["instruction"]), rgb=g["rgb"][()],
-                                   actions=g["actions"][()], depth=g["depth"][()], proprio=g["proprio"][()],
-                                   object_pos=g["object_pos"][()] if "object_pos" in g else None))
+                out.append(
+                    Episode(
+                        task=task,
+                        instruction=str(g.attrs["instruction"]),
+                        rgb=g["rgb"][()],
+                        actions=g["actions"][()],
+                        depth=g["depth"][()],
+                        proprio=g["proprio"][()],
+                        object_pos=g["object_pos"][()] if "object_pos" in g else None,
+                    )
+                )
         return out
 
 
-def collect(tasks: list[str], demos: int, seed: int, out: Path, camera: str, size: int,
-            max_steps: int, workers: int | None = None, max_attempts_factor: int = 5) -> dict:
+def collect(
+    tasks: list[str],
+    demos: int,
+    seed: int,
+    out: Path,
+    camera: str,
+    size: int,
+    max_steps: int,
+    workers: int | None = None,
+    max_attempts_factor: int = 5,
+) -> dict:
     """Collect ``demos`` successful demonstrations per task into ``out``; returns stats.
 
     An ``out`` that a finished collection with the same arguments wrote (its ``collect_key``
@@ -142,8 +159,10 @@ def collect(tasks: list[str], demos: int, seed: int, out: Path, camera: str, siz
     """
     check_tasks(tasks)
     out = Path(out)
-    key = json.dumps({"tasks": list(tasks), "demos": demos, "seed": seed, "camera": camera, "size": size,
-                      "max_steps": max_steps}, sort_keys=True)
+    key = json.dumps(
+        {"tasks": list(tasks), "demos": demos, "seed": seed, "camera": camera, "size": size, "max_steps": max_steps},
+        sort_keys=True,
+    )
     if out.exists():
         try:
             with h5py.File(out, "r") as f:
@@ -162,8 +181,14 @@ def collect(tasks: list[str], demos: int, seed: int, out: Path, camera: str, siz
         return sorted(k for k, ok in shards[t].done.items() if ok)[:demos]
 
     total = demos * len(tasks)
-    bar = tqdm(total=total, initial=sum(len(kept(t)) for t in tasks), desc="collect", unit="demo",
-               file=sys.stderr, mininterval=1.0)
+    bar = tqdm(
+        total=total,
+        initial=sum(len(kept(t)) for t in tasks),
+        desc="collect",
+        unit="demo",
+        file=sys.stderr,
+        mininterval=1.0,
+    )
     next_k = {t: 0 for t in tasks}
     limit = demos * max_attempts_factor
     with ctx.Pool(workers) as pool:
@@ -211,16 +236,26 @@ def collect(tasks: list[str], demos: int, seed: int, out: Path, camera: str, siz
     return stats
 
 
-def collect_config(cfg, out: Path, tasks: list[str] | None = None, demos: int | None = None,
-                   seed: int | None = None) -> dict:
+def collect_config(
+    cfg, out: Path, tasks: list[str] | None = None, demos: int | None = None, seed: int | None = None
+) -> dict:
     tasks = tasks or cfg.data.tasks
     if not tasks:
         raise ValueError(f"{cfg.source}: data.tasks is empty; name the Meta-World tasks to collect")
-    stats = collect(tasks, demos or cfg.data.demos_per_task, cfg.data_seed if seed is None else seed,
-                    out, cfg.data.camera, cfg.model.image_size, cfg.data.max_episode_steps)
+    stats = collect(
+        tasks,
+        demos or cfg.data.demos_per_task,
+        cfg.data_seed if seed is None else seed,
+        out,
+        cfg.data.camera,
+        cfg.model.image_size,
+        cfg.data.max_episode_steps,
+    )
     for t, s in stats.items():
-        print(f"collect: {t:<28} {s['demos']} demos, expert success {s['expert_success_rate']:.0%} "
-              f"({s['attempts']} attempts)")
+        print(
+            f"collect: {t:<28} {s['demos']} demos, expert success {s['expert_success_rate']:.0%} "
+            f"({s['attempts']} attempts)"
+        )
     save_sample_grids(out, cfg.data.camera)
     return stats
 
@@ -229,7 +264,7 @@ def save_sample_grids(path: Path, camera: str, frames: int = 4) -> Path:
     """One PNG per task: a row of RGB frames over a row of their heatmaps."""
     from PIL import Image
 
-    from .data import read_dataset
+    from .dataset import read_dataset
     from .depth import depth_to_heatmap
 
     d = read_dataset(path, camera)

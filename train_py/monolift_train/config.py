@@ -74,8 +74,7 @@ class DataConfig:
             raise ConfigError(f"{where}: data.origin must be 'metaworld' or 'file', got {self.origin!r}")
         if not (self.depth_source == "sim" or self.depth_source.startswith("depth-anything-v2:")):
             raise ConfigError(
-                f"{where}: data.depth_source must be 'sim' or 'depth-anything-v2:<dir>', "
-                f"got {self.depth_source!r}"
+                f"{where}: data.depth_source must be 'sim' or 'depth-anything-v2:<dir>', got {self.depth_source!r}"
             )
 
 
@@ -132,9 +131,22 @@ class ModelConfig:
     action_bins: int = 256
 
     def validate(self, where: str) -> None:
-        for name in ("image_size", "history", "action_dim", "lang_dim", "stem_channels",
-                     "d_model", "decoder_layers", "decoder_heads", "ff_dim", "fusion_heads",
-                     "head_layers", "head_hidden", "norm_groups", "action_bins"):
+        for name in (
+            "image_size",
+            "history",
+            "action_dim",
+            "lang_dim",
+            "stem_channels",
+            "d_model",
+            "decoder_layers",
+            "decoder_heads",
+            "ff_dim",
+            "fusion_heads",
+            "head_layers",
+            "head_hidden",
+            "norm_groups",
+            "action_bins",
+        ):
             _positive(where, f"model.{name}", getattr(self, name))
         if self.head not in HEADS:
             raise ConfigError(f"{where}: model.head must be one of {HEADS}, got {self.head!r}")
@@ -145,8 +157,7 @@ class ModelConfig:
             )
         if self.image_size % self.stride != 0:
             raise ConfigError(
-                f"{where}: model.image_size {self.image_size} must be divisible by the encoder "
-                f"stride {self.stride}"
+                f"{where}: model.image_size {self.image_size} must be divisible by the encoder stride {self.stride}"
             )
         for heads_name in ("decoder_heads", "fusion_heads"):
             heads = getattr(self, heads_name)
@@ -214,15 +225,14 @@ class LossConfig:
         if self.variant not in VARIANTS:
             raise ConfigError(f"{where}: loss.variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.spatial_norm not in SPATIAL_NORMS:
-            raise ConfigError(f"{where}: loss.spatial_norm must be one of {SPATIAL_NORMS}, "
-                              f"got {self.spatial_norm!r}")
+            raise ConfigError(f"{where}: loss.spatial_norm must be one of {SPATIAL_NORMS}, got {self.spatial_norm!r}")
         for name in ("lambda_spatial", "lambda_temporal", "lambda_action", "distill_start", "distill_ramp"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{where}: loss.{name} must be >= 0")
         if self.uses_action and model.head != "gaussian":
             raise ConfigError(
                 f"{where}: loss.action (Eq. 4, a KL between Gaussians) needs model.head = "
-                f"\"gaussian\", got {model.head!r}; set loss.action = false"
+                f'"gaussian", got {model.head!r}; set loss.action = false'
             )
         if self.uses_temporal and model.history < 3:
             raise ConfigError(

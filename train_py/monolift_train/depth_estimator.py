@@ -31,11 +31,12 @@ NATIVE_SIZE = 518
 def weights_dir(source: str) -> Path:
     if not source.startswith(PREFIX):
         raise ValueError(f"not a Depth Anything source: {source!r}")
-    d = Path(source[len(PREFIX):])
+    d = Path(source[len(PREFIX) :])
     if not (d / "config.json").is_file():
         raise FileNotFoundError(
             f"{d}: no config.json — expected a local Hugging Face-format Depth Anything V2 checkpoint "
-            f"(config.json + model.safetensors); weights are never downloaded")
+            f"(config.json + model.safetensors); weights are never downloaded"
+        )
     return d
 
 
@@ -62,19 +63,21 @@ class Preprocess(torch.nn.Module):
 
 
 @torch.no_grad()
-def estimate(model, frames: np.ndarray, batch: int = 8, input_size: int = NATIVE_SIZE,
-             progress: bool = True) -> np.ndarray:
+def estimate(
+    model, frames: np.ndarray, batch: int = 8, input_size: int = NATIVE_SIZE, progress: bool = True
+) -> np.ndarray:
     """frames [N, h, w, 3] uint8 -> relative inverse depth [N, h, w] float32."""
     n, h, w, _ = frames.shape
     device = next(model.parameters()).device
     pre = Preprocess(input_size).to(device)
     out = np.empty((n, h, w), np.float32)
-    for i in tqdm(range(0, n, batch), desc="depth-anything", disable=not progress, file=sys.stderr,
-                  unit="batch", mininterval=1.0):
-        x = pre(torch.from_numpy(frames[i:i + batch]).to(device))
+    for i in tqdm(
+        range(0, n, batch), desc="depth-anything", disable=not progress, file=sys.stderr, unit="batch", mininterval=1.0
+    ):
+        x = pre(torch.from_numpy(frames[i : i + batch]).to(device))
         d = model(pixel_values=x).predicted_depth  # (b, s, s)
         d = F.interpolate(d[:, None], size=(h, w), mode="bilinear", align_corners=False)[:, 0]
-        out[i:i + batch] = d.cpu().numpy()
+        out[i : i + batch] = d.cpu().numpy()
     return out
 
 
@@ -92,12 +95,25 @@ def random_model(variant: str, seed: int = 0):
     from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
 
     a = ARCHITECTURES[variant]
-    bb = Dinov2Config(hidden_size=a["hidden"], num_hidden_layers=a["layers"], num_attention_heads=a["heads"],
-                      intermediate_size=4 * a["hidden"], patch_size=14, image_size=NATIVE_SIZE,
-                      out_indices=a["out"], reshape_hidden_states=False, apply_layernorm=True)
-    cfg = DepthAnythingConfig(backbone_config=bb, neck_hidden_sizes=a["neck"], fusion_hidden_size=a["fusion"],
-                              head_hidden_size=32, depth_estimation_type="relative",
-                              reassemble_hidden_size=a["hidden"])
+    bb = Dinov2Config(
+        hidden_size=a["hidden"],
+        num_hidden_layers=a["layers"],
+        num_attention_heads=a["heads"],
+        intermediate_size=4 * a["hidden"],
+        patch_size=14,
+        image_size=NATIVE_SIZE,
+        out_indices=a["out"],
+        reshape_hidden_states=False,
+        apply_layernorm=True,
+    )
+    cfg = DepthAnythingConfig(
+        backbone_config=bb,
+        neck_hidden_sizes=a["neck"],
+        fusion_hidden_size=a["fusion"],
+        head_hidden_size=32,
+        depth_estimation_type="relative",
+        reassemble_hidden_size=a["hidden"],
+    )
     torch.manual_seed(seed)
     model = DepthAnythingForDepthEstimation(cfg).eval()
     # Fresh initialisation leaves many tensors identical (LayerNorm ones and zeros, layer
@@ -118,8 +134,9 @@ class _Graph(torch.nn.Module):
         return self.model(pixel_values=pixel_values).predicted_depth
 
 
-def export_onnx(model, path: str | Path, input_size: int = NATIVE_SIZE, opset: int = 17,
-                variant: str = "", weights: str = "") -> Path:
+def export_onnx(
+    model, path: str | Path, input_size: int = NATIVE_SIZE, opset: int = 17, variant: str = "", weights: str = ""
+) -> Path:
     """Export an estimator as pixel_values [N, 3, S, S] -> predicted_depth [N, S, S]
     (the form `monolift-compile package --target rgbd` composes with the teacher), with
     its variant, weights and input size in the metadata (they reach the rgbd manifest)."""
@@ -131,13 +148,24 @@ def export_onnx(model, path: str | Path, input_size: int = NATIVE_SIZE, opset: i
     path.parent.mkdir(parents=True, exist_ok=True)
     x = torch.zeros(1, 3, input_size, input_size)
     with torch.no_grad():
-        torch.onnx.export(_Graph(model.eval()), (x,), str(path), input_names=["pixel_values"],
-                          output_names=["predicted_depth"], opset_version=opset, dynamo=False,
-                          dynamic_axes={"pixel_values": {0: "frames"}, "predicted_depth": {0: "frames"}})
+        torch.onnx.export(
+            _Graph(model.eval()),
+            (x,),
+            str(path),
+            input_names=["pixel_values"],
+            output_names=["predicted_depth"],
+            opset_version=opset,
+            dynamo=False,
+            dynamic_axes={"pixel_values": {0: "frames"}, "predicted_depth": {0: "frames"}},
+        )
     m = onnx.load(str(path))
     n_params = sum(p.numel() for p in model.parameters())
-    for k, v in ((names.META_DEPTH_VARIANT, variant), (names.META_DEPTH_WEIGHTS, weights),
-                 (names.META_DEPTH_INPUT, str(input_size)), (names.META_DEPTH_ARCH_PARAMS, str(n_params))):
+    for k, v in (
+        (names.META_DEPTH_VARIANT, variant),
+        (names.META_DEPTH_WEIGHTS, weights),
+        (names.META_DEPTH_INPUT, str(input_size)),
+        (names.META_DEPTH_ARCH_PARAMS, str(n_params)),
+    ):
         m.metadata_props.add(key=k, value=v)
     onnx.save(m, str(path))
     return path

@@ -29,12 +29,23 @@ import numpy as np
 from tqdm import tqdm
 
 from .collect import EVAL_SEED_OFFSET, attempt_rng
+from .paths import REPO
 
 # The MT15 difficulty split (LeRobot's Meta-World config: 28 easy / 11 medium / 6 hard / 5
 # very hard over MT50; MT15 takes the easy, medium and hard tasks below).
 DIFFICULTY = {
-    **{t: "easy" for t in ("button-press-topdown-v3", "door-open-v3", "drawer-close-v3", "drawer-open-v3",
-                           "reach-v3", "window-open-v3", "plate-slide-v3")},
+    **{
+        t: "easy"
+        for t in (
+            "button-press-topdown-v3",
+            "door-open-v3",
+            "drawer-close-v3",
+            "drawer-open-v3",
+            "reach-v3",
+            "window-open-v3",
+            "plate-slide-v3",
+        )
+    },
     **{t: "medium" for t in ("basketball-v3", "bin-picking-v3", "box-close-v3", "coffee-push-v3", "hammer-v3")},
     **{t: "hard" for t in ("assembly-v3", "pick-place-v3", "push-v3")},
 }
@@ -71,15 +82,27 @@ def episode(args) -> dict:
     import warnings
 
     warnings.filterwarnings("ignore")
-    from .collect import _env
+    from .render import cached_scene
 
     rec = {"task": task, "episode": k, "success": False, "steps": 0, "error": None}
-    env, variations, cam = _env(task, seed + EVAL_SEED_OFFSET, camera, size)
+    env, variations, cam = cached_scene(task, seed + EVAL_SEED_OFFSET, camera, size)
     rng = attempt_rng(seed + EVAL_SEED_OFFSET, task, k)
     env.set_task(variations[int(rng.integers(len(variations)))])
     obs, _ = env.reset(seed=int(rng.integers(2**31 - 1)))
-    cmd = [runtime, "run", "--artifact", artifact, "--source", "stdin", "--instruction", instruction,
-           "--rate", "0", "--backend", backend]
+    cmd = [
+        runtime,
+        "run",
+        "--artifact",
+        artifact,
+        "--source",
+        "stdin",
+        "--instruction",
+        instruction,
+        "--rate",
+        "0",
+        "--backend",
+        backend,
+    ]
     proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     frames = []
     try:
@@ -93,8 +116,9 @@ def episode(args) -> dict:
             proc.stdin.flush()
             line = proc.stdout.readline()
             if not line:
-                raise EvalError(f"monolift-run died at step {t}: "
-                                f"{proc.stderr.read().decode(errors='replace').strip()[-400:]}")
+                raise EvalError(
+                    f"monolift-run died at step {t}: {proc.stderr.read().decode(errors='replace').strip()[-400:]}"
+                )
             action = np.asarray(json.loads(line)["action"], np.float32)
             obs, _, _, truncated, info = env.step(action)
             rec["steps"] = t + 1
@@ -119,8 +143,16 @@ def episode(args) -> dict:
     return rec
 
 
-def evaluate(artifact: Path, cfg, out: Path, episodes: int, tasks: list[str] | None = None,
-             runtime: str | None = None, workers: int | None = None, backend: str = "tract") -> dict:
+def evaluate(
+    artifact: Path,
+    cfg,
+    out: Path,
+    episodes: int,
+    tasks: list[str] | None = None,
+    runtime: str | None = None,
+    workers: int | None = None,
+    backend: str = "tract",
+) -> dict:
     from .render import check_tasks, instruction_for
 
     artifact, out = Path(artifact), Path(out)
@@ -131,17 +163,21 @@ def evaluate(artifact: Path, cfg, out: Path, episodes: int, tasks: list[str] | N
     check_tasks(tasks)
     img = manifest["image"]
     if (img["height"], img["width"]) != (cfg.model.image_size, cfg.model.image_size):
-        raise EvalError(f"{artifact}: artifact takes {img['width']}x{img['height']} frames but the config renders "
-                        f"{cfg.model.image_size}x{cfg.model.image_size}")
+        raise EvalError(
+            f"{artifact}: artifact takes {img['width']}x{img['height']} frames but the config renders "
+            f"{cfg.model.image_size}x{cfg.model.image_size}"
+        )
     if manifest["action"]["dim"] != 4:
         raise EvalError(f"{artifact}: artifact emits {manifest['action']['dim']}-d actions; Meta-World takes 4")
     missing = [t for t in tasks if instruction_for(t) not in manifest["instructions"]]
     if missing:
-        raise EvalError(f"{artifact}: no instruction for tasks {missing} in the artifact's table "
-                        f"({sorted(manifest['instructions'])})")
+        raise EvalError(
+            f"{artifact}: no instruction for tasks {missing} in the artifact's table "
+            f"({sorted(manifest['instructions'])})"
+        )
     # An rgbd-sensor artifact (the RGB+Depth baseline) takes the simulator's depth per frame.
     with_depth = bool(manifest.get("tensors", {}).get("depth"))
-    runtime = runtime or str(Path(__file__).resolve().parents[2] / "target/release/monolift-run")
+    runtime = runtime or str(REPO / "target/release/monolift-run")
     if not os.access(runtime, os.X_OK):
         raise EvalError(f"{runtime}: monolift-run not built (cargo build --release -p monolift-runtime)")
     out.mkdir(parents=True, exist_ok=True)
@@ -158,14 +194,36 @@ def evaluate(artifact: Path, cfg, out: Path, episodes: int, tasks: list[str] | N
         for r in rows:  # an episode that failed to run is run again
             if r.get("artifact_sha256") == art_id and not r.get("error"):
                 done[(r["task"], r["episode"])] = r
-    todo = [(t, k, cfg.data_seed, str(artifact), runtime, cfg.data.camera, cfg.model.image_size,
-             cfg.data.max_episode_steps, instruction_for(t), k == 0, backend, with_depth)
-            for t in tasks for k in range(episodes) if (t, k) not in done]
+    todo = [
+        (
+            t,
+            k,
+            cfg.data_seed,
+            str(artifact),
+            runtime,
+            cfg.data.camera,
+            cfg.model.image_size,
+            cfg.data.max_episode_steps,
+            instruction_for(t),
+            k == 0,
+            backend,
+            with_depth,
+        )
+        for t in tasks
+        for k in range(episodes)
+        if (t, k) not in done
+    ]
     workers = workers or min(len(todo) or 1, os.cpu_count() or 1)
     strips = out / "strips"
     with mp.get_context("spawn").Pool(workers) as pool, open(log, "a") as f:
-        for r in tqdm(pool.imap_unordered(episode, todo), total=len(todo), desc="eval", unit="episode",
-                      file=sys.stderr, mininterval=1.0):
+        for r in tqdm(
+            pool.imap_unordered(episode, todo),
+            total=len(todo),
+            desc="eval",
+            unit="episode",
+            file=sys.stderr,
+            mininterval=1.0,
+        ):
             frames = r.pop("frames", None)
             r["artifact_sha256"] = art_id
             if frames:
@@ -174,16 +232,26 @@ def evaluate(artifact: Path, cfg, out: Path, episodes: int, tasks: list[str] | N
             f.flush()
             done[(r["task"], r["episode"])] = r
     results = summarise(done, tasks, episodes)
-    results.update({"artifact": str(artifact), "config": cfg.source, "config_sha256": cfg.sha256(),
-                    "episodes_per_task": episodes, "backend": backend,
-                    "seed": cfg.data_seed, "eval_seed_offset": EVAL_SEED_OFFSET})
+    results.update(
+        {
+            "artifact": str(artifact),
+            "config": cfg.source,
+            "config_sha256": cfg.sha256(),
+            "episodes_per_task": episodes,
+            "backend": backend,
+            "seed": cfg.data_seed,
+            "eval_seed_offset": EVAL_SEED_OFFSET,
+        }
+    )
     (out / "results.json").write_text(json.dumps(results, indent=2))
     (out / "results.md").write_text(markdown(results))
     plot(results, out / "success.png")
     errors = [r for r in done.values() if r.get("error")]
     if errors:
-        raise EvalError(f"{len(errors)} episode(s) failed to run (first: {errors[0]['task']} #{errors[0]['episode']}: "
-                        f"{errors[0]['error']}); finished episodes are in {log}")
+        raise EvalError(
+            f"{len(errors)} episode(s) failed to run (first: {errors[0]['task']} #{errors[0]['episode']}: "
+            f"{errors[0]['error']}); finished episodes are in {log}"
+        )
     return results
 
 
@@ -193,30 +261,48 @@ def summarise(done: dict, tasks: list[str], episodes: int) -> dict:
         rs = [done[(t, k)] for k in range(episodes) if (t, k) in done and not done[(t, k)].get("error")]
         k = sum(r["success"] for r in rs)
         lo, hi = wilson(k, len(rs))
-        per_task[t] = {"success": k, "episodes": len(rs), "rate": k / len(rs) if rs else 0.0, "ci95": [lo, hi],
-                       "difficulty": DIFFICULTY.get(t, "other")}
+        per_task[t] = {
+            "success": k,
+            "episodes": len(rs),
+            "rate": k / len(rs) if rs else 0.0,
+            "ci95": [lo, hi],
+            "difficulty": DIFFICULTY.get(t, "other"),
+        }
     groups = {}
     for level in ("easy", "medium", "hard", "other"):
         ts = [t for t in tasks if per_task[t]["difficulty"] == level]
         if ts:
             k = sum(per_task[t]["success"] for t in ts)
             n = sum(per_task[t]["episodes"] for t in ts)
-            groups[level] = {"tasks": len(ts), "rate": float(np.mean([per_task[t]["rate"] for t in ts])),
-                             "ci95": list(wilson(k, n)), "success": k, "episodes": n}
+            groups[level] = {
+                "tasks": len(ts),
+                "rate": float(np.mean([per_task[t]["rate"] for t in ts])),
+                "ci95": list(wilson(k, n)),
+                "success": k,
+                "episodes": n,
+            }
     k = sum(v["success"] for v in per_task.values())
     n = sum(v["episodes"] for v in per_task.values())
-    avg = {"rate": float(np.mean([v["rate"] for v in per_task.values()])), "ci95": list(wilson(k, n)),
-           "success": k, "episodes": n}
+    avg = {
+        "rate": float(np.mean([v["rate"] for v in per_task.values()])),
+        "ci95": list(wilson(k, n)),
+        "success": k,
+        "episodes": n,
+    }
     return {"per_task": per_task, "per_difficulty": groups, "average": avg}
 
 
 def markdown(r: dict) -> str:
     lines = ["| task | difficulty | success | 95% CI |", "| --- | --- | --- | --- |"]
     for t, v in r["per_task"].items():
-        lines.append(f"| {t} | {v['difficulty']} | {v['success']}/{v['episodes']} ({v['rate']:.0%}) | "
-                     f"{v['ci95'][0]:.0%}–{v['ci95'][1]:.0%} |")
+        lines.append(
+            f"| {t} | {v['difficulty']} | {v['success']}/{v['episodes']} ({v['rate']:.0%}) | "
+            f"{v['ci95'][0]:.0%}–{v['ci95'][1]:.0%} |"
+        )
     for level, v in r["per_difficulty"].items():
-        lines.append(f"| **{level}** ({v['tasks']} tasks) | | {v['rate']:.0%} | {v['ci95'][0]:.0%}–{v['ci95'][1]:.0%} |")
+        lines.append(
+            f"| **{level}** ({v['tasks']} tasks) | | {v['rate']:.0%} | {v['ci95'][0]:.0%}–{v['ci95'][1]:.0%} |"
+        )
     a = r["average"]
     lines.append(f"| **average** | | {a['rate']:.0%} | {a['ci95'][0]:.0%}–{a['ci95'][1]:.0%} |")
     return "\n".join(lines) + "\n"

@@ -120,8 +120,7 @@ def _check_writable(out_dir: Path) -> None:
         raise ExportError(f"{out_dir}: export directory is not writable")
 
 
-def export(cfg: Config, out_dir: str | Path, checkpoint: str | Path | None = None,
-           golden_batch: int = 2) -> dict:
+def export(cfg: Config, out_dir: str | Path, checkpoint: str | Path | None = None, golden_batch: int = 2) -> dict:
     """Write joint.onnx and golden.npz into ``out_dir``; returns a small report."""
     out_dir = Path(out_dir)
     _check_writable(out_dir)
@@ -132,7 +131,8 @@ def export(cfg: Config, out_dir: str | Path, checkpoint: str | Path | None = Non
         if ck_cfg.model != cfg.model or ck_cfg.loss.variant != cfg.loss.variant:
             raise ckpt_io.CheckpointError(
                 f"{checkpoint}: trained with model/variant of another config than {cfg.source} "
-                f"(checkpoint config sha {ck_cfg.sha256()[:12]})")
+                f"(checkpoint config sha {ck_cfg.sha256()[:12]})"
+            )
         cfg = ck_cfg
     torch.manual_seed(cfg.train.seed)
     model = MonoLift(cfg)
@@ -158,19 +158,31 @@ def export(cfg: Config, out_dir: str | Path, checkpoint: str | Path | None = Non
         instr = dict(zip(state["instructions"], state["instruction_embeddings"].numpy().tolist()))
         step = int(state["step"])
     else:  # fresh weights: identity normalisation, the usual [-1, 1] bounds, no table
-        stats = {"action_mean": [0.0] * a_dim, "action_std": [1.0] * a_dim,
-                 "action_low": [-1.0] * a_dim, "action_high": [1.0] * a_dim}
+        stats = {
+            "action_mean": [0.0] * a_dim,
+            "action_std": [1.0] * a_dim,
+            "action_low": [-1.0] * a_dim,
+            "action_high": [1.0] * a_dim,
+        }
         instr, step = {}, 0
 
     tmp = Path(tempfile.mkdtemp(prefix=".export-", dir=out_dir))
     try:
         onnx_path = tmp / "joint.onnx"
-        torch.onnx.export(joint, args, str(onnx_path), input_names=in_names, output_names=out_names,
-                          dynamic_axes=dyn, opset_version=OPSET, dynamo=False, do_constant_folding=True)
+        torch.onnx.export(
+            joint,
+            args,
+            str(onnx_path),
+            input_names=in_names,
+            output_names=out_names,
+            dynamic_axes=dyn,
+            opset_version=OPSET,
+            dynamo=False,
+            do_constant_folding=True,
+        )
         proto = onnx.load(str(onnx_path))
         if len(proto.functions):
-            raise ExportError(f"export produced {len(proto.functions)} model-local functions; "
-                              f"tract ignores them")
+            raise ExportError(f"export produced {len(proto.functions)} model-local functions; tract ignores them")
         meta = {
             names.META_FORMAT: str(names.FORMAT_VERSION),
             names.META_VARIANT: cfg.loss.variant,
@@ -208,12 +220,23 @@ def export(cfg: Config, out_dir: str | Path, checkpoint: str | Path | None = Non
         proto.producer_name = "monolift_train"
         onnx.checker.check_model(proto)
         onnx.save(proto, str(onnx_path))
-        np.savez(tmp / "golden.npz", **inputs, **dict(zip(out_names, torch_out)), **sensor_depth_samples(cfg, golden_batch, cfg.train.seed + 2))
+        np.savez(
+            tmp / "golden.npz",
+            **inputs,
+            **dict(zip(out_names, torch_out)),
+            **sensor_depth_samples(cfg, golden_batch, cfg.train.seed + 2),
+        )
         for name in ("joint.onnx", "golden.npz"):
             os.replace(tmp / name, out_dir / name)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     parts = parameter_breakdown(model)
-    return {"onnx": str(out_dir / "joint.onnx"), "golden": str(out_dir / "golden.npz"),
-            "inputs": in_names, "outputs": out_names, "deployed_student_params": parts["deployed_student"],
-            "teacher_only_params": parts["teacher_only"], "train_step": step}
+    return {
+        "onnx": str(out_dir / "joint.onnx"),
+        "golden": str(out_dir / "golden.npz"),
+        "inputs": in_names,
+        "outputs": out_names,
+        "deployed_student_params": parts["deployed_student"],
+        "teacher_only_params": parts["teacher_only"],
+        "train_step": step,
+    }

@@ -108,10 +108,10 @@ class _GroupNormReluMaxPool(torch.autograd.Function):
         return dx, dweight.to(weight.dtype), dbias.to(weight.dtype), None, None
 
 
-def group_norm_relu_max_pool(x: torch.Tensor, groups: int, weight: torch.Tensor, bias: torch.Tensor,
-                             eps: float) -> torch.Tensor:
+def group_norm_relu_max_pool(
+    x: torch.Tensor, groups: int, weight: torch.Tensor, bias: torch.Tensor, eps: float
+) -> torch.Tensor:
     """``max_pool2d(relu(group_norm(x)), 3, 2, 1)``; x [n, c, h, w] (fp32, fp64 or bf16),
     weight and bias [c]. Returns [n, c, h', w'] in float32 (float64 for float64 input), as
     autocast's fp32 GroupNorm would."""
     return _GroupNormReluMaxPool.apply(x, weight, bias, groups, eps)
-

@@ -53,7 +53,9 @@ def _hide_site(model, s: int):
 
         def restore():
             model.site_group[s] = old
+
         return restore
+
     return hide
 
 
@@ -64,12 +66,13 @@ def _hide_geoms(model, geoms: list[int]):
 
         def restore():
             model.geom_group[geoms] = old
+
         return restore
+
     return hide
 
 
-def goal_check(task: str, camera: str, size: int, task_seed: int = 0, variations: int = 8,
-               min_pixels: int = 1) -> dict:
+def goal_check(task: str, camera: str, size: int, task_seed: int = 0, variations: int = 8, min_pixels: int = 1) -> dict:
     """The verdict for one task (see the module docstring), with the evidence: the goals'
     spread, each carrier and its fewest changed pixels over the variations."""
     env, tasks = make_env(task, task_seed)
@@ -85,8 +88,14 @@ def goal_check(task: str, camera: str, size: int, task_seed: int = 0, variations
             body_pos.append(data.xpos.copy())
         goals, site_pos, body_pos = np.array(goals), np.array(site_pos), np.array(body_pos)
         spread = float(max(np.linalg.norm(a - b) for a in goals for b in goals))
-        out = {"task": task, "camera": camera, "size": size, "variations": variations,
-               "goal_spread_m": round(spread, 4), "carriers": {}}
+        out = {
+            "task": task,
+            "camera": camera,
+            "size": size,
+            "variations": variations,
+            "goal_spread_m": round(spread, 4),
+            "carriers": {},
+        }
         if spread < MOVES_M:
             out["verdict"] = "fixed"
             return out

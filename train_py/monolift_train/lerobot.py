@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .data import DatasetError, Episode, write_dataset
+from .dataset import DatasetError, Episode, write_dataset
 
 VERSIONS = ("v2.1", "v3.0")
 # LeRobot's defaults for depth quantisation (configs/video.py), used when a feature's info
@@ -129,8 +129,10 @@ def open_lerobot(root: str | Path) -> LeRobotSet:
     info = _read_json(info_path)
     version = str(info.get("codebase_version", ""))
     if version not in VERSIONS:
-        raise LeRobotError(f"{info_path}: codebase_version {version!r} is not one this importer reads "
-                           f"({', '.join(VERSIONS)}); LeRobot's own converter moves older datasets to v3.0")
+        raise LeRobotError(
+            f"{info_path}: codebase_version {version!r} is not one this importer reads "
+            f"({', '.join(VERSIONS)}); LeRobot's own converter moves older datasets to v3.0"
+        )
     for key in ("fps", "features", "data_path"):
         if key not in info:
             raise LeRobotError(f"{info_path}: no {key!r}")
@@ -139,8 +141,9 @@ def open_lerobot(root: str | Path) -> LeRobotSet:
     if version == "v3.0":
         files = sorted((root / "meta/episodes").glob("chunk-*/file-*.parquet"))
         if not files:
-            raise LeRobotError(f"{root / 'meta/episodes'}: no chunk-*/file-*.parquet (a v3.0 dataset lists its "
-                               f"episodes there)")
+            raise LeRobotError(
+                f"{root / 'meta/episodes'}: no chunk-*/file-*.parquet (a v3.0 dataset lists its episodes there)"
+            )
         for f in files:
             table = _read_parquet(f)
             for row in table.to_pylist():
@@ -180,24 +183,29 @@ def parse_episodes(spec: str | None, ds: LeRobotSet) -> list[int]:
         out.extend(range(a, b + 1))
     missing = [e for e in out if e not in ds.episodes]
     if missing:
-        raise LeRobotError(f"{ds.root}: episode {missing[0]} out of range: the dataset has "
-                           f"{len(ds.episodes)} episodes ({min(ds.episodes)}-{max(ds.episodes)})")
+        raise LeRobotError(
+            f"{ds.root}: episode {missing[0]} out of range: the dataset has "
+            f"{len(ds.episodes)} episodes ({min(ds.episodes)}-{max(ds.episodes)})"
+        )
     return out
 
 
 def choose_vector_key(ds: LeRobotSet, want: str | None, kind: str) -> str | None:
     """The action key ('action' by default) or the state key ('observation.state' by
     default; none if the dataset has no state); ``want`` names it when several fit."""
-    vectors = [k for k, f in ds.features.items()
-               if f.get("dtype") in ("float32", "float64") and len(f.get("shape", [])) == 1]
+    vectors = [
+        k for k, f in ds.features.items() if f.get("dtype") in ("float32", "float64") and len(f.get("shape", [])) == 1
+    ]
     if want:
         if want == "none" and kind == "state":
             return None
         if want not in ds.features:
             raise LeRobotError(f"{ds.root / 'meta/info.json'}: no feature {want!r} (vector features: {vectors})")
         if want not in vectors:
-            raise LeRobotError(f"{ds.root / 'meta/info.json'}: {want!r} is not a float vector "
-                               f"({ds.features[want].get('dtype')} {ds.features[want].get('shape')})")
+            raise LeRobotError(
+                f"{ds.root / 'meta/info.json'}: {want!r} is not a float vector "
+                f"({ds.features[want].get('dtype')} {ds.features[want].get('shape')})"
+            )
         return want
     default = "action" if kind == "action" else "observation.state"
     if default in vectors:
@@ -208,8 +216,10 @@ def choose_vector_key(ds: LeRobotSet, want: str | None, kind: str) -> str | None
     if kind == "state" and not fits:
         return None
     flag = "--action-key" if kind == "action" else "--state-key"
-    raise LeRobotError(f"{ds.root / 'meta/info.json'}: {'several' if fits else 'no'} {kind} features fit "
-                       f"({fits or vectors}); choose one with {flag}")
+    raise LeRobotError(
+        f"{ds.root / 'meta/info.json'}: {'several' if fits else 'no'} {kind} features fit "
+        f"({fits or vectors}); choose one with {flag}"
+    )
 
 
 def frame_size(feature: dict) -> tuple[int, int] | None:
@@ -272,8 +282,11 @@ def _video_path(ds: LeRobotSet, ep: LeRobotEpisode, key: str) -> tuple[Path, flo
     if ds.version == "v3.0":
         col = f"videos/{key}/"
         try:
-            rel = tmpl.format(video_key=key, chunk_index=int(ep.meta[col + "chunk_index"]),
-                              file_index=int(ep.meta[col + "file_index"]))
+            rel = tmpl.format(
+                video_key=key,
+                chunk_index=int(ep.meta[col + "chunk_index"]),
+                file_index=int(ep.meta[col + "file_index"]),
+            )
             start = float(ep.meta[col + "from_timestamp"])
             end = float(ep.meta[col + "to_timestamp"])
         except KeyError as e:
@@ -283,8 +296,14 @@ def _video_path(ds: LeRobotSet, ep: LeRobotEpisode, key: str) -> tuple[Path, flo
     return ds.root / tmpl.format(episode_chunk=chunk, video_key=key, episode_index=ep.index), 0.0, None
 
 
-def decode_video(path: Path, times: np.ndarray, fps: float, depth_info: dict | None = None,
-                 size: int | None = None, end: float | None = None) -> np.ndarray:
+def decode_video(
+    path: Path,
+    times: np.ndarray,
+    fps: float,
+    depth_info: dict | None = None,
+    size: int | None = None,
+    end: float | None = None,
+) -> np.ndarray:
     """The frames of ``path`` nearest to each of ``times`` (seconds, in the file's clock),
     each within half a frame period: (T, h, w, 3) uint8, or for a depth video (T, h, w)
     float32 metres. Frames at or after ``end`` (the segment's end) are never used.
@@ -308,8 +327,10 @@ def decode_video(path: Path, times: np.ndarray, fps: float, depth_info: dict | N
             raise LeRobotError(f"{path}: no video stream")
         stream = container.streams.video[0]
         if depth_info is not None and stream.format is not None and stream.format.name not in DEPTH_PIX_FMTS:
-            raise LeRobotError(f"{path}: depth video in pixel format {stream.format.name!r}; this importer reads "
-                               f"LeRobot's 12-bit depth ({', '.join(DEPTH_PIX_FMTS)})")
+            raise LeRobotError(
+                f"{path}: depth video in pixel format {stream.format.name!r}; this importer reads "
+                f"LeRobot's 12-bit depth ({', '.join(DEPTH_PIX_FMTS)})"
+            )
         if lo > 0 and stream.time_base:
             container.seek(int(max(lo - 1.0, 0) / stream.time_base), stream=stream, backward=True, any_frame=False)
         try:
@@ -334,10 +355,14 @@ def decode_video(path: Path, times: np.ndarray, fps: float, depth_info: dict | N
     if len(bad):
         i = int(bad[0])
         if times[i] > ft[-1] + tol:
-            raise LeRobotError(f"{path}: the video is shorter than its rows: row {i} wants {times[i]:.3f} s, the "
-                               f"last frame is at {ft[-1]:.3f} s ({len(bad)} rows past it)")
-        raise LeRobotError(f"{path}: mismatched timestamps: row {i} wants {times[i]:.3f} s, the nearest frame is "
-                           f"at {ft[idx[i]]:.3f} s (more than half a frame, {tol:.3f} s, away)")
+            raise LeRobotError(
+                f"{path}: the video is shorter than its rows: row {i} wants {times[i]:.3f} s, the "
+                f"last frame is at {ft[-1]:.3f} s ({len(bad)} rows past it)"
+            )
+        raise LeRobotError(
+            f"{path}: mismatched timestamps: row {i} wants {times[i]:.3f} s, the nearest frame is "
+            f"at {ft[idx[i]]:.3f} s (more than half a frame, {tol:.3f} s, away)"
+        )
     return np.stack([got_f[j] for j in idx])
 
 
@@ -420,25 +445,38 @@ class ImportReport:
     stats: str
 
 
-def import_lerobot(root: str | Path, out: str | Path, camera: str, *, episodes: str | None = None,
-                   size: int | None = None, action_key: str | None = None, state_key: str | None = None,
-                   depth_key: str | None = None, stats_from_file: bool = False,
-                   progress=None) -> ImportReport:
+def import_lerobot(
+    root: str | Path,
+    out: str | Path,
+    camera: str,
+    *,
+    episodes: str | None = None,
+    size: int | None = None,
+    action_key: str | None = None,
+    state_key: str | None = None,
+    depth_key: str | None = None,
+    stats_from_file: bool = False,
+    progress=None,
+) -> ImportReport:
     """Convert (some episodes of) a LeRobot dataset into one MonoLift HDF5 file."""
     ds = open_lerobot(root)
     info_path = ds.root / "meta/info.json"
     rgb_keys, depth_keys = ds.keys("rgb"), ds.keys("depth")
     if camera not in ds.features or camera not in rgb_keys:
-        raise LeRobotError(f"{info_path}: no camera {camera!r}; the cameras are {rgb_keys}"
-                           + (f" (depth: {depth_keys})" if depth_keys else ""))
+        raise LeRobotError(
+            f"{info_path}: no camera {camera!r}; the cameras are {rgb_keys}"
+            + (f" (depth: {depth_keys})" if depth_keys else "")
+        )
     if depth_key == "none":
         depth_key = None
     elif depth_key is None:  # the depth video of this camera: named after it (front -> front_depth)
         mine = [k for k in depth_keys if k.startswith(camera)]
         depth_key = mine[0] if len(mine) == 1 else None
         if len(mine) > 1:
-            raise LeRobotError(f"{info_path}: several depth videos for {camera!r}: {mine}; choose one with "
-                               f"--depth-key (or --depth-key none)")
+            raise LeRobotError(
+                f"{info_path}: several depth videos for {camera!r}: {mine}; choose one with "
+                f"--depth-key (or --depth-key none)"
+            )
     elif depth_key not in depth_keys:
         raise LeRobotError(f"{info_path}: no depth video {depth_key!r}; the depth videos are {depth_keys}")
     akey = choose_vector_key(ds, action_key, "action")
@@ -449,11 +487,15 @@ def import_lerobot(root: str | Path, out: str | Path, camera: str, *, episodes: 
     feat = ds.features[camera]
     hw = frame_size(feat)
     if size is None and hw is not None and hw[0] != hw[1]:
-        raise LeRobotError(f"{info_path}: {camera!r} frames are {hw[0]}x{hw[1]}; MonoLift trains on square "
-                           f"frames: give --size S to resize them to S x S")
+        raise LeRobotError(
+            f"{info_path}: {camera!r} frames are {hw[0]}x{hw[1]}; MonoLift trains on square "
+            f"frames: give --size S to resize them to S x S"
+        )
     if depth_key and size is None and frame_size(ds.features[depth_key]) != hw:
-        raise LeRobotError(f"{info_path}: {depth_key!r} is {frame_size(ds.features[depth_key])} but {camera!r} is "
-                           f"{hw}; give --size to resize both")
+        raise LeRobotError(
+            f"{info_path}: {depth_key!r} is {frame_size(ds.features[depth_key])} but {camera!r} is "
+            f"{hw}; give --size to resize both"
+        )
     rows_cache = _Rows()
     eps: list[Episode] = []
     columns = [akey, "timestamp", "frame_index", "episode_index", "task_index"] + ([skey] if skey else [])
@@ -476,8 +518,9 @@ def import_lerobot(root: str | Path, out: str | Path, camera: str, *, episodes: 
         depth = None
         if depth_key:
             vpath, start, end = _video_path(ds, ep, depth_key)
-            depth = decode_video(vpath, start + ts, ds.fps, depth_params(ds.features[depth_key]),
-                                 size or rgb.shape[1], end)
+            depth = decode_video(
+                vpath, start + ts, ds.fps, depth_params(ds.features[depth_key]), size or rgb.shape[1], end
+            )
         task_idx = rows.column("task_index")[0].as_py()
         if task_idx not in ds.tasks:
             raise LeRobotError(f"{where}: task_index {task_idx} is not in the task table ({sorted(ds.tasks)})")
@@ -502,24 +545,60 @@ def import_lerobot(root: str | Path, out: str | Path, camera: str, *, episodes: 
         if any(len(x) != dim for x in (*stats, low, high)):
             raise LeRobotError(f"{ds.root / 'meta/stats.json'}: {akey!r} statistics are not {dim}-D")
         stats_src = "meta/stats.json"
-    attrs = {"source": "lerobot", "dataset": ds.name, "codebase_version": ds.version, "fps": ds.fps,
-             "camera_key": camera, "action_key": akey, "state_key": skey or "", "depth_key": depth_key or "",
-             "stats": stats_src}
+    attrs = {
+        "source": "lerobot",
+        "dataset": ds.name,
+        "codebase_version": ds.version,
+        "fps": ds.fps,
+        "camera_key": camera,
+        "action_key": akey,
+        "state_key": skey or "",
+        "depth_key": depth_key or "",
+        "stats": stats_src,
+    }
     cam = camera_name(camera)
     write_dataset(out, eps, cam, env="lerobot", action_low=low, action_high=high, stats=stats, source=attrs)
-    return ImportReport(Path(out), len(eps), int(sum(len(x.actions) for x in eps)), camera, cam, depth_key, akey,
-                        dim, skey, tuple(eps[0].rgb.shape[1:3]), sorted({x.instruction for x in eps}), ds.version,
-                        ds.fps, ds.name, stats_src)
+    return ImportReport(
+        Path(out),
+        len(eps),
+        int(sum(len(x.actions) for x in eps)),
+        camera,
+        cam,
+        depth_key,
+        akey,
+        dim,
+        skey,
+        tuple(eps[0].rgb.shape[1:3]),
+        sorted({x.instruction for x in eps}),
+        ds.version,
+        ds.fps,
+        ds.name,
+        stats_src,
+    )
 
 
 def config_snippet(r: ImportReport) -> str:
     """The config lines that train on the imported file."""
     side = r.image_size[0]
-    depth = ('depth_source = "sim"  # the depth video of the dataset' if r.depth_key
-             else 'depth_source = "depth-anything-v2:DIR"  # no depth in the dataset: local estimator weights')
-    return "\n".join([
-        "[data]", "origin = \"file\"", f"path = \"{r.out}\"", f"camera = \"{r.camera}\"", depth, "",
-        "[model]", f"image_size = {side}" + ("" if r.image_size[0] == r.image_size[1] else "  # frames are not square: re-import with --size"),
-        f"action_dim = {r.action_dim}", "",
-        "[control]", f"rate_hz = {r.fps:g}",
-    ])
+    depth = (
+        'depth_source = "sim"  # the depth video of the dataset'
+        if r.depth_key
+        else 'depth_source = "depth-anything-v2:DIR"  # no depth in the dataset: local estimator weights'
+    )
+    return "\n".join(
+        [
+            "[data]",
+            'origin = "file"',
+            f'path = "{r.out}"',
+            f'camera = "{r.camera}"',
+            depth,
+            "",
+            "[model]",
+            f"image_size = {side}"
+            + ("" if r.image_size[0] == r.image_size[1] else "  # frames are not square: re-import with --size"),
+            f"action_dim = {r.action_dim}",
+            "",
+            "[control]",
+            f"rate_hz = {r.fps:g}",
+        ]
+    )

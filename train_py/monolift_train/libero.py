@@ -1,4 +1,4 @@
-"""LIBERO files: the same robomimic layout, read by ``data.read_dataset``; this module
+"""LIBERO files: the same robomimic layout, read by ``dataset.read_dataset``; this module
 imports them into a MonoLift dataset.
 
 LIBERO-90 schema (one file per task): ``data.attrs`` holds ``problem_info`` (JSON with the
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .data import Episode, read_dataset, write_dataset
+from .dataset import Episode, read_dataset, write_dataset
 
 SCENES = ("LIVING_ROOM_SCENE5", "LIVING_ROOM_SCENE6")
 

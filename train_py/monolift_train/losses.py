@@ -65,8 +65,9 @@ def actor_loss(path: dict, target: torch.Tensor) -> torch.Tensor:
     return gaussian_nll(path["mean"], path["std"], target)
 
 
-def spatial_distillation(f_student: torch.Tensor, f_teacher: torch.Tensor, history: int,
-                         norm: str = "none") -> torch.Tensor:
+def spatial_distillation(
+    f_student: torch.Tensor, f_teacher: torch.Tensor, history: int, norm: str = "none"
+) -> torch.Tensor:
     """Eq. 2, L_SD = 1/H Σ_t ‖F_spa,t^S − F_spa,t^T‖².
 
     f_student, f_teacher: [B*H, N, D] frame-major spatial tokens. F_spa,t is a set of N
@@ -125,12 +126,23 @@ def action_distillation(mean_t, std_t, mean_s, std_s) -> torch.Tensor:
 def term_weights(lc: LossConfig, k) -> dict:
     """Each loss term's weight in the total at distillation scale ``k`` (the one place the
     total's weighting lives: :func:`monolift_loss` and the gradient-norm log use it)."""
-    return {"actor_student": 1.0, "actor_teacher": 1.0, "spatial": k * lc.lambda_spatial,
-            "temporal": k * lc.lambda_temporal, "action": k * lc.lambda_action}
+    return {
+        "actor_student": 1.0,
+        "actor_teacher": 1.0,
+        "spatial": k * lc.lambda_spatial,
+        "temporal": k * lc.lambda_temporal,
+        "action": k * lc.lambda_action,
+    }
 
 
-def monolift_loss(out: dict, target: torch.Tensor, lc: LossConfig, history: int, step: int | None = None,
-                  scale: float | torch.Tensor | None = None):
+def monolift_loss(
+    out: dict,
+    target: torch.Tensor,
+    lc: LossConfig,
+    history: int,
+    step: int | None = None,
+    scale: float | torch.Tensor | None = None,
+):
     """Total loss for the configured variant at training step ``step``.
 
     out: MonoLift.forward's dict ({"student": ..., "teacher": ...}); target [B, A].

@@ -25,7 +25,6 @@ from torch import nn
 from .config import Config, ModelConfig
 from .fused import group_norm_relu_max_pool
 
-
 # --------------------------------------------------------------------------------------
 # Encoder: ResNet-18-style, GroupNorm, trained from scratch
 # --------------------------------------------------------------------------------------
@@ -49,8 +48,7 @@ class GroupNorm(nn.GroupNorm):
         return group_norm_edge(x, self.num_groups, self.weight, self.bias, self.eps)
 
 
-def group_norm_edge(x: torch.Tensor, groups: int, weight: torch.Tensor, bias: torch.Tensor,
-                    eps: float) -> torch.Tensor:
+def group_norm_edge(x: torch.Tensor, groups: int, weight: torch.Tensor, bias: torch.Tensor, eps: float) -> torch.Tensor:
     """``F.group_norm`` as the export writes it (see :class:`GroupNorm`)."""
     n, c, h, w = x.shape
     g = x.reshape(n, groups, -1)  # (n, G, c/G*h*w)
@@ -75,9 +73,7 @@ class BasicBlock(nn.Module):
         self.norm2 = GroupNorm(groups, c_out)
         self.shortcut = None
         if stride != 1 or c_in != c_out:
-            self.shortcut = nn.Sequential(
-                nn.Conv2d(c_in, c_out, 1, stride, bias=False), GroupNorm(groups, c_out)
-            )
+            self.shortcut = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), GroupNorm(groups, c_out))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = F.relu(self.norm1(self.conv1(x)))
@@ -451,8 +447,15 @@ def parameter_breakdown(model: MonoLift) -> dict[str, int]:
         **{f"encoder.stage{i + 1}": count(s) for i, s in enumerate(enc.stages)},
         "encoder.proj": count(enc.proj),
         "decoder.embeddings": count(model.decoder.lang_proj)
-        + sum(p.numel() for p in (model.decoder.action_tokens, model.decoder.seq_pos,
-                                  model.decoder.frame_pos, model.decoder.patch_pos)),
+        + sum(
+            p.numel()
+            for p in (
+                model.decoder.action_tokens,
+                model.decoder.seq_pos,
+                model.decoder.frame_pos,
+                model.decoder.patch_pos,
+            )
+        ),
         **{f"decoder.block{i + 1}": count(b) for i, b in enumerate(model.decoder.blocks)},
         "decoder.norm": count(model.decoder.norm),
         "head": count(model.head),

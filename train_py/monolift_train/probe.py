@@ -27,11 +27,11 @@ import torch
 from . import checkpoint as ckpt_io
 from . import names
 from .config import from_dict
-from .data import DatasetError, read_dataset
+from .dataset import DatasetError, read_dataset
 from .model import MonoLift
 
 TARGETS = ("ee_z", "obj_x", "obj_y", "obj_z")
-ALPHAS = tuple(10.0 ** k for k in range(-1, 6))
+ALPHAS = tuple(10.0**k for k in range(-1, 6))
 
 
 def _targets(path: Path, demo_names: list[str]) -> np.ndarray:
@@ -43,10 +43,12 @@ def _targets(path: Path, demo_names: list[str]) -> np.ndarray:
             obs = data[key][names.DS_OBS]
             missing = [k for k in (names.DS_PROPRIO, names.DS_OBJECT_POS) if k not in obs]
             if missing:
-                raise DatasetError(f"{path}: {names.DS_DATA}/{key}/{names.DS_OBS} has no "
-                                   f"{' or '.join(missing)}; the probe reads the end-effector height from "
-                                   f"{names.DS_PROPRIO} and the object position from {names.DS_OBJECT_POS} "
-                                   f"(collect the held-out demonstrations again: collection records both)")
+                raise DatasetError(
+                    f"{path}: {names.DS_DATA}/{key}/{names.DS_OBS} has no "
+                    f"{' or '.join(missing)}; the probe reads the end-effector height from "
+                    f"{names.DS_PROPRIO} and the object position from {names.DS_OBJECT_POS} "
+                    f"(collect the held-out demonstrations again: collection records both)"
+                )
             p, o = obs[names.DS_PROPRIO][()], obs[names.DS_OBJECT_POS][()]
             rows.append(np.concatenate([p[:, 2:3], o[:, :3]], axis=1))
     return np.concatenate(rows).astype(np.float64)
@@ -62,16 +64,19 @@ def _r2(fit_x, fit_y, test_x, test_y) -> tuple[list[float], float]:
     return [float(r2_score(test_y[:, j], pred[:, j])) for j in range(test_y.shape[1])], float(model.alpha_)
 
 
-def probe(checkpoint: str | Path, data: str | Path, max_frames: int = 4000, batch_size: int = 128,
-          seed: int = 0) -> dict:
+def probe(
+    checkpoint: str | Path, data: str | Path, max_frames: int = 4000, batch_size: int = 128, seed: int = 0
+) -> dict:
     """{"frames_fit", "frames_test", "r2": {tokens: {target: R^2}}, "alpha": {tokens: alpha}}."""
     state = ckpt_io.load(checkpoint)
     cfg = from_dict(state["config"], str(checkpoint))
     teacher = cfg.loss.has_teacher
     demos = read_dataset(data, cfg.data.camera, cfg.data.tasks or None, need_heatmap=teacher)
     if demos.image_size != (cfg.model.image_size, cfg.model.image_size):
-        raise DatasetError(f"{data}: frames are {demos.image_size[0]}x{demos.image_size[1]}, the checkpoint "
-                           f"{checkpoint} was trained on {cfg.model.image_size}x{cfg.model.image_size}")
+        raise DatasetError(
+            f"{data}: frames are {demos.image_size[0]}x{demos.image_size[1]}, the checkpoint "
+            f"{checkpoint} was trained on {cfg.model.image_size}x{cfg.model.image_size}"
+        )
     y_all = _targets(Path(data), demos.demo_names)
     demo_of = np.repeat(np.arange(len(demos.demo_names)), np.diff(demos.offsets))
     if len(demos.demo_names) < 2:
@@ -89,7 +94,7 @@ def probe(checkpoint: str | Path, data: str | Path, max_frames: int = 4000, batc
     grid = cfg.model.image_size // cfg.model.stride
     with torch.no_grad():
         for lo in range(0, len(frames), batch_size):
-            idx = frames[lo:lo + batch_size]
+            idx = frames[lo : lo + batch_size]
             rgb = torch.from_numpy(demos.rgb[idx][:, None])  # (B, 1, h, w, 3)
             f_rgb = model.encoder(rgb)  # (B, N, D)
             feats["rgb"].append(f_rgb.flatten(1).numpy())
@@ -101,9 +106,17 @@ def probe(checkpoint: str | Path, data: str | Path, max_frames: int = 4000, batc
                 feats["fused"].append(model.fusion(f_rgb, f_dep).flatten(1).numpy())
     fit = demo_of[frames] % 2 == 0
     y = y_all[frames]
-    out = {"checkpoint": str(checkpoint), "data": str(data), "step": int(state["step"]),
-           "variant": cfg.loss.variant, "frames_fit": int(fit.sum()), "frames_test": int((~fit).sum()),
-           "targets": list(TARGETS), "r2": {}, "alpha": {}}
+    out = {
+        "checkpoint": str(checkpoint),
+        "data": str(data),
+        "step": int(state["step"]),
+        "variant": cfg.loss.variant,
+        "frames_fit": int(fit.sum()),
+        "frames_test": int((~fit).sum()),
+        "targets": list(TARGETS),
+        "r2": {},
+        "alpha": {},
+    }
     for kind, parts in feats.items():
         x = np.concatenate(parts).astype(np.float64)
         r2, alpha = _r2(x[fit], y[fit], x[~fit], y[~fit])

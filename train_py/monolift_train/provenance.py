@@ -14,7 +14,8 @@ import hashlib
 import subprocess
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[2]
+from .paths import REPO
+
 OUTPUT_DIRS = ("results/", "logs/")
 
 
@@ -30,12 +31,12 @@ def git_state(repo: Path = REPO) -> dict:
     """``{"commit", "clean", "dirty"}``; commit ``"unknown"`` (and clean false) outside git."""
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True)
-        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=all"], cwd=repo,
-                                capture_output=True, text=True)
+        status = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=all"], cwd=repo, capture_output=True, text=True
+        )
     except OSError:
         return {"commit": "unknown", "clean": False, "dirty": ["<git not found>"]}
     if head.returncode or status.returncode:
         return {"commit": "unknown", "clean": False, "dirty": ["<not a git checkout>"]}
-    dirty = [line[3:] for line in status.stdout.splitlines()
-             if line[3:] and not line[3:].startswith(OUTPUT_DIRS)]
+    dirty = [line[3:] for line in status.stdout.splitlines() if line[3:] and not line[3:].startswith(OUTPUT_DIRS)]
     return {"commit": head.stdout.strip(), "clean": not dirty, "dirty": dirty}

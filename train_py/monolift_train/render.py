@@ -49,9 +49,11 @@ class RenderError(RuntimeError):
 
 def _gl_help(e: Exception) -> str:
     gl = os.environ.get("MUJOCO_GL", "<unset>")
-    return (f"no working MuJoCo GL backend (MUJOCO_GL={gl}): {e}. Set MUJOCO_GL=egl (GPU or Mesa "
-            f"EGL: apt-get install libegl1 libgles2) or MUJOCO_GL=osmesa (software: apt-get install "
-            f"libosmesa6)")
+    return (
+        f"no working MuJoCo GL backend (MUJOCO_GL={gl}): {e}. Set MUJOCO_GL=egl (GPU or Mesa "
+        f"EGL: apt-get install libegl1 libgles2) or MUJOCO_GL=osmesa (software: apt-get install "
+        f"libosmesa6)"
+    )
 
 
 def instruction_for(task: str) -> str:
@@ -98,6 +100,20 @@ def make_env(task: str, task_seed: int):
     mt = _metaworld().MT1(task, seed=task_seed)
     env = mt.train_classes[task]()
     return env, mt.train_tasks
+
+
+_SCENES: dict = {}
+
+
+def cached_scene(task: str, task_seed: int, camera: str, size: int):
+    """(env, task variations, :class:`Camera`) for a task, task seed, camera and size, made
+    once per process: collection and evaluation workers reuse them across attempts (a MuJoCo
+    renderer is slow to build)."""
+    key = (task, task_seed, camera, size)
+    if key not in _SCENES:
+        env, variations = make_env(task, task_seed)
+        _SCENES[key] = (env, variations, Camera(env, camera, size))
+    return _SCENES[key]
 
 
 class Camera:

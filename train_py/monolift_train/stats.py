@@ -51,7 +51,7 @@ def bootstrap_paired(a, b, reps: int = 10000, seed: int = 0, level: float = 0.95
         si = rng.integers(0, s, size=(n, s))
         ei = rng.integers(0, e, size=(n, s, t, e))
         d = diff[si[:, :, None, None], np.arange(t)[None, None, :, None], ei]  # [n, s, t, e]
-        out[i:i + n] = d.mean(axis=(1, 2, 3))
+        out[i : i + n] = d.mean(axis=(1, 2, 3))
     lo, hi = np.quantile(out, [(1 - level) / 2, (1 + level) / 2])
     return float(lo), float(hi)
 
@@ -72,5 +72,11 @@ def compare(a, b, reps: int = 10000, seed: int = 0) -> dict:
     per_seed = (a.mean(axis=(1, 2)) - b.mean(axis=(1, 2))).tolist()
     m, lo, hi = t_interval(per_seed)
     blo, bhi = bootstrap_paired(a, b, reps, seed)
-    return {"seeds": a.shape[0], "per_seed": per_seed, "mean": m, "t95": [lo, hi], "bootstrap95": [blo, bhi],
-            "mcnemar": mcnemar_exact(a, b)}
+    return {
+        "seeds": a.shape[0],
+        "per_seed": per_seed,
+        "mean": m,
+        "t95": [lo, hi],
+        "bootstrap95": [blo, bhi],
+        "mcnemar": mcnemar_exact(a, b),
+    }

@@ -32,6 +32,11 @@ a seeds-then-episodes bootstrap and an exact McNemar test: :mod:`.stats`),
 ``OUT/study.png``, and one appended row per study in ``results/log.jsonl``
 (``MONOLIFT_RESULTS_LOG`` overrides; command, config hash, commits, each run's checkpoint
 and artifact sha256, summary).
+
+Why one file of ~700 lines: a pre-registered study runs from a frozen commit, and
+``scripts/study_units.py`` calls that commit's ``build_and_evaluate``, ``summarise``,
+``paired``, ``decide``, ``markdown`` and ``plot`` by these names here; the statistics
+themselves live in :mod:`.stats`.
 """
 
 from __future__ import annotations
@@ -48,9 +53,8 @@ import numpy as np
 from . import config as config_mod
 from . import stats
 from .evaluate import evaluate, wilson
+from .paths import REPO
 from .provenance import git_state, sha256_file
-
-REPO = Path(__file__).resolve().parents[2]
 
 JOINT = ["loss.spatial=false", "loss.temporal=false", "loss.action=false"]
 STUDIES: dict[str, list[tuple[str, list[str]]]] = {
@@ -88,11 +92,19 @@ STUDIES: dict[str, list[tuple[str, list[str]]]] = {
     ],
 }
 DEPTH_VARIANTS = ("vits", "vitb", "vitl")
-LABELS = {"trikd": "MonoLift (TriKD)", "wo-spatial": "w/o spatial", "wo-temporal": "w/o temporal",
-          "wo-action": "w/o action", "rgb-only": "w/o TriKD (RGB-only)",
-          "rt1": "RT-1 head", "rt1-trikd": "RT-1 head + spatial + temporal",
-          "rgbd": "RGB+Depth (depth at inference)", "joint": "joint, no distillation", "depth-sim": "simulator depth",
-          **{f"depth-{v}": f"Depth Anything V2 {v}" for v in DEPTH_VARIANTS}}
+LABELS = {
+    "trikd": "MonoLift (TriKD)",
+    "wo-spatial": "w/o spatial",
+    "wo-temporal": "w/o temporal",
+    "wo-action": "w/o action",
+    "rgb-only": "w/o TriKD (RGB-only)",
+    "rt1": "RT-1 head",
+    "rt1-trikd": "RT-1 head + spatial + temporal",
+    "rgbd": "RGB+Depth (depth at inference)",
+    "joint": "joint, no distillation",
+    "depth-sim": "simulator depth",
+    **{f"depth-{v}": f"Depth Anything V2 {v}" for v in DEPTH_VARIANTS},
+}
 
 
 class StudyError(RuntimeError):
@@ -115,8 +127,9 @@ def depth_quality_table(depth_weights: Path | None) -> tuple[list[tuple[str, lis
         if d is not None and (d / "config.json").is_file():
             table.append((f"depth-{v}", [f"data.depth_source=depth-anything-v2:{d.resolve()}"]))
         else:
-            skipped[f"depth-{v}"] = (f"no local weights at {d}" if d is not None else
-                                     "no --depth-weights DIR given") + " (weights are never downloaded)"
+            skipped[f"depth-{v}"] = (
+                f"no local weights at {d}" if d is not None else "no --depth-weights DIR given"
+            ) + " (weights are never downloaded)"
     return table, skipped
 
 
@@ -133,8 +146,10 @@ def _lock_protocol(out: Path, protocol: dict) -> None:
                     pass
         if old != new:
             diff = "; ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in config_mod.changed_keys(old, new))
-            raise StudyError(f"{path}: this study was started with another protocol (changed: {diff}); "
-                             f"give another --out for a new study")
+            raise StudyError(
+                f"{path}: this study was started with another protocol (changed: {diff}); "
+                f"give another --out for a new study"
+            )
         return
     path.write_text(json.dumps(protocol, indent=2, sort_keys=True))
 
@@ -152,8 +167,16 @@ def _outcomes(eval_dir: Path, art_id: str, tasks: list[str], episodes: int) -> l
     return [[got[(t, k)] for k in range(episodes)] for t in tasks]
 
 
-def build_and_evaluate(config_path, d: Path, all_sets: list[str], eval_cfg, episodes: int, compiler: str,
-                       runtime: str | None, workers: int | None) -> dict:
+def build_and_evaluate(
+    config_path,
+    d: Path,
+    all_sets: list[str],
+    eval_cfg,
+    episodes: int,
+    compiler: str,
+    runtime: str | None,
+    workers: int | None,
+) -> dict:
     """One (variant, seed): ``monolift-compile build`` into ``d`` (resumes), then the closed
     loop on its artifact with ``eval_cfg`` (the same episodes for every run). Returns the
     run's record: rates, per-episode outcomes, provenance and hashes."""
@@ -168,15 +191,19 @@ def build_and_evaluate(config_path, d: Path, all_sets: list[str], eval_cfg, epis
     art_id = manifest.get("manifest_sha256") or sha256_file(d / "artifact/manifest.json")
     prov_path = d / "run/provenance.json"
     segments = json.loads(prov_path.read_text())["segments"] if prov_path.exists() else []
-    return {"sets": all_sets, "average": res["average"],
-            "per_task": {t: x["rate"] for t, x in res["per_task"].items()},
-            "successes": {t: [x["success"], x["episodes"]] for t, x in res["per_task"].items()},
-            "outcomes": _outcomes(d / "eval", art_id, list(res["per_task"]), episodes),
-            "provenance": segments,
-            # no record: trained before runs recorded their commit
-            "commit": segments[0]["commit"] if len(segments) == 1 else ("mixed" if segments else "unknown"),
-            "clean": bool(segments) and all(x["clean"] for x in segments) and len(segments) == 1,
-            "checkpoint_sha256": sha256_file(d / "run/last.pt"), "artifact_sha256": art_id}
+    return {
+        "sets": all_sets,
+        "average": res["average"],
+        "per_task": {t: x["rate"] for t, x in res["per_task"].items()},
+        "successes": {t: [x["success"], x["episodes"]] for t, x in res["per_task"].items()},
+        "outcomes": _outcomes(d / "eval", art_id, list(res["per_task"]), episodes),
+        "provenance": segments,
+        # no record: trained before runs recorded their commit
+        "commit": segments[0]["commit"] if len(segments) == 1 else ("mixed" if segments else "unknown"),
+        "clean": bool(segments) and all(x["clean"] for x in segments) and len(segments) == 1,
+        "checkpoint_sha256": sha256_file(d / "run/last.pt"),
+        "artifact_sha256": art_id,
+    }
 
 
 def provenance_check(runs: list[dict], allow_mixed: bool) -> dict:
@@ -186,16 +213,29 @@ def provenance_check(runs: list[dict], allow_mixed: bool) -> dict:
     dirty = [f"{r['variant']}-seed{r['seed']}" for r in runs if not r["clean"]]
     mixed = len(commits) > 1 or bool(dirty)
     if mixed and not allow_mixed:
-        raise StudyError(f"the runs come from {len(commits)} commit(s) {[c[:12] for c in commits]}"
-                         + (f" and these were trained from a dirty tree or across commits: {dirty}" if dirty else "")
-                         + "; rebuild them from one clean commit or pass --allow-mixed (the table then says so)")
+        raise StudyError(
+            f"the runs come from {len(commits)} commit(s) {[c[:12] for c in commits]}"
+            + (f" and these were trained from a dirty tree or across commits: {dirty}" if dirty else "")
+            + "; rebuild them from one clean commit or pass --allow-mixed (the table then says so)"
+        )
     return {"commits": commits, "dirty_runs": dirty, "mixed": mixed}
 
 
-def run_study(name: str, config_path: str, out: Path, seeds: list[int], episodes: int,
-              variants: list[str] | None = None, sets: list[str] | None = None,
-              compiler: str | None = None, runtime: str | None = None, workers: int | None = None,
-              log: Path | None = None, depth_weights: Path | None = None, allow_mixed: bool = False) -> dict:
+def run_study(
+    name: str,
+    config_path: str,
+    out: Path,
+    seeds: list[int],
+    episodes: int,
+    variants: list[str] | None = None,
+    sets: list[str] | None = None,
+    compiler: str | None = None,
+    runtime: str | None = None,
+    workers: int | None = None,
+    log: Path | None = None,
+    depth_weights: Path | None = None,
+    allow_mixed: bool = False,
+) -> dict:
     if name not in STUDIES:
         raise StudyError(f"unknown study {name!r}; known: {sorted(STUDIES)}")
     table, skipped = STUDIES[name], {}
@@ -217,8 +257,17 @@ def run_study(name: str, config_path: str, out: Path, seeds: list[int], episodes
     compiler = compiler or str(REPO / "target/release/monolift-compile")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    _lock_protocol(out, {"study": name, "config": base.to_dict(), "seeds": seeds, "episodes_per_task": episodes,
-                         "variants": [[v, s] for v, s in table], "sets": list(sets or [])})
+    _lock_protocol(
+        out,
+        {
+            "study": name,
+            "config": base.to_dict(),
+            "seeds": seeds,
+            "episodes_per_task": episodes,
+            "variants": [[v, s] for v, s in table],
+            "sets": list(sets or []),
+        },
+    )
     t0 = time.time()
     runs = []
     for v, vsets in table:
@@ -226,16 +275,28 @@ def run_study(name: str, config_path: str, out: Path, seeds: list[int], episodes
             d = out / f"{v}-seed{s}"
             print(f"== study {name}: {v} seed {s} ({time.time() - t0:.0f} s so far) -> {d}", flush=True)
             # Evaluate with the base config: the same episodes for every variant and seed.
-            rec = build_and_evaluate(config_path, d, common + vsets + [f"train.seed={s}"], base, episodes,
-                                     compiler, runtime, workers)
+            rec = build_and_evaluate(
+                config_path, d, common + vsets + [f"train.seed={s}"], base, episodes, compiler, runtime, workers
+            )
             runs.append({"variant": v, "seed": s, **rec})
     prov = provenance_check(runs, allow_mixed)
     order = [v for v, _ in table]
     summary = summarise(runs, order)
-    result = {"study": name, "config": str(config_path), "config_sha256": base.sha256(), "seeds": seeds,
-              "episodes_per_task": episodes, "tasks": base.data.tasks, "runs": runs, "summary": summary,
-              "paired": paired(runs, order, seeds), "provenance": prov, "skipped": skipped,
-              "git_commit": _git_commit(), "seconds": round(time.time() - t0)}
+    result = {
+        "study": name,
+        "config": str(config_path),
+        "config_sha256": base.sha256(),
+        "seeds": seeds,
+        "episodes_per_task": episodes,
+        "tasks": base.data.tasks,
+        "runs": runs,
+        "summary": summary,
+        "paired": paired(runs, order, seeds),
+        "provenance": prov,
+        "skipped": skipped,
+        "git_commit": _git_commit(),
+        "seconds": round(time.time() - t0),
+    }
     if name == "hard" and all(k in result["paired"] for k in ("rgbd - rgb-only", "trikd - rgb-only", "trikd - joint")):
         result["decision"] = decide(result["paired"])  # only on the whole pre-registered table
     (out / "study.json").write_text(json.dumps(result, indent=2))
@@ -243,17 +304,36 @@ def run_study(name: str, config_path: str, out: Path, seeds: list[int], episodes
     plot(result, out / "study.png")
     log = Path(log or os.environ.get("MONOLIFT_RESULTS_LOG") or REPO / "results/log.jsonl")
     log.parent.mkdir(parents=True, exist_ok=True)
-    row = {"time": time.strftime("%Y-%m-%dT%H:%M:%S"), "study": name, "command": " ".join(sys.argv),
-           "config": str(config_path), "config_sha256": base.sha256(), "git_commit": result["git_commit"],
-           "run_commits": prov["commits"], "mixed": prov["mixed"],
-           "out": str(out), "summary": {v: {"pooled": x["pooled"], "ci95": x["ci95"], "seed_rates": x["seed_rates"]}
-                                        for v, x in summary.items()},
-           "paired": {k: {"mean": x["mean"], "t95": x["t95"], "bootstrap95": x["bootstrap95"],
-                          "mcnemar_p": x["mcnemar"]["p"]} for k, x in result["paired"].items()},
-           "runs": [{"variant": r["variant"], "seed": r["seed"], "commit": r["commit"], "clean": r["clean"],
-                     "checkpoint_sha256": r["checkpoint_sha256"], "artifact_sha256": r["artifact_sha256"]}
-                    for r in runs],
-           "skipped": skipped}
+    row = {
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "study": name,
+        "command": " ".join(sys.argv),
+        "config": str(config_path),
+        "config_sha256": base.sha256(),
+        "git_commit": result["git_commit"],
+        "run_commits": prov["commits"],
+        "mixed": prov["mixed"],
+        "out": str(out),
+        "summary": {
+            v: {"pooled": x["pooled"], "ci95": x["ci95"], "seed_rates": x["seed_rates"]} for v, x in summary.items()
+        },
+        "paired": {
+            k: {"mean": x["mean"], "t95": x["t95"], "bootstrap95": x["bootstrap95"], "mcnemar_p": x["mcnemar"]["p"]}
+            for k, x in result["paired"].items()
+        },
+        "runs": [
+            {
+                "variant": r["variant"],
+                "seed": r["seed"],
+                "commit": r["commit"],
+                "clean": r["clean"],
+                "checkpoint_sha256": r["checkpoint_sha256"],
+                "artifact_sha256": r["artifact_sha256"],
+            }
+            for r in runs
+        ],
+        "skipped": skipped,
+    }
     if "decision" in result:
         row["decision"] = result["decision"]
     with open(log, "a") as f:
@@ -268,8 +348,10 @@ def paired(runs: list[dict], order: list[str], seeds: list[int]) -> dict:
     pairs = [(v, "rgb-only") for v in order if v != "rgb-only" and "rgb-only" in order]
     if "trikd" in order and "joint" in order:
         pairs.append(("trikd", "joint"))
-    return {f"{a} - {b}": stats.compare(np.stack([by[(a, s)] for s in seeds]), np.stack([by[(b, s)] for s in seeds]))
-            for a, b in pairs}
+    return {
+        f"{a} - {b}": stats.compare(np.stack([by[(a, s)] for s in seeds]), np.stack([by[(b, s)] for s in seeds]))
+        for a, b in pairs
+    }
 
 
 EVIDENCE_AGAINST_MARGIN = 0.05
@@ -280,6 +362,7 @@ def decide(p: dict) -> dict:
     95% t-intervals: precondition, RGB+Depth - RGB-only above 0; evidence for the method,
     TriKD - RGB-only above 0 (stronger if TriKD - joint is too); evidence against, the
     precondition holds and TriKD - RGB-only is below +5 points; else inconclusive."""
+
     def lo(k):
         return p[k]["t95"][0]
 
@@ -305,53 +388,79 @@ def summarise(runs: list[dict], order: list[str]) -> dict:
         n = sum(m for r in rs for _, m in r["successes"].values())
         seed_rates = [r["average"]["rate"] for r in rs]
         tasks = sorted({t for r in rs for t in r["per_task"]})
-        out[v] = {"pooled": k / n if n else 0.0, "ci95": list(wilson(k, n)), "success": k, "episodes": n,
-                  "seed_rates": seed_rates, "seed_mean": float(np.mean(seed_rates)) if rs else 0.0,
-                  "seed_std": float(np.std(seed_rates)) if rs else 0.0,
-                  "per_task": {t: float(np.mean([r["per_task"][t] for r in rs])) for t in tasks}}
+        out[v] = {
+            "pooled": k / n if n else 0.0,
+            "ci95": list(wilson(k, n)),
+            "success": k,
+            "episodes": n,
+            "seed_rates": seed_rates,
+            "seed_mean": float(np.mean(seed_rates)) if rs else 0.0,
+            "seed_std": float(np.std(seed_rates)) if rs else 0.0,
+            "per_task": {t: float(np.mean([r["per_task"][t] for r in rs])) for t in tasks},
+        }
     return out
 
 
 def markdown(r: dict) -> str:
     s = r["summary"]
     tasks = sorted({t for v in s.values() for t in v["per_task"]})
-    lines = [f"Study `{r['study']}` on `{r['config']}` (config {r['config_sha256'][:12]}, commit {r['git_commit'][:12]}); "
-             f"seeds {r['seeds']}, {r['episodes_per_task']} episodes per task and seed.", "",
-             "| variant | pooled success (95% CI) | per seed | " + " | ".join(tasks) + " |",
-             "| --- | --- | --- | " + " | ".join("---" for _ in tasks) + " |"]
+    lines = [
+        f"Study `{r['study']}` on `{r['config']}` (config {r['config_sha256'][:12]}, commit {r['git_commit'][:12]}); "
+        f"seeds {r['seeds']}, {r['episodes_per_task']} episodes per task and seed.",
+        "",
+        "| variant | pooled success (95% CI) | per seed | " + " | ".join(tasks) + " |",
+        "| --- | --- | --- | " + " | ".join("---" for _ in tasks) + " |",
+    ]
     for v, x in s.items():
         lo, hi = x["ci95"]
-        lines.append(f"| {LABELS.get(v, v)} | {x['success']}/{x['episodes']} = {x['pooled']:.0%} ({lo:.0%}–{hi:.0%}) | "
-                     + ", ".join(f"{q:.0%}" for q in x["seed_rates"]) + " | "
-                     + " | ".join(f"{x['per_task'][t]:.0%}" for t in tasks) + " |")
+        lines.append(
+            f"| {LABELS.get(v, v)} | {x['success']}/{x['episodes']} = {x['pooled']:.0%} ({lo:.0%}–{hi:.0%}) | "
+            + ", ".join(f"{q:.0%}" for q in x["seed_rates"])
+            + " | "
+            + " | ".join(f"{x['per_task'][t]:.0%}" for t in tasks)
+            + " |"
+        )
     for v, why in r.get("skipped", {}).items():
         lines.append(f"| {LABELS.get(v, v)} | not run: {why} | | " + " | ".join("" for _ in tasks) + " |")
     if r.get("paired"):
-        lines += ["", "Paired over training seeds (a seed's success averaged over the tasks; the same episodes): "
-                  "mean difference, 95% t-interval, seeds-then-episodes bootstrap 95%, exact McNemar test on the "
-                  "paired episodes.", "",
-                  "| comparison | per seed | mean | t 95% | bootstrap 95% | McNemar (a only / b only, p) |",
-                  "| --- | --- | --- | --- | --- | --- |"]
+        lines += [
+            "",
+            "Paired over training seeds (a seed's success averaged over the tasks; the same episodes): "
+            "mean difference, 95% t-interval, seeds-then-episodes bootstrap 95%, exact McNemar test on the "
+            "paired episodes.",
+            "",
+            "| comparison | per seed | mean | t 95% | bootstrap 95% | McNemar (a only / b only, p) |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
 
         def pts(x):
             return "n/a" if x != x else f"{100 * x:+.1f}"
+
         for k, x in r["paired"].items():
             m = x["mcnemar"]
-            lines.append(f"| {k} | " + ", ".join(pts(q) for q in x["per_seed"]) + f" | {pts(x['mean'])} | "
-                         f"{pts(x['t95'][0])} to {pts(x['t95'][1])} | {pts(x['bootstrap95'][0])} to "
-                         f"{pts(x['bootstrap95'][1])} | {m['a_only']} / {m['b_only']}, p = {m['p']:.3g} |")
+            lines.append(
+                f"| {k} | " + ", ".join(pts(q) for q in x["per_seed"]) + f" | {pts(x['mean'])} | "
+                f"{pts(x['t95'][0])} to {pts(x['t95'][1])} | {pts(x['bootstrap95'][0])} to "
+                f"{pts(x['bootstrap95'][1])} | {m['a_only']} / {m['b_only']}, p = {m['p']:.3g} |"
+            )
         lines.append("")
         lines.append("Differences in percentage points.")
     if r.get("decision"):
         d = r["decision"]
-        lines += ["", f"Pre-registered rule: precondition (RGB+Depth - RGB-only above 0) "
-                  f"{'holds' if d['precondition'] else 'fails'}; verdict: **{d['verdict']}**."]
+        lines += [
+            "",
+            f"Pre-registered rule: precondition (RGB+Depth - RGB-only above 0) "
+            f"{'holds' if d['precondition'] else 'fails'}; verdict: **{d['verdict']}**.",
+        ]
     prov = r.get("provenance")
     if prov:
         if prov["mixed"]:
-            lines += ["", f"**Mixed provenance** (--allow-mixed): runs from commits {[c[:12] for c in prov['commits']]}"
-                      + (f"; trained from a dirty tree or across commits: {prov['dirty_runs']}" if prov["dirty_runs"] else "")
-                      + "."]
+            lines += [
+                "",
+                f"**Mixed provenance** (--allow-mixed): runs from commits {[c[:12] for c in prov['commits']]}"
+                + (f"; trained from a dirty tree or across commits: {prov['dirty_runs']}" if prov["dirty_runs"] else "")
+                + ".",
+            ]
         else:
             lines += ["", f"Every run trained from commit {prov['commits'][0][:12]}, clean tree."]
     return "\n".join(lines) + "\n"
@@ -367,17 +476,35 @@ def plot(r: dict, path: Path) -> None:
     names = list(s)
     pairs = r.get("paired") or {}
     if pairs:
-        fig, (ax, bx) = plt.subplots(1, 2, figsize=(1.6 * len(names) + 2 + 1.4 * len(pairs) + 2, 3.6),
-                                     gridspec_kw={"width_ratios": [len(names) + 1, len(pairs) + 1]})
+        fig, (ax, bx) = plt.subplots(
+            1,
+            2,
+            figsize=(1.6 * len(names) + 2 + 1.4 * len(pairs) + 2, 3.6),
+            gridspec_kw={"width_ratios": [len(names) + 1, len(pairs) + 1]},
+        )
         xs = np.arange(len(pairs))
         for i, (k, x) in enumerate(pairs.items()):
             lo, hi = x["t95"]
             if lo == lo:
-                bx.errorbar([i - 0.1], [x["mean"]], yerr=[[x["mean"] - lo], [hi - x["mean"]]], fmt="o", color="k",
-                            capsize=4, label="t 95%" if i == 0 else None)
+                bx.errorbar(
+                    [i - 0.1],
+                    [x["mean"]],
+                    yerr=[[x["mean"] - lo], [hi - x["mean"]]],
+                    fmt="o",
+                    color="k",
+                    capsize=4,
+                    label="t 95%" if i == 0 else None,
+                )
             blo, bhi = x["bootstrap95"]
-            bx.errorbar([i + 0.1], [x["mean"]], yerr=[[x["mean"] - blo], [bhi - x["mean"]]], fmt="s", color="#d6532b",
-                        capsize=4, label="bootstrap 95%" if i == 0 else None)
+            bx.errorbar(
+                [i + 0.1],
+                [x["mean"]],
+                yerr=[[x["mean"] - blo], [bhi - x["mean"]]],
+                fmt="s",
+                color="#d6532b",
+                capsize=4,
+                label="bootstrap 95%" if i == 0 else None,
+            )
             bx.scatter([i] * len(x["per_seed"]), x["per_seed"], color="#4c72b0", s=10, zorder=3)
         bx.axhline(0, color="grey", lw=0.8)
         bx.set_xticks(xs, list(pairs), rotation=15)
@@ -388,7 +515,9 @@ def plot(r: dict, path: Path) -> None:
         fig, ax = plt.subplots(figsize=(1.6 * len(names) + 2, 3.6))
     x = np.arange(len(names))
     vals = [s[v]["pooled"] for v in names]
-    err = np.array([[s[v]["pooled"] - s[v]["ci95"][0] for v in names], [s[v]["ci95"][1] - s[v]["pooled"] for v in names]])
+    err = np.array(
+        [[s[v]["pooled"] - s[v]["ci95"][0] for v in names], [s[v]["ci95"][1] - s[v]["pooled"] for v in names]]
+    )
     ax.bar(x, vals, yerr=err, capsize=4, color=["#d6532b"] + ["#4c72b0"] * (len(names) - 1))
     for i, v in enumerate(names):
         ax.scatter([i] * len(s[v]["seed_rates"]), s[v]["seed_rates"], color="k", s=12, zorder=3)
@@ -419,21 +548,33 @@ def closest(rates: dict[str, float], tasks: list[str], keep: int, target: float 
     return sorted(tasks, key=lambda t: (round(abs(rates[t] - target), 9), tasks.index(t)))[:keep]
 
 
-def choose_tasks(rates: dict[str, float], tasks: list[str], final: bool, keep: int = PILOT_KEEP) -> tuple[list[str] | None, str]:
+def choose_tasks(
+    rates: dict[str, float], tasks: list[str], final: bool, keep: int = PILOT_KEEP
+) -> tuple[list[str] | None, str]:
     """One pilot round's decision: (chosen tasks or None to double the steps, the rule used)."""
     in_range = [t for t in tasks if PILOT_LOW <= rates[t] <= PILOT_HIGH]
     if len(in_range) >= keep:
-        return closest(rates, in_range, keep), (f"{len(in_range)} tasks in {PILOT_LOW:.0%}-{PILOT_HIGH:.0%}"
-                                                + (f"; the {keep} closest to {PILOT_TARGET:.0%}" if len(in_range) > keep else ""))
+        return closest(rates, in_range, keep), (
+            f"{len(in_range)} tasks in {PILOT_LOW:.0%}-{PILOT_HIGH:.0%}"
+            + (f"; the {keep} closest to {PILOT_TARGET:.0%}" if len(in_range) > keep else "")
+        )
     if final:
-        return closest(rates, tasks, keep), (f"only {len(in_range)} tasks in range at the last round: "
-                                             f"the {keep} closest to {PILOT_TARGET:.0%}")
+        return closest(rates, tasks, keep), (
+            f"only {len(in_range)} tasks in range at the last round: the {keep} closest to {PILOT_TARGET:.0%}"
+        )
     return None, f"only {len(in_range)} tasks in range"
 
 
-def run_pilot(config_path: str, out: Path, sets: list[str] | None = None, compiler: str | None = None,
-              runtime: str | None = None, workers: int | None = None, log: Path | None = None,
-              goal_check_fn=None) -> dict:
+def run_pilot(
+    config_path: str,
+    out: Path,
+    sets: list[str] | None = None,
+    compiler: str | None = None,
+    runtime: str | None = None,
+    workers: int | None = None,
+    log: Path | None = None,
+    goal_check_fn=None,
+) -> dict:
     """Choose the hard study's tasks: check that every candidate's goal is visible where it
     moves (:mod:`.goals`; hidden goals are dropped), then train, compile and evaluate
     RGB-only (seed ``PILOT_SEED``) on the rest, doubling the steps until the rule above
@@ -448,64 +589,123 @@ def run_pilot(config_path: str, out: Path, sets: list[str] | None = None, compil
     check_tasks(cands)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    _lock_protocol(out, {"study": "pilot", "config": base.to_dict(), "seed": PILOT_SEED,
-                         "episodes_per_task": PILOT_EPISODES, "sets": list(sets or []),
-                         "rule": [PILOT_KEEP, PILOT_LOW, PILOT_HIGH, PILOT_TARGET, PILOT_MAX_STEPS]})
+    _lock_protocol(
+        out,
+        {
+            "study": "pilot",
+            "config": base.to_dict(),
+            "seed": PILOT_SEED,
+            "episodes_per_task": PILOT_EPISODES,
+            "sets": list(sets or []),
+            "rule": [PILOT_KEEP, PILOT_LOW, PILOT_HIGH, PILOT_TARGET, PILOT_MAX_STEPS],
+        },
+    )
     if goal_check_fn is None:
         from .goals import goal_check as goal_check_fn
     t0 = time.time()
     goals = {t: goal_check_fn(t, base.data.camera, base.model.image_size, base.data_seed) for t in cands}
     for t, g in goals.items():
-        print(f"== pilot: goal of {t}: {g['verdict']} (spread {g['goal_spread_m']:.3f} m; carriers "
-              f"{g['carriers'] or '-'})", flush=True)
+        print(
+            f"== pilot: goal of {t}: {g['verdict']} (spread {g['goal_spread_m']:.3f} m; carriers "
+            f"{g['carriers'] or '-'})",
+            flush=True,
+        )
     tasks = [t for t in cands if goals[t]["verdict"] != "hidden"]
     if len(tasks) < PILOT_KEEP:
-        raise StudyError(f"only {len(tasks)} of {len(cands)} candidate tasks show their goal "
-                         f"({ {t: g['verdict'] for t, g in goals.items()} }); the pilot needs {PILOT_KEEP}")
+        raise StudyError(
+            f"only {len(tasks)} of {len(cands)} candidate tasks show their goal "
+            f"({ {t: g['verdict'] for t, g in goals.items()} }); the pilot needs {PILOT_KEEP}"
+        )
     common = list(sets or []) + [f"data.seed={base.data_seed}", "loss.variant=rgb-only", f"train.seed={PILOT_SEED}"]
     if tasks != cands:  # the dropped tasks' demonstrations stay out of training too
-        common += ["data.tasks=[" + ", ".join(f'"{t}"' for t in tasks) + "]",
-                   f"data.path={Path(base.data.path).with_suffix('')}-pilot.hdf5"]
+        common += [
+            "data.tasks=[" + ", ".join(f'"{t}"' for t in tasks) + "]",
+            f"data.path={Path(base.data.path).with_suffix('')}-pilot.hdf5",
+        ]
     eval_cfg = base.replace(data={"tasks": tasks})
     compiler = compiler or str(REPO / "target/release/monolift-compile")
     steps, rounds, chosen = base.train.steps, [], None
     while chosen is None:
         d = out / f"rgb-only-seed{PILOT_SEED}-steps{steps}"
         print(f"== pilot: RGB-only, {steps} steps ({time.time() - t0:.0f} s so far) -> {d}", flush=True)
-        rec = build_and_evaluate(config_path, d, common + [f"train.steps={steps}"], eval_cfg, PILOT_EPISODES,
-                                 compiler, runtime, workers)
+        rec = build_and_evaluate(
+            config_path, d, common + [f"train.steps={steps}"], eval_cfg, PILOT_EPISODES, compiler, runtime, workers
+        )
         chosen, rule = choose_tasks(rec["per_task"], tasks, final=2 * steps > PILOT_MAX_STEPS)
-        rounds.append({"steps": steps, "per_task": rec["per_task"], "successes": rec["successes"],
-                       "commit": rec["commit"], "clean": rec["clean"], "checkpoint_sha256": rec["checkpoint_sha256"],
-                       "artifact_sha256": rec["artifact_sha256"], "rule": rule})
-        print(f"== pilot: {steps} steps: " + ", ".join(f"{t} {r:.0%}" for t, r in rec["per_task"].items())
-              + f"; {rule}", flush=True)
+        rounds.append(
+            {
+                "steps": steps,
+                "per_task": rec["per_task"],
+                "successes": rec["successes"],
+                "commit": rec["commit"],
+                "clean": rec["clean"],
+                "checkpoint_sha256": rec["checkpoint_sha256"],
+                "artifact_sha256": rec["artifact_sha256"],
+                "rule": rule,
+            }
+        )
+        print(
+            f"== pilot: {steps} steps: " + ", ".join(f"{t} {r:.0%}" for t, r in rec["per_task"].items()) + f"; {rule}",
+            flush=True,
+        )
         if chosen is None:
             print(f"== pilot: doubling to {2 * steps} steps", flush=True)
             steps *= 2
-    result = {"study": "pilot", "config": str(config_path), "config_sha256": base.sha256(), "seed": PILOT_SEED,
-              "episodes_per_task": PILOT_EPISODES, "candidates": cands, "goals": goals, "rounds": rounds,
-              "chosen": chosen, "steps": steps, "git_commit": _git_commit(), "seconds": round(time.time() - t0)}
+    result = {
+        "study": "pilot",
+        "config": str(config_path),
+        "config_sha256": base.sha256(),
+        "seed": PILOT_SEED,
+        "episodes_per_task": PILOT_EPISODES,
+        "candidates": cands,
+        "goals": goals,
+        "rounds": rounds,
+        "chosen": chosen,
+        "steps": steps,
+        "git_commit": _git_commit(),
+        "seconds": round(time.time() - t0),
+    }
     (out / "pilot.json").write_text(json.dumps(result, indent=2))
     (out / "pilot.md").write_text(pilot_markdown(result))
     log = Path(log or os.environ.get("MONOLIFT_RESULTS_LOG") or REPO / "results/log.jsonl")
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a") as f:
-        f.write(json.dumps({"time": time.strftime("%Y-%m-%dT%H:%M:%S"), "study": "pilot", "command": " ".join(sys.argv),
-                            "config": str(config_path), "config_sha256": base.sha256(),
-                            "git_commit": result["git_commit"], "out": str(out), "chosen": chosen, "steps": steps,
-                            "rounds": [{k: x[k] for k in ("steps", "per_task", "commit", "clean", "checkpoint_sha256",
-                                                         "artifact_sha256")} for x in rounds]}) + "\n")
+        f.write(
+            json.dumps(
+                {
+                    "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                    "study": "pilot",
+                    "command": " ".join(sys.argv),
+                    "config": str(config_path),
+                    "config_sha256": base.sha256(),
+                    "git_commit": result["git_commit"],
+                    "out": str(out),
+                    "chosen": chosen,
+                    "steps": steps,
+                    "rounds": [
+                        {
+                            k: x[k]
+                            for k in ("steps", "per_task", "commit", "clean", "checkpoint_sha256", "artifact_sha256")
+                        }
+                        for x in rounds
+                    ],
+                }
+            )
+            + "\n"
+        )
     return result
 
 
 def pilot_markdown(r: dict) -> str:
-    lines = [f"Pilot of `{r['config']}` (config {r['config_sha256'][:12]}): RGB-only, seed {r['seed']}, "
-             f"{r['episodes_per_task']} episodes per task. Rule: keep {PILOT_KEEP} tasks with success in "
-             f"{PILOT_LOW:.0%}-{PILOT_HIGH:.0%} (more: the closest to {PILOT_TARGET:.0%}); fewer: double the steps "
-             f"(up to {PILOT_MAX_STEPS}); still fewer: the {PILOT_KEEP} closest to {PILOT_TARGET:.0%}.", "",
-             "| task | goal | " + " | ".join(f"{x['steps']} steps" for x in r["rounds"]) + " | chosen |",
-             "| --- | --- | " + " | ".join("---" for _ in r["rounds"]) + " | --- |"]
+    lines = [
+        f"Pilot of `{r['config']}` (config {r['config_sha256'][:12]}): RGB-only, seed {r['seed']}, "
+        f"{r['episodes_per_task']} episodes per task. Rule: keep {PILOT_KEEP} tasks with success in "
+        f"{PILOT_LOW:.0%}-{PILOT_HIGH:.0%} (more: the closest to {PILOT_TARGET:.0%}); fewer: double the steps "
+        f"(up to {PILOT_MAX_STEPS}); still fewer: the {PILOT_KEEP} closest to {PILOT_TARGET:.0%}.",
+        "",
+        "| task | goal | " + " | ".join(f"{x['steps']} steps" for x in r["rounds"]) + " | chosen |",
+        "| --- | --- | " + " | ".join("---" for _ in r["rounds"]) + " | --- |",
+    ]
     for t in r["candidates"]:
         g = r["goals"][t]
         goal = g["verdict"] + (f" ({max(g['carriers'].values())} px)" if g["carriers"] else "")
@@ -514,7 +714,9 @@ def pilot_markdown(r: dict) -> str:
             k, n = x["successes"].get(t, [None, None])
             cells.append(f"{k}/{n} = {k / n:.0%}" if n else "dropped")
         lines.append(f"| {t} | {goal} | " + " | ".join(cells) + f" | {'yes' if t in r['chosen'] else ''} |")
-    lines += [""] + [f"- {x['steps']} steps: {x['rule']} (commit {x['commit'][:12]}{'' if x['clean'] else ', dirty'})"
-                     for x in r["rounds"]]
+    lines += [""] + [
+        f"- {x['steps']} steps: {x['rule']} (commit {x['commit'][:12]}{'' if x['clean'] else ', dirty'})"
+        for x in r["rounds"]
+    ]
     lines += ["", f"Chosen: {', '.join(r['chosen'])} at {r['steps']} steps."]
     return "\n".join(lines) + "\n"

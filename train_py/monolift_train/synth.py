@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .data import Episode, write_dataset
+from .dataset import Episode, write_dataset
 
 TASKS = {
     "synthetic-reach-red": "reach the red block",
@@ -53,12 +53,17 @@ def make_episode(rng: np.random.Generator, task: str, size: int, steps: int) -> 
         acts.append(a)
         props.append(np.array([*agent, 0.0, a[3]], np.float32))
         agent = np.clip(agent + 0.05 * a[:2], 0.0, 1.0).astype(np.float32)
-    return Episode(task=task, instruction=TASKS[task], rgb=np.stack(rgbs), actions=np.stack(acts),
-                   depth=np.stack(depths), proprio=np.stack(props))
+    return Episode(
+        task=task,
+        instruction=TASKS[task],
+        rgb=np.stack(rgbs),
+        actions=np.stack(acts),
+        depth=np.stack(depths),
+        proprio=np.stack(props),
+    )
 
 
-def make_dataset(out: str | Path, size: int, episodes_per_task: int, steps: int, seed: int,
-                 camera: str) -> Path:
+def make_dataset(out: str | Path, size: int, episodes_per_task: int, steps: int, seed: int, camera: str) -> Path:
     rng = np.random.default_rng(seed)
     eps = [make_episode(rng, task, size, steps) for _ in range(episodes_per_task) for task in TASKS]
     write_dataset(out, eps, camera, env="synthetic", action_low=-np.ones(4), action_high=np.ones(4))

@@ -27,23 +27,15 @@ from tqdm import tqdm
 from . import checkpoint as ckpt_io
 from . import language
 from .config import Config, changed_keys, from_dict
-from .data import DatasetError, Windows, read_dataset, write_heatmaps
+from .dataset import DatasetError, read_dataset
 from .losses import monolift_loss, term_weights
 from .model import MonoLift, format_breakdown, parameter_breakdown
+from .paths import resolve
 from .provenance import git_state
+from .windows import Windows
 
 PROVENANCE = "provenance.json"
 VALIDATION = "validation.csv"
-
-
-def repo_root() -> Path:
-    return Path(__file__).resolve().parents[2]
-
-
-def resolve(path: str) -> Path:
-    """Config paths are relative to the repository root unless absolute."""
-    p = Path(path)
-    return p if p.is_absolute() else repo_root() / p
 
 
 def select_device(name: str) -> torch.device:
@@ -76,7 +68,7 @@ def random_shift(frames: list[np.ndarray], pad: int, rng: np.random.Generator) -
     out = []
     for x in frames:
         xp = np.pad(x, ((0, 0), (0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
-        out.append(np.stack([xp[i, :, dy[i]:dy[i] + h, dx[i]:dx[i] + w] for i in range(b)]))
+        out.append(np.stack([xp[i, :, dy[i] : dy[i] + h, dx[i] : dx[i] + w] for i in range(b)]))
     return out
 
 
@@ -107,10 +99,11 @@ def resolve_precision(cfg: Config, device: torch.device, supported=bf16_supporte
     want = cfg.train.precision
     if want == "bf16" and not supported(device):
         if cfg.train.precision_strict:
-            raise TrainingError(f"train.precision = 'bf16' but {device} has no bf16 support "
-                                f"(train.precision_strict = true; {cfg.source})")
-        print(f"warning: train.precision = 'bf16' but {device} has no bf16 support; training in fp32",
-              file=sys.stderr)
+            raise TrainingError(
+                f"train.precision = 'bf16' but {device} has no bf16 support "
+                f"(train.precision_strict = true; {cfg.source})"
+            )
+        print(f"warning: train.precision = 'bf16' but {device} has no bf16 support; training in fp32", file=sys.stderr)
         return "fp32"
     return want
 
@@ -145,8 +138,7 @@ class Step:
     compiling or running the compiled code raises, the step warns once, is redone eagerly
     (no optimiser state has changed yet) and the run stays eager."""
 
-    def __init__(self, cfg: Config, net: torch.nn.Module, model: MonoLift, opt, device: torch.device,
-                 precision: str):
+    def __init__(self, cfg: Config, net: torch.nn.Module, model: MonoLift, opt, device: torch.device, precision: str):
         self.cfg, self.net, self.model, self.opt, self.device = cfg, net, model, opt, device
         self.dtype = torch.bfloat16 if precision == "bf16" else None
         self.compiled = None
@@ -154,8 +146,9 @@ class Step:
             try:
                 self.compiled = torch.compile(self._tail_loss if net is model else self._loss)
             except Exception as e:  # e.g. no C++ compiler, unsupported Python
-                print(f"warning: torch.compile unavailable ({type(e).__name__}: {e}); training eagerly",
-                      file=sys.stderr)
+                print(
+                    f"warning: torch.compile unavailable ({type(e).__name__}: {e}); training eagerly", file=sys.stderr
+                )
 
     def _autocast(self):
         return torch.autocast(self.device.type, dtype=self.dtype or torch.float32, enabled=self.dtype is not None)
@@ -187,8 +180,9 @@ class Step:
     def _forward_backward(self, loss_fn, rgb, heat, instr, target, step: int, k: float, norms: dict | None):
         loss, parts = loss_fn(rgb, heat, instr, target, k)
         if not torch.isfinite(loss):
-            raise FloatingPointError(f"step {step}: non-finite loss {loss.item()} "
-                                     f"({ {n: v.item() for n, v in parts.items()} })")
+            raise FloatingPointError(
+                f"step {step}: non-finite loss {loss.item()} ({ {n: v.item() for n, v in parts.items()} })"
+            )
         if norms is not None:
             norms.update(term_grad_norms(self.model, parts, term_weights(self.cfg.loss, k)))
         self.opt.zero_grad(set_to_none=True)
@@ -209,11 +203,14 @@ class Step:
                 raise
             except Exception as e:  # compiling (forward or the lazily compiled backward) failed
                 first = str(e).splitlines()[0] if str(e) else ""
-                print(f"warning: compiled step failed ({type(e).__name__}: {first}); training eagerly from "
-                      f"step {step}", file=sys.stderr)
+                print(
+                    f"warning: compiled step failed ({type(e).__name__}: {first}); training eagerly from step {step}",
+                    file=sys.stderr,
+                )
                 self.compiled = None
-        loss, parts = done or self._forward_backward(self._loss, rgb, heat, instr, target, step, k,
-                                                     self.last_norms if grad_norms else None)
+        loss, parts = done or self._forward_backward(
+            self._loss, rgb, heat, instr, target, step, k, self.last_norms if grad_norms else None
+        )
         gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.train.grad_clip)
         self.opt.step()
         return loss, parts, gnorm
@@ -236,7 +233,7 @@ def term_grad_norms(model: MonoLift, parts: dict, weights: dict[str, float]) -> 
         i = 0
         for m in SHARED_MODULES:
             sq = 0.0
-            for g in grads[i:i + len(params[m])]:
+            for g in grads[i : i + len(params[m])]:
                 if g is not None:
                     sq += float(g.float().pow(2).sum())
             out[f"gn_{m}_{name}"] = math.sqrt(sq)
@@ -279,32 +276,39 @@ class MetricsLog:
 
 
 def load_training_data(cfg: Config, rank: int, world: int):
-    """The dataset as windows, with heatmaps made once (rank 0) if the variant needs them."""
+    """The dataset as windows. A variant with a teacher needs the file's heatmaps, made from
+    ``data.depth_source`` by the heatmap stage (``python -m monolift_train heatmaps``, or the
+    data stage); training reads them and never writes the data file."""
     path = resolve(cfg.data.path)
     need_heat = cfg.loss.has_teacher
-    if need_heat and rank == 0:
-        try:
-            read_dataset(path, cfg.data.camera, cfg.data.tasks or None, need_heatmap=True)
-        except DatasetError as e:
-            if "heatmap" not in str(e):
-                raise
-            n = write_heatmaps(path, cfg.data.camera, cfg.data.depth_source)
-            print(f"heatmaps: wrote {n} demos to {path}", file=sys.stderr)
-    if world > 1:
-        dist.barrier()
-    demos = read_dataset(path, cfg.data.camera, cfg.data.tasks or None, need_heatmap=need_heat)
+    demos = read_dataset(
+        path,
+        cfg.data.camera,
+        cfg.data.tasks or None,
+        need_heatmap=need_heat,
+        heatmap_source=cfg.data.depth_source if need_heat else None,
+    )
     if demos.image_size != (cfg.model.image_size, cfg.model.image_size):
-        raise DatasetError(f"{path}: frames are {demos.image_size[0]}x{demos.image_size[1]} but "
-                           f"model.image_size is {cfg.model.image_size} ({cfg.source})")
+        raise DatasetError(
+            f"{path}: frames are {demos.image_size[0]}x{demos.image_size[1]} but "
+            f"model.image_size is {cfg.model.image_size} ({cfg.source})"
+        )
     if demos.action_dim != cfg.model.action_dim:
-        raise DatasetError(f"{path}: actions have {demos.action_dim} dims but model.action_dim is "
-                           f"{cfg.model.action_dim} ({cfg.source})")
+        raise DatasetError(
+            f"{path}: actions have {demos.action_dim} dims but model.action_dim is "
+            f"{cfg.model.action_dim} ({cfg.source})"
+        )
     emb = language.embed(demos.unique_instructions())
     return demos, Windows(demos, cfg.model.history, emb)
 
 
-def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: int | None = None,
-          restart_if_changed: bool = False) -> Path:
+def train(
+    cfg: Config,
+    resume: bool = False,
+    fresh: bool = False,
+    stop_after: int | None = None,
+    restart_if_changed: bool = False,
+) -> Path:
     """Train ``cfg``; returns the path of the final checkpoint (``out_dir/last.pt``).
 
     ``stop_after`` ends the run after that many steps of this invocation, checkpoint
@@ -322,8 +326,9 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
     out_dir = resolve(cfg.train.out_dir)
     last = out_dir / ckpt_io.LAST
     if last.exists() and not (resume or fresh):
-        raise ckpt_io.CheckpointError(f"{last}: a checkpoint exists; pass --resume to continue it "
-                                      f"or --fresh to start over")
+        raise ckpt_io.CheckpointError(
+            f"{last}: a checkpoint exists; pass --resume to continue it or --fresh to start over"
+        )
     torch.manual_seed(cfg.train.seed)
     if device.type == "cpu":
         torch.use_deterministic_algorithms(True)
@@ -333,8 +338,10 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
     demos, windows = load_training_data(cfg, rank, world)
     model = MonoLift(cfg)
     if cfg.model.head == "discrete":  # bins over the action bounds, in the normalised space
-        model.head.set_action_range((demos.action_low - demos.action_mean) / demos.action_std,
-                                    (demos.action_high - demos.action_mean) / demos.action_std)
+        model.head.set_action_range(
+            (demos.action_low - demos.action_mean) / demos.action_std,
+            (demos.action_high - demos.action_mean) / demos.action_std,
+        )
     model = speed_options(cfg, model.to(device))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
@@ -349,8 +356,9 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
                 while aside.exists():
                     aside, k = out_dir.with_name(f"{out_dir.name}.{saved.sha256()[:12]}.{k}"), k + 1
                 out_dir.rename(aside)
-                print(f"train: {last} was trained with another config; moved to {aside}, starting over",
-                      file=sys.stderr)
+                print(
+                    f"train: {last} was trained with another config; moved to {aside}, starting over", file=sys.stderr
+                )
             if world > 1:
                 dist.barrier()
             state = None
@@ -358,9 +366,11 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
         saved = from_dict(state["config"], str(last))
         if saved.to_dict() != cfg.to_dict():
             diff = ", ".join(f"{k} {a!r} -> {b!r}" for k, a, b in changed_keys(saved.to_dict(), cfg.to_dict()))
-            raise ckpt_io.CheckpointError(f"{last}: was trained with another config "
-                                          f"(sha {saved.sha256()[:12]} vs {cfg.sha256()[:12]} of {cfg.source}; "
-                                          f"changed: {diff}); pass --restart-if-changed to start over")
+            raise ckpt_io.CheckpointError(
+                f"{last}: was trained with another config "
+                f"(sha {saved.sha256()[:12]} vs {cfg.sha256()[:12]} of {cfg.source}; "
+                f"changed: {diff}); pass --restart-if-changed to start over"
+            )
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
@@ -376,22 +386,30 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
         (out_dir / "config.json").write_text(cfg.to_json())
         (out_dir / PROVENANCE).write_text(json.dumps({"segments": segments, "dirty": here["dirty"]}, indent=2))
         if not here["clean"]:
-            print(f"train: the tree is dirty ({', '.join(here['dirty'][:5])}"
-                  f"{' ...' if len(here['dirty']) > 5 else ''}); the run records it", file=sys.stderr)
-        print(f"monolift train: {cfg.name} variant={cfg.loss.variant} device={device} world={world} "
-              f"samples={len(windows)} demos={len(demos.demo_names)} steps {start}->{cfg.train.steps} "
-              f"precision={precision} compile={cfg.train.compile} threads={torch.get_num_threads()}",
-              file=sys.stderr)
+            print(
+                f"train: the tree is dirty ({', '.join(here['dirty'][:5])}"
+                f"{' ...' if len(here['dirty']) > 5 else ''}); the run records it",
+                file=sys.stderr,
+            )
+        print(
+            f"monolift train: {cfg.name} variant={cfg.loss.variant} device={device} world={world} "
+            f"samples={len(windows)} demos={len(demos.demo_names)} steps {start}->{cfg.train.steps} "
+            f"precision={precision} compile={cfg.train.compile} threads={torch.get_num_threads()}",
+            file=sys.stderr,
+        )
         print(format_breakdown(parameter_breakdown(model)), file=sys.stderr)
     held = None
     if main and cfg.data.heldout_path:
         from .validate import held_out
 
-        held = held_out(cfg, resolve(cfg.data.heldout_path), demos.action_mean, demos.action_std,
-                        f"the run ({cfg.source})")
+        held = held_out(
+            cfg, resolve(cfg.data.heldout_path), demos.action_mean, demos.action_std, f"the run ({cfg.source})"
+        )
     net = model
     if world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None
+        )
     log = MetricsLog(out_dir / "metrics.csv", start) if main else None
     vlog = MetricsLog(out_dir / VALIDATION, start) if held is not None else None
 
@@ -404,27 +422,37 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
             model.eval()
             vlog.append({"step": step, **{k: f"{v:.6f}" for k, v in flat(measure(model, *held)).items()}})
             model.train()
-        ckpt_io.save_atomic({
-            "format": ckpt_io.CHECKPOINT_FORMAT,
-            "step": step,
-            "config": cfg.to_dict(),
-            "model": model.state_dict(),
-            "optimizer": opt.state_dict(),
-            "scheduler": sched.state_dict(),
-            "rng_torch": torch.get_rng_state(),
-            "action_mean": torch.from_numpy(demos.action_mean),
-            "action_std": torch.from_numpy(demos.action_std),
-            "action_low": torch.from_numpy(demos.action_low),
-            "action_high": torch.from_numpy(demos.action_high),
-            "instructions": demos.unique_instructions(),
-            "instruction_embeddings": torch.from_numpy(windows.instr_table),
-            "provenance": segments,
-            "dataset_source": demos.source,
-        }, last)
+        ckpt_io.save_atomic(
+            {
+                "format": ckpt_io.CHECKPOINT_FORMAT,
+                "step": step,
+                "config": cfg.to_dict(),
+                "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(),
+                "rng_torch": torch.get_rng_state(),
+                "action_mean": torch.from_numpy(demos.action_mean),
+                "action_std": torch.from_numpy(demos.action_std),
+                "action_low": torch.from_numpy(demos.action_low),
+                "action_high": torch.from_numpy(demos.action_high),
+                "instructions": demos.unique_instructions(),
+                "instruction_embeddings": torch.from_numpy(windows.instr_table),
+                "provenance": segments,
+                "dataset_source": demos.source,
+            },
+            last,
+        )
 
     end = cfg.train.steps if stop_after is None else min(cfg.train.steps, start + stop_after)
-    bar = tqdm(total=cfg.train.steps, initial=start, disable=not main, desc="train", mininterval=1.0,
-               dynamic_ncols=True, file=sys.stderr)
+    bar = tqdm(
+        total=cfg.train.steps,
+        initial=start,
+        disable=not main,
+        desc="train",
+        mininterval=1.0,
+        dynamic_ncols=True,
+        file=sys.stderr,
+    )
     net.train()
     step_fn = Step(cfg, net, model, opt, device, precision)
     t0 = time.perf_counter()
@@ -434,20 +462,29 @@ def train(cfg: Config, resume: bool = False, fresh: bool = False, stop_after: in
         heat_t = torch.from_numpy(heat).to(device) if heat is not None else None
         done = step + 1
         logged = main and (done % cfg.train.log_every == 0 or done == end)
-        loss, parts, gnorm = step_fn(rgb_t, heat_t, torch.from_numpy(instr).to(device),
-                                     torch.from_numpy(target).to(device), step,
-                                     grad_norms=logged and cfg.train.grad_norms and world == 1)
+        loss, parts, gnorm = step_fn(
+            rgb_t,
+            heat_t,
+            torch.from_numpy(instr).to(device),
+            torch.from_numpy(target).to(device),
+            step,
+            grad_norms=logged and cfg.train.grad_norms and world == 1,
+        )
         sched.step()
         if main:
             bar.update(1)
             if logged:
                 dt = time.perf_counter() - t0
-                row = {"step": done, "loss": f"{loss.item():.6f}",
-                       **{k: f"{v.item():.6f}" for k, v in parts.items()},
-                       "lr": f"{sched.get_last_lr()[0]:.3e}", "grad_norm": f"{gnorm.item():.4f}",
-                       "distill_scale": f"{cfg.loss.distill_scale(step):.4f}",
-                       **{k: f"{v:.6g}" for k, v in step_fn.last_norms.items()},
-                       "samples_per_s": f"{cfg.train.batch_size * world * (done - start) / dt:.1f}"}
+                row = {
+                    "step": done,
+                    "loss": f"{loss.item():.6f}",
+                    **{k: f"{v.item():.6f}" for k, v in parts.items()},
+                    "lr": f"{sched.get_last_lr()[0]:.3e}",
+                    "grad_norm": f"{gnorm.item():.4f}",
+                    "distill_scale": f"{cfg.loss.distill_scale(step):.4f}",
+                    **{k: f"{v:.6g}" for k, v in step_fn.last_norms.items()},
+                    "samples_per_s": f"{cfg.train.batch_size * world * (done - start) / dt:.1f}",
+                }
                 log.append(row)
                 bar.set_postfix(loss=f"{loss.item():.3f}")
             if done % cfg.train.checkpoint_every == 0 and done != end:

@@ -25,9 +25,10 @@ import torch
 from . import checkpoint as ckpt_io
 from . import language
 from .config import from_dict
-from .data import DatasetError, Windows, read_dataset
+from .dataset import DatasetError, read_dataset
 from .losses import actor_loss
 from .model import MonoLift
+from .windows import Windows
 
 
 def held_out(cfg, data: str | Path, action_mean: np.ndarray, action_std: np.ndarray, whose: str):
@@ -36,8 +37,10 @@ def held_out(cfg, data: str | Path, action_mean: np.ndarray, action_std: np.ndar
     need_heat = cfg.loss.has_teacher
     demos = read_dataset(data, cfg.data.camera, cfg.data.tasks or None, need_heatmap=need_heat)
     if demos.image_size != (cfg.model.image_size, cfg.model.image_size):
-        raise DatasetError(f"{data}: frames are {demos.image_size[0]}x{demos.image_size[1]}, {whose} "
-                           f"was trained on {cfg.model.image_size}x{cfg.model.image_size}")
+        raise DatasetError(
+            f"{data}: frames are {demos.image_size[0]}x{demos.image_size[1]}, {whose} "
+            f"was trained on {cfg.model.image_size}x{cfg.model.image_size}"
+        )
     if demos.action_dim != cfg.model.action_dim:
         raise DatasetError(f"{data}: actions have {demos.action_dim} dims, {whose} has {cfg.model.action_dim}")
     windows = Windows(demos, cfg.model.history, language.embed(demos.unique_instructions()))
@@ -95,10 +98,15 @@ def validate(checkpoint: str | Path, data: str | Path, batch_size: int = 64, see
     variant has)."""
     state = ckpt_io.load(checkpoint)
     cfg = from_dict(state["config"], str(checkpoint))
-    windows, targets = held_out(cfg, data, state["action_mean"].numpy(), state["action_std"].numpy(),
-                                f"the checkpoint {checkpoint}")
+    windows, targets = held_out(
+        cfg, data, state["action_mean"].numpy(), state["action_std"].numpy(), f"the checkpoint {checkpoint}"
+    )
     model = MonoLift(cfg)
     model.load_state_dict(state["model"])
     model.eval()
-    return {"checkpoint": str(checkpoint), "data": str(data), "step": int(state["step"]),
-            **measure(model, windows, targets, batch_size, seed)}
+    return {
+        "checkpoint": str(checkpoint),
+        "data": str(data),
+        "step": int(state["step"]),
+        **measure(model, windows, targets, batch_size, seed),
+    }

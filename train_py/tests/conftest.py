@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from monolift_train.config import from_dict
+from monolift_train.heatmaps import write_heatmaps
 from monolift_train.synth import make_dataset
 
 REPO = Path(__file__).resolve().parents[2]
@@ -18,15 +19,33 @@ PYTHON = sys.executable
 def tiny_dict(tmp: Path, **sections) -> dict:
     d = {
         "name": "tiny",
-        "data": {"path": str(tmp / "tiny.hdf5"), "synthetic": True, "synthetic_episodes": 3,
-                 "synthetic_steps": 10},
-        "model": {"image_size": 16, "history": 3, "stem_channels": 8, "stage_channels": [8, 16],
-                  "stage_blocks": [1, 1], "norm_groups": 4, "d_model": 32, "decoder_layers": 1,
-                  "decoder_heads": 2, "ff_dim": 64, "fusion_heads": 2, "head_layers": 2,
-                  "head_hidden": 32},
-        "train": {"steps": 30, "batch_size": 8, "lr": 1e-3, "warmup_steps": 5, "log_every": 1,
-                  "checkpoint_every": 10, "out_dir": str(tmp / "run"), "augment_shift": 1,
-                  "device": "cpu"},
+        "data": {"path": str(tmp / "tiny.hdf5"), "synthetic": True, "synthetic_episodes": 3, "synthetic_steps": 10},
+        "model": {
+            "image_size": 16,
+            "history": 3,
+            "stem_channels": 8,
+            "stage_channels": [8, 16],
+            "stage_blocks": [1, 1],
+            "norm_groups": 4,
+            "d_model": 32,
+            "decoder_layers": 1,
+            "decoder_heads": 2,
+            "ff_dim": 64,
+            "fusion_heads": 2,
+            "head_layers": 2,
+            "head_hidden": 32,
+        },
+        "train": {
+            "steps": 30,
+            "batch_size": 8,
+            "lr": 1e-3,
+            "warmup_steps": 5,
+            "log_every": 1,
+            "checkpoint_every": 10,
+            "out_dir": str(tmp / "run"),
+            "augment_shift": 1,
+            "device": "cpu",
+        },
     }
     for sec, values in sections.items():
         d.setdefault(sec, {}).update(values)
@@ -42,10 +61,13 @@ def _embedding_cache(tmp_path_factory):
 
 @pytest.fixture
 def tiny(tmp_path):
-    """(config, tmp dir) with the synthetic dataset already written."""
+    """(config, tmp dir) with the synthetic dataset and its heatmaps already written (what
+    the data stage writes for a variant with a teacher)."""
     cfg = from_dict(tiny_dict(tmp_path), "tiny")
-    make_dataset(cfg.data.path, cfg.model.image_size, cfg.data.synthetic_episodes,
-                 cfg.data.synthetic_steps, 0, cfg.data.camera)
+    make_dataset(
+        cfg.data.path, cfg.model.image_size, cfg.data.synthetic_episodes, cfg.data.synthetic_steps, 0, cfg.data.camera
+    )
+    write_heatmaps(cfg.data.path, cfg.data.camera)
     return cfg, tmp_path
 
 

@@ -36,8 +36,9 @@ def pattern(h, w, e, t, phase):
     y, x = np.mgrid[0:h, 0:w].astype(np.float32)
     img = np.empty((h, w, 3), np.float32)
     for c in range(3):
-        img[..., c] = 128 + 90 * np.sin(2 * np.pi * (x / w + 0.09 * t + 0.31 * e + c / 3 + phase)) \
-            * np.cos(2 * np.pi * (y / h * 0.5 + 0.05 * t))
+        img[..., c] = 128 + 90 * np.sin(2 * np.pi * (x / w + 0.09 * t + 0.31 * e + c / 3 + phase)) * np.cos(
+            2 * np.pi * (y / h * 0.5 + 0.05 * t)
+        )
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
@@ -54,9 +55,17 @@ feats = {
 if version == "v2.1":  # images in the rows (PNG), as LeRobot's LIBERO ports store them
     feats["observation.images.side"] = {"dtype": "image", "shape": (H, W, 3), "names": ["height", "width", "channels"]}
 if version == "v3.0":
-    feats["observation.images.wrist"] = {"dtype": "video", "shape": (24, 40, 3), "names": ["height", "width", "channels"]}
-    feats["observation.images.front_depth"] = {"dtype": "video", "shape": (H, W, 1),
-                                               "names": ["height", "width", "channels"], "info": {"is_depth_map": True}}
+    feats["observation.images.wrist"] = {
+        "dtype": "video",
+        "shape": (24, 40, 3),
+        "names": ["height", "width", "channels"],
+    }
+    feats["observation.images.front_depth"] = {
+        "dtype": "video",
+        "shape": (H, W, 1),
+        "names": ["height", "width", "channels"],
+        "info": {"is_depth_map": True},
+    }
 ds = LeRobotDataset.create("monolift/tiny", fps=FPS, features=feats, root=out / "dataset", use_videos=True)
 rng = np.random.default_rng(7)
 truth = {}
@@ -66,8 +75,7 @@ for e, n in enumerate(LENGTHS):
     state = rng.standard_normal((n, 8)).astype(np.float32)
     fronts, wrists, depths, sides = [], [], [], []
     for t in range(n):
-        frame = {"observation.images.front": pattern(H, W, e, t, 0.0), "observation.state": state[t],
-                 "action": acts[t]}
+        frame = {"observation.images.front": pattern(H, W, e, t, 0.0), "observation.state": state[t], "action": acts[t]}
         fronts.append(frame["observation.images.front"])
         if version == "v2.1":
             frame["observation.images.side"] = pattern(H, W, e, t, 0.25)

@@ -7,7 +7,7 @@ import pytest
 
 from monolift_train import collect as collect_mod
 from monolift_train.collect import collect, rollout
-from monolift_train.data import read_dataset
+from monolift_train.dataset import read_dataset
 
 from conftest import PYTHON, REPO, write_toml
 
@@ -17,19 +17,28 @@ def assert_same_file(a, b):
         return
     diffs = []
     with h5py.File(a) as fa, h5py.File(b) as fb:
+
         def visit(name, o):
             if isinstance(o, h5py.Dataset):
                 p = fb[name]
-                if not np.array_equal(o[()], p[()]) or o.dtype != p.dtype or o.chunks != p.chunks \
-                        or o.id.get_storage_size() != p.id.get_storage_size():
-                    diffs.append((name, o.dtype, p.dtype, o.chunks, p.chunks, o.id.get_storage_size(), p.id.get_storage_size()))
+                if (
+                    not np.array_equal(o[()], p[()])
+                    or o.dtype != p.dtype
+                    or o.chunks != p.chunks
+                    or o.id.get_storage_size() != p.id.get_storage_size()
+                ):
+                    diffs.append(
+                        (name, o.dtype, p.dtype, o.chunks, p.chunks, o.id.get_storage_size(), p.id.get_storage_size())
+                    )
             for k in o.attrs:
                 if str(o.attrs[k]) != str(fb[name].attrs.get(k)):
                     diffs.append((name, k, o.attrs[k], fb[name].attrs.get(k)))
+
         fa.visititems(visit)
         attrs = [k for k in fa["data"].attrs if str(fa["data"].attrs[k]) != str(fb["data"].attrs.get(k))]
-    raise AssertionError(f"files differ: datasets {diffs}, data attrs {attrs}, sizes "
-                         f"{a.stat().st_size} {b.stat().st_size}")
+    raise AssertionError(
+        f"files differ: datasets {diffs}, data attrs {attrs}, sizes {a.stat().st_size} {b.stat().st_size}"
+    )
 
 
 @pytest.mark.parametrize("task", ["reach-v3", "button-press-topdown-v3"])

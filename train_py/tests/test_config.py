@@ -68,8 +68,12 @@ def test_set_overrides_fields_and_checks_them():
     x = config.override(cfg, ["loss.variant=rgb-only", "train.seed=3", "train.lr=2e-3", "loss.spatial=false"])
     assert (x.loss.variant, x.train.seed, x.train.lr, x.loss.spatial) == ("rgb-only", 3, 2e-3, False)
     assert x.sha256() != cfg.sha256() and config.override(cfg, []).sha256() == cfg.sha256()
-    for bad, msg in [("loss.nope=1", "unknown key 'loss.nope'"), ("foo.bar=1", "no config section 'foo'"),
-                     ("loss.variant=bogus", "loss.variant must be one of"), ("x", "SECTION.KEY=VALUE")]:
+    for bad, msg in [
+        ("loss.nope=1", "unknown key 'loss.nope'"),
+        ("foo.bar=1", "no config section 'foo'"),
+        ("loss.variant=bogus", "loss.variant must be one of"),
+        ("x", "SECTION.KEY=VALUE"),
+    ]:
         with pytest.raises(ConfigError, match=msg):
             config.override(cfg, [bad])
 

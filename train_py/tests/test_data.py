@@ -2,20 +2,23 @@ import h5py
 import numpy as np
 import pytest
 
-from monolift_train import names
-from monolift_train.data import (DatasetError, Episode, Windows, read_dataset, write_dataset,
-                                 write_heatmaps)
+from monolift_train.dataset import DatasetError, Episode, read_dataset, write_dataset
 from monolift_train.depth import COLORMAP, depth_to_heatmap
+from monolift_train.heatmaps import write_heatmaps
 from monolift_train.synth import make_dataset
+from monolift_train.windows import Windows
 
 
 def _episode(t=5, size=8, task="t", seed=0):
     g = np.random.default_rng(seed)
-    return Episode(task=task, instruction=f"do {task}",
-                   rgb=g.integers(0, 256, (t, size, size, 3), dtype=np.uint8),
-                   actions=g.standard_normal((t, 4)).astype(np.float32),
-                   depth=g.uniform(0.5, 2.0, (t, size, size)).astype(np.float32),
-                   proprio=g.standard_normal((t, 4)).astype(np.float32))
+    return Episode(
+        task=task,
+        instruction=f"do {task}",
+        rgb=g.integers(0, 256, (t, size, size, 3), dtype=np.uint8),
+        actions=g.standard_normal((t, 4)).astype(np.float32),
+        depth=g.uniform(0.5, 2.0, (t, size, size)).astype(np.float32),
+        proprio=g.standard_normal((t, 4)).astype(np.float32),
+    )
 
 
 def test_hdf5_round_trip(tmp_path):
@@ -93,8 +96,14 @@ def test_missing_and_corrupt_files(tmp_path):
 
 def test_truncated_file_names_the_file(tmp_path):
     p = tmp_path / "d.hdf5"
-    write_dataset(p, [_episode(30, size=32, seed=s) for s in range(3)], "cam", env="test",
-                  action_low=-np.ones(4), action_high=np.ones(4))
+    write_dataset(
+        p,
+        [_episode(30, size=32, seed=s) for s in range(3)],
+        "cam",
+        env="test",
+        action_low=-np.ones(4),
+        action_high=np.ones(4),
+    )
     data = p.read_bytes()
     p.write_bytes(data[: len(data) // 2])
     with pytest.raises(DatasetError) as e:
@@ -113,9 +122,14 @@ def test_length_mismatch_and_missing_stream(tmp_path):
     with pytest.raises(DatasetError, match="no obs/other_rgb"):
         read_dataset(p, "other")
     with pytest.raises(DatasetError, match="frames but actions"):
-        write_dataset(tmp_path / "x.hdf5", [Episode("t", "i", np.zeros((3, 2, 2, 3), np.uint8),
-                                                    np.zeros((4, 4), np.float32))],
-                      "cam", env="t", action_low=-np.ones(4), action_high=np.ones(4))
+        write_dataset(
+            tmp_path / "x.hdf5",
+            [Episode("t", "i", np.zeros((3, 2, 2, 3), np.uint8), np.zeros((4, 4), np.float32))],
+            "cam",
+            env="t",
+            action_low=-np.ones(4),
+            action_high=np.ones(4),
+        )
 
 
 def test_libero_style_instruction(tmp_path):

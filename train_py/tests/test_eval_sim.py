@@ -33,14 +33,20 @@ def built(tmp_path_factory):
     if not (COMPILER.exists() and RUNTIME.exists()):
         pytest.fail("needs the release binaries: cargo build --release -p monolift-converter -p monolift-runtime")
     tmp = tmp_path_factory.mktemp("eval")
-    d = tiny_dict(tmp, data={"synthetic": False, "tasks": [TASK], "demos_per_task": 1, "max_episode_steps": 150},
-                  train={"steps": 2, "checkpoint_every": 2})
+    d = tiny_dict(
+        tmp,
+        data={"synthetic": False, "tasks": [TASK], "demos_per_task": 1, "max_episode_steps": 150},
+        train={"steps": 2, "checkpoint_every": 2},
+    )
     cfg_path = write_toml(tmp / "tiny.toml", d)
     cli("data", "--config", str(cfg_path))
     cli("train", "--config", str(cfg_path))
     cli("export", "--config", str(cfg_path), "--checkpoint", str(tmp / "run/last.pt"), "--out", str(tmp / "exp"))
-    r = subprocess.run([str(COMPILER), "package", str(tmp / "exp/joint.onnx"), "-o", str(tmp / "artifact")],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [str(COMPILER), "package", str(tmp / "exp/joint.onnx"), "-o", str(tmp / "artifact")],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
     # Episodes of 8 steps: enough to exercise the loop, short enough for a test.
     return from_dict(d, str(cfg_path)).replace(data={"max_episode_steps": 8}), tmp / "artifact", tmp
@@ -109,9 +115,19 @@ def test_ablation_study_trains_compiles_and_evaluates_each_variant_and_seed(buil
     cfg, _, tmp = built
     log = tmp_path / "log.jsonl"
     # allow_mixed: a developer's tree may be dirty; what the runs recorded is checked below
-    r = run_study("ablation", cfg.source, tmp_path / "study", seeds=[0, 1], episodes=1,
-                  variants=["trikd", "rgb-only", "joint"], log=log, allow_mixed=True)
-    assert [(x["variant"], x["seed"]) for x in r["runs"]] == [(v, s) for v in ("trikd", "rgb-only", "joint") for s in (0, 1)]
+    r = run_study(
+        "ablation",
+        cfg.source,
+        tmp_path / "study",
+        seeds=[0, 1],
+        episodes=1,
+        variants=["trikd", "rgb-only", "joint"],
+        log=log,
+        allow_mixed=True,
+    )
+    assert [(x["variant"], x["seed"]) for x in r["runs"]] == [
+        (v, s) for v in ("trikd", "rgb-only", "joint") for s in (0, 1)
+    ]
     assert all("data.seed=0" in x["sets"] for x in r["runs"]), "the same demonstrations for every run"
     here = git_state()
     for x in r["runs"]:
@@ -139,8 +155,16 @@ def test_ablation_study_trains_compiles_and_evaluates_each_variant_and_seed(buil
     assert "actor_teacher" in cols and not {"spatial", "temporal", "action"} & set(cols)
     # a resumed study with another protocol is refused, naming the change
     with pytest.raises(StudyError, match=r"seeds: \[0, 1\] -> \[0\]"):
-        run_study("ablation", cfg.source, tmp_path / "study", seeds=[0], episodes=1,
-                  variants=["trikd", "rgb-only", "joint"], log=log, allow_mixed=True)
+        run_study(
+            "ablation",
+            cfg.source,
+            tmp_path / "study",
+            seeds=[0],
+            episodes=1,
+            variants=["trikd", "rgb-only", "joint"],
+            log=log,
+            allow_mixed=True,
+        )
     assert "MonoLift (TriKD)" in (tmp_path / "study/study.md").read_text()
 
 
@@ -151,8 +175,16 @@ def test_the_rgbd_study_deploys_the_baseline_on_simulator_depth(built, tmp_path)
     from monolift_train.study import run_study
 
     cfg, _, _ = built
-    r = run_study("rgbd", cfg.source, tmp_path / "study", seeds=[0], episodes=2, variants=["rgbd"],
-                  log=tmp_path / "log.jsonl", allow_mixed=True)
+    r = run_study(
+        "rgbd",
+        cfg.source,
+        tmp_path / "study",
+        seeds=[0],
+        episodes=2,
+        variants=["rgbd"],
+        log=tmp_path / "log.jsonl",
+        allow_mixed=True,
+    )
     m = json.loads((tmp_path / "study/rgbd-seed0/artifact/manifest.json").read_text())
     assert m["target"] == "rgbd-sensor" and m["tensors"]["depth"] == "depth"
     rows = [json.loads(x) for x in (tmp_path / "study/rgbd-seed0/eval/episodes.jsonl").read_text().splitlines()]
@@ -197,8 +229,16 @@ DepthAnythingForDepthEstimation(da).save_pretrained({str(tmp_path / "weights/vit
     assert r.returncode == 0, r.stderr[-2000:]
     monkeypatch.setenv("MONOLIFT_DA_SIZE", "28")  # the tiny model's input side (inherited by the stages)
     cfg, _, _ = built
-    r = run_study("depth-quality", cfg.source, tmp_path / "study", seeds=[0], episodes=1,
-                  log=tmp_path / "log.jsonl", depth_weights=tmp_path / "weights", allow_mixed=True)
+    r = run_study(
+        "depth-quality",
+        cfg.source,
+        tmp_path / "study",
+        seeds=[0],
+        episodes=1,
+        log=tmp_path / "log.jsonl",
+        depth_weights=tmp_path / "weights",
+        allow_mixed=True,
+    )
     assert [x["variant"] for x in r["runs"]] == ["depth-sim", "depth-vits"]
     assert set(r["skipped"]) == {"depth-vitb", "depth-vitl"}
     md = (tmp_path / "study/study.md").read_text()
@@ -206,7 +246,9 @@ DepthAnythingForDepthEstimation(da).save_pretrained({str(tmp_path / "weights/vit
     with h5py.File(cfg.data.path) as f:  # the last variant's heatmaps are the estimator's
         demo = next(iter(f["data"].values()))
         assert demo["obs"][cfg.data.camera + "_heatmap"].attrs["source"].startswith("depth-anything-v2:")
-    a, b = (json.loads((tmp_path / f"study/depth-{v}-seed0/artifact/manifest.json").read_text()) for v in ("sim", "vits"))
+    a, b = (
+        json.loads((tmp_path / f"study/depth-{v}-seed0/artifact/manifest.json").read_text()) for v in ("sim", "vits")
+    )
     assert a["files"]["student.onnx"]["sha256"] != b["files"]["student.onnx"]["sha256"]
 
 

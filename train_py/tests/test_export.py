@@ -8,8 +8,8 @@ import onnxruntime as ort
 import pytest
 
 from monolift_train import names
-from monolift_train.depth import depth_to_heatmap
 from monolift_train.config import from_dict
+from monolift_train.depth import depth_to_heatmap
 from monolift_train.export import ExportError, export
 from monolift_train.train import train
 
@@ -28,8 +28,11 @@ def test_trained_export_matches_torch(tiny):
     rep = export(cfg, tmp / "exp", checkpoint=last)
     model = onnx.load(rep["onnx"])
     assert [i.name for i in model.graph.input] == [names.RGB, names.DEPTH_HEATMAP, names.INSTRUCTION]
-    assert [o.name for o in model.graph.output] == [*names.STUDENT_OUTPUTS, names.ENCODER_BOUNDARY,
-                                                    *names.TEACHER_OUTPUTS]
+    assert [o.name for o in model.graph.output] == [
+        *names.STUDENT_OUTPUTS,
+        names.ENCODER_BOUNDARY,
+        *names.TEACHER_OUTPUTS,
+    ]
     assert len(model.functions) == 0
     rgb = model.graph.input[0].type.tensor_type
     assert rgb.elem_type == onnx.TensorProto.UINT8
@@ -68,10 +71,13 @@ def test_batch_axis_is_dynamic(tiny):
     np.testing.assert_allclose(got[names.STUDENT_ACTION_MEAN], g[names.STUDENT_ACTION_MEAN][:1], atol=1e-5)
 
 
-@pytest.mark.parametrize("variant,inputs,outputs", [
-    ("rgb-only", [names.RGB, names.INSTRUCTION], [*names.STUDENT_OUTPUTS, names.ENCODER_BOUNDARY]),
-    ("rgbd", [names.RGB, names.DEPTH_HEATMAP, names.INSTRUCTION], list(names.TEACHER_OUTPUTS)),
-])
+@pytest.mark.parametrize(
+    "variant,inputs,outputs",
+    [
+        ("rgb-only", [names.RGB, names.INSTRUCTION], [*names.STUDENT_OUTPUTS, names.ENCODER_BOUNDARY]),
+        ("rgbd", [names.RGB, names.DEPTH_HEATMAP, names.INSTRUCTION], list(names.TEACHER_OUTPUTS)),
+    ],
+)
 def test_variant_graphs(tmp_path, variant, inputs, outputs):
     cfg = from_dict(tiny_dict(tmp_path, loss={"variant": variant}))
     rep = export(cfg, tmp_path / "exp")
@@ -102,8 +108,12 @@ def test_export_into_a_read_only_place_is_a_clear_error(tmp_path):
         export(cfg, blocker / "sub")
     cfg_path = write_toml(tmp_path / "c.toml", tiny_dict(tmp_path))
     env = {**os.environ, "PYTHONPATH": str(REPO / "train_py")}
-    r = subprocess.run([PYTHON, "-m", "monolift_train", "export", "--config", str(cfg_path), "--out",
-                        "/proc/monolift-export"], env=env, capture_output=True, text=True)
+    r = subprocess.run(
+        [PYTHON, "-m", "monolift_train", "export", "--config", str(cfg_path), "--out", "/proc/monolift-export"],
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2 and "/proc/monolift-export" in r.stderr and "Traceback" not in r.stderr
 
 
@@ -120,10 +130,14 @@ def test_discrete_head_exports_and_matches_torch(tmp_path):
     # as in torch.
     from monolift_train.synth import make_dataset
 
-    cfg = from_dict(tiny_dict(tmp_path, model={"head": "discrete", "action_bins": 16},
-                              loss={"variant": "rgb-only"}, train={"steps": 5}))
-    make_dataset(cfg.data.path, cfg.model.image_size, cfg.data.synthetic_episodes,
-                 cfg.data.synthetic_steps, 0, cfg.data.camera)
+    cfg = from_dict(
+        tiny_dict(
+            tmp_path, model={"head": "discrete", "action_bins": 16}, loss={"variant": "rgb-only"}, train={"steps": 5}
+        )
+    )
+    make_dataset(
+        cfg.data.path, cfg.model.image_size, cfg.data.synthetic_episodes, cfg.data.synthetic_steps, 0, cfg.data.camera
+    )
     last = train(cfg)
     rep = export(cfg, tmp_path / "exp", checkpoint=last)
     golden = np.load(rep["golden"])
@@ -131,6 +145,7 @@ def test_discrete_head_exports_and_matches_torch(tmp_path):
     for name in names.STUDENT_OUTPUTS:
         assert np.abs(got[name] - golden[name]).max() <= 1e-4, name
     import torch
+
     centres = torch.load(last, weights_only=False)["model"]["head.centres"].numpy()
     mean = golden[names.STUDENT_OUTPUTS[0]]
     assert all(np.isclose(mean[:, a, None], centres[a]).any(-1).all() for a in range(4))

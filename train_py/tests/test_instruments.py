@@ -39,7 +39,9 @@ def test_each_terms_gradient_norm_equals_its_own_backward(tmp_path):
         _, p = monolift_loss(model(rgb, heat, instr), target, cfg.loss, h, scale=k)
         (weights[t] * p[t]).backward()
         for m in SHARED_MODULES:
-            want = np.sqrt(sum(float(q.grad.pow(2).sum()) for q in getattr(model, m).parameters() if q.grad is not None))
+            want = np.sqrt(
+                sum(float(q.grad.pow(2).sum()) for q in getattr(model, m).parameters() if q.grad is not None)
+            )
             assert got[f"gn_{m}_{t}"] == pytest.approx(want, rel=1e-5, abs=1e-9), (m, t)
     # L_SD reaches the encoder only (the teacher side is detached, the decoder is after it)
     assert got["gn_decoder_spatial"] == 0.0 and got["gn_encoder_spatial"] > 0
@@ -92,5 +94,7 @@ def test_a_run_records_the_commit_it_was_built_from(tiny):
     state["provenance"] = [{"from_step": 0, "commit": "0" * 40, "clean": True}]
     ckpt_io.save_atomic(state, last)
     train(cfg.replace(train={"steps": 4}), resume=True)  # nothing left to train: the segments are rewritten
-    assert json.loads((tmp / "run/provenance.json").read_text())["segments"] == \
-        [{"from_step": 0, "commit": "0" * 40, "clean": True}, {"from_step": 4, **{k: here[k] for k in ("commit", "clean")}}]
+    assert json.loads((tmp / "run/provenance.json").read_text())["segments"] == [
+        {"from_step": 0, "commit": "0" * 40, "clean": True},
+        {"from_step": 4, **{k: here[k] for k in ("commit", "clean")}},
+    ]

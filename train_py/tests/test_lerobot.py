@@ -13,7 +13,7 @@ import h5py
 import numpy as np
 import pytest
 
-from monolift_train.data import DatasetError, read_dataset
+from monolift_train.dataset import DatasetError, read_dataset
 from monolift_train.lerobot import LeRobotError, dequantize_depth, import_lerobot
 
 from conftest import PYTHON, REPO
@@ -55,8 +55,10 @@ def v21(tmp_path_factory):
 def _demos(path: Path):
     with h5py.File(path, "r") as f:
         data = f["data"]
-        return dict(data.attrs), [{"attrs": dict(data[k].attrs), **{n: data[k][n][()] for n in _leaves(data[k])}}
-                                  for k in sorted(data, key=lambda k: int(k.split("_")[1]))]
+        return dict(data.attrs), [
+            {"attrs": dict(data[k].attrs), **{n: data[k][n][()] for n in _leaves(data[k])}}
+            for k in sorted(data, key=lambda k: int(k.split("_")[1]))
+        ]
 
 
 def _leaves(g, prefix=""):
@@ -85,14 +87,27 @@ def test_v30_round_trip_frames_actions_instructions_depth_and_provenance(v30, tm
     tasks = json.loads(str(truth["tasks"]))
     out = tmp_path / "imported.hdf5"
     r = import_lerobot(v30 / "dataset", out, "observation.images.front")
-    assert (r.version, r.fps, r.episodes, r.action_dim, r.camera, r.depth_key) == \
-        ("v3.0", 10.0, 3, 7, "front", "observation.images.front_depth")
+    assert (r.version, r.fps, r.episodes, r.action_dim, r.camera, r.depth_key) == (
+        "v3.0",
+        10.0,
+        3,
+        7,
+        "front",
+        "observation.images.front_depth",
+    )
     attrs, demos = _demos(out)
     src = json.loads(attrs["source"])
-    assert src == {"source": "lerobot", "dataset": "dataset", "codebase_version": "v3.0", "fps": 10.0,
-                   "camera_key": "observation.images.front", "action_key": "action",
-                   "state_key": "observation.state", "depth_key": "observation.images.front_depth",
-                   "stats": "recomputed"}
+    assert src == {
+        "source": "lerobot",
+        "dataset": "dataset",
+        "codebase_version": "v3.0",
+        "fps": 10.0,
+        "camera_key": "observation.images.front",
+        "action_key": "action",
+        "state_key": "observation.state",
+        "depth_key": "observation.images.front_depth",
+        "stats": "recomputed",
+    }
     for e, d in enumerate(demos):
         assert d["attrs"]["language_instruction"] == tasks[e] == d["attrs"]["task"]
         np.testing.assert_array_equal(d["actions"], truth[f"action_{e}"])  # exact
@@ -117,8 +132,7 @@ def test_v30_second_camera_resized_subset_and_stats_from_file(v30, tmp_path):
     with pytest.raises(LeRobotError, match=r"24x40; MonoLift trains on square frames: give --size"):
         import_lerobot(v30 / "dataset", out, "observation.images.wrist")
     # the front camera's depth video is not the wrist's: no depth unless asked for
-    r = import_lerobot(v30 / "dataset", out, "observation.images.wrist", episodes="0,2", size=16,
-                       stats_from_file=True)
+    r = import_lerobot(v30 / "dataset", out, "observation.images.wrist", episodes="0,2", size=16, stats_from_file=True)
     assert r.episodes == 2 and r.image_size == (16, 16) and r.depth_key is None and r.stats == "meta/stats.json"
     attrs, demos = _demos(out)
     for d, e in zip(demos, (0, 2)):
@@ -151,26 +165,45 @@ def test_v21_round_trip(v21, tmp_path):
 
 def test_the_cli_writes_a_config_that_the_data_stage_accepts(v30, tmp_path):
     out, cfg = tmp_path / "cli.hdf5", tmp_path / "cli.toml"
-    r = subprocess.run([PYTHON, "-m", "monolift_train", "import-lerobot", str(v30 / "dataset"), "--camera",
-                        "observation.images.front", "--out", str(out), "--config-out", str(cfg)],
-                       capture_output=True, text=True, cwd=REPO)
+    r = subprocess.run(
+        [
+            PYTHON,
+            "-m",
+            "monolift_train",
+            "import-lerobot",
+            str(v30 / "dataset"),
+            "--camera",
+            "observation.images.front",
+            "--out",
+            str(out),
+            "--config-out",
+            str(cfg),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+    )
     assert r.returncode == 0, r.stderr
     assert "3 episodes, 35 frames of observation.images.front at 32x32 with depth" in r.stdout
     text = cfg.read_text()
-    assert 'origin = "file"' in text and "action_dim = 7" in text and "image_size = 32" in text and "rate_hz = 10" in text
+    assert (
+        'origin = "file"' in text and "action_dim = 7" in text and "image_size = 32" in text and "rate_hz = 10" in text
+    )
     from monolift_train import config
 
     c = config.load(cfg)
     assert (c.data.origin, c.data.camera, c.model.action_dim, c.control.rate_hz) == ("file", "front", 7, 10.0)
-    r = subprocess.run([PYTHON, "-m", "monolift_train", "data", "--config", str(cfg)], capture_output=True,
-                       text=True, cwd=REPO)
+    r = subprocess.run(
+        [PYTHON, "-m", "monolift_train", "data", "--config", str(cfg)], capture_output=True, text=True, cwd=REPO
+    )
     assert r.returncode == 0, r.stderr
     assert "3 demos, 35 frames (data.origin = 'file': not collected)" in r.stdout
     assert "heatmaps written for 3 demos" in r.stdout  # from the dataset's depth video
     missing = tmp_path / "missing.toml"
     missing.write_text(text.replace(str(out), str(tmp_path / "nope.hdf5")))
-    r = subprocess.run([PYTHON, "-m", "monolift_train", "data", "--config", str(missing)], capture_output=True,
-                       text=True, cwd=REPO)
+    r = subprocess.run(
+        [PYTHON, "-m", "monolift_train", "data", "--config", str(missing)], capture_output=True, text=True, cwd=REPO
+    )
     assert r.returncode != 0 and "data.origin is 'file' but there is no such file" in r.stderr
 
 
@@ -191,9 +224,14 @@ def test_bad_input_is_refused_naming_the_file(v30, v21, tmp_path):
 
     out = tmp_path / "o.hdf5"
     _fails(tmp_path, out, r"not a LeRobot dataset \(no meta/info.json\)")
-    _fails(v30 / "dataset", out, r"no camera 'observation.images.top'; the cameras are "
-           r"\['observation.images.front', 'observation.images.wrist'\] \(depth: "
-           r"\['observation.images.front_depth'\]\)", camera="observation.images.top")
+    _fails(
+        v30 / "dataset",
+        out,
+        r"no camera 'observation.images.top'; the cameras are "
+        r"\['observation.images.front', 'observation.images.wrist'\] \(depth: "
+        r"\['observation.images.front_depth'\]\)",
+        camera="observation.images.top",
+    )
     _fails(v30 / "dataset", out, r"episode 3 out of range: the dataset has 3 episodes \(0-2\)", episodes="1,3")
     out.write_bytes(b"an older file")  # an error leaves an existing output as it was
     _fails(v30 / "dataset", out, "not a float vector", action_key="observation.images.front")
@@ -219,13 +257,21 @@ def test_bad_input_is_refused_naming_the_file(v30, v21, tmp_path):
     short = tmp_path / "short"
     shutil.copytree(v21 / "dataset", short)
     rewrite(short / "videos/chunk-000/observation.images.front/episode_000001.mp4", truth["front_1"][:5], 10)
-    _fails(short, out, r"episode_000001.mp4: the video is shorter than its rows: row 5 wants 0.500 s, "
-           r"the last frame is at 0.400 s")
+    _fails(
+        short,
+        out,
+        r"episode_000001.mp4: the video is shorter than its rows: row 5 wants 0.500 s, "
+        r"the last frame is at 0.400 s",
+    )
     slow = tmp_path / "slow"
     shutil.copytree(v21 / "dataset", slow)  # the video at 5 fps against rows at 10 fps
     rewrite(slow / "videos/chunk-000/observation.images.front/episode_000002.mp4", truth["front_2"][::2], 5)
-    _fails(slow, out, r"episode_000002.mp4: mismatched timestamps: row 1 wants 0.100 s, the nearest frame "
-           r"is at 0.(000|200) s")
+    _fails(
+        slow,
+        out,
+        r"episode_000002.mp4: mismatched timestamps: row 1 wants 0.100 s, the nearest frame "
+        r"is at 0.(000|200) s",
+    )
     assert out.read_bytes() == b"an older file"
 
 
@@ -245,11 +291,26 @@ def test_a_file_that_is_not_a_dataset_names_itself(tmp_path):
         import_lerobot(tmp_path, tmp_path / "o.hdf5", "observation.images.front")
 
 
-TINY = ["model.stem_channels=8", "model.stage_channels=[8, 16]", "model.stage_blocks=[1, 1]", "model.norm_groups=4",
-        "model.d_model=32", "model.decoder_layers=1", "model.decoder_heads=2", "model.ff_dim=64",
-        "model.fusion_heads=2", "model.head_layers=2", "model.head_hidden=32", "train.steps=4",
-        "train.batch_size=4", "train.warmup_steps=1", "train.checkpoint_every=2", "train.log_every=1",
-        "train.device=cpu", "train.compile=false"]
+TINY = [
+    "model.stem_channels=8",
+    "model.stage_channels=[8, 16]",
+    "model.stage_blocks=[1, 1]",
+    "model.norm_groups=4",
+    "model.d_model=32",
+    "model.decoder_layers=1",
+    "model.decoder_heads=2",
+    "model.ff_dim=64",
+    "model.fusion_heads=2",
+    "model.head_layers=2",
+    "model.head_hidden=32",
+    "train.steps=4",
+    "train.batch_size=4",
+    "train.warmup_steps=1",
+    "train.checkpoint_every=2",
+    "train.log_every=1",
+    "train.device=cpu",
+    "train.compile=false",
+]
 
 
 def _binary(name: str) -> Path:
@@ -268,9 +329,26 @@ def test_a_policy_trained_on_an_imported_dataset_builds_runs_and_names_its_data(
     data's bounds."""
     compile_, run = _binary("monolift-compile"), _binary("monolift-run")
     data, cfg = tmp_path / "imported.hdf5", tmp_path / "imported.toml"
-    r = subprocess.run([PYTHON, "-m", "monolift_train", "import-lerobot", str(v30 / "dataset"), "--camera",
-                        "observation.images.front", "--size", "16", "--out", str(data), "--config-out", str(cfg)],
-                       capture_output=True, text=True, cwd=REPO)
+    r = subprocess.run(
+        [
+            PYTHON,
+            "-m",
+            "monolift_train",
+            "import-lerobot",
+            str(v30 / "dataset"),
+            "--camera",
+            "observation.images.front",
+            "--size",
+            "16",
+            "--out",
+            str(data),
+            "--config-out",
+            str(cfg),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+    )
     assert r.returncode == 0, r.stderr
     text = cfg.read_text() + f'\n[train]\nout_dir = "{tmp_path / "run"}"\n'
     cfg.write_text(text)
@@ -282,9 +360,15 @@ def test_a_policy_trained_on_an_imported_dataset_builds_runs_and_names_its_data(
     assert r.returncode == 0, r.stderr[-4000:]
     assert "data.origin = 'file': not collected" in r.stdout + r.stderr
     m = json.loads((out / "artifact/manifest.json").read_text())
-    assert m["dataset"] == {"source": "lerobot", "dataset": "dataset", "codebase_version": "v3.0", "fps": 10.0,
-                            "camera_key": "observation.images.front", "action_key": "action",
-                            "depth_key": "observation.images.front_depth"}
+    assert m["dataset"] == {
+        "source": "lerobot",
+        "dataset": "dataset",
+        "codebase_version": "v3.0",
+        "fps": 10.0,
+        "camera_key": "observation.images.front",
+        "action_key": "action",
+        "depth_key": "observation.images.front_depth",
+    }
     assert m["action"]["dim"] == 7 and m["control_rate_hz"] == 10.0 and m["image"]["height"] == 16
     with h5py.File(data) as f:
         low, high = f["data"].attrs["action_low"], f["data"].attrs["action_high"]
@@ -292,15 +376,30 @@ def test_a_policy_trained_on_an_imported_dataset_builds_runs_and_names_its_data(
     np.testing.assert_allclose(m["action"]["low"], low, rtol=0, atol=1e-7)
     np.testing.assert_allclose(m["action"]["high"], high, rtol=0, atol=1e-7)
     info = subprocess.run([str(run), "info", "--artifact", str(out / "artifact")], capture_output=True, text=True)
-    assert info.returncode == 0 and "trained on: lerobot dataset dataset (v3.0, 10 fps), camera observation.images.front" in info.stdout
+    assert (
+        info.returncode == 0
+        and "trained on: lerobot dataset dataset (v3.0, 10 fps), camera observation.images.front" in info.stdout
+    )
     import cv2
 
     imgs = tmp_path / "frames"
     imgs.mkdir()
     for i, f in enumerate(frames[:5]):
         cv2.imwrite(str(imgs / f"{i:04d}.png"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-    r = subprocess.run([str(run), "run", "--artifact", str(out / "artifact"), "--source", f"images:{imgs}",
-                        "--instruction", "pick up the red cube"], capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            str(run),
+            "run",
+            "--artifact",
+            str(out / "artifact"),
+            "--source",
+            f"images:{imgs}",
+            "--instruction",
+            "pick up the red cube",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
     actions = [json.loads(line)["action"] for line in r.stdout.splitlines() if line.startswith("{")]
     assert len(actions) == 5 and all(len(a) == 7 for a in actions)

@@ -6,8 +6,9 @@ import h5py
 import numpy as np
 import pytest
 
-from monolift_train.data import DatasetError, read_dataset, write_heatmaps
+from monolift_train.dataset import DatasetError, read_dataset
 from monolift_train.depth import COLORMAP
+from monolift_train.heatmaps import write_heatmaps
 from monolift_train.libero import import_libero
 
 
@@ -16,10 +17,16 @@ def write_libero_file(path, n_demos=2, t=6, size=16, instruction="put the red mu
     the upright frame has a white top row, so the stored one has it at the bottom."""
     with h5py.File(path, "w") as f:
         data = f.create_group("data")
-        data.attrs["problem_info"] = json.dumps({"problem_name": "libero_90", "domain_name": "robosuite",
-                                                 "language_instruction": instruction})
-        data.attrs["env_args"] = json.dumps({"type": 1, "env_name": "Libero_Living_Room_Tabletop_Manipulation",
-                                             "env_kwargs": {"camera_heights": size, "camera_widths": size}})
+        data.attrs["problem_info"] = json.dumps(
+            {"problem_name": "libero_90", "domain_name": "robosuite", "language_instruction": instruction}
+        )
+        data.attrs["env_args"] = json.dumps(
+            {
+                "type": 1,
+                "env_name": "Libero_Living_Room_Tabletop_Manipulation",
+                "env_kwargs": {"camera_heights": size, "camera_widths": size},
+            }
+        )
         data.attrs["bddl_file_name"] = "libero_90/LIVING_ROOM_SCENE5_put_the_red_mug_on_the_left_plate.bddl"
         data.attrs["macros_image_convention"] = "opengl"
         data.attrs["num_demos"] = n_demos
@@ -65,10 +72,24 @@ def test_libero_file_opens_with_the_same_reader(tmp_path):
 def tiny_depth_anything(tmp_path):
     from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
 
-    bb = Dinov2Config(hidden_size=32, num_hidden_layers=4, num_attention_heads=2, intermediate_size=64,
-                      patch_size=14, image_size=28, out_indices=[1, 2, 3, 4], reshape_hidden_states=False)
-    cfg = DepthAnythingConfig(backbone_config=bb, neck_hidden_sizes=[8, 16, 32, 32], fusion_hidden_size=16,
-                              head_hidden_size=8, depth_estimation_type="relative", reassemble_hidden_size=32)
+    bb = Dinov2Config(
+        hidden_size=32,
+        num_hidden_layers=4,
+        num_attention_heads=2,
+        intermediate_size=64,
+        patch_size=14,
+        image_size=28,
+        out_indices=[1, 2, 3, 4],
+        reshape_hidden_states=False,
+    )
+    cfg = DepthAnythingConfig(
+        backbone_config=bb,
+        neck_hidden_sizes=[8, 16, 32, 32],
+        fusion_hidden_size=16,
+        head_hidden_size=8,
+        depth_estimation_type="relative",
+        reassemble_hidden_size=32,
+    )
 
     d = tmp_path / "da-tiny"
     DepthAnythingForDepthEstimation(cfg).save_pretrained(d)

@@ -4,8 +4,14 @@ import pytest
 import torch
 
 from monolift_train.config import from_dict
-from monolift_train.losses import (action_distillation, central_difference, gaussian_nll,
-                                   monolift_loss, spatial_distillation, temporal_distillation)
+from monolift_train.losses import (
+    action_distillation,
+    central_difference,
+    gaussian_nll,
+    monolift_loss,
+    spatial_distillation,
+    temporal_distillation,
+)
 from monolift_train.model import MonoLift
 
 from conftest import tiny_dict
@@ -22,18 +28,17 @@ def test_gaussian_nll_by_hand():
 
 def test_kl_of_two_known_gaussians():
     # KL(N(1, 1) || N(0, 2^2)) = log 2 + (1 + 1) / 8 - 1/2
-    kl = action_distillation(torch.tensor([[1.0]]), torch.tensor([[1.0]]),
-                             torch.tensor([[0.0]]), torch.tensor([[2.0]]))
+    kl = action_distillation(torch.tensor([[1.0]]), torch.tensor([[1.0]]), torch.tensor([[0.0]]), torch.tensor([[2.0]]))
     assert kl.item() == pytest.approx(math.log(2.0) + 0.25 - 0.5, rel=1e-6)
-    same = action_distillation(torch.tensor([[0.3, -1.0]]), torch.tensor([[0.5, 2.0]]),
-                               torch.tensor([[0.3, -1.0]]), torch.tensor([[0.5, 2.0]]))
+    same = action_distillation(
+        torch.tensor([[0.3, -1.0]]), torch.tensor([[0.5, 2.0]]), torch.tensor([[0.3, -1.0]]), torch.tensor([[0.5, 2.0]])
+    )
     assert same.item() == pytest.approx(0.0, abs=1e-7)
 
 
 def test_kl_direction_is_teacher_to_student():
     # KL(T||S) != KL(S||T) for these; the loss must be the former.
-    mt, st, ms, ss = (torch.tensor([[0.0]]), torch.tensor([[1.0]]),
-                      torch.tensor([[0.0]]), torch.tensor([[3.0]]))
+    mt, st, ms, ss = (torch.tensor([[0.0]]), torch.tensor([[1.0]]), torch.tensor([[0.0]]), torch.tensor([[3.0]]))
     forward = math.log(3.0) + 1.0 / 18.0 - 0.5
     assert action_distillation(mt, st, ms, ss).item() == pytest.approx(forward, rel=1e-6)
 
@@ -73,12 +78,16 @@ def _out_and_target(tmp_path, **loss):
 
 
 def test_total_is_weighted_sum_of_parts(tmp_path):
-    cfg, _, out, target = _out_and_target(tmp_path, lambda_spatial=0.5, lambda_temporal=2.0,
-                                          lambda_action=0.25)
+    cfg, _, out, target = _out_and_target(tmp_path, lambda_spatial=0.5, lambda_temporal=2.0, lambda_action=0.25)
     loss, parts = monolift_loss(out, target, cfg.loss, cfg.model.history)
     assert set(parts) == {"actor_student", "actor_teacher", "spatial", "temporal", "action"}
-    want = (parts["actor_student"] + parts["actor_teacher"] + 0.5 * parts["spatial"]
-            + 2.0 * parts["temporal"] + 0.25 * parts["action"])
+    want = (
+        parts["actor_student"]
+        + parts["actor_teacher"]
+        + 0.5 * parts["spatial"]
+        + 2.0 * parts["temporal"]
+        + 0.25 * parts["action"]
+    )
     assert loss.item() == pytest.approx(want.item(), rel=1e-6)
 
 
@@ -89,8 +98,11 @@ def test_distillation_warm_up(tmp_path):
     assert cfg.loss.distill_scale(None) == 1
     for step, k in [(0, 0.0), (3, 0.5), (9, 1.0)]:
         loss, parts = monolift_loss(out, target, cfg.loss, cfg.model.history, step)
-        want = (parts["actor_student"] + parts["actor_teacher"]
-                + k * (0.5 * parts["spatial"] + parts["temporal"] + 0.1 * parts["action"]))
+        want = (
+            parts["actor_student"]
+            + parts["actor_teacher"]
+            + k * (0.5 * parts["spatial"] + parts["temporal"] + 0.1 * parts["action"])
+        )
         assert loss.item() == pytest.approx(want.item(), rel=1e-6)
 
 

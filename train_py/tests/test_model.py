@@ -132,8 +132,13 @@ def test_rgb_only_has_no_teacher(tmp_path):
 def test_discrete_head_by_hand(tmp_path):
     from monolift_train.model import DiscreteHead
 
-    cfg = from_dict(tiny_dict(tmp_path, model={"head": "discrete", "action_bins": 3, "action_dim": 2,
-                                                "head_layers": 1, "min_std": 1e-6}, loss={"action": False}))
+    cfg = from_dict(
+        tiny_dict(
+            tmp_path,
+            model={"head": "discrete", "action_bins": 3, "action_dim": 2, "head_layers": 1, "min_std": 1e-6},
+            loss={"action": False},
+        )
+    )
     h = DiscreteHead(cfg.model)
     h.set_action_range([-1.0, 0.0], [1.0, 4.0])  # centres (-1, 0, 1) and (0, 2, 4)
     assert h.centres.tolist() == [[-1.0, 0.0, 1.0], [0.0, 2.0, 4.0]]
@@ -174,8 +179,9 @@ def test_the_exported_group_norm_is_f_group_norm():
 
 
 def test_for_one_seed_every_variant_starts_from_the_same_shared_weights(tmp_path):
-    from conftest import tiny_dict
     from monolift_train.config import from_dict
+
+    from conftest import tiny_dict
 
     models, after = {}, {}
     for v in ("rgb-only", "trikd", "rgbd"):

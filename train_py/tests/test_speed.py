@@ -76,7 +76,10 @@ def test_each_layout_option_gives_the_plain_paths_outputs_and_gradients(tmp_path
     for path in ("student", "teacher"):
         for key in ("spa", "tem", "mean", "std"):
             torch.testing.assert_close(out[path][key], out_ref[path][key], rtol=1e-4, atol=1e-5)
-    loss = lambda o: sum(o[p][k].pow(2).mean() for p in o for k in ("spa", "mean", "std"))
+
+    def loss(o):
+        return sum(o[p][k].pow(2).mean() for p in o for k in ("spa", "mean", "std"))
+
     loss(out_ref).backward()
     loss(out).backward()
     for (name, p_ref), p in zip(ref.named_parameters(), opt.parameters()):
@@ -89,9 +92,19 @@ def test_training_options_do_not_change_the_export(tmp_path):
     m.eval()
     x = _inputs(cfg)
     assert m.encoder.fused_stem
-    torch.testing.assert_close(m.encoder(x[0]), m.encoder.proj(m.encoder.stages(m.encoder.stem(
-        x[0].reshape(-1, cfg.model.image_size, cfg.model.image_size, 3).permute(0, 3, 1, 2).float() / 127.5 - 1.0)))
-        .flatten(2).transpose(1, 2))
+    torch.testing.assert_close(
+        m.encoder(x[0]),
+        m.encoder.proj(
+            m.encoder.stages(
+                m.encoder.stem(
+                    x[0].reshape(-1, cfg.model.image_size, cfg.model.image_size, 3).permute(0, 3, 1, 2).float() / 127.5
+                    - 1.0
+                )
+            )
+        )
+        .flatten(2)
+        .transpose(1, 2),
+    )
 
 
 def test_bf16_without_support_falls_back_with_one_warning(tmp_path, capsys):
@@ -142,6 +155,7 @@ def test_a_compile_failure_trains_eagerly_to_the_same_weights(tiny, monkeypatch,
     def broken_compile(fn, *a, **k):
         def run(*args, **kwargs):
             raise RuntimeError("inductor: simulated C++ compiler failure")
+
         return run
 
     monkeypatch.setattr(torch, "compile", broken_compile)
@@ -160,8 +174,15 @@ def test_compiled_training_matches_eager_training(tiny, capsys):
     cfg, tmp = tiny
     runs = {}
     for compiled in (False, True):
-        c = cfg.replace(train={"steps": 3, "compile": compiled, "precision": "fp32", "grad_norms": False,
-                               "out_dir": str(tmp / f"compile-{compiled}")})
+        c = cfg.replace(
+            train={
+                "steps": 3,
+                "compile": compiled,
+                "precision": "fp32",
+                "grad_norms": False,
+                "out_dir": str(tmp / f"compile-{compiled}"),
+            }
+        )
         runs[compiled] = ckpt_io.load(train(c))["model"]
     assert "compiled step failed" not in capsys.readouterr().err  # it really ran compiled
     for k in runs[False]:

@@ -11,8 +11,16 @@ import pytest
 
 from monolift_train import stats
 from monolift_train.provenance import git_state
-from monolift_train.study import (StudyError, _lock_protocol, choose_tasks, decide, markdown, paired,
-                                  provenance_check, summarise)
+from monolift_train.study import (
+    StudyError,
+    _lock_protocol,
+    choose_tasks,
+    decide,
+    markdown,
+    paired,
+    provenance_check,
+    summarise,
+)
 
 
 def test_t_interval_by_hand():
@@ -87,9 +95,16 @@ def test_a_resumed_study_with_another_protocol_is_refused(tmp_path):
 def _run(variant, seed, outcomes, commit="c1", clean=True):
     o = np.asarray(outcomes)
     tasks = [f"t{i}" for i in range(o.shape[0])]
-    return {"variant": variant, "seed": seed, "outcomes": o.tolist(), "commit": commit, "clean": clean,
-            "average": {"rate": float(o.mean(1).mean())}, "per_task": {t: float(o[i].mean()) for i, t in enumerate(tasks)},
-            "successes": {t: [int(o[i].sum()), o.shape[1]] for i, t in enumerate(tasks)}}
+    return {
+        "variant": variant,
+        "seed": seed,
+        "outcomes": o.tolist(),
+        "commit": commit,
+        "clean": clean,
+        "average": {"rate": float(o.mean(1).mean())},
+        "per_task": {t: float(o[i].mean()) for i, t in enumerate(tasks)},
+        "successes": {t: [int(o[i].sum()), o.shape[1]] for i, t in enumerate(tasks)},
+    }
 
 
 def test_mixed_commits_or_dirty_runs_are_refused_unless_allowed():
@@ -100,8 +115,11 @@ def test_mixed_commits_or_dirty_runs_are_refused_unless_allowed():
     dirty = [_run("rgb-only", 0, [[1, 0]]), _run("trikd", 0, [[1, 1]], clean=False)]
     with pytest.raises(StudyError, match=r"dirty tree.*trikd-seed0"):
         provenance_check(dirty, allow_mixed=False)
-    assert provenance_check([_run("rgb-only", 0, [[1]])], allow_mixed=False) == \
-        {"commits": ["c1"], "dirty_runs": [], "mixed": False}
+    assert provenance_check([_run("rgb-only", 0, [[1]])], allow_mixed=False) == {
+        "commits": ["c1"],
+        "dirty_runs": [],
+        "mixed": False,
+    }
 
 
 def test_paired_table_and_the_pre_registered_rule():
@@ -123,9 +141,18 @@ def test_paired_table_and_the_pre_registered_rule():
     assert decide(fake) == {"precondition": False, "verdict": "inconclusive"}
     fake["trikd - rgb-only"] = {"t95": [float("nan"), float("nan")]}  # one seed: no interval
     assert decide(fake)["verdict"] == "inconclusive"
-    r = {"study": "hard", "config": "c.toml", "config_sha256": "0" * 64, "git_commit": "c1", "seeds": [0, 1, 2, 3],
-         "episodes_per_task": 30, "summary": summarise(runs, order), "paired": p, "decision": decide(p),
-         "provenance": provenance_check(runs + [_run("joint", 9, [[1]], commit="c9")], allow_mixed=True)}
+    r = {
+        "study": "hard",
+        "config": "c.toml",
+        "config_sha256": "0" * 64,
+        "git_commit": "c1",
+        "seeds": [0, 1, 2, 3],
+        "episodes_per_task": 30,
+        "summary": summarise(runs, order),
+        "paired": p,
+        "decision": decide(p),
+        "provenance": provenance_check(runs + [_run("joint", 9, [[1]], commit="c9")], allow_mixed=True),
+    }
     md = markdown(r)
     assert "| trikd - rgb-only |" in md and "verdict: **evidence for the method" in md
     assert "**Mixed provenance**" in md and "c9" in md
@@ -134,6 +161,7 @@ def test_paired_table_and_the_pre_registered_rule():
 def test_git_state_ignores_the_pipelines_outputs(tmp_path):
     def git(*a):
         subprocess.run(["git", *a], cwd=tmp_path, check=True, capture_output=True)
+
     git("init", "-q")
     (tmp_path / "a.py").write_text("x = 1\n")
     git("add", "a.py")

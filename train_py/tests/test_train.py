@@ -43,9 +43,16 @@ def test_distillation_waits_for_its_start_step(tiny):
     for r in _metrics(tmp / "run"):
         k = cfg.loss.distill_scale(int(r["step"]) - 1)
         p = {key: float(r[key]) for key in ("actor_student", "actor_teacher", "spatial", "temporal", "action")}
-        want = (p["actor_student"] + p["actor_teacher"]
-                + k * (cfg.loss.lambda_spatial * p["spatial"] + cfg.loss.lambda_temporal * p["temporal"]
-                       + cfg.loss.lambda_action * p["action"]))
+        want = (
+            p["actor_student"]
+            + p["actor_teacher"]
+            + k
+            * (
+                cfg.loss.lambda_spatial * p["spatial"]
+                + cfg.loss.lambda_temporal * p["temporal"]
+                + cfg.loss.lambda_action * p["action"]
+            )
+        )
         assert float(r["loss"]) == pytest.approx(want, rel=1e-4, abs=1e-5), r["step"]
     assert [cfg.loss.distill_scale(s) for s in (3, 4, 7)] == [0.0, 0.25, 1.0]
 
@@ -126,8 +133,7 @@ def test_stop_after_then_resume_equals_one_run(tiny):
 
 def _cli(args, **kw):
     env = {**os.environ, "PYTHONPATH": str(REPO / "train_py")}
-    return subprocess.run([PYTHON, "-m", "monolift_train", *args], env=env, capture_output=True,
-                          text=True, **kw)
+    return subprocess.run([PYTHON, "-m", "monolift_train", *args], env=env, capture_output=True, text=True, **kw)
 
 
 def test_corrupt_checkpoint_is_a_clear_error(tiny):
@@ -163,9 +169,26 @@ def test_torchrun_two_cpu_processes(tiny):
     cfg, tmp = tiny
     cfg_path = write_toml(tmp / "ddp.toml", tiny_dict(tmp, train={"steps": 6, "checkpoint_every": 3}))
     env = {**os.environ, "PYTHONPATH": str(REPO / "train_py"), "OMP_NUM_THREADS": "1"}
-    r = subprocess.run([PYTHON, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-                        "--master_port", "29517", "-m", "monolift_train", "train", "--config",
-                        str(cfg_path)], env=env, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            PYTHON,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node",
+            "2",
+            "--master_port",
+            "29517",
+            "-m",
+            "monolift_train",
+            "train",
+            "--config",
+            str(cfg_path),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     assert "world=2" in r.stderr
     state = ckpt_io.load(tmp / "run" / "last.pt")
@@ -173,3 +196,30 @@ def test_torchrun_two_cpu_processes(tiny):
     rows = _metrics(tmp / "run")
     # samples/s counts both ranks' batches: 2 x batch_size per step.
     assert len(rows) == 6
+
+
+def test_a_teacher_without_its_heatmaps_stops_and_names_the_stage(tmp_path):
+    """Training never writes the data file: heatmaps are the heatmap stage's."""
+    import h5py
+
+    from monolift_train.dataset import DatasetError
+    from monolift_train.heatmaps import write_heatmaps
+    from monolift_train.provenance import sha256_file
+    from monolift_train.synth import make_dataset
+
+    cfg = from_dict(tiny_dict(tmp_path, train={"steps": 1}), "tiny")
+    assert cfg.loss.has_teacher and cfg.data.depth_source == "sim"
+    path = cfg.data.path
+    make_dataset(path, cfg.model.image_size, 1, 5, 0, cfg.data.camera)
+    before = sha256_file(path)
+    with pytest.raises(DatasetError, match=r"no obs/corner2_heatmap; run the heatmap stage"):
+        train(cfg)
+    assert sha256_file(path) == before  # nothing written
+    assert not (tmp_path / "run/last.pt").exists()
+    write_heatmaps(path, cfg.data.camera)
+    with h5py.File(path, "a") as f:  # heatmaps of another depth source than the config's
+        f["data/demo_0/obs/corner2_heatmap"].attrs["source"] = "depth-anything-v2:/m"
+    with pytest.raises(DatasetError, match=r"made from depth source 'depth-anything-v2:/m', not 'sim'; run the heat"):
+        train(cfg)
+    write_heatmaps(path, cfg.data.camera)  # the stage remakes them from the config's source
+    assert train(cfg).exists()

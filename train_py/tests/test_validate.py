@@ -5,12 +5,14 @@ import pytest
 import torch
 
 from monolift_train import language
-from monolift_train.data import DatasetError, Windows, read_dataset, write_heatmaps
+from monolift_train.dataset import DatasetError, read_dataset
+from monolift_train.heatmaps import write_heatmaps
 from monolift_train.losses import gaussian_nll
 from monolift_train.model import MonoLift
 from monolift_train.synth import make_dataset
 from monolift_train.train import train
 from monolift_train.validate import validate
+from monolift_train.windows import Windows
 
 
 def test_validate_is_the_mean_nll_and_mse_over_all_held_out_windows(tiny):
@@ -29,8 +31,9 @@ def test_validate_is_the_mean_nll_and_mse_over_all_held_out_windows(tiny):
     w = Windows(d, cfg.model.history, language.embed(d.unique_instructions()))
     idx = np.arange(len(w))
     rgb, heat, instr, _ = w.batch(idx, True)
-    target = torch.from_numpy(((d.actions - state["action_mean"].numpy()) / state["action_std"].numpy())
-                              .astype(np.float32)[w.start + w.step])
+    target = torch.from_numpy(
+        ((d.actions - state["action_mean"].numpy()) / state["action_std"].numpy()).astype(np.float32)[w.start + w.step]
+    )
     with torch.no_grad():
         out = m(torch.from_numpy(rgb), torch.from_numpy(heat), torch.from_numpy(instr))
     assert r["windows"] == len(w) > 5  # not a multiple of the batch size: the last batch is partial
@@ -43,7 +46,9 @@ def test_validate_is_the_mean_nll_and_mse_over_all_held_out_windows(tiny):
     perm = np.random.default_rng(0).permutation(len(w))
     with torch.no_grad():
         shuf = m.teacher(torch.from_numpy(rgb), torch.from_numpy(w.batch(perm, True)[1]), torch.from_numpy(instr))
-    assert r["teacher_shuffled"]["nll"] == pytest.approx(float(gaussian_nll(shuf["mean"], shuf["std"], target)), rel=1e-5)
+    assert r["teacher_shuffled"]["nll"] == pytest.approx(
+        float(gaussian_nll(shuf["mean"], shuf["std"], target)), rel=1e-5
+    )
     want = float((shuf["mean"] - out["teacher"]["mean"]).pow(2).mean(-1).mean().sqrt())
     assert r["heatmap_shift"] == pytest.approx(want, rel=1e-5) and want > 0
     assert r["teacher_advantage"]["nll"] == pytest.approx(r["student"]["nll"] - r["teacher"]["nll"])
@@ -62,7 +67,7 @@ def test_validate_refuses_frames_of_another_size(tiny):
 def _planted(path, n_demos=8, steps=25, size=16, seed=0):
     """Frames with one bright square whose column is the object's x and whose row is the
     hand's height; the object's y and z are noise no frame shows."""
-    from monolift_train.data import Episode, write_dataset
+    from monolift_train.dataset import Episode, write_dataset
 
     rng = np.random.default_rng(seed)
     eps = []
@@ -71,10 +76,17 @@ def _planted(path, n_demos=8, steps=25, size=16, seed=0):
         rgb = np.zeros((steps, size, size, 3), np.uint8)
         for t in range(steps):
             c, r = int(ox[t] * (size - 4)), int(hz[t] * (size - 4))
-            rgb[t, r:r + 4, c:c + 4] = 255
-        eps.append(Episode(task="t", instruction="do it", rgb=rgb, actions=rng.normal(size=(steps, 4)).astype(np.float32),
-                           proprio=np.stack([ox, ox, hz, ox], 1).astype(np.float32),
-                           object_pos=np.stack([ox, rng.normal(size=steps), rng.normal(size=steps)], 1).astype(np.float32)))
+            rgb[t, r : r + 4, c : c + 4] = 255
+        eps.append(
+            Episode(
+                task="t",
+                instruction="do it",
+                rgb=rgb,
+                actions=rng.normal(size=(steps, 4)).astype(np.float32),
+                proprio=np.stack([ox, ox, hz, ox], 1).astype(np.float32),
+                object_pos=np.stack([ox, rng.normal(size=steps), rng.normal(size=steps)], 1).astype(np.float32),
+            )
+        )
     write_dataset(path, eps, "corner2", env="synthetic", action_low=-np.ones(4), action_high=np.ones(4))
 
 
@@ -111,8 +123,9 @@ def test_validation_during_training_is_validate_at_each_checkpoint_and_changes_n
     held = tmp / "held.hdf5"
     make_dataset(held, cfg.model.image_size, 2, 7, 99, cfg.data.camera)
     write_heatmaps(held, cfg.data.camera)
-    with_val = cfg.replace(data={"heldout_path": str(held)}, train={"steps": 12, "checkpoint_every": 5,
-                                                                    "out_dir": str(tmp / "val")})
+    with_val = cfg.replace(
+        data={"heldout_path": str(held)}, train={"steps": 12, "checkpoint_every": 5, "out_dir": str(tmp / "val")}
+    )
     plain = cfg.replace(train={"steps": 12, "checkpoint_every": 5, "out_dir": str(tmp / "plain")})
     last = train(with_val)
     a, b = torch.load(last, weights_only=False)["model"], torch.load(train(plain), weights_only=False)["model"]

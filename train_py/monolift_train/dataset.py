@@ -1,21 +1,19 @@
-"""Demonstrations on disk (robomimic / LIBERO HDF5 layout) and training windows.
+"""Demonstrations on disk: the HDF5 schema (robomimic / LIBERO layout), written and read.
 
-Layout written and read here::
+Layout::
 
     data/                      attrs: monolift_format, camera, action_mean/std/low/high, env
       demo_<i>/                attrs: num_samples, task, language_instruction
         actions                (T, A) float32, in the environment's units
         obs/<camera>_rgb       (T, h, w, 3) uint8, upright
         obs/<camera>_depth     (T, h, w) float32, metres (simulator depth)
-        obs/<camera>_heatmap   (T, h, w, 3) uint8, written once by the depth stage
+        obs/<camera>_heatmap   (T, h, w, 3) uint8, written once by the depth stage (heatmaps.py)
         obs/proprio            (T, P) float32
 
 A LIBERO file uses the same groups (``obs/agentview_rgb``, ``actions``) and keeps its
-instruction in ``data.attrs["problem_info"]`` (JSON); the reader accepts both.
-
-Training windows: the sample for step t of a demo is frames t-H+1 .. t, where indices
-before the first frame repeat frame 0 (names.PAD_REPEAT_FIRST); the runtime pads the same
-way. Targets are the normalised action a_t: (a - action_mean) / action_std.
+instruction in ``data.attrs["problem_info"]`` (JSON); the reader accepts both. This module
+holds the schema only: heatmaps are made in ``heatmaps.py``, training windows cut in
+``windows.py``.
 """
 
 from __future__ import annotations
@@ -28,7 +26,6 @@ import h5py
 import numpy as np
 
 from . import names
-from .depth import depth_to_heatmap
 
 FORMAT_VERSION = 1
 ACTION_STD_FLOOR = 1e-3  # a constant action dimension normalises to 0, not to inf
@@ -56,17 +53,28 @@ def action_stats(actions: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     return a.mean(0).astype(np.float32), np.maximum(a.std(0), ACTION_STD_FLOOR).astype(np.float32)
 
 
-def write_dataset(path: str | Path, episodes: list[Episode], camera: str, *, env: str,
-                  action_low: np.ndarray, action_high: np.ndarray,
-                  stats: tuple[np.ndarray, np.ndarray] | None = None, source: dict | None = None) -> None:
+def write_dataset(
+    path: str | Path,
+    episodes: list[Episode],
+    camera: str,
+    *,
+    env: str,
+    action_low: np.ndarray,
+    action_high: np.ndarray,
+    stats: tuple[np.ndarray, np.ndarray] | None = None,
+    source: dict | None = None,
+) -> None:
     """Write episodes atomically (temp file + rename) with action statistics (computed
     from the episodes unless ``stats`` gives (mean, std)); ``source`` describes where an
     imported dataset came from (``data.attrs["source"]``, JSON; it reaches the manifest)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    mean, std = action_stats([e.actions for e in episodes]) if stats is None else (
-        np.asarray(stats[0], np.float32), np.maximum(np.asarray(stats[1], np.float32), ACTION_STD_FLOOR))
+    mean, std = (
+        action_stats([e.actions for e in episodes])
+        if stats is None
+        else (np.asarray(stats[0], np.float32), np.maximum(np.asarray(stats[1], np.float32), ACTION_STD_FLOOR))
+    )
     try:
         _write(tmp, path, episodes, camera, env, mean, std, action_low, action_high, source)
     except BaseException:
@@ -93,15 +101,15 @@ def _write(tmp, path, episodes, camera, env, mean, std, action_low, action_high,
             g.attrs[names.DS_ATTR_NUM_SAMPLES] = len(ep.actions)
             g.attrs[names.DS_ATTR_TASK] = ep.task
             g.attrs[names.DS_ATTR_INSTRUCTION] = ep.instruction
-            _ds(g, names.DS_ACTIONS, ep.actions.astype(np.float32))
+            write_array(g, names.DS_ACTIONS, ep.actions.astype(np.float32))
             obs = _group(g, names.DS_OBS)
-            _ds(obs, camera + names.DS_RGB_SUFFIX, ep.rgb)
+            write_array(obs, camera + names.DS_RGB_SUFFIX, ep.rgb)
             if ep.depth is not None:
-                _ds(obs, camera + names.DS_DEPTH_SUFFIX, ep.depth.astype(np.float32))
+                write_array(obs, camera + names.DS_DEPTH_SUFFIX, ep.depth.astype(np.float32))
             if ep.proprio is not None:
-                _ds(obs, names.DS_PROPRIO, ep.proprio.astype(np.float32))
+                write_array(obs, names.DS_PROPRIO, ep.proprio.astype(np.float32))
             if ep.object_pos is not None:
-                _ds(obs, names.DS_OBJECT_POS, ep.object_pos.astype(np.float32))
+                write_array(obs, names.DS_OBJECT_POS, ep.object_pos.astype(np.float32))
 
 
 def _group(parent, name: str):
@@ -114,7 +122,7 @@ def _group(parent, name: str):
     return parent[name]
 
 
-def _ds(group, name, array):
+def write_array(group, name, array):
     # The same data gives the same bytes, run after run: no timestamps, and deflate rather
     # than LZF (h5py's LZF leaves its hash table uninitialised, so its output varies with
     # whatever memory it gets, though it always decompresses to the same data).
@@ -172,7 +180,7 @@ def _instruction(path, data, demo, name) -> str:
     raise DatasetError(f"{path}: {name} has no '{names.DS_ATTR_INSTRUCTION}' attribute")
 
 
-def _bottom_up(data) -> bool:
+def stored_bottom_up(data) -> bool:
     """LIBERO (robosuite) files in the "opengl" image convention store frames bottom-up;
     LIBERO files without the attribute were made that way too."""
     conv = data.attrs.get("macros_image_convention")
@@ -181,18 +189,23 @@ def _bottom_up(data) -> bool:
     return (conv.decode() if isinstance(conv, bytes) else str(conv)) == "opengl"
 
 
-def _demo_order(key: str) -> tuple[int, str]:
-    suffix = key[len(names.DS_DEMO_PREFIX):]
+def demo_order(key: str) -> tuple[int, str]:
+    suffix = key[len(names.DS_DEMO_PREFIX) :]
     return (int(suffix), key) if suffix.isdigit() else (1 << 62, key)
 
 
-def read_dataset(path: str | Path, camera: str, tasks: list[str] | None = None,
-                 need_heatmap: bool = False) -> Demos:
-    """Read every demo (of ``tasks``, if given). Problems are :class:`DatasetError`."""
+def read_dataset(
+    path: str | Path,
+    camera: str,
+    tasks: list[str] | None = None,
+    need_heatmap: bool = False,
+    heatmap_source: str | None = None,
+) -> Demos:
+    """Read every demo (of ``tasks``, if given); with ``need_heatmap``, their heatmaps too,
+    made from ``heatmap_source`` if one is given. Problems are :class:`DatasetError`."""
     path = Path(path)
     if not path.exists():
-        raise DatasetError(f"{path}: dataset not found (run `python -m monolift_train collect` or "
-                           f"`synth` first)")
+        raise DatasetError(f"{path}: dataset not found (run `python -m monolift_train collect` or `synth` first)")
     try:
         f = h5py.File(path, "r")
     except OSError as e:
@@ -203,7 +216,7 @@ def read_dataset(path: str | Path, camera: str, tasks: list[str] | None = None,
         if names.DS_DATA not in f:
             raise DatasetError(f"{path}: no '{names.DS_DATA}' group (not a robomimic/LIBERO file)")
         data = f[names.DS_DATA]
-        keys = sorted((k for k in data.keys() if k.startswith(names.DS_DEMO_PREFIX)), key=_demo_order)
+        keys = sorted((k for k in data.keys() if k.startswith(names.DS_DEMO_PREFIX)), key=demo_order)
         rgbs, heats, acts = [], [], []
         demo_names, demo_tasks, demo_instr = [], [], []
         for key in keys:
@@ -217,32 +230,39 @@ def read_dataset(path: str | Path, camera: str, tasks: list[str] | None = None,
                 if rgb_key not in obs:
                     raise DatasetError(f"{where}: no obs/{rgb_key} (streams: {sorted(obs.keys())})")
                 rgb = obs[rgb_key][()]
-                if _bottom_up(data):
+                if stored_bottom_up(data):
                     rgb = np.ascontiguousarray(rgb[:, ::-1])
                 a = g[names.DS_ACTIONS][()].astype(np.float32)
                 heat = None
                 if need_heatmap:
                     if heat_key not in obs:
-                        raise DatasetError(f"{where}: no obs/{heat_key}; run the heatmap stage "
-                                           f"(`python -m monolift_train heatmaps`)")
+                        raise DatasetError(
+                            f"{where}: no obs/{heat_key}; run the heatmap stage (`python -m monolift_train heatmaps`)"
+                        )
+                    made_from = obs[heat_key].attrs.get("source")
+                    if heatmap_source is not None and made_from != heatmap_source:
+                        raise DatasetError(
+                            f"{where}: obs/{heat_key} was made from depth source {made_from!r}, not "
+                            f"{heatmap_source!r}; run the heatmap stage (`python -m monolift_train heatmaps`)"
+                        )
                     heat = obs[heat_key][()]
-                    if _bottom_up(data):
+                    if stored_bottom_up(data):
                         heat = np.ascontiguousarray(heat[:, ::-1])
             except DatasetError:
                 raise
             except (OSError, KeyError, ValueError, RuntimeError) as e:
                 raise DatasetError(f"{where}: unreadable or corrupt ({e})") from None
             if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
-                raise DatasetError(f"{where}: obs/{rgb_key} must be (T, h, w, 3) uint8, "
-                                   f"got {rgb.shape} {rgb.dtype}")
+                raise DatasetError(f"{where}: obs/{rgb_key} must be (T, h, w, 3) uint8, got {rgb.shape} {rgb.dtype}")
             if a.ndim != 2 or len(a) != len(rgb):
-                raise DatasetError(f"{where}: actions {a.shape} and obs/{rgb_key} {rgb.shape} "
-                                   f"differ in length")
+                raise DatasetError(f"{where}: actions {a.shape} and obs/{rgb_key} {rgb.shape} differ in length")
             if heat is not None and heat.shape != rgb.shape:
                 raise DatasetError(f"{where}: obs/{heat_key} {heat.shape} != obs/{rgb_key} {rgb.shape}")
             if rgbs and (rgb.shape[1:] != rgbs[0].shape[1:] or a.shape[1] != acts[0].shape[1]):
-                raise DatasetError(f"{where}: frame or action shape {rgb.shape[1:]}/{a.shape[1]} "
-                                   f"differs from the first demo's {rgbs[0].shape[1:]}/{acts[0].shape[1]}")
+                raise DatasetError(
+                    f"{where}: frame or action shape {rgb.shape[1:]}/{a.shape[1]} "
+                    f"differs from the first demo's {rgbs[0].shape[1:]}/{acts[0].shape[1]}"
+                )
             rgbs.append(rgb)
             heats.append(heat)
             acts.append(a)
@@ -270,105 +290,18 @@ def read_dataset(path: str | Path, camera: str, tasks: list[str] | None = None,
                 raise DatasetError(f"{path}: data.attrs['{names.DS_ATTR_SOURCE}'] is not JSON ({e})") from None
     lengths = [len(a) for a in acts]
     return Demos(
-        path=path, camera=camera, demo_names=demo_names, tasks=demo_tasks, instructions=demo_instr,
+        path=path,
+        camera=camera,
+        demo_names=demo_names,
+        tasks=demo_tasks,
+        instructions=demo_instr,
         offsets=np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
-        rgb=np.concatenate(rgbs), heatmap=np.concatenate(heats) if need_heatmap else None,
-        actions=np.concatenate(acts), action_mean=mean, action_std=std,
-        action_low=low, action_high=high, source=source,
+        rgb=np.concatenate(rgbs),
+        heatmap=np.concatenate(heats) if need_heatmap else None,
+        actions=np.concatenate(acts),
+        action_mean=mean,
+        action_std=std,
+        action_low=low,
+        action_high=high,
+        source=source,
     )
-
-
-def write_heatmaps(path: str | Path, camera: str, source: str = "sim") -> int:
-    """The depth stage for simulator depth: add obs/<camera>_heatmap to every demo that
-    lacks one (or has one from another source). Returns how many demos were written."""
-    path = Path(path)
-    depth_key = camera + names.DS_DEPTH_SUFFIX
-    heat_key = camera + names.DS_HEATMAP_SUFFIX
-    estimator = None
-    if source != "sim":
-        from . import depth_estimator
-
-        try:
-            estimator = depth_estimator.load(source)
-        except (FileNotFoundError, ValueError, OSError) as e:
-            raise DatasetError(f"depth source {source!r}: {e}") from None
-    written = 0
-    try:
-        f = h5py.File(path, "r+")
-    except OSError as e:
-        raise DatasetError(f"{path}: cannot open for writing heatmaps ({e})") from None
-    with f:
-        for key in sorted(f[names.DS_DATA].keys(), key=_demo_order):
-            obs = f[names.DS_DATA][key][names.DS_OBS]
-            if heat_key in obs and obs[heat_key].attrs.get("source") == source:
-                continue
-            if estimator is not None:
-                from .depth import inverse_depth_to_heatmap
-                from .depth_estimator import estimate
-
-                rgb = obs[camera + names.DS_RGB_SUFFIX][()]
-                if _bottom_up(f[names.DS_DATA]):
-                    rgb = np.ascontiguousarray(rgb[:, ::-1])
-                heat = inverse_depth_to_heatmap(estimate(estimator, rgb, input_size=_da_size()))
-                if _bottom_up(f[names.DS_DATA]):  # stored like the RGB it belongs to
-                    heat = heat[:, ::-1]
-            elif depth_key not in obs:
-                raise DatasetError(f"{path}: {names.DS_DATA}/{key} has no obs/{depth_key} to make a heatmap "
-                                   f"from; use a depth-anything-v2:<dir> depth source")
-            else:
-                heat = depth_to_heatmap(obs[depth_key][()])
-            if heat_key in obs:
-                del obs[heat_key]
-            _ds(obs, heat_key, heat)
-            obs[heat_key].attrs["source"] = source
-            written += 1
-    return written
-
-
-def _da_size() -> int:
-    """Depth Anything input size: 518 (native), or MONOLIFT_DA_SIZE (tests use a small one)."""
-    import os
-
-    return int(os.environ.get("MONOLIFT_DA_SIZE", "518"))
-
-
-class Windows:
-    """Every (demo, step) of a :class:`Demos` as an H-frame training window."""
-
-    def __init__(self, demos: Demos, history: int, embeddings: dict[str, np.ndarray]):
-        self.demos = demos
-        self.history = history
-        starts, steps, demo_of = [], [], []
-        for d in range(len(demos.demo_names)):
-            n = demos.offsets[d + 1] - demos.offsets[d]
-            starts.append(np.full(n, demos.offsets[d]))
-            steps.append(np.arange(n))
-            demo_of.append(np.full(n, d))
-        self.start = np.concatenate(starts)  # (S,) first frame of the sample's demo
-        self.step = np.concatenate(steps)  # (S,) step within the demo
-        self.demo_of = np.concatenate(demo_of)
-        table = demos.unique_instructions()
-        missing = [t for t in table if t not in embeddings]
-        if missing:
-            raise DatasetError(f"{demos.path}: no embedding for instructions {missing}")
-        self.instr_table = np.stack([embeddings[t] for t in table]).astype(np.float32)  # (I, 384)
-        index = {t: i for i, t in enumerate(table)}
-        self.instr_of_demo = np.array([index[t] for t in demos.instructions])
-        self.norm_actions = ((demos.actions - demos.action_mean) / demos.action_std).astype(np.float32)
-
-    def __len__(self) -> int:
-        return len(self.step)
-
-    def frame_indices(self, idx: np.ndarray) -> np.ndarray:
-        """(B,) sample ids -> (B, H) global frame ids, repeating frame 0 before the start."""
-        k = np.arange(-self.history + 1, 1)  # (H,) = -H+1 .. 0
-        t = np.maximum(self.step[idx, None] + k[None, :], 0)
-        return self.start[idx, None] + t
-
-    def batch(self, idx: np.ndarray, need_heatmap: bool):
-        fi = self.frame_indices(idx)
-        rgb = self.demos.rgb[fi]  # (B, H, h, w, 3)
-        heat = self.demos.heatmap[fi] if need_heatmap else None
-        instr = self.instr_table[self.instr_of_demo[self.demo_of[idx]]]  # (B, 384)
-        target = self.norm_actions[self.start[idx] + self.step[idx]]  # (B, A)
-        return rgb, heat, instr, target
