@@ -49,6 +49,8 @@ pub enum Error {
     Backend(#[from] monolift_runtime::backend::BackendError),
     #[error(transparent)]
     Npz(#[from] monolift_runtime::npz::NpzError),
+    #[error(transparent)]
+    Policy(#[from] monolift_runtime::policy::PolicyError),
     #[error("stage '{stage}' failed: {detail}")]
     Stage { stage: String, detail: String },
 }
@@ -61,7 +63,7 @@ impl Error {
             Error::Verify(_) => exit::VERIFY_FAILED,
             Error::Stage { .. } => exit::STAGE_FAILED,
             Error::Artifact(A::Hash { .. } | A::Size { .. }) => exit::VERIFY_FAILED,
-            Error::Backend(_) => exit::INTERNAL,
+            Error::Backend(_) | Error::Policy(monolift_runtime::policy::PolicyError::Backend(_)) => exit::INTERNAL,
             _ => exit::BAD_INPUT,
         }
     }

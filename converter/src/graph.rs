@@ -33,7 +33,12 @@ fn node_label(n: &NodeProto, i: usize) -> String {
 pub fn captures(g: &GraphProto) -> Vec<String> {
     let mut local: HashSet<&str> = g.input.iter().map(|v| v.name.as_str()).collect();
     local.extend(g.initializer.iter().map(|t| t.name.as_str()));
-    local.extend(g.sparse_initializer.iter().filter_map(|s| s.values.as_ref()).map(|t| t.name.as_str()));
+    local.extend(
+        g.sparse_initializer
+            .iter()
+            .filter_map(|s| s.values.as_ref())
+            .map(|t| t.name.as_str()),
+    );
     for n in &g.node {
         local.extend(n.output.iter().map(String::as_str));
     }
@@ -73,7 +78,13 @@ impl<'g> GraphIndex<'g> {
         let mut producer = HashMap::new();
         let inputs: HashSet<&str> = graph.input.iter().map(|v| v.name.as_str()).collect();
         let mut initializers: HashSet<&str> = graph.initializer.iter().map(|t| t.name.as_str()).collect();
-        initializers.extend(graph.sparse_initializer.iter().filter_map(|s| s.values.as_ref()).map(|t| t.name.as_str()));
+        initializers.extend(
+            graph
+                .sparse_initializer
+                .iter()
+                .filter_map(|s| s.values.as_ref())
+                .map(|t| t.name.as_str()),
+        );
         for (i, n) in graph.node.iter().enumerate() {
             for o in n.output.iter().filter(|o| !o.is_empty()) {
                 if let Some(prev) = producer.insert(o.as_str(), i) {
@@ -92,7 +103,13 @@ impl<'g> GraphIndex<'g> {
             }
         }
         let reads = graph.node.iter().map(node_reads).collect();
-        Ok(GraphIndex { graph, producer, inputs, initializers, reads })
+        Ok(GraphIndex {
+            graph,
+            producer,
+            inputs,
+            initializers,
+            reads,
+        })
     }
 
     pub fn label(&self, i: usize) -> String {
@@ -135,7 +152,10 @@ impl<'g> GraphIndex<'g> {
         let mut indeg = vec![0usize; n];
         let mut users: Vec<Vec<usize>> = vec![Vec::new(); n];
         for (i, reads) in self.reads.iter().enumerate() {
-            let mut deps: Vec<usize> = reads.iter().filter_map(|r| self.producer.get(r.as_str()).copied()).collect();
+            let mut deps: Vec<usize> = reads
+                .iter()
+                .filter_map(|r| self.producer.get(r.as_str()).copied())
+                .collect();
             deps.sort_unstable();
             deps.dedup();
             for d in deps {
@@ -157,7 +177,10 @@ impl<'g> GraphIndex<'g> {
         }
         if order.len() != n {
             let on_cycle = (0..n).find(|&i| indeg[i] > 0).unwrap_or(0);
-            return Err(Error::Invalid(format!("the graph has a cycle through node {}", self.label(on_cycle))));
+            return Err(Error::Invalid(format!(
+                "the graph has a cycle through node {}",
+                self.label(on_cycle)
+            )));
         }
         Ok(order)
     }

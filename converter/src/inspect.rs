@@ -49,7 +49,10 @@ pub struct Report {
 
 /// Elements of a tensor (0 for malformed dims; `validate` reports those).
 pub fn tensor_elements(t: &TensorProto) -> u64 {
-    t.dims.iter().try_fold(1u64, |a, &d| if d < 0 { None } else { a.checked_mul(d as u64) }).unwrap_or(0)
+    t.dims
+        .iter()
+        .try_fold(1u64, |a, &d| if d < 0 { None } else { a.checked_mul(d as u64) })
+        .unwrap_or(0)
 }
 
 /// A value's declared tensor type: element type and dims (an unknown dim is
@@ -71,14 +74,23 @@ pub fn io_info(v: &ValueInfoProto) -> IoInfo {
         None if v.type_.is_some() => ("non-tensor".to_string(), vec![]),
         None => ("?".to_string(), vec![]),
     };
-    IoInfo { name: v.name.clone(), dtype, shape }
+    IoInfo {
+        name: v.name.clone(),
+        dtype,
+        shape,
+    }
 }
 
 pub fn parameters(m: &ModelProto) -> Parameters {
     let g = m.graph.as_ref();
     let inits = g.map(|g| g.initializer.as_slice()).unwrap_or(&[]);
-    let const_nodes: Vec<&onnx_protobuf::NodeProto> = g.map(|g| g.node.iter().filter(|n| n.op_type == "Constant").collect()).unwrap_or_default();
-    let consts: Vec<&TensorProto> = const_nodes.iter().flat_map(|n| n.attribute.iter().filter_map(|a| a.t.as_ref())).collect();
+    let const_nodes: Vec<&onnx_protobuf::NodeProto> = g
+        .map(|g| g.node.iter().filter(|n| n.op_type == "Constant").collect())
+        .unwrap_or_default();
+    let consts: Vec<&TensorProto> = const_nodes
+        .iter()
+        .flat_map(|n| n.attribute.iter().filter_map(|a| a.t.as_ref()))
+        .collect();
     // Scalar and list forms of Constant (value_float, value_ints, ...) count too.
     let scalar_elements: u64 = const_nodes
         .iter()
@@ -102,36 +114,73 @@ pub fn parameters(m: &ModelProto) -> Parameters {
 }
 
 pub fn inspect(m: &ModelProto) -> Result<Report> {
-    let g = m.graph.as_ref().ok_or_else(|| Error::Invalid("the model has no graph".into()))?;
+    let g = m
+        .graph
+        .as_ref()
+        .ok_or_else(|| Error::Invalid("the model has no graph".into()))?;
     let idx = GraphIndex::new(g)?;
     let mut ops = BTreeMap::new();
     for n in &g.node {
-        let key = if n.domain.is_empty() { n.op_type.clone() } else { format!("{}::{}", n.domain, n.op_type) };
+        let key = if n.domain.is_empty() {
+            n.op_type.clone()
+        } else {
+            format!("{}::{}", n.domain, n.op_type)
+        };
         *ops.entry(key).or_insert(0) += 1;
     }
     let mut depends_on = BTreeMap::new();
     for o in &g.output {
         let (_, sources) = idx.ancestors(&[o.name.as_str()]);
-        let deps: Vec<String> = g.input.iter().filter(|i| sources.contains(&i.name)).map(|i| i.name.clone()).collect();
+        let deps: Vec<String> = g
+            .input
+            .iter()
+            .filter(|i| sources.contains(&i.name))
+            .map(|i| i.name.clone())
+            .collect();
         depends_on.insert(o.name.clone(), deps);
     }
     Ok(Report {
         ir_version: m.ir_version,
         producer: format!("{} {}", m.producer_name, m.producer_version).trim().to_string(),
-        opsets: m.opset_import.iter().map(|o| (if o.domain.is_empty() { "ai.onnx".into() } else { o.domain.clone() }, o.version)).collect(),
-        inputs: g.input.iter().filter(|i| !idx.initializers.contains(i.name.as_str())).map(io_info).collect(),
+        opsets: m
+            .opset_import
+            .iter()
+            .map(|o| {
+                (
+                    if o.domain.is_empty() {
+                        "ai.onnx".into()
+                    } else {
+                        o.domain.clone()
+                    },
+                    o.version,
+                )
+            })
+            .collect(),
+        inputs: g
+            .input
+            .iter()
+            .filter(|i| !idx.initializers.contains(i.name.as_str()))
+            .map(io_info)
+            .collect(),
         outputs: g.output.iter().map(io_info).collect(),
         nodes: g.node.len(),
         ops,
         parameters: parameters(m),
         functions: m.functions.len(),
-        metadata: m.metadata_props.iter().map(|p| (p.key.clone(), p.value.clone())).collect(),
+        metadata: m
+            .metadata_props
+            .iter()
+            .map(|p| (p.key.clone(), p.value.clone()))
+            .collect(),
         depends_on,
     })
 }
 
 fn shape_str(s: &[serde_json::Value]) -> String {
-    let parts: Vec<String> = s.iter().map(|d| d.as_str().map(str::to_string).unwrap_or_else(|| d.to_string())).collect();
+    let parts: Vec<String> = s
+        .iter()
+        .map(|d| d.as_str().map(str::to_string).unwrap_or_else(|| d.to_string()))
+        .collect();
     format!("[{}]", parts.join(", "))
 }
 
@@ -142,28 +191,58 @@ pub fn render_text(r: &Report) -> String {
         s.push_str(&line);
         s.push('\n');
     };
-    w(&mut s, format!("ir_version {}  producer {}  opsets {:?}", r.ir_version, r.producer, r.opsets));
+    w(
+        &mut s,
+        format!(
+            "ir_version {}  producer {}  opsets {:?}",
+            r.ir_version, r.producer, r.opsets
+        ),
+    );
     w(&mut s, "inputs:".into());
     for i in &r.inputs {
-        w(&mut s, format!("  {:<28} {:<8} {}", i.name, i.dtype, shape_str(&i.shape)));
+        w(
+            &mut s,
+            format!("  {:<28} {:<8} {}", i.name, i.dtype, shape_str(&i.shape)),
+        );
     }
     w(&mut s, "outputs (and the graph inputs each depends on):".into());
     for o in &r.outputs {
         let deps = r.depends_on.get(&o.name).map(|d| d.join(", ")).unwrap_or_default();
-        w(&mut s, format!("  {:<28} {:<8} {:<22} <- {}", o.name, o.dtype, shape_str(&o.shape), deps));
+        w(
+            &mut s,
+            format!(
+                "  {:<28} {:<8} {:<22} <- {}",
+                o.name,
+                o.dtype,
+                shape_str(&o.shape),
+                deps
+            ),
+        );
     }
     let p = &r.parameters;
-    w(&mut s, format!(
-        "parameters: {} ({:.3}M) = {} in {} initializers + {} in {} Constant nodes",
-        p.total, p.total as f64 / 1e6, p.initializer_elements, p.initializer_tensors, p.constant_elements, p.constant_tensors
-    ));
+    w(
+        &mut s,
+        format!(
+            "parameters: {} ({:.3}M) = {} in {} initializers + {} in {} Constant nodes",
+            p.total,
+            p.total as f64 / 1e6,
+            p.initializer_elements,
+            p.initializer_tensors,
+            p.constant_elements,
+            p.constant_tensors
+        ),
+    );
     w(&mut s, format!("nodes: {}  local functions: {}", r.nodes, r.functions));
     let ops: Vec<String> = r.ops.iter().map(|(k, v)| format!("{k} {v}")).collect();
     w(&mut s, format!("ops: {}", ops.join(", ")));
     if !r.metadata.is_empty() {
         w(&mut s, "metadata:".into());
         for (k, v) in &r.metadata {
-            let v = if v.chars().count() > 80 { format!("{}… ({} chars)", v.chars().take(77).collect::<String>(), v.len()) } else { v.clone() };
+            let v = if v.chars().count() > 80 {
+                format!("{}… ({} chars)", v.chars().take(77).collect::<String>(), v.len())
+            } else {
+                v.clone()
+            };
             w(&mut s, format!("  {k} = {v}"));
         }
     }

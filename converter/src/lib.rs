@@ -10,11 +10,13 @@
 //! - [`validate`]: checks on untrusted models (cycles, dangling reads, tensor sizes,
 //!   external data);
 //! - [`inspect`]: the interface/ops/parameters/dependencies report;
+//! - [`onnx_build`]: attributes, initialisers, value infos and nodes made by hand (the
+//!   compose pass's glue and every test graph), with the generated enums;
 //! - [`passes`]: the rewrites — `strip` (dead code towards chosen outputs), `split`
 //!   (encoder | temporal at the boundary), `shapes` (declared shapes);
 //! - [`package`]: the artifact directory and its manifest;
 //! - [`verify`]: numerical check of an artifact against the export's golden samples,
-//!   through the runtime crate's tract backend.
+//!   through the runtime crate's policy on its tract backend.
 //!
 //! All rewrites operate on the protobuf messages themselves (`onnx_protobuf` types): they
 //! are the one internal form, so whatever a pass does not touch is written back as read.
@@ -23,6 +25,7 @@ pub mod contract;
 pub mod error;
 pub mod graph;
 pub mod inspect;
+pub mod onnx_build;
 pub mod package;
 pub mod passes;
 #[cfg(feature = "verify")]

@@ -160,7 +160,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 print!("{}", inspect::render_text(&r));
             }
         }
-        Cmd::Strip { model, outputs, out, json } => {
+        Cmd::Strip {
+            model,
+            outputs,
+            out,
+            json,
+        } => {
             let mut m = load(&model, cli.max_bytes)?;
             let rep = passes::strip::strip(&mut m, &outputs)?;
             proto::write_model(&m, &out, Some(&model))?;
@@ -174,7 +179,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 );
             }
         }
-        Cmd::Split { model, boundary, outputs, frame_axis, out } => {
+        Cmd::Split {
+            model,
+            boundary,
+            outputs,
+            frame_axis,
+            out,
+        } => {
             let m = load(&model, cli.max_bytes)?;
             let boundary = match boundary {
                 Some(b) => b,
@@ -183,21 +194,38 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     .context("no --boundary given and the model has no encoder-boundary metadata")?,
             };
             let outputs = if outputs.is_empty() {
-                vec![monolift_converter::contract::STUDENT_ACTION_MEAN.into(), monolift_converter::contract::STUDENT_ACTION_STD.into()]
+                vec![
+                    monolift_converter::contract::STUDENT_ACTION_MEAN.into(),
+                    monolift_converter::contract::STUDENT_ACTION_STD.into(),
+                ]
             } else {
                 outputs
             };
             let (enc, tmp, rep) = passes::split::split(&m, &boundary, &outputs, frame_axis)?;
-            std::fs::create_dir_all(&out).map_err(|source| Error::Write { path: out.clone(), source })?;
+            std::fs::create_dir_all(&out).map_err(|source| Error::Write {
+                path: out.clone(),
+                source,
+            })?;
             proto::write_model(&enc, &out.join(package::ENCODER_FILE), Some(&model))?;
             proto::write_model(&tmp, &out.join(package::TEMPORAL_FILE), Some(&model))?;
             println!("{}", serde_json::to_string_pretty(&rep)?);
         }
         Cmd::Keygen { out } => {
             let pk = monolift_runtime::signature::keygen(&out).map_err(Error::Invalid)?;
-            println!("{}", serde_json::json!({"secret_key": out, "public_key_file": format!("{}.pub", out.display()), "public_key": pk}));
+            println!(
+                "{}",
+                serde_json::json!({"secret_key": out, "public_key_file": format!("{}.pub", out.display()), "public_key": pk})
+            );
         }
-        Cmd::Package { joint, out, golden, no_verify, target, depth_model, sign } => {
+        Cmd::Package {
+            joint,
+            out,
+            golden,
+            no_verify,
+            target,
+            depth_model,
+            sign,
+        } => {
             let root = pipeline::find_root().unwrap_or_else(|| PathBuf::from("."));
             let target = match (target.as_str(), depth_model) {
                 ("rgbd", Some(d)) => package::Target::Rgbd { depth_model: d },
@@ -206,7 +234,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 ("rgbd-sensor", None) => package::Target::RgbdSensor,
                 _ => package::Target::Student,
             };
-            let opts = package::PackageOptions { git_commit: pipeline::git_commit(&root), max_bytes: cli.max_bytes, target };
+            let opts = package::PackageOptions {
+                git_commit: pipeline::git_commit(&root),
+                max_bytes: cli.max_bytes,
+                target,
+            };
             if let Some(key) = &sign {
                 // read the key before packaging: a bad key file fails before anything is written
                 monolift_runtime::signature::sign(b"", key).map_err(Error::Invalid)?;
@@ -215,7 +247,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("{}", serde_json::to_string_pretty(&rep)?);
             if let Some(key) = &sign {
                 let mpath = out.join(monolift_runtime::manifest::MANIFEST_FILE);
-                let bytes = std::fs::read(&mpath).map_err(|source| Error::Read { path: mpath.clone(), source })?;
+                let bytes = std::fs::read(&mpath).map_err(|source| Error::Read {
+                    path: mpath.clone(),
+                    source,
+                })?;
                 let sig = monolift_runtime::signature::sign(&bytes, key).map_err(Error::Invalid)?;
                 let text = serde_json::to_vec_pretty(&sig)?;
                 proto::write_atomic(&out.join(monolift_runtime::signature::SIGNATURE_FILE), &text)?;
@@ -226,13 +261,28 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 report_verify(verify::verify(&out, &golden, 1e-4)?, false)?;
             }
         }
-        Cmd::Verify { artifact, golden, tolerance, json } => {
+        Cmd::Verify {
+            artifact,
+            golden,
+            tolerance,
+            json,
+        } => {
             let golden = golden.unwrap_or_else(|| artifact.join("..").join("golden.npz"));
             report_verify(verify::verify(&artifact, &golden, tolerance)?, json)?;
         }
-        Cmd::Collect { config, tasks, demos, seed, out } => {
+        Cmd::Collect {
+            config,
+            tasks,
+            demos,
+            seed,
+            out,
+        } => {
             let root = pipeline::find_root().context("cannot find the repository root (set MONOLIFT_ROOT)")?;
-            let mut args: Vec<String> = vec!["collect".into(), "--config".into(), std::path::absolute(&config)?.display().to_string()];
+            let mut args: Vec<String> = vec![
+                "collect".into(),
+                "--config".into(),
+                std::path::absolute(&config)?.display().to_string(),
+            ];
             if let Some(t) = tasks {
                 args.extend(["--tasks".into(), t]);
             }
@@ -269,11 +319,22 @@ fn report_verify(rep: verify::VerifyReport, json: bool) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&rep)?);
     } else {
         for c in &rep.checks {
-            println!("{:<44} max |diff| {:.3e}  tolerance {:.0e}  {}", c.what, c.max_abs_diff, c.tolerance, if c.ok { "ok" } else { "FAILED" });
+            println!(
+                "{:<44} max |diff| {:.3e}  tolerance {:.0e}  {}",
+                c.what,
+                c.max_abs_diff,
+                c.tolerance,
+                if c.ok { "ok" } else { "FAILED" }
+            );
         }
     }
     if !rep.ok {
-        return Err(Error::Verify(format!("{} of {} checks over tolerance", rep.checks.iter().filter(|c| !c.ok).count(), rep.checks.len())).into());
+        return Err(Error::Verify(format!(
+            "{} of {} checks over tolerance",
+            rep.checks.iter().filter(|c| !c.ok).count(),
+            rep.checks.len()
+        ))
+        .into());
     }
     Ok(())
 }
@@ -284,7 +345,10 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::from(exit::OK as u8),
         Err(e) => {
             eprintln!("error: {e:#}");
-            let code = e.downcast_ref::<Error>().map(Error::exit_code).unwrap_or(exit::INTERNAL);
+            let code = e
+                .downcast_ref::<Error>()
+                .map(Error::exit_code)
+                .unwrap_or(exit::INTERNAL);
             ExitCode::from(code as u8)
         }
     }

@@ -12,13 +12,13 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use onnx_protobuf::{ModelProto, ValueInfoProto};
 use monolift_runtime::artifact::sha256_bytes;
 use monolift_runtime::manifest::{
-    ActionSpec, DatasetSource, DepthEstimator, FileEntry, ImageSpec, Manifest, ModelSpec, Models, Provenance, TensorNames, TensorSpec,
-    FORMAT_VERSION, MANIFEST_FILE,
+    ActionSpec, DatasetSource, DepthEstimator, FileEntry, ImageSpec, Manifest, ModelSpec, Models, Provenance,
+    TensorNames, TensorSpec, FORMAT_VERSION, MANIFEST_FILE,
 };
 use monolift_runtime::tensor::DType;
+use onnx_protobuf::{ModelProto, ValueInfoProto};
 use serde::Serialize;
 
 use crate::contract as c;
@@ -49,20 +49,32 @@ pub struct ExportMeta {
 }
 
 fn meta_map(m: &ModelProto) -> BTreeMap<&str, &str> {
-    m.metadata_props.iter().map(|p| (p.key.as_str(), p.value.as_str())).collect()
+    m.metadata_props
+        .iter()
+        .map(|p| (p.key.as_str(), p.value.as_str()))
+        .collect()
 }
 
 fn get<'a>(meta: &BTreeMap<&str, &'a str>, key: &str) -> Result<&'a str> {
-    meta.get(key).copied().ok_or_else(|| Error::Metadata { key: key.into(), detail: "missing (was the model exported by monolift_train?)".into() })
+    meta.get(key).copied().ok_or_else(|| Error::Metadata {
+        key: key.into(),
+        detail: "missing (was the model exported by monolift_train?)".into(),
+    })
 }
 
 fn parse<T: std::str::FromStr>(meta: &BTreeMap<&str, &str>, key: &str) -> Result<T> {
     let v = get(meta, key)?;
-    v.trim().parse().map_err(|_| Error::Metadata { key: key.into(), detail: format!("cannot parse {v:?}") })
+    v.trim().parse().map_err(|_| Error::Metadata {
+        key: key.into(),
+        detail: format!("cannot parse {v:?}"),
+    })
 }
 
 fn json<T: serde::de::DeserializeOwned>(meta: &BTreeMap<&str, &str>, key: &str) -> Result<T> {
-    serde_json::from_str(get(meta, key)?).map_err(|e| Error::Metadata { key: key.into(), detail: e.to_string() })
+    serde_json::from_str(get(meta, key)?).map_err(|e| Error::Metadata {
+        key: key.into(),
+        detail: e.to_string(),
+    })
 }
 
 /// The target a build deploys for an export: the student, or for the RGB+Depth variant
@@ -90,13 +102,19 @@ impl ExportMeta {
         let meta = meta_map(m);
         let format: u32 = parse(&meta, c::META_FORMAT)?;
         if format != c::FORMAT_VERSION {
-            return Err(Error::Metadata { key: c::META_FORMAT.into(), detail: format!("contract version {format}, this compiler reads {}", c::FORMAT_VERSION) });
+            return Err(Error::Metadata {
+                key: c::META_FORMAT.into(),
+                detail: format!("contract version {format}, this compiler reads {}", c::FORMAT_VERSION),
+            });
         }
         let size = get(&meta, c::META_IMAGE_SIZE)?;
         let image = size
             .split_once(',')
             .and_then(|(h, w)| Some((h.trim().parse().ok()?, w.trim().parse().ok()?)))
-            .ok_or_else(|| Error::Metadata { key: c::META_IMAGE_SIZE.into(), detail: format!("expected \"h,w\", got {size:?}") })?;
+            .ok_or_else(|| Error::Metadata {
+                key: c::META_IMAGE_SIZE.into(),
+                detail: format!("expected \"h,w\", got {size:?}"),
+            })?;
         let dim: usize = parse(&meta, c::META_ACTION_DIM)?;
         let action = ActionSpec {
             dim,
@@ -105,9 +123,17 @@ impl ExportMeta {
             low: json(&meta, c::META_ACTION_LOW)?,
             high: json(&meta, c::META_ACTION_HIGH)?,
         };
-        for (key, v) in [(c::META_ACTION_MEAN, &action.mean), (c::META_ACTION_STD, &action.std), (c::META_ACTION_LOW, &action.low), (c::META_ACTION_HIGH, &action.high)] {
+        for (key, v) in [
+            (c::META_ACTION_MEAN, &action.mean),
+            (c::META_ACTION_STD, &action.std),
+            (c::META_ACTION_LOW, &action.low),
+            (c::META_ACTION_HIGH, &action.high),
+        ] {
             if v.len() != dim {
-                return Err(Error::Metadata { key: key.into(), detail: format!("{} entries, action_dim is {dim}", v.len()) });
+                return Err(Error::Metadata {
+                    key: key.into(),
+                    detail: format!("{} entries, action_dim is {dim}", v.len()),
+                });
             }
         }
         Ok(ExportMeta {
@@ -121,7 +147,11 @@ impl ExportMeta {
             padding: get(&meta, c::META_PAD_MODE)?.to_string(),
             control_rate_hz: parse(&meta, c::META_CONTROL_RATE)?,
             instructions: json(&meta, c::META_INSTRUCTIONS)?,
-            dataset: if meta.contains_key(c::META_DATASET) { Some(json(&meta, c::META_DATASET)?) } else { None },
+            dataset: if meta.contains_key(c::META_DATASET) {
+                Some(json(&meta, c::META_DATASET)?)
+            } else {
+                None
+            },
         })
     }
 }
@@ -132,17 +162,34 @@ fn tensor_spec(v: &ValueInfoProto) -> Result<TensorSpec> {
         1 => DType::Float32,
         2 => DType::Uint8,
         7 => DType::Int64,
-        other => return Err(Error::Invalid(format!("'{}' has element type {other}; the runtime takes float32, uint8, int64", v.name))),
+        other => {
+            return Err(Error::Invalid(format!(
+                "'{}' has element type {other}; the runtime takes float32, uint8, int64",
+                v.name
+            )))
+        }
     };
-    Ok(TensorSpec { name: v.name.clone(), dtype, shape })
+    Ok(TensorSpec {
+        name: v.name.clone(),
+        dtype,
+        shape,
+    })
 }
 
 pub fn model_spec(m: &ModelProto, file: &str) -> Result<ModelSpec> {
-    let g = m.graph.as_ref().ok_or_else(|| Error::Invalid("the model has no graph".into()))?;
+    let g = m
+        .graph
+        .as_ref()
+        .ok_or_else(|| Error::Invalid("the model has no graph".into()))?;
     let inits: std::collections::HashSet<&str> = g.initializer.iter().map(|t| t.name.as_str()).collect();
     Ok(ModelSpec {
         file: file.into(),
-        inputs: g.input.iter().filter(|i| !inits.contains(i.name.as_str())).map(tensor_spec).collect::<Result<_>>()?,
+        inputs: g
+            .input
+            .iter()
+            .filter(|i| !inits.contains(i.name.as_str()))
+            .map(tensor_spec)
+            .collect::<Result<_>>()?,
         outputs: g.output.iter().map(tensor_spec).collect::<Result<_>>()?,
         parameters: parameters(m).total,
     })
@@ -172,7 +219,13 @@ pub fn student_graphs(joint: &ModelProto, meta: &ExportMeta) -> Result<StudentGr
     let (encoder, temporal, split_rep) = split(&student, &boundary, &outs, 1)?;
     let mut full = joint.clone();
     let strip_rep = strip(&mut full, &outs)?;
-    Ok(StudentGraphs { student: full, encoder, temporal, strip: strip_rep, split: split_rep })
+    Ok(StudentGraphs {
+        student: full,
+        encoder,
+        temporal,
+        strip: strip_rep,
+        split: split_rep,
+    })
 }
 
 #[derive(Debug, Serialize)]
@@ -220,9 +273,16 @@ pub const TEACHER_FILE: &str = "teacher.onnx";
 
 /// Compile `joint_path` into the artifact directory `out`.
 pub fn package(joint_path: &Path, out: &Path, opts: &PackageOptions) -> Result<PackageReport> {
-    let joint_bytes = std::fs::read(joint_path).map_err(|source| Error::Read { path: joint_path.into(), source })?;
+    let joint_bytes = std::fs::read(joint_path).map_err(|source| Error::Read {
+        path: joint_path.into(),
+        source,
+    })?;
     if joint_bytes.len() as u64 > opts.max_bytes {
-        return Err(Error::TooLarge { path: joint_path.into(), bytes: joint_bytes.len() as u64, cap: opts.max_bytes });
+        return Err(Error::TooLarge {
+            path: joint_path.into(),
+            bytes: joint_bytes.len() as u64,
+            cap: opts.max_bytes,
+        });
     }
     let joint = proto::decode(&joint_bytes, joint_path)?;
     crate::validate::validate(&joint, joint_path.parent())?;
@@ -251,7 +311,13 @@ pub fn package(joint_path: &Path, out: &Path, opts: &PackageOptions) -> Result<P
     parameters.insert("student".to_string(), full.parameters);
     parameters.insert("encoder".to_string(), encoder.parameters);
     parameters.insert("temporal".to_string(), temporal.parameters);
-    let models = Models { full, encoder: Some(encoder), temporal: Some(temporal), depth: None, teacher: None };
+    let models = Models {
+        full,
+        encoder: Some(encoder),
+        temporal: Some(temporal),
+        depth: None,
+        teacher: None,
+    };
     let tensors = TensorNames {
         rgb: c::RGB.into(),
         instruction: c::INSTRUCTION.into(),
@@ -262,8 +328,25 @@ pub fn package(joint_path: &Path, out: &Path, opts: &PackageOptions) -> Result<P
         depth: None,
     };
     let compiler = format!("monolift-compile {}", env!("CARGO_PKG_VERSION"));
-    let file_entries = write_artifact(out, "student", models, tensors, &meta, &joint_bytes, opts, compiler, None, files)?;
-    Ok(PackageReport { artifact: out.into(), strip: sg.strip, split: sg.split, parameters, files: file_entries })
+    let file_entries = write_artifact(
+        out,
+        "student",
+        models,
+        tensors,
+        &meta,
+        &joint_bytes,
+        opts,
+        compiler,
+        None,
+        files,
+    )?;
+    Ok(PackageReport {
+        artifact: out.into(),
+        strip: sg.strip,
+        split: sg.split,
+        parameters,
+        files: file_entries,
+    })
 }
 
 /// The RGB+Depth baselines. With `depth_path` (an estimator graph): estimator + heatmap
@@ -272,7 +355,14 @@ pub fn package(joint_path: &Path, out: &Path, opts: &PackageOptions) -> Result<P
 /// `depth.onnx` (the same graph cut at `depth_heatmap`, one frame per call) and
 /// `teacher.onnx` (the fused policy) are its streaming pair, so a step makes the heatmap
 /// once, for the new frame, as a deployment would.
-fn package_rgbd(joint: &ModelProto, joint_bytes: &[u8], meta: &ExportMeta, depth_path: Option<&Path>, out: &Path, opts: &PackageOptions) -> Result<PackageReport> {
+fn package_rgbd(
+    joint: &ModelProto,
+    joint_bytes: &[u8],
+    meta: &ExportMeta,
+    depth_path: Option<&Path>,
+    out: &Path,
+    opts: &PackageOptions,
+) -> Result<PackageReport> {
     let outs = vec![c::TEACHER_ACTION_MEAN.to_string(), c::TEACHER_ACTION_STD.to_string()];
     let mut teacher = joint.clone();
     let strip_rep = strip(&mut teacher, &outs)?;
@@ -296,7 +386,11 @@ fn package_rgbd(joint: &ModelProto, joint_bytes: &[u8], meta: &ExportMeta, depth
     let full = model_spec(&composed, RGBD_FILE)?;
     let depth_spec = model_spec(&per_frame, DEPTH_FILE)?;
     let teacher_spec = model_spec(&teacher, TEACHER_FILE)?;
-    let files = vec![(RGBD_FILE, proto::encode(&composed)?), (DEPTH_FILE, proto::encode(&per_frame)?), (TEACHER_FILE, proto::encode(&teacher)?)];
+    let files = vec![
+        (RGBD_FILE, proto::encode(&composed)?),
+        (DEPTH_FILE, proto::encode(&per_frame)?),
+        (TEACHER_FILE, proto::encode(&teacher)?),
+    ];
     let mut parameters = BTreeMap::new();
     parameters.insert("rgbd".to_string(), full.parameters);
     if let Some(d) = &depth {
@@ -314,16 +408,29 @@ fn package_rgbd(joint: &ModelProto, joint_bytes: &[u8], meta: &ExportMeta, depth
         depth: depth.is_none().then(|| c::SENSOR_DEPTH.into()),
     };
     let compiler = match depth_path {
-        Some(p) => format!("monolift-compile {} (rgbd, depth model {})", env!("CARGO_PKG_VERSION"), p.display()),
+        Some(p) => format!(
+            "monolift-compile {} (rgbd, depth model {})",
+            env!("CARGO_PKG_VERSION"),
+            p.display()
+        ),
         None => format!("monolift-compile {} (rgbd-sensor)", env!("CARGO_PKG_VERSION")),
     };
-    let models = Models { full, encoder: None, temporal: None, depth: Some(depth_spec), teacher: Some(teacher_spec) };
+    let models = Models {
+        full,
+        encoder: None,
+        temporal: None,
+        depth: Some(depth_spec),
+        teacher: Some(teacher_spec),
+    };
     let estimator = match &depth {
         Some(d) => {
             let dmeta = meta_map(d);
             Some(DepthEstimator {
                 variant: dmeta.get(c::META_DEPTH_VARIANT).unwrap_or(&"").to_string(),
-                weights: dmeta.get(c::META_DEPTH_WEIGHTS).map(|s| s.to_string()).unwrap_or_else(|| "unknown (not exported by monolift_train export-depth)".into()),
+                weights: dmeta
+                    .get(c::META_DEPTH_WEIGHTS)
+                    .map(|s| s.to_string())
+                    .unwrap_or_else(|| "unknown (not exported by monolift_train export-depth)".into()),
                 input_size: crate::passes::compose::estimator_side(d)? as u32,
                 parameters: parameters_of(d),
                 architecture_parameters: dmeta.get(c::META_DEPTH_ARCH_PARAMS).and_then(|s| s.parse().ok()),
@@ -331,9 +438,32 @@ fn package_rgbd(joint: &ModelProto, joint_bytes: &[u8], meta: &ExportMeta, depth
         }
         None => None,
     };
-    let file_entries = write_artifact(out, opts.target.name(), models, tensors, meta, joint_bytes, opts, compiler, estimator, files)?;
-    let split = SplitReport { boundary: c::DEPTH_HEATMAP.into(), encoder_inputs: vec![depth_input.into()], encoder_nodes: 0, temporal_inputs: vec![], temporal_nodes: 0 };
-    Ok(PackageReport { artifact: out.into(), strip: strip_rep, split, parameters, files: file_entries })
+    let file_entries = write_artifact(
+        out,
+        opts.target.name(),
+        models,
+        tensors,
+        meta,
+        joint_bytes,
+        opts,
+        compiler,
+        estimator,
+        files,
+    )?;
+    let split = SplitReport {
+        boundary: c::DEPTH_HEATMAP.into(),
+        encoder_inputs: vec![depth_input.into()],
+        encoder_nodes: 0,
+        temporal_inputs: vec![],
+        temporal_nodes: 0,
+    };
+    Ok(PackageReport {
+        artifact: out.into(),
+        strip: strip_rep,
+        split,
+        parameters,
+        files: file_entries,
+    })
 }
 
 /// The composed graph cut at `depth_heatmap`, with the frame axis of `input` (`rgb`, or
@@ -367,14 +497,26 @@ fn write_artifact(
 ) -> Result<BTreeMap<String, FileEntry>> {
     let entries: BTreeMap<String, FileEntry> = files
         .iter()
-        .map(|(n, b)| (n.to_string(), FileEntry { sha256: sha256_bytes(b), bytes: b.len() as u64 }))
+        .map(|(n, b)| {
+            (
+                n.to_string(),
+                FileEntry {
+                    sha256: sha256_bytes(b),
+                    bytes: b.len() as u64,
+                },
+            )
+        })
         .collect();
     let mut manifest = Manifest {
         format_version: FORMAT_VERSION,
         target: target.into(),
         models,
         tensors,
-        image: ImageSpec { height: meta.image.0, width: meta.image.1, channels: 3 },
+        image: ImageSpec {
+            height: meta.image.0,
+            width: meta.image.1,
+            channels: 3,
+        },
         history: meta.history,
         history_padding: meta.padding.clone(),
         action: meta.action.clone(),
@@ -407,13 +549,19 @@ fn parameters_of(m: &ModelProto) -> u64 {
 
 /// Write `files` into a fresh directory and move it to `out` (replacing an old one).
 pub fn write_dir_atomic(out: &Path, files: &[(&str, Vec<u8>)]) -> Result<()> {
-    let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let parent = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     let werr = |path: &Path| {
         let path = path.to_path_buf();
         move |source| Error::Write { path, source }
     };
     std::fs::create_dir_all(parent).map_err(werr(parent))?;
-    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "artifact".into());
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "artifact".into());
     let tmp = parent.join(format!(".{name}.{}.tmp", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir(&tmp).map_err(werr(&tmp))?;

@@ -41,14 +41,20 @@ pub fn find_root() -> Option<PathBuf> {
         return Some(PathBuf::from(r));
     }
     let holds = |p: &Path| p.join("train_py/monolift_train/__init__.py").is_file();
-    let from_cwd = std::env::current_dir().ok().and_then(|d| d.ancestors().find(|p| holds(p)).map(Path::to_path_buf));
+    let from_cwd = std::env::current_dir()
+        .ok()
+        .and_then(|d| d.ancestors().find(|p| holds(p)).map(Path::to_path_buf));
     from_cwd.or_else(|| {
-        std::env::current_exe().ok().and_then(|e| e.ancestors().find(|p| holds(p)).map(Path::to_path_buf))
+        std::env::current_exe()
+            .ok()
+            .and_then(|e| e.ancestors().find(|p| holds(p)).map(Path::to_path_buf))
     })
 }
 
 pub fn default_python(root: &Path) -> PathBuf {
-    std::env::var_os("MONOLIFT_PYTHON_BIN").map(PathBuf::from).unwrap_or_else(|| root.join(".venv/bin/python"))
+    std::env::var_os("MONOLIFT_PYTHON_BIN")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root.join(".venv/bin/python"))
 }
 
 pub fn git_commit(root: &Path) -> String {
@@ -64,9 +70,15 @@ pub fn git_commit(root: &Path) -> String {
 
 fn run(stage: &str, cmd: &mut Command) -> Result<()> {
     eprintln!("[{stage}] {:?}", cmd);
-    let status = cmd.status().map_err(|e| Error::Stage { stage: stage.into(), detail: format!("cannot start: {e}") })?;
+    let status = cmd.status().map_err(|e| Error::Stage {
+        stage: stage.into(),
+        detail: format!("cannot start: {e}"),
+    })?;
     if !status.success() {
-        return Err(Error::Stage { stage: stage.into(), detail: format!("exited with {status}") });
+        return Err(Error::Stage {
+            stage: stage.into(),
+            detail: format!("exited with {status}"),
+        });
     }
     Ok(())
 }
@@ -74,7 +86,11 @@ fn run(stage: &str, cmd: &mut Command) -> Result<()> {
 /// Run `python -m monolift_train ARGS` with `python`, from the repo root.
 pub fn python_stage<S: AsRef<std::ffi::OsStr>>(python: &Path, root: &Path, stage: &str, args: &[S]) -> Result<()> {
     let mut c = Command::new(python);
-    c.arg("-m").arg("monolift_train").args(args).current_dir(root).env("PYTHONUNBUFFERED", "1");
+    c.arg("-m")
+        .arg("monolift_train")
+        .args(args)
+        .current_dir(root)
+        .env("PYTHONUNBUFFERED", "1");
     run(stage, &mut c)
 }
 
@@ -84,20 +100,33 @@ struct Stamps {
 
 impl Stamps {
     fn fresh(&self, stage: &str, key: &str, outputs: &[&Path]) -> bool {
-        std::fs::read_to_string(self.dir.join(stage)).map(|s| s.trim() == key).unwrap_or(false)
+        std::fs::read_to_string(self.dir.join(stage))
+            .map(|s| s.trim() == key)
+            .unwrap_or(false)
             && outputs.iter().all(|p| p.exists())
     }
     fn mark(&self, stage: &str, key: &str) -> Result<()> {
-        std::fs::create_dir_all(&self.dir).map_err(|source| Error::Write { path: self.dir.clone(), source })?;
+        std::fs::create_dir_all(&self.dir).map_err(|source| Error::Write {
+            path: self.dir.clone(),
+            source,
+        })?;
         crate::proto::write_atomic(&self.dir.join(stage), key.as_bytes())
     }
 }
 
 pub fn build(o: &BuildOptions) -> Result<()> {
     let t0 = Instant::now();
-    let cfg_bytes = std::fs::read(&o.config).map_err(|source| Error::Read { path: o.config.clone(), source })?;
-    std::fs::create_dir_all(&o.out).map_err(|source| Error::Write { path: o.out.clone(), source })?;
-    let stamps = Stamps { dir: o.out.join(".stamps") };
+    let cfg_bytes = std::fs::read(&o.config).map_err(|source| Error::Read {
+        path: o.config.clone(),
+        source,
+    })?;
+    std::fs::create_dir_all(&o.out).map_err(|source| Error::Write {
+        path: o.out.clone(),
+        source,
+    })?;
+    let stamps = Stamps {
+        dir: o.out.join(".stamps"),
+    };
     let sets: Vec<String> = o.sets.iter().flat_map(|s| ["--set".to_string(), s.clone()]).collect();
     let py = |stage: &str, args: &[&str]| {
         let mut all: Vec<&str> = args.to_vec();
@@ -143,7 +172,18 @@ pub fn build(o: &BuildOptions) -> Result<()> {
         let rd = run_dir.to_string_lossy().into_owned();
         // --resume: an interrupted build continues its run instead of starting over; a run
         // of an edited config is moved aside (OUT/run.<sha12>) and training starts over.
-        py("train", &["train", "--config", &cfg, "--out-dir", &rd, "--resume", "--restart-if-changed"])?;
+        py(
+            "train",
+            &[
+                "train",
+                "--config",
+                &cfg,
+                "--out-dir",
+                &rd,
+                "--resume",
+                "--restart-if-changed",
+            ],
+        )?;
         stamps.mark("train", &k)?;
     }
 
@@ -152,20 +192,37 @@ pub fn build(o: &BuildOptions) -> Result<()> {
     if stamps.fresh("export", &k, &[&joint, &golden]) {
         eprintln!("[export] up to date: {}", joint.display());
     } else {
-        let (c, od) = (ckpt.to_string_lossy().into_owned(), o.out.to_string_lossy().into_owned());
-        py("export", &["export", "--config", &cfg, "--checkpoint", &c, "--out", &od])?;
+        let (c, od) = (
+            ckpt.to_string_lossy().into_owned(),
+            o.out.to_string_lossy().into_owned(),
+        );
+        py(
+            "export",
+            &["export", "--config", &cfg, "--checkpoint", &c, "--out", &od],
+        )?;
         stamps.mark("export", &k)?;
     }
 
     step("package", 5);
     // The compiler itself is an input of this stage: a rebuilt monolift-compile repackages.
-    let me = std::env::current_exe().ok().and_then(|p| monolift_runtime::artifact::sha256_file(&p).ok()).unwrap_or_default();
+    let me = std::env::current_exe()
+        .ok()
+        .and_then(|p| monolift_runtime::artifact::sha256_file(&p).ok())
+        .unwrap_or_default();
     let k = chain(&format!("package/{me}"));
     if stamps.fresh("package", &k, &[&artifact.join("manifest.json")]) {
         eprintln!("[package] up to date: {}", artifact.display());
     } else {
         let target = crate::package::build_target(&crate::proto::read_model(&joint, o.max_bytes)?)?;
-        let rep = crate::package::package(&joint, &artifact, &crate::package::PackageOptions { git_commit: o.git_commit.clone(), max_bytes: o.max_bytes, target: target.clone() })?;
+        let rep = crate::package::package(
+            &joint,
+            &artifact,
+            &crate::package::PackageOptions {
+                git_commit: o.git_commit.clone(),
+                max_bytes: o.max_bytes,
+                target: target.clone(),
+            },
+        )?;
         if target == crate::package::Target::Student {
             eprintln!(
                 "[package] {} — student {} parameters, removed {} teacher nodes ({} parameters), inputs removed: {:?}",
@@ -176,7 +233,12 @@ pub fn build(o: &BuildOptions) -> Result<()> {
                 rep.strip.removed_inputs
             );
         } else {
-            eprintln!("[package] {} — {} baseline: rgbd.onnx {} parameters (depth from the sensor, heatmap in the graph)", artifact.display(), target.name(), rep.parameters["rgbd"]);
+            eprintln!(
+                "[package] {} — {} baseline: rgbd.onnx {} parameters (depth from the sensor, heatmap in the graph)",
+                artifact.display(),
+                target.name(),
+                rep.parameters["rgbd"]
+            );
         }
         stamps.mark("package", &k)?;
     }
@@ -184,11 +246,23 @@ pub fn build(o: &BuildOptions) -> Result<()> {
     step("verify", 6);
     let rep = crate::verify::verify(&artifact, &golden, 1e-4)?;
     for c in &rep.checks {
-        eprintln!("[verify] {:<44} max |diff| {:.2e} (tolerance {:.0e}) {}", c.what, c.max_abs_diff, c.tolerance, if c.ok { "ok" } else { "FAILED" });
+        eprintln!(
+            "[verify] {:<44} max |diff| {:.2e} (tolerance {:.0e}) {}",
+            c.what,
+            c.max_abs_diff,
+            c.tolerance,
+            if c.ok { "ok" } else { "FAILED" }
+        );
     }
     if !rep.ok {
-        return Err(Error::Verify("the artifact does not reproduce the golden outputs".into()));
+        return Err(Error::Verify(
+            "the artifact does not reproduce the golden outputs".into(),
+        ));
     }
-    eprintln!("== build done in {:.0} s: {}", t0.elapsed().as_secs_f64(), artifact.display());
+    eprintln!(
+        "== build done in {:.0} s: {}",
+        t0.elapsed().as_secs_f64(),
+        artifact.display()
+    );
     Ok(())
 }

@@ -37,7 +37,10 @@ pub fn decode(bytes: &[u8], path: &Path) -> Result<ModelProto> {
     let mut m = ModelProto::new();
     m.merge_from(&mut is)
         .and_then(|_| is.check_eof())
-        .map_err(|e| Error::Decode { path: path.into(), detail: e.to_string() })?;
+        .map_err(|e| Error::Decode {
+            path: path.into(),
+            detail: e.to_string(),
+        })?;
     Ok(m)
 }
 
@@ -48,24 +51,46 @@ pub fn encode(m: &ModelProto) -> Result<Vec<u8>> {
 
 /// Read and decode `path`, refusing files over `max_bytes` before reading them.
 pub fn read_model(path: &Path, max_bytes: u64) -> Result<ModelProto> {
-    let meta = std::fs::metadata(path).map_err(|source| Error::Read { path: path.into(), source })?;
+    let meta = std::fs::metadata(path).map_err(|source| Error::Read {
+        path: path.into(),
+        source,
+    })?;
     if meta.len() > max_bytes {
-        return Err(Error::TooLarge { path: path.into(), bytes: meta.len(), cap: max_bytes });
+        return Err(Error::TooLarge {
+            path: path.into(),
+            bytes: meta.len(),
+            cap: max_bytes,
+        });
     }
-    let bytes = std::fs::read(path).map_err(|source| Error::Read { path: path.into(), source })?;
+    let bytes = std::fs::read(path).map_err(|source| Error::Read {
+        path: path.into(),
+        source,
+    })?;
     decode(&bytes, path)
 }
 
 /// Write bytes atomically: a temporary file in the same directory, then a rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
-    let werr = |source| Error::Write { path: path.into(), source };
+    let werr = |source| Error::Write {
+        path: path.into(),
+        source,
+    };
     std::fs::write(&tmp, bytes).map_err(werr)?;
     std::fs::rename(&tmp, path).map_err(|source| {
         let _ = std::fs::remove_file(&tmp);
-        Error::Write { path: path.into(), source }
+        Error::Write {
+            path: path.into(),
+            source,
+        }
     })
 }
 

@@ -21,13 +21,13 @@ pub const MAX_ELEMENTS: u64 = 1 << 40;
 /// Bits per element of an ONNX `TensorProto.DataType`; `None` for unknown or string.
 pub fn element_bits(data_type: i32) -> Option<u64> {
     Some(match data_type {
-        1 | 6 | 12 => 32,            // FLOAT, INT32, UINT32
-        2 | 3 | 9 => 8,              // UINT8, INT8, BOOL
-        4 | 5 | 10 | 16 => 16,       // UINT16, INT16, FLOAT16, BFLOAT16
-        7 | 11 | 13 | 14 => 64,      // INT64, DOUBLE, UINT64, COMPLEX64
-        15 => 128,                   // COMPLEX128
-        17..=20 => 8,                // FLOAT8 variants
-        21..=23 => 4,                // UINT4, INT4, FLOAT4E2M1
+        1 | 6 | 12 => 32,       // FLOAT, INT32, UINT32
+        2 | 3 | 9 => 8,         // UINT8, INT8, BOOL
+        4 | 5 | 10 | 16 => 16,  // UINT16, INT16, FLOAT16, BFLOAT16
+        7 | 11 | 13 | 14 => 64, // INT64, DOUBLE, UINT64, COMPLEX64
+        15 => 128,              // COMPLEX128
+        17..=20 => 8,           // FLOAT8 variants
+        21..=23 => 4,           // UINT4, INT4, FLOAT4E2M1
         _ => return None,
     })
 }
@@ -82,7 +82,10 @@ pub fn check_tensor(t: &TensorProto, what: &str, model_dir: Option<&Path>) -> Re
     }
     if t.data_type == 8 {
         if t.string_data.len() as u64 != n {
-            return Err(Error::Invalid(format!("{what}: {} strings for {n} elements", t.string_data.len())));
+            return Err(Error::Invalid(format!(
+                "{what}: {} strings for {n} elements",
+                t.string_data.len()
+            )));
         }
         return Ok(n);
     }
@@ -113,27 +116,40 @@ pub fn check_tensor(t: &TensorProto, what: &str, model_dir: Option<&Path>) -> Re
     };
     if have != n * per_elem && !(n == 0 && have == 0) {
         if have == 0 {
-            return Err(Error::Invalid(format!("{what}: dims {:?} ({n} elements) but the tensor holds no data", t.dims)));
+            return Err(Error::Invalid(format!(
+                "{what}: dims {:?} ({n} elements) but the tensor holds no data",
+                t.dims
+            )));
         }
-        return Err(Error::Invalid(format!("{what}: {have} typed values for {n} elements of {}", dtype_name(t.data_type))));
+        return Err(Error::Invalid(format!(
+            "{what}: {have} typed values for {n} elements of {}",
+            dtype_name(t.data_type)
+        )));
     }
     Ok(n)
 }
 
 fn check_external(t: &TensorProto, what: &str, n: u64, model_dir: Option<&Path>) -> Result<()> {
     let get = |k: &str| t.external_data.iter().find(|e| e.key == k).map(|e| e.value.as_str());
-    let location = get("location").ok_or_else(|| Error::Invalid(format!("{what}: external data without a location")))?;
+    let location =
+        get("location").ok_or_else(|| Error::Invalid(format!("{what}: external data without a location")))?;
     let loc = Path::new(location);
     if loc.is_absolute() || location.starts_with('/') || location.starts_with('\\') {
-        return Err(Error::Invalid(format!("{what}: external data location {location:?} is absolute")));
+        return Err(Error::Invalid(format!(
+            "{what}: external data location {location:?} is absolute"
+        )));
     }
     if loc.components().any(|c| matches!(c, std::path::Component::ParentDir)) || location.contains("..") {
-        return Err(Error::Invalid(format!("{what}: external data location {location:?} contains '..'")));
+        return Err(Error::Invalid(format!(
+            "{what}: external data location {location:?} contains '..'"
+        )));
     }
     let parse = |k: &str| -> Result<u64> {
         match get(k) {
             None => Ok(0),
-            Some(v) => v.parse().map_err(|_| Error::Invalid(format!("{what}: external data {k} {v:?} is not a number"))),
+            Some(v) => v
+                .parse()
+                .map_err(|_| Error::Invalid(format!("{what}: external data {k} {v:?} is not a number"))),
         }
     };
     let (offset, length) = (parse("offset")?, parse("length")?);
@@ -142,18 +158,27 @@ fn check_external(t: &TensorProto, what: &str, n: u64, model_dir: Option<&Path>)
     let need = (n * bits).div_ceil(8);
     let length = if get("length").is_some() { length } else { need };
     if length != need {
-        return Err(Error::Invalid(format!("{what}: external data length {length} but dims need {need} bytes")));
+        return Err(Error::Invalid(format!(
+            "{what}: external data length {length} but dims need {need} bytes"
+        )));
     }
     let Some(dir) = model_dir else {
-        return Err(Error::Invalid(format!("{what}: external data {location:?} but the model has no directory")));
+        return Err(Error::Invalid(format!(
+            "{what}: external data {location:?} but the model has no directory"
+        )));
     };
     let p = dir.join(loc);
     let meta = std::fs::symlink_metadata(&p)
         .map_err(|_| Error::Invalid(format!("{what}: external data file {} not found", p.display())))?;
     if meta.file_type().is_symlink() {
-        return Err(Error::Invalid(format!("{what}: external data file {} is a symlink", p.display())));
+        return Err(Error::Invalid(format!(
+            "{what}: external data file {} is a symlink",
+            p.display()
+        )));
     }
-    let end = offset.checked_add(length).ok_or_else(|| Error::Invalid(format!("{what}: external data offset overflows")))?;
+    let end = offset
+        .checked_add(length)
+        .ok_or_else(|| Error::Invalid(format!("{what}: external data offset overflows")))?;
     if end > meta.len() {
         return Err(Error::Invalid(format!(
             "{what}: external data [{offset}, {end}) points past the end of {} ({} bytes)",
@@ -166,18 +191,27 @@ fn check_external(t: &TensorProto, what: &str, n: u64, model_dir: Option<&Path>)
 
 /// Validate a whole model. `model_dir` is the directory of the file (external data).
 pub fn validate(m: &ModelProto, model_dir: Option<&Path>) -> Result<()> {
-    let g = m.graph.as_ref().ok_or_else(|| Error::Invalid("the model has no graph".into()))?;
+    let g = m
+        .graph
+        .as_ref()
+        .ok_or_else(|| Error::Invalid("the model has no graph".into()))?;
     let idx = GraphIndex::new(g)?;
     for (i, reads) in idx.reads.iter().enumerate() {
         for r in reads {
             if !idx.defines(r) {
-                return Err(Error::Invalid(format!("node {} reads '{r}', which nothing produces", idx.label(i))));
+                return Err(Error::Invalid(format!(
+                    "node {} reads '{r}', which nothing produces",
+                    idx.label(i)
+                )));
             }
         }
     }
     for o in &g.output {
         if !idx.defines(&o.name) {
-            return Err(Error::Invalid(format!("graph output '{}' is produced by no node", o.name)));
+            return Err(Error::Invalid(format!(
+                "graph output '{}' is produced by no node",
+                o.name
+            )));
         }
     }
     idx.topo_order()?;

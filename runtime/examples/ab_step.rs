@@ -27,7 +27,13 @@ fn side(spec: &str, mode: Mode, threads: usize) -> anyhow::Result<(String, Polic
         _ => (spec, BackendKind::Tract),
     };
     let art = Artifact::load(&PathBuf::from(path))?;
-    let instr = art.manifest.instructions.keys().next().cloned().ok_or_else(|| anyhow::anyhow!("{path}: no instruction table"))?;
+    let instr = art
+        .manifest
+        .instructions
+        .keys()
+        .next()
+        .cloned()
+        .ok_or_else(|| anyhow::anyhow!("{path}: no instruction table"))?;
     let policy = Policy::new(&art, &instr, kind, mode, &BackendOptions { threads })?;
     Ok((format!("{path} [{kind:?}]"), policy))
 }
@@ -39,7 +45,9 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.len() < 2 {
-        anyhow::bail!("usage: ab_step ARTIFACT_A[:BACKEND] ARTIFACT_B[:BACKEND] [STEPS] [MODE] [THREADS | THREADS_A/THREADS_B]");
+        anyhow::bail!(
+            "usage: ab_step ARTIFACT_A[:BACKEND] ARTIFACT_B[:BACKEND] [STEPS] [MODE] [THREADS | THREADS_A/THREADS_B]"
+        );
     }
     let steps: usize = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(200);
     let mode = match args.get(3).map(String::as_str) {
@@ -70,7 +78,9 @@ fn main() -> anyhow::Result<()> {
     let frames: Vec<Frame> = (0..16)
         .map(|_| {
             let rgb = (0..w * h * 3).map(|_| next() as u8).collect();
-            let depth = (0..w * h).map(|_| 0.3 + (next() >> 40) as f32 / (1u64 << 24) as f32 * 2.0).collect();
+            let depth = (0..w * h)
+                .map(|_| 0.3 + (next() >> 40) as f32 / (1u64 << 24) as f32 * 2.0)
+                .collect();
             Frame::new(w, h, rgb).with_depth(depth)
         })
         .collect();
@@ -102,8 +112,17 @@ fn main() -> anyhow::Result<()> {
     println!("{steps} alternating steps ({mode:?}, {ta_n}/{tb_n} thread(s)), after {warmup} warm-up steps each");
     for (name, t) in [("A", &ta), ("B", &tb)] {
         let label = if name == "A" { &name_a } else { &name_b };
-        println!("{name} {label}: median {:.2} ms, p10 {:.2}, p90 {:.2}", quantile(t, 0.5), quantile(t, 0.1), quantile(t, 0.9));
+        println!(
+            "{name} {label}: median {:.2} ms, p10 {:.2}, p90 {:.2}",
+            quantile(t, 0.5),
+            quantile(t, 0.1),
+            quantile(t, 0.9)
+        );
     }
-    println!("B / A: ratio of medians {:.3}, median of per-step ratios {:.3}", quantile(&tb, 0.5) / quantile(&ta, 0.5), quantile(&ratio, 0.5));
+    println!(
+        "B / A: ratio of medians {:.3}, median of per-step ratios {:.3}",
+        quantile(&tb, 0.5) / quantile(&ta, 0.5),
+        quantile(&ratio, 0.5)
+    );
     Ok(())
 }

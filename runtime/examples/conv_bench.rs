@@ -9,14 +9,11 @@
 
 use std::time::Instant;
 
-use monolift_runtime::backend::conv::{supported, ConvGeometry, PackedConv};
-use monolift_runtime::backend::pool::share;
+use monolift_runtime::ops::kernels::{supported, ConvGeometry, PackedConv};
+use monolift_runtime::ops::pool::share;
 
 fn main() {
-    let runs: usize = std::env::args()
-        .nth(1)
-        .map(|s| s.parse().expect("RUNS"))
-        .unwrap_or(50);
+    let runs: usize = std::env::args().nth(1).map(|s| s.parse().expect("RUNS")).unwrap_or(50);
     let threads: usize = std::env::args()
         .nth(2)
         .map(|s| s.parse().expect("THREADS"))
@@ -92,28 +89,21 @@ fn main() {
         }
         println!();
     }
-    for shape in [
-        (257, 256, 256),
-        (9, 256, 256),
-        (9, 256, 1024),
-        (9, 1024, 256),
-    ] {
+    for shape in [(257, 256, 256), (9, 256, 256), (9, 256, 1024), (9, 1024, 256)] {
         bench_linear(runs, threads, shape);
     }
 }
 
 /// The temporal model's cross-attention K/V projection: 257 memory tokens × 256 → 256.
 fn bench_linear(runs: usize, threads: usize, (m, k, n): (usize, usize, usize)) {
-    use monolift_runtime::backend::conv::PackedLinear;
-    let w: Vec<f32> = (0..k * n)
-        .map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5)
-        .collect();
+    use monolift_runtime::ops::kernels::PackedLinear;
+    let w: Vec<f32> = (0..k * n).map(|i| ((i * 7919) % 1000) as f32 / 1000.0 - 0.5).collect();
     let x: Vec<f32> = (0..m * k)
         .map(|i| ((i * 104729) % 1000) as f32 / 1000.0 - 0.5)
         .collect();
     let lin = PackedLinear::new(m, k, n, &w).unwrap();
     let mut y = vec![0f32; m * n];
-    let pool = monolift_runtime::backend::pool::shared_pool(threads);
+    let pool = monolift_runtime::ops::pool::shared_pool(threads);
     let (mut t1, mut tn) = (Vec::new(), Vec::new());
     for i in 0..runs + 3 {
         let t = Instant::now();
@@ -172,9 +162,8 @@ fn run_threads(
             .unwrap()
         });
     } else {
-        let pool = monolift_runtime::backend::pool::shared_pool(threads);
-        let cols: Vec<std::sync::Mutex<&mut Vec<f32>>> =
-            cols.iter_mut().map(std::sync::Mutex::new).collect();
+        let pool = monolift_runtime::ops::pool::shared_pool(threads);
+        let cols: Vec<std::sync::Mutex<&mut Vec<f32>>> = cols.iter_mut().map(std::sync::Mutex::new).collect();
         pool.run(&|t| {
             let mut c = cols[t].lock().unwrap();
             unsafe { conv.run_panels(pad, share(conv.n_panels(), t, threads), &mut c, out.0) };

@@ -17,7 +17,10 @@ use monolift_runtime::tensor::{DType, Tensor};
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let dir = PathBuf::from(args.first().ok_or_else(|| anyhow::anyhow!("usage: tract_profile ARTIFACT [ROLE] [RUNS] [THREADS]"))?);
+    let dir = PathBuf::from(
+        args.first()
+            .ok_or_else(|| anyhow::anyhow!("usage: tract_profile ARTIFACT [ROLE] [RUNS] [THREADS]"))?,
+    );
     let role = args.get(1).map(String::as_str).unwrap_or("encoder");
     let runs: usize = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(20);
     let threads: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(1);
@@ -29,8 +32,9 @@ fn main() -> anyhow::Result<()> {
         .into_iter()
         .find(|(r, _)| *r == role)
         .ok_or_else(|| anyhow::anyhow!("{}: no '{role}' model", dir.display()))?;
-    let symbols: HashMap<String, usize> =
-        [("batch".to_string(), 1), ("frames".to_string(), art.manifest.history)].into_iter().collect();
+    let symbols: HashMap<String, usize> = [("batch".to_string(), 1), ("frames".to_string(), art.manifest.history)]
+        .into_iter()
+        .collect();
     let mut be = TractBackend::load(&art.path_of(spec), spec, &symbols, &BackendOptions { threads })?;
     let mut seed = 0x9e3779b97f4a7c15u64;
     let mut next = move || {
@@ -47,7 +51,12 @@ fn main() -> anyhow::Result<()> {
             let n: usize = shape.iter().product();
             Ok(match i.dtype {
                 DType::Uint8 => Tensor::u8(shape, (0..n).map(|_| next() as u8).collect()),
-                _ => Tensor::f32(shape, (0..n).map(|_| (next() >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0).collect()),
+                _ => Tensor::f32(
+                    shape,
+                    (0..n)
+                        .map(|_| (next() >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0)
+                        .collect(),
+                ),
             })
         })
         .collect::<anyhow::Result<_>>()?;
@@ -78,13 +87,24 @@ fn main() -> anyhow::Result<()> {
     ops.sort_by(|a, b| b.1 .0.cmp(&a.1 .0));
     println!("\n{:<28} {:>6} {:>9} {:>6}", "op", "nodes", "ms/run", "share");
     for (op, (ns, count)) in &ops {
-        println!("{op:<28} {count:>6} {:>9.3} {:>5.1}%", ms(*ns), 100.0 * *ns as f64 / total as f64);
+        println!(
+            "{op:<28} {count:>6} {:>9.3} {:>5.1}%",
+            ms(*ns),
+            100.0 * *ns as f64 / total as f64
+        );
     }
     let mut top: Vec<_> = nodes.iter().collect();
     top.sort_by(|a, b| b.nanos.cmp(&a.nanos));
     println!("\n{:<6} {:<24} {:>9} {:>6}  name", "node", "op", "ms/run", "share");
     for n in top.iter().take(25) {
-        println!("{:<6} {:<24} {:>9.3} {:>5.1}%  {}", n.id, n.op, ms(n.nanos), 100.0 * n.nanos as f64 / total as f64, n.name);
+        println!(
+            "{:<6} {:<24} {:>9.3} {:>5.1}%  {}",
+            n.id,
+            n.op,
+            ms(n.nanos),
+            100.0 * n.nanos as f64 / total as f64,
+            n.name
+        );
         for line in &n.info {
             println!("{:>41}  {line}", "");
         }

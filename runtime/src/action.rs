@@ -24,7 +24,10 @@ pub struct Normal {
 
 impl Normal {
     pub fn new(seed: u64) -> Normal {
-        Normal { state: seed ^ 0x9E37_79B9_7F4A_7C15, spare: None }
+        Normal {
+            state: seed ^ 0x9E37_79B9_7F4A_7C15,
+            spare: None,
+        }
     }
     fn next_u64(&mut self) -> u64 {
         self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
@@ -60,11 +63,22 @@ pub struct ActionMapper {
 impl ActionMapper {
     pub fn new(spec: ActionSpec, safe: SafeAction, sample_seed: Option<u64>) -> ActionMapper {
         let zero = Self::zero_of(&spec);
-        ActionMapper { out: zero.clone(), last: zero, spec, safe, sampler: sample_seed.map(Normal::new), nonfinite_events: 0 }
+        ActionMapper {
+            out: zero.clone(),
+            last: zero,
+            spec,
+            safe,
+            sampler: sample_seed.map(Normal::new),
+            nonfinite_events: 0,
+        }
     }
 
     fn zero_of(spec: &ActionSpec) -> Vec<f32> {
-        spec.low.iter().zip(&spec.high).map(|(l, h)| 0f32.clamp(*l, *h)).collect()
+        spec.low
+            .iter()
+            .zip(&spec.high)
+            .map(|(l, h)| 0f32.clamp(*l, *h))
+            .collect()
     }
 
     /// The safe action under the configured policy.
@@ -110,13 +124,22 @@ mod tests {
     use super::*;
 
     fn spec() -> ActionSpec {
-        ActionSpec { dim: 2, mean: vec![0.5, 0.0], std: vec![2.0, 1.0], low: vec![-1.0, -1.0], high: vec![1.0, 0.25] }
+        ActionSpec {
+            dim: 2,
+            mean: vec![0.5, 0.0],
+            std: vec![2.0, 1.0],
+            low: vec![-1.0, -1.0],
+            high: vec![1.0, 0.25],
+        }
     }
 
     #[test]
     fn unnormalises_and_clamps() {
         let mut m = ActionMapper::new(spec(), SafeAction::Zero, None);
-        let g = Gaussian { mean: vec![-0.1, 3.0], std: vec![1.0, 1.0] };
+        let g = Gaussian {
+            mean: vec![-0.1, 3.0],
+            std: vec![1.0, 1.0],
+        };
         let (a, safe) = m.map(Some(&g));
         assert!(!safe);
         assert!((a[0] - 0.3).abs() < 1e-6); // -0.1 * 2 + 0.5
@@ -126,9 +149,15 @@ mod tests {
     #[test]
     fn non_finite_gives_the_safe_action() {
         let mut m = ActionMapper::new(spec(), SafeAction::Hold, None);
-        let ok = Gaussian { mean: vec![0.0, 0.1], std: vec![1.0, 1.0] };
+        let ok = Gaussian {
+            mean: vec![0.0, 0.1],
+            std: vec![1.0, 1.0],
+        };
         let held = m.map(Some(&ok)).0.to_vec();
-        let bad = Gaussian { mean: vec![f32::NAN, 0.0], std: vec![1.0, 1.0] };
+        let bad = Gaussian {
+            mean: vec![f32::NAN, 0.0],
+            std: vec![1.0, 1.0],
+        };
         let (a, safe) = m.map(Some(&bad));
         assert!(safe);
         assert_eq!(a, held.as_slice());

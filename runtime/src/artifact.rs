@@ -50,7 +50,11 @@ pub enum ArtifactError {
     #[error("{path}: listed in the manifest but missing (incomplete artifact)")]
     Missing { path: PathBuf },
     #[error("{path}: sha256 {found} does not match the manifest's {expected} (tampered or corrupt)")]
-    Hash { path: PathBuf, expected: String, found: String },
+    Hash {
+        path: PathBuf,
+        expected: String,
+        found: String,
+    },
     #[error("{path}: {found} bytes, the manifest says {expected}")]
     Size { path: PathBuf, expected: u64, found: u64 },
     #[error("{path}: {detail}")]
@@ -102,25 +106,48 @@ impl Artifact {
             if source.kind() == std::io::ErrorKind::NotFound {
                 ArtifactError::Missing { path: mpath.clone() }
             } else {
-                ArtifactError::Io { path: mpath.clone(), source }
+                ArtifactError::Io {
+                    path: mpath.clone(),
+                    source,
+                }
             }
         })?;
         // Version first, so a newer manifest gets a version error, not a schema error.
-        let raw: serde_json::Value = serde_json::from_str(&text)
-            .map_err(|e| ArtifactError::BadManifest { path: mpath.clone(), detail: e.to_string() })?;
+        let raw: serde_json::Value = serde_json::from_str(&text).map_err(|e| ArtifactError::BadManifest {
+            path: mpath.clone(),
+            detail: e.to_string(),
+        })?;
         let found = raw.get("format_version").and_then(|v| v.as_u64()).unwrap_or(0) as u32;
         if found != FORMAT_VERSION {
-            return Err(ArtifactError::Version { path: mpath, found, expected: FORMAT_VERSION });
+            return Err(ArtifactError::Version {
+                path: mpath,
+                found,
+                expected: FORMAT_VERSION,
+            });
         }
-        let manifest: Manifest = serde_json::from_value(raw)
-            .map_err(|e| ArtifactError::BadManifest { path: mpath.clone(), detail: e.to_string() })?;
+        let manifest: Manifest = serde_json::from_value(raw).map_err(|e| ArtifactError::BadManifest {
+            path: mpath.clone(),
+            detail: e.to_string(),
+        })?;
         let found = manifest.content_hash();
         if found != manifest.manifest_sha256 {
-            return Err(ArtifactError::Hash { path: mpath.clone(), expected: manifest.manifest_sha256.clone(), found });
+            return Err(ArtifactError::Hash {
+                path: mpath.clone(),
+                expected: manifest.manifest_sha256.clone(),
+                found,
+            });
         }
         // Bounds and internal consistency first: nothing below is sized from an unchecked field.
-        check_manifest(&manifest).map_err(|detail| ArtifactError::Inconsistent { path: mpath.clone(), detail })?;
-        let models: std::collections::BTreeMap<&str, &ModelSpec> = manifest.models.all().into_iter().map(|(_, m)| (m.file.as_str(), m)).collect();
+        check_manifest(&manifest).map_err(|detail| ArtifactError::Inconsistent {
+            path: mpath.clone(),
+            detail,
+        })?;
+        let models: std::collections::BTreeMap<&str, &ModelSpec> = manifest
+            .models
+            .all()
+            .into_iter()
+            .map(|(_, m)| (m.file.as_str(), m))
+            .collect();
         for (name, entry) in &manifest.files {
             if name.contains('/') || name.contains('\\') || name == ".." || name == MANIFEST_FILE {
                 return Err(ArtifactError::Inconsistent {
@@ -131,43 +158,83 @@ impl Artifact {
             let p = dir.join(name);
             let meta = std::fs::symlink_metadata(&p).map_err(|_| ArtifactError::Missing { path: p.clone() })?;
             if !meta.is_file() {
-                return Err(ArtifactError::Inconsistent { path: p, detail: "not a regular file".into() });
+                return Err(ArtifactError::Inconsistent {
+                    path: p,
+                    detail: "not a regular file".into(),
+                });
             }
             if meta.len() != entry.bytes {
-                return Err(ArtifactError::Size { path: p, expected: entry.bytes, found: meta.len() });
+                return Err(ArtifactError::Size {
+                    path: p,
+                    expected: entry.bytes,
+                    found: meta.len(),
+                });
             }
             let Some(spec) = models.get(name.as_str()) else {
-                let found = sha256_file(&p).map_err(|source| ArtifactError::Io { path: p.clone(), source })?;
+                let found = sha256_file(&p).map_err(|source| ArtifactError::Io {
+                    path: p.clone(),
+                    source,
+                })?;
                 if found != entry.sha256 {
-                    return Err(ArtifactError::Hash { path: p, expected: entry.sha256.clone(), found });
+                    return Err(ArtifactError::Hash {
+                        path: p,
+                        expected: entry.sha256.clone(),
+                        found,
+                    });
                 }
                 continue;
             };
             // A model file: read once (its size is bounded above), hashed, then its own
             // declared interface compared with the manifest's.
             if entry.bytes > limits::MAX_MODEL_BYTES {
-                return Err(ArtifactError::Inconsistent { path: p, detail: format!("{} bytes, above the limit of {}", entry.bytes, limits::MAX_MODEL_BYTES) });
+                return Err(ArtifactError::Inconsistent {
+                    path: p,
+                    detail: format!("{} bytes, above the limit of {}", entry.bytes, limits::MAX_MODEL_BYTES),
+                });
             }
-            let bytes = std::fs::read(&p).map_err(|source| ArtifactError::Io { path: p.clone(), source })?;
+            let bytes = std::fs::read(&p).map_err(|source| ArtifactError::Io {
+                path: p.clone(),
+                source,
+            })?;
             let found = sha256_bytes(&bytes);
             if found != entry.sha256 {
-                return Err(ArtifactError::Hash { path: p, expected: entry.sha256.clone(), found });
+                return Err(ArtifactError::Hash {
+                    path: p,
+                    expected: entry.sha256.clone(),
+                    found,
+                });
             }
-            let (inputs, outputs) = crate::declared::interface(&bytes).map_err(|detail| ArtifactError::Inconsistent { path: p.clone(), detail })?;
+            let (inputs, outputs) =
+                crate::declared::interface(&bytes).map_err(|detail| ArtifactError::Inconsistent {
+                    path: p.clone(),
+                    detail,
+                })?;
             drop(bytes);
             for (what, listed, declared) in [("inputs", &spec.inputs, &inputs), ("outputs", &spec.outputs, &outputs)] {
                 if listed != declared {
                     return Err(ArtifactError::Inconsistent {
                         path: p,
-                        detail: format!("the manifest lists the {what} {}, the model declares {}", show(listed), show(declared)),
+                        detail: format!(
+                            "the manifest lists the {what} {}, the model declares {}",
+                            show(listed),
+                            show(declared)
+                        ),
                     });
                 }
             }
         }
         let sig_path = dir.join(crate::signature::SIGNATURE_FILE);
-        let signer = crate::signature::check(dir, text.as_bytes()).map_err(|detail| ArtifactError::Signature { path: sig_path, detail })?;
-        let a = Artifact { dir: dir.into(), manifest, signer };
-        check_shapes(&a.manifest).map_err(|detail| ArtifactError::Inconsistent { path: mpath.clone(), detail })?;
+        let signer = crate::signature::check(dir, text.as_bytes())
+            .map_err(|detail| ArtifactError::Signature { path: sig_path, detail })?;
+        let a = Artifact {
+            dir: dir.into(),
+            manifest,
+            signer,
+        };
+        check_shapes(&a.manifest).map_err(|detail| ArtifactError::Inconsistent {
+            path: mpath.clone(),
+            detail,
+        })?;
         Ok(a)
     }
 
@@ -178,8 +245,14 @@ impl Artifact {
         }
         let path = self.dir.join(crate::signature::SIGNATURE_FILE);
         match &self.signer {
-            None => Err(ArtifactError::Signature { path, detail: "unsigned artifact, and only artifacts signed by a trusted key may run".into() }),
-            Some(k) if !keys.contains(k) => Err(ArtifactError::Signature { path, detail: format!("signed by {k}, which is not a trusted key") }),
+            None => Err(ArtifactError::Signature {
+                path,
+                detail: "unsigned artifact, and only artifacts signed by a trusted key may run".into(),
+            }),
+            Some(k) if !keys.contains(k) => Err(ArtifactError::Signature {
+                path,
+                detail: format!("signed by {k}, which is not a trusted key"),
+            }),
             Some(_) => Ok(()),
         }
     }
@@ -190,23 +263,20 @@ impl Artifact {
 
     /// The embedding of `text`, or an error listing the instructions the artifact knows.
     pub fn instruction(&self, text: &str) -> Result<&[f32], String> {
-        self.manifest.instructions.get(text).map(|v| v.as_slice()).ok_or_else(|| {
-            let known: Vec<_> = self.manifest.instructions.keys().map(|k| format!("{k:?}")).collect();
-            if known.is_empty() {
-                format!("unknown instruction {text:?}: this artifact has no instruction table")
-            } else {
-                format!("unknown instruction {text:?}; available: {}", known.join(", "))
-            }
-        })
+        self.manifest.instruction(text)
     }
 }
 
 fn show(specs: &[TensorSpec]) -> String {
     let one = |t: &TensorSpec| {
-        let dims: Vec<String> = t.shape.iter().map(|d| match d {
-            Dim::Fixed(n) => n.to_string(),
-            Dim::Symbol(s) => s.clone(),
-        }).collect();
+        let dims: Vec<String> = t
+            .shape
+            .iter()
+            .map(|d| match d {
+                Dim::Fixed(n) => n.to_string(),
+                Dim::Symbol(s) => s.clone(),
+            })
+            .collect();
         format!("{} {} [{}]", t.name, t.dtype, dims.join(", "))
     };
     format!("({})", specs.iter().map(one).collect::<Vec<_>>().join("; "))
@@ -216,15 +286,29 @@ fn show(specs: &[TensorSpec]) -> String {
 fn check_manifest(m: &Manifest) -> Result<(), String> {
     use limits::*;
     if !TARGETS.contains(&m.target.as_str()) {
-        return Err(format!("target {:?} is not one this runtime runs ({})", m.target, TARGETS.join(", ")));
+        return Err(format!(
+            "target {:?} is not one this runtime runs ({})",
+            m.target,
+            TARGETS.join(", ")
+        ));
     }
     if (m.target == "rgbd-sensor") != m.tensors.depth.is_some() {
-        return Err(format!("target {:?} {} a sensor depth tensor ('tensors.depth')", m.target,
-                           if m.target == "rgbd-sensor" { "needs" } else { "must not have" }));
+        return Err(format!(
+            "target {:?} {} a sensor depth tensor ('tensors.depth')",
+            m.target,
+            if m.target == "rgbd-sensor" {
+                "needs"
+            } else {
+                "must not have"
+            }
+        ));
     }
     let img = &m.image;
     if img.height == 0 || img.width == 0 || img.height > MAX_IMAGE_SIDE || img.width > MAX_IMAGE_SIDE {
-        return Err(format!("image {}x{} is outside 1..={MAX_IMAGE_SIDE} per side", img.width, img.height));
+        return Err(format!(
+            "image {}x{} is outside 1..={MAX_IMAGE_SIDE} per side",
+            img.width, img.height
+        ));
     }
     if img.channels != 3 {
         return Err(format!("image.channels is {}, the runtime takes RGB (3)", img.channels));
@@ -236,7 +320,10 @@ fn check_manifest(m: &Manifest) -> Result<(), String> {
     if a.dim == 0 || a.dim > MAX_ACTION_DIM {
         return Err(format!("action.dim {} is outside 1..={MAX_ACTION_DIM}", a.dim));
     }
-    if [a.mean.len(), a.std.len(), a.low.len(), a.high.len()].iter().any(|&n| n != a.dim) {
+    if [a.mean.len(), a.std.len(), a.low.len(), a.high.len()]
+        .iter()
+        .any(|&n| n != a.dim)
+    {
         return Err(format!("action statistics and bounds must all have {} entries", a.dim));
     }
     let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
@@ -247,24 +334,40 @@ fn check_manifest(m: &Manifest) -> Result<(), String> {
         return Err("action bounds must satisfy low <= high and std > 0".into());
     }
     if !(m.control_rate_hz > 0.0 && m.control_rate_hz <= MAX_CONTROL_RATE_HZ) {
-        return Err(format!("control rate {} Hz is outside (0, {MAX_CONTROL_RATE_HZ}]", m.control_rate_hz));
+        return Err(format!(
+            "control rate {} Hz is outside (0, {MAX_CONTROL_RATE_HZ}]",
+            m.control_rate_hz
+        ));
     }
     if m.instruction_dim == 0 || m.instruction_dim > MAX_INSTRUCTION_DIM {
-        return Err(format!("instruction_dim {} is outside 1..={MAX_INSTRUCTION_DIM}", m.instruction_dim));
+        return Err(format!(
+            "instruction_dim {} is outside 1..={MAX_INSTRUCTION_DIM}",
+            m.instruction_dim
+        ));
     }
     if m.instructions.len() > MAX_INSTRUCTIONS {
-        return Err(format!("{} instructions, above the limit of {MAX_INSTRUCTIONS}", m.instructions.len()));
+        return Err(format!(
+            "{} instructions, above the limit of {MAX_INSTRUCTIONS}",
+            m.instructions.len()
+        ));
     }
     for (text, e) in &m.instructions {
         if e.len() != m.instruction_dim {
-            return Err(format!("instruction {text:?} has a {}-d embedding, expected {}", e.len(), m.instruction_dim));
+            return Err(format!(
+                "instruction {text:?} has a {}-d embedding, expected {}",
+                e.len(),
+                m.instruction_dim
+            ));
         }
         if !finite(e) {
             return Err(format!("instruction {text:?} has a non-finite embedding"));
         }
     }
     if m.files.len() > MAX_FILES {
-        return Err(format!("{} files listed, above the limit of {MAX_FILES}", m.files.len()));
+        return Err(format!(
+            "{} files listed, above the limit of {MAX_FILES}",
+            m.files.len()
+        ));
     }
     for (role, spec) in m.models.all() {
         if !m.files.contains_key(&spec.file) {
@@ -286,11 +389,20 @@ fn check_shapes(m: &Manifest) -> Result<(), String> {
     let (h, w) = (m.image.height as u64, m.image.width as u64);
     for (role, spec) in m.models.all() {
         // the encoder and depth models take one new frame; the others the H-frame window
-        let frames = if matches!(role, "encoder" | "depth") { 1 } else { m.history as u64 };
+        let frames = if matches!(role, "encoder" | "depth") {
+            1
+        } else {
+            m.history as u64
+        };
         for x in spec.inputs.iter().chain(&spec.outputs) {
             let n = x.name.as_str();
             let want: Vec<(u64, &str)> = if n == t.rgb || Some(n) == t.depth_heatmap.as_deref() {
-                vec![(frames, "history"), (h, "image.height"), (w, "image.width"), (3, "image.channels")]
+                vec![
+                    (frames, "history"),
+                    (h, "image.height"),
+                    (w, "image.width"),
+                    (3, "image.channels"),
+                ]
             } else if Some(n) == t.depth.as_deref() {
                 vec![(frames, "history"), (h, "image.height"), (w, "image.width")]
             } else if n == t.instruction {
@@ -301,14 +413,26 @@ fn check_shapes(m: &Manifest) -> Result<(), String> {
                 continue;
             };
             if x.shape.len() < want.len() {
-                return Err(format!("{}: '{n}' has rank {}, expected at least {}", spec.file, x.shape.len(), want.len()));
+                return Err(format!(
+                    "{}: '{n}' has rank {}, expected at least {}",
+                    spec.file,
+                    x.shape.len(),
+                    want.len()
+                ));
             }
             let tail = &x.shape[x.shape.len() - want.len()..];
             for (d, (value, field)) in tail.iter().zip(&want) {
                 if let Dim::Fixed(k) = d {
                     if k != value {
-                        let shown = if *field == "history" && frames == 1 { "1 (one frame)".to_string() } else { value.to_string() };
-                        return Err(format!("{field} is {shown} in the manifest but {} declares {k} in '{n}'", spec.file));
+                        let shown = if *field == "history" && frames == 1 {
+                            "1 (one frame)".to_string()
+                        } else {
+                            value.to_string()
+                        };
+                        return Err(format!(
+                            "{field} is {shown} in the manifest but {} declares {k} in '{n}'",
+                            spec.file
+                        ));
                     }
                 }
             }

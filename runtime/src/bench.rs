@@ -107,14 +107,35 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[i.min(sorted.len() - 1)]
 }
 
-fn time_one(dir: &Path, art: &Artifact, frames: &[Frame], o: &BenchOptions, label: &str) -> Result<(Vec<f64>, f64), BenchError> {
-    let perr = |detail| BenchError::Policy { path: dir.into(), detail };
+fn time_one(
+    dir: &Path,
+    art: &Artifact,
+    frames: &[Frame],
+    o: &BenchOptions,
+    label: &str,
+) -> Result<(Vec<f64>, f64), BenchError> {
+    let perr = |detail| BenchError::Policy {
+        path: dir.into(),
+        detail,
+    };
     let instruction = art.manifest.instructions.keys().next().cloned().unwrap_or_default();
     let t0 = Instant::now();
-    let mut policy = Policy::new(art, &instruction, o.backend, o.mode, &BackendOptions { threads: o.threads.max(1) }).map_err(perr)?;
+    let mut policy = Policy::new(
+        art,
+        &instruction,
+        o.backend,
+        o.mode,
+        &BackendOptions {
+            threads: o.threads.max(1),
+        },
+    )
+    .map_err(perr)?;
     crate::recycle::start();
     let load_s = t0.elapsed().as_secs_f64();
-    eprintln!("bench: {label}: loaded in {load_s:.1} s; {} warm-up + {} timed steps", o.warmup, o.iters);
+    eprintln!(
+        "bench: {label}: loaded in {load_s:.1} s; {} warm-up + {} timed steps",
+        o.warmup, o.iters
+    );
     let mut times = Vec::with_capacity(o.iters);
     let report_every = (o.iters / 5).max(1);
     for (i, f) in frames.iter().enumerate() {
@@ -176,7 +197,11 @@ pub fn run(inp: &Inputs, o: &BenchOptions) -> Result<Table, BenchError> {
     let mut others = vec![(inp.baseline, &base)];
     if let (Some(p), Some(a)) = (inp.rgb_only, rgb.as_ref()) {
         if a.manifest.target != "student" {
-            return Err(BenchError::Mismatch(format!("{}: --rgb-only must be a student artifact, its target is '{}'", p.display(), a.manifest.target)));
+            return Err(BenchError::Mismatch(format!(
+                "{}: --rgb-only must be a student artifact, its target is '{}'",
+                p.display(),
+                a.manifest.target
+            )));
         }
         others.push((p, a));
     }
@@ -198,7 +223,11 @@ pub fn run(inp: &Inputs, o: &BenchOptions) -> Result<Table, BenchError> {
     }
     let fr = frames(o.warmup + o.iters, mm.image.width, mm.image.height, o.seed);
     let est = base.manifest.depth_estimator.clone().expect("checked above");
-    let variant = if est.variant.is_empty() { "from weights".to_string() } else { est.variant.clone() };
+    let variant = if est.variant.is_empty() {
+        "from weights".to_string()
+    } else {
+        est.variant.clone()
+    };
     let mut todo: Vec<(String, &Path, &Artifact, String)> = vec![
         ("MonoLift".into(), inp.monolift, &mono, format!("student of variant '{}' ({} training steps), RGB only", mm.provenance.variant, mm.provenance.train_step)),
         (
@@ -217,7 +246,15 @@ pub fn run(inp: &Inputs, o: &BenchOptions) -> Result<Table, BenchError> {
         ),
     ];
     if let (Some(p), Some(a)) = (inp.rgb_only, rgb.as_ref()) {
-        todo.push(("RGB-only".into(), p, a, format!("same architecture, variant '{}' ({} training steps)", a.manifest.provenance.variant, a.manifest.provenance.train_step)));
+        todo.push((
+            "RGB-only".into(),
+            p,
+            a,
+            format!(
+                "same architecture, variant '{}' ({} training steps)",
+                a.manifest.provenance.variant, a.manifest.provenance.train_step
+            ),
+        ));
     }
     // The cheap models first, back to back, then the baseline: after a large model the
     // caches and the allocator are in another state, which must not tilt the RGB-only row.
@@ -265,7 +302,13 @@ pub fn run(inp: &Inputs, o: &BenchOptions) -> Result<Table, BenchError> {
         mode: format!("{:?}", o.mode).to_lowercase(),
         iters: o.iters,
         warmup: o.warmup,
-        frames: format!("{} synthetic {}x{} RGB frames (seed {}), the same for every model", fr.len(), mm.image.width, mm.image.height, o.seed),
+        frames: format!(
+            "{} synthetic {}x{} RGB frames (seed {}), the same for every model",
+            fr.len(),
+            mm.image.width,
+            mm.image.height,
+            o.seed
+        ),
         note: mode_note.into(),
     })
 }
@@ -281,7 +324,14 @@ impl Table {
         let ms = |v: f64| if v < 10.0 { format!("{v:.2}") } else { format!("{v:.1}") };
         let mparams = |v: f64| if v < 1.0 { format!("{v:.3}") } else { format!("{v:.1}") };
         for r in &self.rows {
-            s += &format!("| {} | {} | {} | {} | {:.2}× |\n", r.model, ms(r.p50_ms), ms(r.p99_ms), mparams(r.parameters_m), r.ratio);
+            s += &format!(
+                "| {} | {} | {} | {} | {:.2}× |\n",
+                r.model,
+                ms(r.p50_ms),
+                ms(r.p99_ms),
+                mparams(r.parameters_m),
+                r.ratio
+            );
         }
         s += &format!("\n{}.\n", self.note);
         for r in &self.rows {
@@ -303,12 +353,22 @@ impl Table {
         let bars: Vec<Bar> = self
             .rows
             .iter()
-            .map(|r| Bar { label: r.model.clone(), value: r.p50_ms, text: format!("{:.1} ms, {:.1}M", r.p50_ms, r.parameters_m) })
+            .map(|r| Bar {
+                label: r.model.clone(),
+                value: r.p50_ms,
+                text: format!("{:.1} ms, {:.1}M", r.p50_ms, r.parameters_m),
+            })
             .collect();
-        let title = format!("Per-step time p50, {} {}t {}, log scale", self.backend, self.threads, self.mode);
+        let title = format!(
+            "Per-step time p50, {} {}t {}, log scale",
+            self.backend, self.threads, self.mode
+        );
         bar_chart(&title, "ms per step", &bars)
             .save(&p)
-            .map_err(|e| BenchError::Write { path: p.clone(), source: std::io::Error::other(e) })?;
+            .map_err(|e| BenchError::Write {
+                path: p.clone(),
+                source: std::io::Error::other(e),
+            })?;
         Ok(vec![j, m, p])
     }
 }

@@ -45,21 +45,33 @@ pub enum CaptureSource {
 
 impl CaptureSource {
     pub fn video(path: &str) -> Result<CaptureSource, SourceError> {
-        let cap = videoio::VideoCapture::from_file(path, videoio::CAP_ANY).map_err(|e| SourceError::Camera(format!("video {path}: {e}")))?;
+        let cap = videoio::VideoCapture::from_file(path, videoio::CAP_ANY)
+            .map_err(|e| SourceError::Camera(format!("video {path}: {e}")))?;
         if !cap.is_opened().unwrap_or(false) {
-            return Err(SourceError::Camera(format!("video {path}: cannot open (missing file or codec)")));
+            return Err(SourceError::Camera(format!(
+                "video {path}: cannot open (missing file or codec)"
+            )));
         }
         Ok(CaptureSource::Video { cap, path: path.into() })
     }
 
     pub fn camera(index: &str) -> Result<CaptureSource, SourceError> {
-        let idx: i32 = index.parse().map_err(|_| SourceError::Spec(format!("camera:{index}")))?;
+        let idx: i32 = index
+            .parse()
+            .map_err(|_| SourceError::Spec(format!("camera:{index}")))?;
         let open = move || -> Result<videoio::VideoCapture, String> {
             let cap = videoio::VideoCapture::new(idx, videoio::CAP_ANY).map_err(|e| e.to_string())?;
-            if cap.is_opened().unwrap_or(false) { Ok(cap) } else { Err(format!("camera {idx}: cannot open the device")) }
+            if cap.is_opened().unwrap_or(false) {
+                Ok(cap)
+            } else {
+                Err(format!("camera {idx}: cannot open the device"))
+            }
         };
         let first = open().map_err(SourceError::Camera)?;
-        let mailbox = Arc::new(Mailbox { slot: Mutex::new((Slot::Empty, 0)), ready: Condvar::new() });
+        let mailbox = Arc::new(Mailbox {
+            slot: Mutex::new((Slot::Empty, 0)),
+            ready: Condvar::new(),
+        });
         let mb = mailbox.clone();
         std::thread::Builder::new()
             .name(format!("camera-{idx}"))
@@ -104,7 +116,9 @@ impl FrameSource for CaptureSource {
             CaptureSource::Video { cap, path } => {
                 let mut mat = Mat::default();
                 match cap.read(&mut mat) {
-                    Ok(true) if !mat.empty() => to_frame(&mat).map(Some).map_err(|e| SourceError::Camera(format!("video {path}: {e}"))),
+                    Ok(true) if !mat.empty() => to_frame(&mat)
+                        .map(Some)
+                        .map_err(|e| SourceError::Camera(format!("video {path}: {e}"))),
                     Ok(_) => Ok(None),
                     Err(e) => Err(SourceError::Camera(format!("video {path}: {e}"))),
                 }

@@ -8,7 +8,12 @@ const BG: Rgb<u8> = Rgb([255, 255, 255]);
 const INK: Rgb<u8> = Rgb([30, 30, 30]);
 const GRID: Rgb<u8> = Rgb([225, 225, 225]);
 /// One colour per bar, in order (MonoLift first).
-const BARS: [Rgb<u8>; 4] = [Rgb([214, 83, 43]), Rgb([76, 114, 176]), Rgb([140, 140, 140]), Rgb([85, 168, 104])];
+const BARS: [Rgb<u8>; 4] = [
+    Rgb([214, 83, 43]),
+    Rgb([76, 114, 176]),
+    Rgb([140, 140, 140]),
+    Rgb([85, 168, 104]),
+];
 
 /// One bar: its label, its value and the text printed at its end.
 pub struct Bar {
@@ -54,9 +59,22 @@ pub fn bar_chart(title: &str, axis: &str, bars: &[Bar]) -> RgbImage {
     let height = top + bars.len() as u32 * (bar_h + gap) + 50;
     let mut img = RgbImage::from_pixel(width, height, BG);
     text(&mut img, 12, 14, title, 2, INK);
-    let positive: Vec<f64> = bars.iter().map(|b| b.value).filter(|v| *v > 0.0 && v.is_finite()).collect();
-    let lo = (positive.iter().cloned().fold(f64::INFINITY, f64::min).max(1e-3) * 0.5).log10().floor();
-    let hi = positive.iter().cloned().fold(0.0, f64::max).max(1e-3).log10().ceil().max(lo + 1.0);
+    let positive: Vec<f64> = bars
+        .iter()
+        .map(|b| b.value)
+        .filter(|v| *v > 0.0 && v.is_finite())
+        .collect();
+    let lo = (positive.iter().cloned().fold(f64::INFINITY, f64::min).max(1e-3) * 0.5)
+        .log10()
+        .floor();
+    let hi = positive
+        .iter()
+        .cloned()
+        .fold(0.0, f64::max)
+        .max(1e-3)
+        .log10()
+        .ceil()
+        .max(lo + 1.0);
     let px = |v: f64| (((v.max(1e-9).log10() - lo) / (hi - lo)).clamp(0.0, 1.0) * plot_w as f64) as u32;
     // Decade grid lines with their values.
     let mut d = lo;
@@ -69,7 +87,14 @@ pub fn bar_chart(title: &str, axis: &str, bars: &[Bar]) -> RgbImage {
         text(&mut img, x.saturating_sub(s.len() as u32 * 4), bottom + 6, &s, 1, INK);
         d += 1.0;
     }
-    text(&mut img, label_w + plot_w / 2 - axis.len() as u32 * 4, bottom + 24, axis, 1, INK);
+    text(
+        &mut img,
+        label_w + plot_w / 2 - axis.len() as u32 * 4,
+        bottom + 24,
+        axis,
+        1,
+        INK,
+    );
     for (i, b) in bars.iter().enumerate() {
         let y = top + i as u32 * (bar_h + gap);
         text(&mut img, 10, y + bar_h / 2 - 8, &b.label, 2, INK);
@@ -87,12 +112,24 @@ mod tests {
     #[test]
     fn bars_are_log_scaled_and_ordered() {
         let bars = vec![
-            Bar { label: "A".into(), value: 10.0, text: "10".into() },
-            Bar { label: "B".into(), value: 1000.0, text: "1000".into() },
+            Bar {
+                label: "A".into(),
+                value: 10.0,
+                text: "10".into(),
+            },
+            Bar {
+                label: "B".into(),
+                value: 1000.0,
+                text: "1000".into(),
+            },
         ];
         let img = bar_chart("t", "ms", &bars);
         // Count each bar's coloured pixels along its middle row: B spans two decades more.
-        let row_len = |i: u32, c: Rgb<u8>| (0..img.width()).filter(|&x| *img.get_pixel(x, 56 + i * 54 + 30) == c).count();
+        let row_len = |i: u32, c: Rgb<u8>| {
+            (0..img.width())
+                .filter(|&x| *img.get_pixel(x, 56 + i * 54 + 30) == c)
+                .count()
+        };
         let (a, b) = (row_len(0, BARS[0]), row_len(1, BARS[1]));
         assert!(a > 0 && b > 0);
         // Axis from 10^0 to 10^3 (the smallest bar keeps a visible length): A ends at one

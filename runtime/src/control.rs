@@ -81,7 +81,13 @@ pub fn run(
             Ok(None) => break Ok(()),
             Err(e) => {
                 let safe = mapper.safe_action();
-                let _ = sink.emit(&ActionRecord { step, t: start.elapsed().as_secs_f64(), action: &safe, latency_ms: 0.0, safe: true });
+                let _ = sink.emit(&ActionRecord {
+                    step,
+                    t: start.elapsed().as_secs_f64(),
+                    action: &safe,
+                    latency_ms: 0.0,
+                    safe: true,
+                });
                 s.safe_actions += 1;
                 break Err(e);
             }
@@ -92,7 +98,13 @@ pub fn run(
         let latency = t0.elapsed().as_secs_f64() * 1e3;
         let (action, safe) = mapper.map(out.as_ref().ok());
         s.safe_actions += safe as u64;
-        let rec = ActionRecord { step, t: start.elapsed().as_secs_f64(), action, latency_ms: latency, safe };
+        let rec = ActionRecord {
+            step,
+            t: start.elapsed().as_secs_f64(),
+            action,
+            latency_ms: latency,
+            safe,
+        };
         if let Err(e) = sink.emit(&rec) {
             break Err(RunError::Sink(e));
         }

@@ -20,10 +20,17 @@ pub fn interface(bytes: &[u8]) -> Result<Interface, String> {
     let mut is = protobuf::CodedInputStream::from_bytes(bytes);
     is.set_recursion_limit(64); // nested graphs recurse: hostile input must not blow the stack
     let mut m = ModelProto::new();
-    m.merge_from(&mut is).and_then(|_| is.check_eof()).map_err(|e| format!("not an ONNX model ({e})"))?;
+    m.merge_from(&mut is)
+        .and_then(|_| is.check_eof())
+        .map_err(|e| format!("not an ONNX model ({e})"))?;
     let g = m.graph.as_ref().ok_or("an ONNX model without a graph")?;
     let inits: std::collections::HashSet<&str> = g.initializer.iter().map(|t| t.name.as_str()).collect();
-    let inputs = g.input.iter().filter(|i| !inits.contains(i.name.as_str())).map(spec).collect::<Result<_, _>>()?;
+    let inputs = g
+        .input
+        .iter()
+        .filter(|i| !inits.contains(i.name.as_str()))
+        .map(spec)
+        .collect::<Result<_, _>>()?;
     let outputs = g.output.iter().map(spec).collect::<Result<_, _>>()?;
     Ok((inputs, outputs))
 }
@@ -59,7 +66,16 @@ fn spec(v: &ValueInfoProto) -> Result<TensorSpec, String> {
         1 => DType::Float32,
         2 => DType::Uint8,
         7 => DType::Int64,
-        other => return Err(format!("'{}' has ONNX element type {other}, not float32, uint8 or int64", v.name)),
+        other => {
+            return Err(format!(
+                "'{}' has ONNX element type {other}, not float32, uint8 or int64",
+                v.name
+            ))
+        }
     };
-    Ok(TensorSpec { name: v.name.clone(), dtype, shape })
+    Ok(TensorSpec {
+        name: v.name.clone(),
+        dtype,
+        shape,
+    })
 }

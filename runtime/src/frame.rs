@@ -21,7 +21,13 @@ pub struct Frame {
 impl Frame {
     pub fn new(width: u32, height: u32, rgb: Vec<u8>) -> Frame {
         debug_assert_eq!(rgb.len(), (width * height * 3) as usize);
-        Frame { width, height, rgb, depth: None, captured: Instant::now() }
+        Frame {
+            width,
+            height,
+            rgb,
+            depth: None,
+            captured: Instant::now(),
+        }
     }
 
     /// This frame with a depth image of its size.
@@ -51,6 +57,12 @@ impl Frame {
             }
             out
         });
-        Frame { width, height, rgb: out.into_raw(), depth, captured: self.captured }
+        Frame {
+            width,
+            height,
+            rgb: out.into_raw(),
+            depth,
+            captured: self.captured,
+        }
     }
 }

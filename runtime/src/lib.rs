@@ -9,6 +9,8 @@
 //! - [`signature`]: ed25519 signatures of artifacts and the trusted keys;
 //! - [`npz`]: reading `golden.npz` samples;
 //! - [`backend`]: inference behind one trait — tract (default) and ort (feature `ort`);
+//! - `ops` (with tract): our tract ops, one per file, their AVX-512 kernels and the
+//!   spinning pool they run on;
 //! - [`frame`], [`source`]: frames and where they come from (images, stdin, and with the
 //!   feature `camera` OpenCV video files and cameras);
 //! - [`policy`]: the H-frame window (padding as in training), streaming or full-window;
@@ -33,6 +35,8 @@ pub mod declared;
 pub mod frame;
 pub mod manifest;
 pub mod npz;
+#[cfg(feature = "tract")]
+pub mod ops;
 pub mod policy;
 pub mod recycle;
 pub mod signature;

@@ -10,8 +10,8 @@ use monolift_runtime::artifact::Artifact;
 use monolift_runtime::backend::{BackendKind, BackendOptions};
 use monolift_runtime::control::{self, LoopOptions, RunError};
 use monolift_runtime::policy::{Mode, Policy, PolicyError};
-use monolift_runtime::source::{self, SourceError};
 use monolift_runtime::sink;
+use monolift_runtime::source::{self, SourceError};
 
 /// Every Rust allocation of the runtime goes through free lists: after the first step the
 /// control loop's allocations (tract's per-node tensors among them) are recycled blocks,
@@ -151,11 +151,27 @@ struct BenchArgs {
 fn bench(a: BenchArgs) -> ExitCode {
     use monolift_runtime::bench::{self, BenchError, BenchOptions, Inputs};
     let e = &a.engine;
-    let o = BenchOptions { iters: a.iters, warmup: a.warmup, backend: e.backend, threads: e.threads, mode: e.mode, seed: a.seed };
-    let inp = Inputs { monolift: &a.artifact, baseline: &a.baseline, rgb_only: a.rgb_only.as_deref() };
+    let o = BenchOptions {
+        iters: a.iters,
+        warmup: a.warmup,
+        backend: e.backend,
+        threads: e.threads,
+        mode: e.mode,
+        seed: a.seed,
+    };
+    let inp = Inputs {
+        monolift: &a.artifact,
+        baseline: &a.baseline,
+        rgb_only: a.rgb_only.as_deref(),
+    };
     let table = match bench::run(&inp, &o) {
         Ok(t) => t,
-        Err(e @ BenchError::Policy { detail: PolicyError::Backend(_), .. }) => return fail(exit::INFERENCE, e),
+        Err(
+            e @ BenchError::Policy {
+                detail: PolicyError::Backend(_),
+                ..
+            },
+        ) => return fail(exit::INFERENCE, e),
         Err(e) => return fail(exit::BAD_INPUT, e),
     };
     print!("{}", table.markdown());
@@ -195,7 +211,9 @@ fn run(a: RunArgs) -> ExitCode {
         }
         Err(e) => return fail(exit::BAD_INPUT, format!("--trusted-key: {e}")),
     }
-    let opts = BackendOptions { threads: a.engine.threads.max(1) };
+    let opts = BackendOptions {
+        threads: a.engine.threads.max(1),
+    };
     let mut policy = match Policy::new(&art, &a.instruction, a.engine.backend, a.engine.mode, &opts) {
         Ok(p) => p,
         Err(e @ PolicyError::Backend(_)) => return fail(exit::INFERENCE, e),
@@ -235,9 +253,15 @@ fn run(a: RunArgs) -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             let code = match &e {
-                RunError::Source { source: SourceError::Camera(_), .. } => exit::SOURCE_LOST,
+                RunError::Source {
+                    source: SourceError::Camera(_),
+                    ..
+                } => exit::SOURCE_LOST,
                 RunError::Source { .. } => exit::BAD_INPUT,
-                RunError::Policy { source: PolicyError::NeedsDepth | PolicyError::DepthSize { .. }, .. } => exit::BAD_INPUT,
+                RunError::Policy {
+                    source: PolicyError::NeedsDepth | PolicyError::DepthSize { .. },
+                    ..
+                } => exit::BAD_INPUT,
                 RunError::Policy { .. } => exit::INFERENCE,
                 RunError::Sink(_) => exit::SINK,
             };
@@ -253,11 +277,31 @@ fn main() -> ExitCode {
         Cmd::Info { artifact } => match Artifact::load(&artifact) {
             Ok(a) => {
                 let m = &a.manifest;
-                println!("artifact {} (format {}, target {}, variant {})", artifact.display(), m.format_version, m.target, m.provenance.variant);
-                println!("image {}x{}, history {}, action dim {}, control {} Hz", m.image.width, m.image.height, m.history, m.action.dim, m.control_rate_hz);
-                println!("parameters: student {}{}", m.models.full.parameters, m.models.encoder.as_ref().map(|e| format!(", encoder {}", e.parameters)).unwrap_or_default());
+                println!(
+                    "artifact {} (format {}, target {}, variant {})",
+                    artifact.display(),
+                    m.format_version,
+                    m.target,
+                    m.provenance.variant
+                );
+                println!(
+                    "image {}x{}, history {}, action dim {}, control {} Hz",
+                    m.image.width, m.image.height, m.history, m.action.dim, m.control_rate_hz
+                );
+                println!(
+                    "parameters: student {}{}",
+                    m.models.full.parameters,
+                    m.models
+                        .encoder
+                        .as_ref()
+                        .map(|e| format!(", encoder {}", e.parameters))
+                        .unwrap_or_default()
+                );
                 if let Some(d) = &m.dataset {
-                    println!("trained on: {} dataset {} ({}, {} fps), camera {}", d.source, d.dataset, d.codebase_version, d.fps, d.camera_key);
+                    println!(
+                        "trained on: {} dataset {} ({}, {} fps), camera {}",
+                        d.source, d.dataset, d.codebase_version, d.fps, d.camera_key
+                    );
                 }
                 match &a.signer {
                     Some(k) => println!("signed: ed25519 key {k}"),

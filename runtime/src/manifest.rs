@@ -72,7 +72,12 @@ impl Models {
     /// Every model file's spec, with its role.
     pub fn all(&self) -> Vec<(&'static str, &ModelSpec)> {
         let mut v = vec![("full", &self.full)];
-        for (role, m) in [("encoder", &self.encoder), ("temporal", &self.temporal), ("depth", &self.depth), ("teacher", &self.teacher)] {
+        for (role, m) in [
+            ("encoder", &self.encoder),
+            ("temporal", &self.temporal),
+            ("depth", &self.depth),
+            ("teacher", &self.teacher),
+        ] {
             if let Some(m) = m {
                 v.push((role, m));
             }
@@ -206,6 +211,18 @@ pub struct Manifest {
 }
 
 impl Manifest {
+    /// The embedding of `text`, or an error listing the instructions the artifact knows.
+    pub fn instruction(&self, text: &str) -> Result<&[f32], String> {
+        self.instructions.get(text).map(|v| v.as_slice()).ok_or_else(|| {
+            let known: Vec<_> = self.instructions.keys().map(|k| format!("{k:?}")).collect();
+            if known.is_empty() {
+                format!("unknown instruction {text:?}: this artifact has no instruction table")
+            } else {
+                format!("unknown instruction {text:?}; available: {}", known.join(", "))
+            }
+        })
+    }
+
     /// The self-hash: sha256 of the compact JSON of a copy with `manifest_sha256` empty.
     pub fn content_hash(&self) -> String {
         let mut m = self.clone();

@@ -16,24 +16,39 @@ pub enum NpzError {
     #[error("{path}: not a readable npz (zip) file: {detail}")]
     Zip { path: PathBuf, detail: String },
     #[error("{path}: member {member}: {detail}")]
-    Npy { path: PathBuf, member: String, detail: String },
+    Npy {
+        path: PathBuf,
+        member: String,
+        detail: String,
+    },
 }
 
 /// All arrays of an npz file, by name (the member name without `.npy`).
 pub fn read_npz(path: &Path) -> Result<BTreeMap<String, Tensor>, NpzError> {
-    let file = std::fs::File::open(path).map_err(|source| NpzError::Io { path: path.into(), source })?;
-    let zip_err = |e: zip::result::ZipError| NpzError::Zip { path: path.into(), detail: e.to_string() };
+    let file = std::fs::File::open(path).map_err(|source| NpzError::Io {
+        path: path.into(),
+        source,
+    })?;
+    let zip_err = |e: zip::result::ZipError| NpzError::Zip {
+        path: path.into(),
+        detail: e.to_string(),
+    };
     let mut archive = zip::ZipArchive::new(file).map_err(zip_err)?;
     let mut out = BTreeMap::new();
     for i in 0..archive.len() {
         let mut member = archive.by_index(i).map_err(zip_err)?;
         let name = member.name().to_string();
         let mut bytes = Vec::with_capacity(member.size() as usize);
-        member
-            .read_to_end(&mut bytes)
-            .map_err(|e| NpzError::Npy { path: path.into(), member: name.clone(), detail: e.to_string() })?;
-        let t = parse_npy(&bytes)
-            .map_err(|detail| NpzError::Npy { path: path.into(), member: name.clone(), detail })?;
+        member.read_to_end(&mut bytes).map_err(|e| NpzError::Npy {
+            path: path.into(),
+            member: name.clone(),
+            detail: e.to_string(),
+        })?;
+        let t = parse_npy(&bytes).map_err(|detail| NpzError::Npy {
+            path: path.into(),
+            member: name.clone(),
+            detail,
+        })?;
         out.insert(name.trim_end_matches(".npy").to_string(), t);
     }
     Ok(out)
@@ -64,16 +79,30 @@ pub fn parse_npy(b: &[u8]) -> Result<Tensor, String> {
         return Err("Fortran-order arrays are not supported".into());
     }
     let shape = parse_shape(header)?;
-    let n = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d)).ok_or("shape overflows")?;
+    let n = shape
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .ok_or("shape overflows")?;
     let data = &b[start + hlen..];
     let need = |size: usize| -> Result<&[u8], String> {
         let len = n.checked_mul(size).ok_or("size overflows")?;
-        data.get(..len).ok_or_else(|| format!("data holds {} bytes, shape {shape:?} needs {len}", data.len()))
+        data.get(..len)
+            .ok_or_else(|| format!("data holds {} bytes, shape {shape:?} needs {len}", data.len()))
     };
     let data = match descr {
-        "<f4" => TensorData::F32(need(4)?.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()),
+        "<f4" => TensorData::F32(
+            need(4)?
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+        ),
         "|u1" => TensorData::U8(need(1)?.to_vec()),
-        "<i8" => TensorData::I64(need(8)?.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect()),
+        "<i8" => TensorData::I64(
+            need(8)?
+                .chunks_exact(8)
+                .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+        ),
         other => return Err(format!("unsupported dtype {other}")),
     };
     Ok(Tensor { shape, data })
@@ -82,7 +111,11 @@ pub fn parse_npy(b: &[u8]) -> Result<Tensor, String> {
 fn dict_value<'a>(header: &'a str, key: &str) -> Option<&'a str> {
     let at = header.find(&format!("'{key}'"))? + key.len() + 2;
     let rest = header[at..].trim_start().strip_prefix(':')?.trim_start();
-    let end = if rest.starts_with('(') { rest.find(')')? + 1 } else { rest.find(',').unwrap_or(rest.len()) };
+    let end = if rest.starts_with('(') {
+        rest.find(')')? + 1
+    } else {
+        rest.find(',').unwrap_or(rest.len())
+    };
     Some(&rest[..end])
 }
 
@@ -121,15 +154,22 @@ mod tests {
         assert_eq!(t.shape, vec![2]);
         assert_eq!(t.as_f32().unwrap(), &[1.5, -2.0]);
         let t = parse_npy(&npy("|u1", "(1, 3)", &[7, 8, 9])).unwrap();
-        assert_eq!((t.shape.clone(), t.as_u8().unwrap().to_vec()), (vec![1, 3], vec![7, 8, 9]));
+        assert_eq!(
+            (t.shape.clone(), t.as_u8().unwrap().to_vec()),
+            (vec![1, 3], vec![7, 8, 9])
+        );
         let t = parse_npy(&npy("<f4", "()", &1.0f32.to_le_bytes())).unwrap();
         assert_eq!(t.shape, Vec::<usize>::new());
     }
 
     #[test]
     fn rejects_short_data_and_bad_magic() {
-        assert!(parse_npy(&npy("<f4", "(4,)", &[0; 8])).unwrap_err().contains("needs 16"));
+        assert!(parse_npy(&npy("<f4", "(4,)", &[0; 8]))
+            .unwrap_err()
+            .contains("needs 16"));
         assert!(parse_npy(b"garbage-bytes").unwrap_err().contains("magic"));
-        assert!(parse_npy(&npy("<c8", "(1,)", &[0; 8])).unwrap_err().contains("unsupported dtype"));
+        assert!(parse_npy(&npy("<c8", "(1,)", &[0; 8]))
+            .unwrap_err()
+            .contains("unsupported dtype"));
     }
 }

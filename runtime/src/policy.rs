@@ -2,7 +2,7 @@
 //! window exactly as training built it.
 //!
 //! Window: before H frames exist the window repeats the episode's first frame
-//! (`history_padding = "repeat-first"`, what `monolift_train.data.Windows` does): after the
+//! (`history_padding = "repeat-first"`, what `monolift_train.windows.Windows` does): after the
 //! first frame f0 it is [f0, f0, f0], then [f0, f0, f1], [f0, f1, f2], ...
 //!
 //! Modes: `Streaming` runs `encoder.onnx` once on each new frame and keeps a ring of the
@@ -22,7 +22,7 @@ use crate::artifact::Artifact;
 use crate::backend::{self, Backend, BackendError, BackendKind, BackendOptions};
 use crate::frame::Frame;
 use crate::manifest::Manifest;
-use crate::tensor::Tensor;
+use crate::tensor::{DType, Tensor};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Mode {
@@ -40,7 +40,12 @@ pub enum PolicyError {
     #[error("{0}")]
     Instruction(String),
     #[error("frame is {got_w}x{got_h}, the policy takes {want_w}x{want_h}")]
-    FrameSize { got_w: u32, got_h: u32, want_w: u32, want_h: u32 },
+    FrameSize {
+        got_w: u32,
+        got_h: u32,
+        want_w: u32,
+        want_h: u32,
+    },
     #[error("artifact has no streaming pair (encoder.onnx + temporal.onnx); use --mode full")]
     NoStreaming,
     #[error("artifact history padding {0:?} is not supported (this runtime implements \"repeat-first\")")]
@@ -51,6 +56,8 @@ pub enum PolicyError {
     DepthSize { got: usize, want: usize },
     #[error("model output has {got} values, the manifest's action_dim is {want}")]
     ActionDim { got: usize, want: usize },
+    #[error("{model}: output '{name}' is {got}, the action distribution must be float32")]
+    OutputType { model: String, name: String, got: DType },
 }
 
 /// Normalised action distribution: the graph's mean and std.
@@ -64,20 +71,36 @@ pub struct Gaussian {
 enum Engine {
     /// `models.full` on the H latest frames. `sensor`: where rgb, depth and the instruction
     /// go among its inputs (rgbd-sensor only).
-    Full { full: Box<dyn Backend>, sensor: Option<Vec<usize>> },
+    Full {
+        full: Box<dyn Backend>,
+        sensor: Option<Vec<usize>>,
+    },
     /// Student streaming pair: encoder per new frame, temporal on the ring of tokens.
-    Student { encoder: Box<dyn Backend>, temporal: Box<dyn Backend>, token_shape: Vec<usize> },
+    Student {
+        encoder: Box<dyn Backend>,
+        temporal: Box<dyn Backend>,
+        token_shape: Vec<usize>,
+    },
     /// RGB+Depth streaming pair: depth (estimator + heatmap) per new frame, the fused
     /// teacher on the rings of frames and heatmaps.
     /// `slots`: where rgb, the heatmap and the instruction go among the teacher's inputs.
     /// `sensor`: depth.onnx reads the frame's metric depth (rgbd-sensor), not its RGB.
-    Rgbd { depth: Box<dyn Backend>, teacher: Box<dyn Backend>, slots: Vec<usize>, sensor: bool },
+    Rgbd {
+        depth: Box<dyn Backend>,
+        teacher: Box<dyn Backend>,
+        slots: Vec<usize>,
+        sensor: bool,
+    },
 }
 
 pub struct Policy {
     manifest: Manifest,
     mode: Mode,
     engine: Engine,
+    /// Where the manifest's `action_mean` and `action_std` sit among the outputs of the model
+    /// that gives the action (full, temporal or teacher), and that model's file.
+    action_slots: [usize; 2],
+    action_model: String,
     frames: VecDeque<Vec<u8>>,
     tokens: VecDeque<Vec<f32>>,
     heatmaps: VecDeque<Vec<u8>>,
@@ -86,7 +109,13 @@ pub struct Policy {
 }
 
 impl Policy {
-    pub fn new(art: &Artifact, instruction: &str, kind: BackendKind, mode: Mode, opts: &BackendOptions) -> Result<Policy, PolicyError> {
+    pub fn new(
+        art: &Artifact,
+        instruction: &str,
+        kind: BackendKind,
+        mode: Mode,
+        opts: &BackendOptions,
+    ) -> Result<Policy, PolicyError> {
         let m = art.manifest.clone();
         if m.history_padding != "repeat-first" {
             return Err(PolicyError::Padding(m.history_padding.clone()));
@@ -100,11 +129,19 @@ impl Policy {
             Mode::Full => Engine::Full {
                 full: backend::load(kind, &art.path_of(&m.models.full), &m.models.full, &window, opts)?,
                 sensor: match &sensor {
-                    Some(d) => Some(backend::input_slots(&m.models.full, &[&m.tensors.rgb, d, &m.tensors.instruction])?),
+                    Some(d) => Some(backend::input_slots(
+                        &m.models.full,
+                        &[&m.tensors.rgb, d, &m.tensors.instruction],
+                    )?),
                     None => None,
                 },
             },
-            Mode::Streaming => match (&m.models.encoder, &m.models.temporal, &m.models.depth, &m.models.teacher) {
+            Mode::Streaming => match (
+                &m.models.encoder,
+                &m.models.temporal,
+                &m.models.depth,
+                &m.models.teacher,
+            ) {
                 (Some(es), Some(ts), _, _) => Engine::Student {
                     encoder: backend::load(kind, &art.path_of(es), es, &frame, opts)?,
                     temporal: backend::load(kind, &art.path_of(ts), ts, &window, opts)?,
@@ -123,10 +160,19 @@ impl Policy {
                 _ => return Err(PolicyError::NoStreaming),
             },
         };
+        let last = match (&engine, &m.models.temporal, &m.models.teacher) {
+            (Engine::Full { .. }, _, _) => &m.models.full,
+            (Engine::Student { .. }, Some(ts), _) | (Engine::Rgbd { .. }, _, Some(ts)) => ts,
+            _ => return Err(PolicyError::NoStreaming),
+        };
+        let slots = backend::output_slots(last, &[&m.tensors.action_mean, &m.tensors.action_std])?;
+        let (action_slots, action_model) = ([slots[0], slots[1]], last.file.clone());
         Ok(Policy {
             manifest: m,
             mode,
             engine,
+            action_slots,
+            action_model,
             frames: VecDeque::with_capacity(h),
             tokens: VecDeque::with_capacity(h),
             heatmaps: VecDeque::with_capacity(h),
@@ -141,6 +187,15 @@ impl Policy {
 
     pub fn mode(&self) -> Mode {
         self.mode
+    }
+
+    /// Act on another instruction of the artifact's table from the next step on (the window
+    /// is kept; [`Policy::reset`] starts a new episode).
+    pub fn set_instruction(&mut self, text: &str) -> Result<(), PolicyError> {
+        let e = self.manifest.instruction(text).map_err(PolicyError::Instruction)?;
+        self.instruction.clear();
+        self.instruction.extend_from_slice(e);
+        Ok(())
     }
 
     /// Forget the window: the next frame starts a new episode.
@@ -166,13 +221,21 @@ impl Policy {
     pub fn step(&mut self, frame: &Frame) -> Result<Gaussian, PolicyError> {
         let img = &self.manifest.image;
         if frame.width != img.width || frame.height != img.height {
-            return Err(PolicyError::FrameSize { got_w: frame.width, got_h: frame.height, want_w: img.width, want_h: img.height });
+            return Err(PolicyError::FrameSize {
+                got_w: frame.width,
+                got_h: frame.height,
+                want_w: img.width,
+                want_h: img.height,
+            });
         }
         if self.manifest.tensors.depth.is_some() {
             match &frame.depth {
                 None => return Err(PolicyError::NeedsDepth),
                 Some(d) if d.len() != (img.width * img.height) as usize => {
-                    return Err(PolicyError::DepthSize { got: d.len(), want: (img.width * img.height) as usize })
+                    return Err(PolicyError::DepthSize {
+                        got: d.len(),
+                        want: (img.width * img.height) as usize,
+                    })
                 }
                 Some(_) => {}
             }
@@ -192,20 +255,36 @@ impl Policy {
                 Self::push(&mut self.frames, frame.rgb.clone(), h);
                 full.run(vec![window(&self.frames), instr])?
             }
-            Engine::Full { full, sensor: Some(slots) } => {
+            Engine::Full {
+                full,
+                sensor: Some(slots),
+            } => {
                 Self::push(&mut self.frames, frame.rgb.clone(), h);
                 Self::push(&mut self.depths, frame.depth.clone().expect("checked above"), h);
                 let mut d = Vec::with_capacity(h * fh * fw);
                 for f in &self.depths {
                     d.extend_from_slice(f);
                 }
-                full.run(backend::in_slots(slots, vec![window(&self.frames), Tensor::f32(vec![1, h, fh, fw], d), instr]))?
+                full.run(backend::in_slots(
+                    slots,
+                    vec![window(&self.frames), Tensor::f32(vec![1, h, fh, fw], d), instr],
+                ))?
             }
-            Engine::Student { encoder, temporal, token_shape } => {
+            Engine::Student {
+                encoder,
+                temporal,
+                token_shape,
+            } => {
                 let x = Tensor::u8(vec![1, 1, fh, fw, 3], frame.rgb.clone());
                 let tok = match encoder.run(vec![x])?.remove(0).data {
                     crate::tensor::TensorData::F32(v) => v,
-                    _ => return Err(BackendError::Run { backend: "encoder", detail: "non-float output".into() }.into()),
+                    _ => {
+                        return Err(BackendError::Run {
+                            backend: "encoder",
+                            detail: "non-float output".into(),
+                        }
+                        .into())
+                    }
                 };
                 Self::push(&mut self.tokens, tok, h);
                 let mut data = Vec::with_capacity(token_shape.iter().product());
@@ -214,21 +293,56 @@ impl Policy {
                 }
                 temporal.run(vec![Tensor::f32(token_shape.clone(), data), instr])?
             }
-            Engine::Rgbd { depth, teacher, slots, sensor } => {
+            Engine::Rgbd {
+                depth,
+                teacher,
+                slots,
+                sensor,
+            } => {
                 let x = match (*sensor, &frame.depth) {
                     (true, Some(d)) => Tensor::f32(vec![1, 1, fh, fw], d.clone()),
                     _ => Tensor::u8(vec![1, 1, fh, fw, 3], frame.rgb.clone()),
                 };
                 let heat = match depth.run(vec![x])?.remove(0).data {
                     crate::tensor::TensorData::U8(v) if v.len() == frame.rgb.len() => v,
-                    _ => return Err(BackendError::Run { backend: "depth", detail: "depth.onnx must return one uint8 heatmap frame".into() }.into()),
+                    _ => {
+                        return Err(BackendError::Run {
+                            backend: "depth",
+                            detail: "depth.onnx must return one uint8 heatmap frame".into(),
+                        }
+                        .into())
+                    }
                 };
                 Self::push(&mut self.frames, frame.rgb.clone(), h);
                 Self::push(&mut self.heatmaps, heat, h);
-                teacher.run(backend::in_slots(slots, vec![window(&self.frames), window(&self.heatmaps), instr]))?
+                teacher.run(backend::in_slots(
+                    slots,
+                    vec![window(&self.frames), window(&self.heatmaps), instr],
+                ))?
             }
         };
-        let (mean, std) = (out[0].as_f32().unwrap_or(&[]).to_vec(), out[1].as_f32().unwrap_or(&[]).to_vec());
+        let read = |k: usize| {
+            let (at, names) = (self.action_slots[k], &self.manifest.tensors);
+            let name = if k == 0 { &names.action_mean } else { &names.action_std };
+            match out.get(at).map(|t| (t.as_f32(), t.dtype())) {
+                Some((Some(v), _)) => Ok(v.to_vec()),
+                Some((None, got)) => Err(PolicyError::OutputType {
+                    model: self.action_model.clone(),
+                    name: name.clone(),
+                    got,
+                }),
+                None => Err(PolicyError::Backend(BackendError::Run {
+                    backend: "policy",
+                    detail: format!(
+                        "{}: {} outputs, '{name}' is number {}",
+                        self.action_model,
+                        out.len(),
+                        at + 1
+                    ),
+                })),
+            }
+        };
+        let (mean, std) = (read(0)?, read(1)?);
         let want = self.manifest.action.dim;
         if mean.len() != want || std.len() != want {
             return Err(PolicyError::ActionDim { got: mean.len(), want });

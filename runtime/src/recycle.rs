@@ -89,8 +89,7 @@ struct Head(*mut u8);
 // SAFETY: a head is only reached through its `Locked`.
 unsafe impl Send for Head {}
 
-static SMALL: [Locked<Head>; CLASSES] =
-    [const { Locked::new(Head(std::ptr::null_mut())) }; CLASSES];
+static SMALL: [Locked<Head>; CLASSES] = [const { Locked::new(Head(std::ptr::null_mut())) }; CLASSES];
 /// (size, align, head) per exact large size seen; size 0 = unused slot.
 static LARGE: Locked<[(usize, usize, Head); LARGE_SLOTS]> =
     Locked::new([const { (0, 0, Head(std::ptr::null_mut())) }; LARGE_SLOTS]);
@@ -185,10 +184,7 @@ unsafe impl GlobalAlloc for Recycling {
         }
         SYSTEM.fetch_add(1, Ordering::Relaxed);
         if small(&layout) {
-            System.alloc_zeroed(Layout::from_size_align_unchecked(
-                class(layout.size()).1,
-                ALIGN,
-            ))
+            System.alloc_zeroed(Layout::from_size_align_unchecked(class(layout.size()).1, ALIGN))
         } else {
             System.alloc_zeroed(layout)
         }
@@ -254,14 +250,8 @@ mod tests {
         let mut last = (0, MIN);
         for size in 1..=MAX_SMALL {
             let (i, block) = class(size);
-            assert!(
-                block >= size && i < CLASSES,
-                "{size}: class {i} of {block} bytes"
-            );
-            assert!(
-                size <= MIN || (block - size) * 4 < block,
-                "{size}: {block} bytes"
-            );
+            assert!(block >= size && i < CLASSES, "{size}: class {i} of {block} bytes");
+            assert!(size <= MIN || (block - size) * 4 < block, "{size}: {block} bytes");
             assert!(
                 i >= last.0 && (i > last.0 || block == last.1),
                 "classes must rise with the size"

@@ -63,7 +63,8 @@ pub fn keygen(out: &Path) -> Result<String, String> {
     #[cfg(unix)]
     std::os::unix::fs::OpenOptionsExt::mode(&mut opts, 0o600);
     let mut f = opts.open(out).map_err(|e| format!("{}: {e}", out.display()))?;
-    f.write_all(format!("{}\n", hex(&seed)).as_bytes()).map_err(|e| format!("{}: {e}", out.display()))?;
+    f.write_all(format!("{}\n", hex(&seed)).as_bytes())
+        .map_err(|e| format!("{}: {e}", out.display()))?;
     let pk = hex(key.verifying_key().as_bytes());
     std::fs::write(&public, format!("{pk}\n")).map_err(|e| format!("{}: {e}", public.display()))?;
     Ok(pk)
@@ -102,11 +103,16 @@ pub fn check(dir: &Path, manifest: &[u8]) -> Result<Option<String>, String> {
     let text = std::fs::read_to_string(&path).map_err(|e| format!("cannot read: {e}"))?;
     let s: SignatureFile = serde_json::from_str(&text).map_err(|e| format!("not a signature file: {e}"))?;
     if s.algorithm != ALGORITHM {
-        return Err(format!("algorithm {:?}, this runtime verifies {ALGORITHM:?}", s.algorithm));
+        return Err(format!(
+            "algorithm {:?}, this runtime verifies {ALGORITHM:?}",
+            s.algorithm
+        ));
     }
-    let pk = VerifyingKey::from_bytes(&unhex::<32>(&s.public_key, "public_key")?).map_err(|e| format!("public_key: {e}"))?;
+    let pk =
+        VerifyingKey::from_bytes(&unhex::<32>(&s.public_key, "public_key")?).map_err(|e| format!("public_key: {e}"))?;
     let sig = Sig::from_bytes(&unhex::<64>(&s.signature, "signature")?);
-    pk.verify(manifest, &sig).map_err(|_| "the signature does not match manifest.json (edited after signing, or forged)".to_string())?;
+    pk.verify(manifest, &sig)
+        .map_err(|_| "the signature does not match manifest.json (edited after signing, or forged)".to_string())?;
     Ok(Some(hex(pk.as_bytes())))
 }
 

@@ -27,7 +27,10 @@ pub struct JsonLines<W: Write + Send> {
 
 impl<W: Write + Send> JsonLines<W> {
     pub fn new(out: W) -> Self {
-        JsonLines { out, buf: Vec::with_capacity(256) }
+        JsonLines {
+            out,
+            buf: Vec::with_capacity(256),
+        }
     }
 }
 
@@ -51,7 +54,10 @@ impl Udp {
     pub fn connect(addr: &str) -> std::io::Result<Udp> {
         let socket = UdpSocket::bind(if addr.starts_with('[') { "[::]:0" } else { "0.0.0.0:0" })?;
         socket.connect(addr)?;
-        Ok(Udp { socket, buf: Vec::with_capacity(256) })
+        Ok(Udp {
+            socket,
+            buf: Vec::with_capacity(256),
+        })
     }
 }
 
@@ -69,7 +75,9 @@ pub fn open(spec: &str) -> Result<Box<dyn ActionSink>, String> {
         return Ok(Box::new(JsonLines::new(std::io::stdout())));
     }
     if let Some(addr) = spec.strip_prefix("udp:") {
-        return Udp::connect(addr).map(|u| Box::new(u) as Box<dyn ActionSink>).map_err(|e| format!("udp sink {addr}: {e}"));
+        return Udp::connect(addr)
+            .map(|u| Box::new(u) as Box<dyn ActionSink>)
+            .map_err(|e| format!("udp sink {addr}: {e}"));
     }
     Err(format!("unknown sink {spec:?}: use stdout or udp:HOST:PORT"))
 }

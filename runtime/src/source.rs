@@ -31,7 +31,13 @@ pub enum SourceError {
     #[error("stdin: {0}")]
     Stdin(String),
     #[error("stdin: frame {index} is {width}x{height}, the artifact takes {want_w}x{want_h}")]
-    StdinSize { index: u64, width: u32, height: u32, want_w: u32, want_h: u32 },
+    StdinSize {
+        index: u64,
+        width: u32,
+        height: u32,
+        want_w: u32,
+        want_h: u32,
+    },
     #[error("{0}")]
     Camera(String),
     #[error("source '{0}' needs monolift-runtime built with `--features camera` (OpenCV)")]
@@ -79,7 +85,10 @@ pub struct ImageDir {
 
 impl ImageDir {
     pub fn open(dir: &Path) -> Result<ImageDir, SourceError> {
-        let rd = std::fs::read_dir(dir).map_err(|source| SourceError::Dir { path: dir.into(), source })?;
+        let rd = std::fs::read_dir(dir).map_err(|source| SourceError::Dir {
+            path: dir.into(),
+            source,
+        })?;
         let mut files: Vec<PathBuf> = rd
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| {
@@ -97,9 +106,14 @@ impl ImageDir {
 
 impl FrameSource for ImageDir {
     fn next(&mut self) -> Result<Option<Frame>, SourceError> {
-        let Some(path) = self.files.get(self.next).cloned() else { return Ok(None) };
+        let Some(path) = self.files.get(self.next).cloned() else {
+            return Ok(None);
+        };
         self.next += 1;
-        let img = image::open(&path).map_err(|e| SourceError::Image { path: path.clone(), detail: e.to_string() })?;
+        let img = image::open(&path).map_err(|e| SourceError::Image {
+            path: path.clone(),
+            detail: e.to_string(),
+        })?;
         let rgb = img.to_rgb8();
         let (w, h) = rgb.dimensions();
         Ok(Some(Frame::new(w, h, rgb.into_raw())))
@@ -125,7 +139,12 @@ fn read_full(r: &mut dyn Read, buf: &mut [u8]) -> std::io::Result<bool> {
     while got < buf.len() {
         match r.read(&mut buf[got..]) {
             Ok(0) if got == 0 => return Ok(false),
-            Ok(0) => return Err(std::io::Error::new(std::io::ErrorKind::UnexpectedEof, format!("truncated after {got} of {} bytes", buf.len()))),
+            Ok(0) => {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::UnexpectedEof,
+                    format!("truncated after {got} of {} bytes", buf.len()),
+                ))
+            }
             Ok(n) => got += n,
             Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
             Err(e) => return Err(e),
@@ -137,30 +156,58 @@ fn read_full(r: &mut dyn Read, buf: &mut [u8]) -> std::io::Result<bool> {
 impl FrameSource for StdinSource {
     fn next(&mut self) -> Result<Option<Frame>, SourceError> {
         let mut header = [0u8; 12];
-        if !read_full(&mut *self.input, &mut header).map_err(|e| SourceError::Stdin(format!("frame {}: header: {e}", self.index)))? {
+        if !read_full(&mut *self.input, &mut header)
+            .map_err(|e| SourceError::Stdin(format!("frame {}: header: {e}", self.index)))?
+        {
             return Ok(None);
         }
         let with_depth = match &header[..4] {
             m if m == STDIN_MAGIC => false,
             m if m == STDIN_MAGIC_DEPTH => true,
-            m => return Err(SourceError::Stdin(format!("frame {}: bad magic {:?} (expected \"MLF1\" or \"MLD1\")", self.index, m))),
+            m => {
+                return Err(SourceError::Stdin(format!(
+                    "frame {}: bad magic {:?} (expected \"MLF1\" or \"MLD1\")",
+                    self.index, m
+                )))
+            }
         };
         let w = u32::from_le_bytes(header[4..8].try_into().unwrap());
         let h = u32::from_le_bytes(header[8..12].try_into().unwrap());
         if (w, h) != self.size {
-            return Err(SourceError::StdinSize { index: self.index, width: w, height: h, want_w: self.size.0, want_h: self.size.1 });
+            return Err(SourceError::StdinSize {
+                index: self.index,
+                width: w,
+                height: h,
+                want_w: self.size.0,
+                want_h: self.size.1,
+            });
         }
         let mut rgb = vec![0u8; (w * h * 3) as usize];
-        if !read_full(&mut *self.input, &mut rgb).map_err(|e| SourceError::Stdin(format!("frame {}: pixels: {e}", self.index)))? {
-            return Err(SourceError::Stdin(format!("frame {}: header without pixels", self.index)));
+        if !read_full(&mut *self.input, &mut rgb)
+            .map_err(|e| SourceError::Stdin(format!("frame {}: pixels: {e}", self.index)))?
+        {
+            return Err(SourceError::Stdin(format!(
+                "frame {}: header without pixels",
+                self.index
+            )));
         }
         let mut frame = Frame::new(w, h, rgb);
         if with_depth {
             let mut bytes = vec![0u8; (w * h * 4) as usize];
-            if !read_full(&mut *self.input, &mut bytes).map_err(|e| SourceError::Stdin(format!("frame {}: depth: {e}", self.index)))? {
-                return Err(SourceError::Stdin(format!("frame {}: MLD1 frame without depth", self.index)));
+            if !read_full(&mut *self.input, &mut bytes)
+                .map_err(|e| SourceError::Stdin(format!("frame {}: depth: {e}", self.index)))?
+            {
+                return Err(SourceError::Stdin(format!(
+                    "frame {}: MLD1 frame without depth",
+                    self.index
+                )));
             }
-            frame = frame.with_depth(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect());
+            frame = frame.with_depth(
+                bytes
+                    .chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect(),
+            );
         }
         self.index += 1;
         Ok(Some(frame))
@@ -171,7 +218,11 @@ impl FrameSource for StdinSource {
 /// depth when it has one, else `MLF1`.
 pub fn encode_stdin_frame(f: &Frame) -> Vec<u8> {
     let mut b = Vec::with_capacity(12 + f.rgb.len() + f.depth.as_ref().map_or(0, |d| 4 * d.len()));
-    b.extend_from_slice(if f.depth.is_some() { STDIN_MAGIC_DEPTH } else { STDIN_MAGIC });
+    b.extend_from_slice(if f.depth.is_some() {
+        STDIN_MAGIC_DEPTH
+    } else {
+        STDIN_MAGIC
+    });
     b.extend_from_slice(&f.width.to_le_bytes());
     b.extend_from_slice(&f.height.to_le_bytes());
     b.extend_from_slice(&f.rgb);

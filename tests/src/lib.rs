@@ -10,13 +10,25 @@ pub fn root() -> PathBuf {
 
 /// The project's Python (`MONOLIFT_PYTHON_BIN`, else `.venv/bin/python`).
 pub fn python() -> PathBuf {
-    std::env::var_os("MONOLIFT_PYTHON_BIN").map(PathBuf::from).unwrap_or_else(|| root().join(".venv/bin/python"))
+    std::env::var_os("MONOLIFT_PYTHON_BIN")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root().join(".venv/bin/python"))
 }
 
 /// Run `python -m monolift_train ARGS`, panicking with its stderr on failure.
 pub fn monolift_train(args: &[&str]) -> String {
-    let out = Command::new(python()).arg("-m").arg("monolift_train").args(args).current_dir(root()).output().expect("python");
-    assert!(out.status.success(), "monolift_train {args:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let out = Command::new(python())
+        .arg("-m")
+        .arg("monolift_train")
+        .args(args)
+        .current_dir(root())
+        .output()
+        .expect("python");
+    assert!(
+        out.status.success(),
+        "monolift_train {args:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
@@ -74,7 +86,13 @@ pub fn trained_export(dir: &Path, variant: &str) -> PathBuf {
 
 /// Export `config` (fresh weights, or a checkpoint) into `out`.
 pub fn export(config: &Path, out: &Path, checkpoint: Option<&Path>) {
-    let mut args = vec!["export", "--config", config.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    let mut args = vec![
+        "export",
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
     if let Some(c) = checkpoint {
         args.extend(["--checkpoint", c.to_str().unwrap()]);
     }
@@ -87,7 +105,11 @@ pub fn ort_compare(a: &Path, b: &Path, golden: &Path) -> serde_json::Value {
         .args([a, b, golden])
         .output()
         .expect("python");
-    assert!(out.status.success(), "ort_compare failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "ort_compare failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     serde_json::from_slice(&out.stdout).unwrap()
 }
 

@@ -59,20 +59,32 @@ fn the_step_reaches_a_steady_state_heap() {
     package(
         &dir.join("joint.onnx"),
         &artifact,
-        &PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES, target: monolift_converter::package::Target::Student },
+        &PackageOptions {
+            git_commit: "test".into(),
+            max_bytes: proto::DEFAULT_MAX_BYTES,
+            target: monolift_converter::package::Target::Student,
+        },
     )
     .unwrap();
     let art = Artifact::load(&artifact).unwrap();
     let frames: Vec<Frame> = (0..8u8)
-        .map(|i| Frame::new(16, 16, (0..16 * 16 * 3).map(|j| ((j as u32 * 13 + i as u32 * 29) % 256) as u8).collect()))
+        .map(|i| {
+            Frame::new(
+                16,
+                16,
+                (0..16 * 16 * 3)
+                    .map(|j| ((j as u32 * 13 + i as u32 * 29) % 256) as u8)
+                    .collect(),
+            )
+        })
         .collect();
     let _g = ONE_AT_A_TIME.lock().unwrap();
     for kind in backends() {
         for (mode, threads) in [(Mode::Streaming, 1), (Mode::Full, 1), (Mode::Streaming, 2)] {
             let mut p = Policy::new(&art, "reach the red block", kind, mode, &BackendOptions { threads }).unwrap();
             monolift_runtime::recycle::start(); // as monolift-run does once the policy is loaded
-            // One loop, the same body for warm-up and measurement: 20 steps fill the window
-            // and size every buffer, the next 100 are measured.
+                                                // One loop, the same body for warm-up and measurement: 20 steps fill the window
+                                                // and size every buffer, the next 100 are measured.
             let mut per_step = Vec::with_capacity(120);
             let (mut live0, mut sys0) = (0, 0);
             for (i, fr) in frames.iter().cycle().take(120).enumerate() {
@@ -88,12 +100,21 @@ fn the_step_reaches_a_steady_state_heap() {
             let per_step = &per_step[20..];
             let growth = LIVE.load(Relaxed) - live0;
             let system = system_allocations() - sys0;
-            let (lo, hi) = (per_step.iter().map(|s| s.0).min().unwrap(), per_step.iter().map(|s| s.0).max().unwrap());
+            let (lo, hi) = (
+                per_step.iter().map(|s| s.0).min().unwrap(),
+                per_step.iter().map(|s| s.0).max().unwrap(),
+            );
             let bytes = per_step.iter().map(|s| s.1).sum::<u64>() / per_step.len() as u64;
             eprintln!("{kind:?} {mode:?} {threads} thread(s): {lo}..{hi} allocator calls per step, {bytes} bytes per step, live heap {growth:+} bytes over 100 steps, {system} system allocations");
             assert_eq!(system, 0, "{kind:?} {mode:?} {threads} thread(s): {system} allocations reached the system allocator after warm-up");
-            assert!(growth.abs() <= 256, "{kind:?} {mode:?}: the heap in use grew by {growth} bytes over 100 steps");
-            assert!(hi - lo <= hi / 10 + 2, "{kind:?} {mode:?}: allocations per step vary from {lo} to {hi}");
+            assert!(
+                growth.abs() <= 256,
+                "{kind:?} {mode:?}: the heap in use grew by {growth} bytes over 100 steps"
+            );
+            assert!(
+                hi - lo <= hi / 10 + 2,
+                "{kind:?} {mode:?}: allocations per step vary from {lo} to {hi}"
+            );
         }
     }
 }

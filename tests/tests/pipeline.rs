@@ -10,16 +10,31 @@ use monolift_runtime::artifact::Artifact;
 
 fn compile(args: &[&str]) -> (i32, String, String) {
     let exe = root().join("target/release/monolift-compile");
-    let exe = if exe.exists() { exe } else { root().join("target/debug/monolift-compile") };
-    let out = Command::new(exe).args(args).output().expect("monolift-compile (cargo build it first)");
-    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    let exe = if exe.exists() {
+        exe
+    } else {
+        root().join("target/debug/monolift-compile")
+    };
+    let out = Command::new(exe)
+        .args(args)
+        .output()
+        .expect("monolift-compile (cargo build it first)");
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 #[test]
 fn contract_matches_python() {
     let py: serde_json::Value = serde_json::from_str(&monolift_train(&["names"])).unwrap();
     for (name, value) in contract::ALL {
-        assert_eq!(py[name].as_str(), Some(*value), "names.py {name} differs from contract.rs");
+        assert_eq!(
+            py[name].as_str(),
+            Some(*value),
+            "names.py {name} differs from contract.rs"
+        );
     }
     assert_eq!(py["FORMAT_VERSION"].as_u64(), Some(contract::FORMAT_VERSION as u64));
 }
@@ -60,8 +75,15 @@ fn student_strip_split_package_verify() {
     let student = proto::read_model(&art.join(package::STUDENT_FILE), proto::DEFAULT_MAX_BYTES).unwrap();
     let rep = inspect::inspect(&student).unwrap();
     let inputs: Vec<&str> = rep.inputs.iter().map(|i| i.name.as_str()).collect();
-    assert_eq!(inputs, vec![contract::RGB, contract::INSTRUCTION], "no depth_heatmap input");
-    assert!(!student.graph.node.iter().any(|n| n.name.contains("/fusion/")), "no fusion-attention node");
+    assert_eq!(
+        inputs,
+        vec![contract::RGB, contract::INSTRUCTION],
+        "no depth_heatmap input"
+    );
+    assert!(
+        !student.graph.node.iter().any(|n| n.name.contains("/fusion/")),
+        "no fusion-attention node"
+    );
     // The stripped student computes exactly what the joint graph's student outputs are.
     let diffs = ort_compare(&joint, &art.join(package::STUDENT_FILE), &d.path().join("golden.npz"));
     for name in [contract::STUDENT_ACTION_MEAN, contract::STUDENT_ACTION_STD] {
@@ -70,9 +92,15 @@ fn student_strip_split_package_verify() {
     }
     // The encoder reads only rgb; the temporal part only the boundary and the instruction.
     let enc = &m.models.encoder.as_ref().unwrap().inputs;
-    assert_eq!(enc.iter().map(|i| i.name.as_str()).collect::<Vec<_>>(), vec![contract::RGB]);
+    assert_eq!(
+        enc.iter().map(|i| i.name.as_str()).collect::<Vec<_>>(),
+        vec![contract::RGB]
+    );
     let tmp = &m.models.temporal.as_ref().unwrap().inputs;
-    assert_eq!(tmp.iter().map(|i| i.name.as_str()).collect::<Vec<_>>(), vec![contract::ENCODER_BOUNDARY, contract::INSTRUCTION]);
+    assert_eq!(
+        tmp.iter().map(|i| i.name.as_str()).collect::<Vec<_>>(),
+        vec![contract::ENCODER_BOUNDARY, contract::INSTRUCTION]
+    );
 }
 
 #[test]
@@ -80,9 +108,23 @@ fn stripping_with_every_output_changes_nothing_observable() {
     let d = tempfile::tempdir().unwrap();
     export(&tiny_toml(d.path(), "trikd"), d.path(), None);
     let joint = d.path().join("joint.onnx");
-    let all = [contract::STUDENT_ACTION_MEAN, contract::STUDENT_ACTION_STD, contract::ENCODER_BOUNDARY, contract::TEACHER_ACTION_MEAN, contract::TEACHER_ACTION_STD].join(",");
+    let all = [
+        contract::STUDENT_ACTION_MEAN,
+        contract::STUDENT_ACTION_STD,
+        contract::ENCODER_BOUNDARY,
+        contract::TEACHER_ACTION_MEAN,
+        contract::TEACHER_ACTION_STD,
+    ]
+    .join(",");
     let out = d.path().join("all.onnx");
-    let (code, _, err) = compile(&["strip", joint.to_str().unwrap(), "--outputs", &all, "-o", out.to_str().unwrap()]);
+    let (code, _, err) = compile(&[
+        "strip",
+        joint.to_str().unwrap(),
+        "--outputs",
+        &all,
+        "-o",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(code, 0, "{err}");
     let diffs = ort_compare(&joint, &out, &d.path().join("golden.npz"));
     assert_eq!(diffs.as_object().unwrap().len(), 5);
@@ -95,11 +137,21 @@ fn stripping_with_every_output_changes_nothing_observable() {
 fn rgb_only_export_has_no_teacher_to_strip_and_rgbd_has_no_student() {
     let d = tempfile::tempdir().unwrap();
     export(&tiny_toml(d.path(), "rgb-only"), d.path(), None);
-    let (code, out, err) = compile(&["package", d.path().join("joint.onnx").to_str().unwrap(), "-o", d.path().join("a").to_str().unwrap()]);
+    let (code, out, err) = compile(&[
+        "package",
+        d.path().join("joint.onnx").to_str().unwrap(),
+        "-o",
+        d.path().join("a").to_str().unwrap(),
+    ]);
     assert_eq!(code, 0, "{out}{err}");
     let e = tempfile::tempdir().unwrap();
     export(&tiny_toml(e.path(), "rgbd"), e.path(), None);
-    let (code, _, err) = compile(&["package", e.path().join("joint.onnx").to_str().unwrap(), "-o", e.path().join("a").to_str().unwrap()]);
+    let (code, _, err) = compile(&[
+        "package",
+        e.path().join("joint.onnx").to_str().unwrap(),
+        "-o",
+        e.path().join("a").to_str().unwrap(),
+    ]);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("monolift.encoder_boundary"), "{err}");
 }
@@ -111,7 +163,16 @@ fn mt15_student_is_8_5m_parameters() {
     let joint = d.path().join("joint.onnx");
     let art = d.path().join("artifact");
     let t = std::time::Instant::now();
-    let rep = package::package(&joint, &art, &package::PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES, target: monolift_converter::package::Target::Student }).unwrap();
+    let rep = package::package(
+        &joint,
+        &art,
+        &package::PackageOptions {
+            git_commit: "test".into(),
+            max_bytes: proto::DEFAULT_MAX_BYTES,
+            target: monolift_converter::package::Target::Student,
+        },
+    )
+    .unwrap();
     eprintln!("package of the mt15 model: {:.2} s", t.elapsed().as_secs_f64());
     let n = rep.parameters["student"];
     // Fresh weights: the exporter merges identical tensors (all-ones norm weights) behind
@@ -119,11 +180,20 @@ fn mt15_student_is_8_5m_parameters() {
     assert!((8_100_000..=8_900_000).contains(&n), "student parameters {n}");
     let student = proto::read_model(&art.join(package::STUDENT_FILE), proto::DEFAULT_MAX_BYTES).unwrap();
     assert!(!student.graph.input.iter().any(|i| i.name == contract::DEPTH_HEATMAP));
-    assert!(!student.graph.node.iter().any(|n| n.name.contains("/fusion/")), "no fusion-attention node");
+    assert!(
+        !student.graph.node.iter().any(|n| n.name.contains("/fusion/")),
+        "no fusion-attention node"
+    );
     let joint_m = proto::read_model(&joint, proto::DEFAULT_MAX_BYTES).unwrap();
-    assert!(joint_m.graph.node.iter().any(|n| n.name.contains("/fusion/")), "the joint graph has the fusion (the check above means something)");
+    assert!(
+        joint_m.graph.node.iter().any(|n| n.name.contains("/fusion/")),
+        "the joint graph has the fusion (the check above means something)"
+    );
     let diffs = ort_compare(&joint, &art.join(package::STUDENT_FILE), &d.path().join("golden.npz"));
-    assert!(diffs[contract::STUDENT_ACTION_MEAN].as_f64().unwrap() <= 1e-6, "{diffs}");
+    assert!(
+        diffs[contract::STUDENT_ACTION_MEAN].as_f64().unwrap() <= 1e-6,
+        "{diffs}"
+    );
 }
 
 #[test]
@@ -131,15 +201,27 @@ fn verify_fails_on_a_wrong_golden_and_refuses_a_tampered_artifact() {
     let d = tempfile::tempdir().unwrap();
     export(&tiny_toml(d.path(), "trikd"), d.path(), None);
     let art = d.path().join("artifact");
-    let (code, _, err) = compile(&["package", d.path().join("joint.onnx").to_str().unwrap(), "-o", art.to_str().unwrap()]);
+    let (code, _, err) = compile(&[
+        "package",
+        d.path().join("joint.onnx").to_str().unwrap(),
+        "-o",
+        art.to_str().unwrap(),
+    ]);
     assert_eq!(code, 0, "{err}");
     // A golden from other weights (another seed): numbers differ -> exit 3 with figures.
     let other = d.path().join("other");
-    let cfg = std::fs::read_to_string(tiny_toml(d.path(), "trikd")).unwrap().replace("device = \"cpu\"", "device = \"cpu\"\nseed = 7");
+    let cfg = std::fs::read_to_string(tiny_toml(d.path(), "trikd"))
+        .unwrap()
+        .replace("device = \"cpu\"", "device = \"cpu\"\nseed = 7");
     let cfg_path = d.path().join("seed7.toml");
     std::fs::write(&cfg_path, cfg).unwrap();
     export(&cfg_path, &other, None);
-    let (code, out, _) = compile(&["verify", art.to_str().unwrap(), "--golden", other.join("golden.npz").to_str().unwrap()]);
+    let (code, out, _) = compile(&[
+        "verify",
+        art.to_str().unwrap(),
+        "--golden",
+        other.join("golden.npz").to_str().unwrap(),
+    ]);
     assert_eq!(code, 3, "{out}");
     assert!(out.contains("FAILED"), "{out}");
     // Tamper with one model file: refused before running, naming the file.
@@ -168,39 +250,84 @@ fn rgbd_target_composes_depth_estimator_heatmap_and_teacher() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let art = d.path().join("rgbd");
     let depth = refdir.join("depth.onnx");
-    let (code, stdout, err) = compile(&["package", joint.to_str().unwrap(), "-o", art.to_str().unwrap(), "--target", "rgbd", "--depth-model", depth.to_str().unwrap()]);
+    let (code, stdout, err) = compile(&[
+        "package",
+        joint.to_str().unwrap(),
+        "-o",
+        art.to_str().unwrap(),
+        "--target",
+        "rgbd",
+        "--depth-model",
+        depth.to_str().unwrap(),
+    ]);
     assert_eq!(code, 0, "{stdout}\n{err}");
     let a = Artifact::load(&art).unwrap();
     assert_eq!(a.manifest.target, "rgbd");
     let inputs: Vec<&str> = a.manifest.models.full.inputs.iter().map(|i| i.name.as_str()).collect();
-    assert_eq!(inputs, vec![contract::RGB, contract::INSTRUCTION], "RGB in: no depth input left");
+    assert_eq!(
+        inputs,
+        vec![contract::RGB, contract::INSTRUCTION],
+        "RGB in: no depth input left"
+    );
     // The composed graph against the Python pipeline (torch estimator + numpy heatmap +
     // onnxruntime teacher), both under onnxruntime.
     let reference = refdir.join("reference.npz");
-    let got = Command::new(monolift_integration::python()).arg(root().join("tests/py/ort_run.py")).args([&art.join("rgbd.onnx"), &golden]).output().unwrap();
+    let got = Command::new(monolift_integration::python())
+        .arg(root().join("tests/py/ort_run.py"))
+        .args([&art.join("rgbd.onnx"), &golden])
+        .output()
+        .unwrap();
     assert!(got.status.success(), "{}", String::from_utf8_lossy(&got.stderr));
     let got: serde_json::Value = serde_json::from_slice(&got.stdout).unwrap();
     let want = monolift_runtime::npz::read_npz(&reference).unwrap();
     for name in [contract::TEACHER_ACTION_MEAN, contract::TEACHER_ACTION_STD] {
         let w = want[name].as_f32().unwrap();
-        let g: Vec<f64> = got[name]["data"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+        let g: Vec<f64> = got[name]["data"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
         let diff = w.iter().zip(&g).map(|(a, b)| (*a as f64 - b).abs()).fold(0.0, f64::max);
         assert!(diff <= 2e-3, "{name}: composed vs Python pipeline differ by {diff}");
     }
     // The heatmap itself: strip the composed graph to it and compare pixel by pixel.
     let heat_only = d.path().join("heat.onnx");
-    let (code, _, err) = compile(&["strip", art.join("rgbd.onnx").to_str().unwrap(), "--outputs", contract::DEPTH_HEATMAP, "-o", heat_only.to_str().unwrap()]);
+    let (code, _, err) = compile(&[
+        "strip",
+        art.join("rgbd.onnx").to_str().unwrap(),
+        "--outputs",
+        contract::DEPTH_HEATMAP,
+        "-o",
+        heat_only.to_str().unwrap(),
+    ]);
     assert_eq!(code, 0, "{err}");
-    let heat = Command::new(monolift_integration::python()).arg(root().join("tests/py/ort_run.py")).args([&heat_only, &golden]).output().unwrap();
+    let heat = Command::new(monolift_integration::python())
+        .arg(root().join("tests/py/ort_run.py"))
+        .args([&heat_only, &golden])
+        .output()
+        .unwrap();
     assert!(heat.status.success(), "{}", String::from_utf8_lossy(&heat.stderr));
     let heat: serde_json::Value = serde_json::from_slice(&heat.stdout).unwrap();
-    let hg: Vec<u8> = heat[contract::DEPTH_HEATMAP]["data"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as u8).collect();
+    let hg: Vec<u8> = heat[contract::DEPTH_HEATMAP]["data"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap() as u8)
+        .collect();
     let hw = want[contract::DEPTH_HEATMAP].as_u8().unwrap();
     assert_eq!(hg.len(), hw.len());
     let same = hg.iter().zip(hw).filter(|(a, b)| a == b).count() as f64 / hw.len() as f64;
     assert!(same >= 0.99, "only {:.2}% of heatmap bytes agree", 100.0 * same);
     // Bad input: no depth model.
-    let (code, _, err) = compile(&["package", joint.to_str().unwrap(), "-o", d.path().join("x").to_str().unwrap(), "--target", "rgbd"]);
+    let (code, _, err) = compile(&[
+        "package",
+        joint.to_str().unwrap(),
+        "-o",
+        d.path().join("x").to_str().unwrap(),
+        "--target",
+        "rgbd",
+    ]);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--depth-model"), "{err}");
 }

@@ -36,8 +36,22 @@ fn fixture() -> &'static Fixture {
         let target = build_target(&proto::read_model(&joint, proto::DEFAULT_MAX_BYTES).unwrap()).unwrap();
         assert_eq!(target, Target::RgbdSensor);
         let artifact = dir.join("artifact");
-        package(&joint, &artifact, &PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES, target }).unwrap();
-        Fixture { golden: dir.join("golden.npz"), _dir: d, dir, artifact }
+        package(
+            &joint,
+            &artifact,
+            &PackageOptions {
+                git_commit: "test".into(),
+                max_bytes: proto::DEFAULT_MAX_BYTES,
+                target,
+            },
+        )
+        .unwrap();
+        Fixture {
+            golden: dir.join("golden.npz"),
+            _dir: d,
+            dir,
+            artifact,
+        }
     })
 }
 
@@ -51,7 +65,8 @@ fn frames_of_sample(golden: &Path, s: usize) -> Vec<Frame> {
     (0..h)
         .map(|t| {
             let f = s * h + t;
-            Frame::new(fw as u32, fh as u32, rd[f * n..(f + 1) * n].to_vec()).with_depth(dd[f * m..(f + 1) * m].to_vec())
+            Frame::new(fw as u32, fh as u32, rd[f * n..(f + 1) * n].to_vec())
+                .with_depth(dd[f * m..(f + 1) * m].to_vec())
         })
         .collect()
 }
@@ -66,7 +81,11 @@ fn the_artifact_verifies_with_heatmaps_equal_to_python() {
     let names: Vec<&str> = m.models.full.inputs.iter().map(|i| i.name.as_str()).collect();
     assert_eq!(names, ["rgb", "depth", "instruction"]);
     let rep = monolift_converter::verify::verify(&f.artifact, &f.golden, 1e-4).unwrap();
-    let heat = rep.checks.iter().find(|c| c.what.starts_with("depth.onnx per frame")).expect("heatmap check");
+    let heat = rep
+        .checks
+        .iter()
+        .find(|c| c.what.starts_with("depth.onnx per frame"))
+        .expect("heatmap check");
     assert_eq!(heat.max_abs_diff, 0.0, "heatmap levels differ from depth_to_heatmap");
     assert!(rep.ok, "{:?}", rep.checks);
 }
@@ -76,7 +95,11 @@ fn actions_equal_onnxruntime_python_on_the_golden_samples() {
     let f = fixture();
     let art = Artifact::load(&f.artifact).unwrap();
     let g = read_npz(&f.golden).unwrap();
-    let out = Command::new(python()).arg(root().join("tests/py/ort_run.py")).args([&f.artifact.join("rgbd.onnx"), &f.golden]).output().unwrap();
+    let out = Command::new(python())
+        .arg(root().join("tests/py/ort_run.py"))
+        .args([&f.artifact.join("rgbd.onnx"), &f.golden])
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let want: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let instr = g["instruction"].as_f32().unwrap();
@@ -84,7 +107,9 @@ fn actions_equal_onnxruntime_python_on_the_golden_samples() {
         for mode in [Mode::Full, Mode::Streaming] {
             for s in 0..g["rgb"].shape[0] {
                 let mut a = art.clone();
-                a.manifest.instructions.insert("golden".into(), instr[s * 384..(s + 1) * 384].to_vec());
+                a.manifest
+                    .instructions
+                    .insert("golden".into(), instr[s * 384..(s + 1) * 384].to_vec());
                 let mut p = Policy::new(&a, "golden", kind, mode, &BackendOptions::default()).unwrap();
                 let mut last = None;
                 for fr in frames_of_sample(&f.golden, s) {
@@ -94,7 +119,10 @@ fn actions_equal_onnxruntime_python_on_the_golden_samples() {
                 for (name, got) in [("teacher_action_mean", &last.mean), ("teacher_action_std", &last.std)] {
                     let w = &want[name]["data"].as_array().unwrap()[s * 4..(s + 1) * 4];
                     for (x, y) in got.iter().zip(w) {
-                        assert!((*x as f64 - y.as_f64().unwrap()).abs() <= 1e-4, "{kind:?} {mode:?} sample {s} {name}: {x} vs {y}");
+                        assert!(
+                            (*x as f64 - y.as_f64().unwrap()).abs() <= 1e-4,
+                            "{kind:?} {mode:?} sample {s} {name}: {x} vs {y}"
+                        );
                     }
                 }
             }
@@ -107,7 +135,15 @@ fn episode() -> Vec<Frame> {
     (0..7u32)
         .map(|k| {
             let rgb = (0..16 * 16 * 3).map(|i| ((i * 7 + k * 31) % 251) as u8).collect();
-            let depth = (0..16 * 16).map(|i| if (i + k) % 37 == 0 { 0.0 } else { 0.4 + 0.01 * ((i * 3 + k * 5) % 97) as f32 }).collect();
+            let depth = (0..16 * 16)
+                .map(|i| {
+                    if (i + k) % 37 == 0 {
+                        0.0
+                    } else {
+                        0.4 + 0.01 * ((i * 3 + k * 5) % 97) as f32
+                    }
+                })
+                .collect();
             Frame::new(16, 16, rgb).with_depth(depth)
         })
         .collect()
@@ -131,22 +167,46 @@ fn streaming_equals_full_window_and_depth_changes_the_action() {
         let fr = &episode()[0];
         let mut flipped = fr.clone();
         flipped.depth = Some(fr.depth.as_ref().unwrap().iter().rev().copied().collect());
-        let (mut p, mut q) = (Policy::new(&art, &instr, kind, Mode::Full, &BackendOptions::default()).unwrap(), Policy::new(&art, &instr, kind, Mode::Full, &BackendOptions::default()).unwrap());
+        let (mut p, mut q) = (
+            Policy::new(&art, &instr, kind, Mode::Full, &BackendOptions::default()).unwrap(),
+            Policy::new(&art, &instr, kind, Mode::Full, &BackendOptions::default()).unwrap(),
+        );
         let (a, b) = (p.step(fr).unwrap(), q.step(&flipped).unwrap());
-        let d = a.mean.iter().zip(&b.mean).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        let d = a
+            .mean
+            .iter()
+            .zip(&b.mean)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
         assert!(d > 1e-6, "{kind:?}: depth had no effect on the action");
         // A frame without depth (or of the wrong size) is refused.
         let mut p = Policy::new(&art, &instr, kind, Mode::Streaming, &BackendOptions::default()).unwrap();
-        assert!(matches!(p.step(&Frame::new(16, 16, fr.rgb.clone())), Err(PolicyError::NeedsDepth)));
+        assert!(matches!(
+            p.step(&Frame::new(16, 16, fr.rgb.clone())),
+            Err(PolicyError::NeedsDepth)
+        ));
         let mut short = fr.clone();
         short.depth = Some(vec![1.0; 10]);
-        assert!(matches!(p.step(&short), Err(PolicyError::DepthSize { got: 10, want: 256 })));
+        assert!(matches!(
+            p.step(&short),
+            Err(PolicyError::DepthSize { got: 10, want: 256 })
+        ));
     }
 }
 
 fn run_stdin(art: &Path, instr: &str, input: &[u8]) -> (i32, String, String) {
     let mut child = Command::new(root().join("target/release/monolift-run"))
-        .args(["run", "--artifact", art.to_str().unwrap(), "--source", "stdin", "--instruction", instr, "--rate", "0"])
+        .args([
+            "run",
+            "--artifact",
+            art.to_str().unwrap(),
+            "--source",
+            "stdin",
+            "--instruction",
+            instr,
+            "--rate",
+            "0",
+        ])
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -155,7 +215,11 @@ fn run_stdin(art: &Path, instr: &str, input: &[u8]) -> (i32, String, String) {
     use std::io::Write;
     let _ = child.stdin.take().unwrap().write_all(input);
     let out = child.wait_with_output().unwrap();
-    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 #[test]
@@ -169,8 +233,19 @@ fn monolift_run_takes_depth_frames_on_stdin_and_refuses_frames_without() {
     let (code, out, err) = run_stdin(&f.artifact, &instr, &bytes);
     assert_eq!(code, 0, "{err}");
     // The binary's actions are the library's, un-normalised and clamped.
-    let mut p = Policy::new(&art, &instr, monolift_runtime::backend::BackendKind::Tract, Mode::Streaming, &BackendOptions::default()).unwrap();
-    let mut mapper = monolift_runtime::action::ActionMapper::new(art.manifest.action.clone(), monolift_runtime::action::SafeAction::Zero, None);
+    let mut p = Policy::new(
+        &art,
+        &instr,
+        monolift_runtime::backend::BackendKind::Tract,
+        Mode::Streaming,
+        &BackendOptions::default(),
+    )
+    .unwrap();
+    let mut mapper = monolift_runtime::action::ActionMapper::new(
+        art.manifest.action.clone(),
+        monolift_runtime::action::SafeAction::Zero,
+        None,
+    );
     let lines: Vec<serde_json::Value> = out.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert_eq!(lines.len(), frames.len());
     for (fr, line) in frames.iter().zip(&lines) {
@@ -181,7 +256,10 @@ fn monolift_run_takes_depth_frames_on_stdin_and_refuses_frames_without() {
         }
     }
     // RGB-only frames: the documented error, exit code 2, the safe action first.
-    let rgb_only: Vec<u8> = frames.iter().flat_map(|fr| encode_stdin_frame(&Frame::new(16, 16, fr.rgb.clone()))).collect();
+    let rgb_only: Vec<u8> = frames
+        .iter()
+        .flat_map(|fr| encode_stdin_frame(&Frame::new(16, 16, fr.rgb.clone())))
+        .collect();
     let (code, out, err) = run_stdin(&f.artifact, &instr, &rgb_only);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("takes a depth image with every frame"), "{err}");
@@ -197,7 +275,11 @@ fn an_rgbd_export_trained_on_estimated_depth_needs_its_estimator() {
     let f = fixture();
     // The same export with its config saying the heatmaps came from Depth Anything V2.
     let mut m = proto::read_model(&f.dir.join("joint.onnx"), proto::DEFAULT_MAX_BYTES).unwrap();
-    let p = m.metadata_props.iter_mut().find(|p| p.key == "monolift.config").unwrap();
+    let p = m
+        .metadata_props
+        .iter_mut()
+        .find(|p| p.key == "monolift.config")
+        .unwrap();
     let mut cfg: serde_json::Value = serde_json::from_str(&p.value).unwrap();
     cfg["data"]["depth_source"] = "depth-anything-v2:/weights/vits".into();
     p.value = cfg.to_string();

@@ -1,5 +1,7 @@
 //! Runtime conformance: one suite, run against every backend in the build (tract always;
-//! ort with the feature `ort` and ORT_DYLIB_PATH, which scripts/test.sh sets).
+//! ort with the feature `ort` and ORT_DYLIB_PATH, which scripts/test.sh sets). One file
+//! (CONVENTIONS item 12: one integration-test binary per crate, here for the runtime); its
+//! hand-made artifacts (`nan_model`) are the candidates for the shared test-graph builder.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -35,11 +37,25 @@ fn fixture() -> &'static Fixture {
         let dir = d.path().to_path_buf();
         trained_export(&dir, "trikd");
         let artifact = dir.join("artifact");
-        package(&dir.join("joint.onnx"), &artifact, &PackageOptions { git_commit: "test".into(), max_bytes: proto::DEFAULT_MAX_BYTES, target: monolift_converter::package::Target::Student }).unwrap();
-        Fixture { golden: dir.join("golden.npz"), instruction: "reach the red block".into(), _dir: d, dir, artifact }
+        package(
+            &dir.join("joint.onnx"),
+            &artifact,
+            &PackageOptions {
+                git_commit: "test".into(),
+                max_bytes: proto::DEFAULT_MAX_BYTES,
+                target: monolift_converter::package::Target::Student,
+            },
+        )
+        .unwrap();
+        Fixture {
+            golden: dir.join("golden.npz"),
+            instruction: "reach the red block".into(),
+            _dir: d,
+            dir,
+            artifact,
+        }
     })
 }
-
 
 fn frames_of_sample(golden: &Path, s: usize) -> Vec<Frame> {
     let g = read_npz(golden).unwrap();
@@ -47,11 +63,23 @@ fn frames_of_sample(golden: &Path, s: usize) -> Vec<Frame> {
     let (h, fh, fw) = (rgb.shape[1], rgb.shape[2], rgb.shape[3]);
     let n = fh * fw * 3;
     let data = rgb.as_u8().unwrap();
-    (0..h).map(|t| Frame::new(fw as u32, fh as u32, data[(s * h + t) * n..(s * h + t + 1) * n].to_vec())).collect()
+    (0..h)
+        .map(|t| {
+            Frame::new(
+                fw as u32,
+                fh as u32,
+                data[(s * h + t) * n..(s * h + t + 1) * n].to_vec(),
+            )
+        })
+        .collect()
 }
 
 fn ort_python(model: &Path, golden: &Path) -> serde_json::Value {
-    let out = Command::new(python()).arg(root().join("tests/py/ort_run.py")).args([model, golden]).output().unwrap();
+    let out = Command::new(python())
+        .arg(root().join("tests/py/ort_run.py"))
+        .args([model, golden])
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     serde_json::from_slice(&out.stdout).unwrap()
 }
@@ -68,10 +96,17 @@ fn actions_equal_onnxruntime_python_on_the_golden_samples() {
     // Both thread counts: tract's convolutions then run on our packed kernels split over
     // the spinning pool (AVX-512 machines), onnxruntime on its global pool.
     for kind in backends() {
-        for (mode, threads) in [(Mode::Full, 1), (Mode::Streaming, 1), (Mode::Full, 2), (Mode::Streaming, 2)] {
+        for (mode, threads) in [
+            (Mode::Full, 1),
+            (Mode::Streaming, 1),
+            (Mode::Full, 2),
+            (Mode::Streaming, 2),
+        ] {
             for s in 0..g["rgb"].shape[0] {
                 let mut a = art.clone();
-                a.manifest.instructions.insert("golden".into(), instr[s * 384..(s + 1) * 384].to_vec());
+                a.manifest
+                    .instructions
+                    .insert("golden".into(), instr[s * 384..(s + 1) * 384].to_vec());
                 let mut p = Policy::new(&a, "golden", kind, mode, &BackendOptions { threads }).unwrap();
                 let mut out = None;
                 for fr in frames_of_sample(&f.golden, s) {
@@ -82,15 +117,21 @@ fn actions_equal_onnxruntime_python_on_the_golden_samples() {
                     let w = &want[name]["data"].as_array().unwrap()[s * 4..(s + 1) * 4];
                     for (x, y) in got.iter().zip(w) {
                         let d = (*x as f64 - y.as_f64().unwrap()).abs();
-                        assert!(d <= 1e-4, "{kind:?} {mode:?} {threads} thread(s) sample {s} {name}: {x} vs {y}");
+                        assert!(
+                            d <= 1e-4,
+                            "{kind:?} {mode:?} {threads} thread(s) sample {s} {name}: {x} vs {y}"
+                        );
                     }
                 }
             }
         }
     }
-    if monolift_runtime::backend::conv::supported() {
-        let n = monolift_runtime::backend::tract_packed::replaced_total();
-        assert!(n > 0, "no convolution ran on the packed kernels: the comparison did not cover them");
+    if monolift_runtime::ops::kernels::supported() {
+        let n = monolift_runtime::ops::replaced_total();
+        assert!(
+            n > 0,
+            "no convolution ran on the packed kernels: the comparison did not cover them"
+        );
     }
 }
 
@@ -100,11 +141,26 @@ fn streaming_equals_full_window_over_an_episode() {
     let art = Artifact::load(&f.artifact).unwrap();
     // 7 frames (more than H = 3): the padded start and the sliding window are both covered.
     let frames: Vec<Frame> = (0..7u8)
-        .map(|i| Frame::new(16, 16, (0..16 * 16 * 3).map(|j| ((j as u32 * 7 + i as u32 * 31) % 256) as u8).collect()))
+        .map(|i| {
+            Frame::new(
+                16,
+                16,
+                (0..16 * 16 * 3)
+                    .map(|j| ((j as u32 * 7 + i as u32 * 31) % 256) as u8)
+                    .collect(),
+            )
+        })
         .collect();
     for kind in backends() {
         let mut full = Policy::new(&art, &f.instruction, kind, Mode::Full, &BackendOptions::default()).unwrap();
-        let mut stream = Policy::new(&art, &f.instruction, kind, Mode::Streaming, &BackendOptions { threads: 2 }).unwrap();
+        let mut stream = Policy::new(
+            &art,
+            &f.instruction,
+            kind,
+            Mode::Streaming,
+            &BackendOptions { threads: 2 },
+        )
+        .unwrap();
         for (i, fr) in frames.iter().enumerate() {
             let (a, b) = (full.step(fr).unwrap(), stream.step(fr).unwrap());
             for (x, y) in a.mean.iter().zip(&b.mean).chain(a.std.iter().zip(&b.std)) {
@@ -117,8 +173,13 @@ fn streaming_equals_full_window_over_an_episode() {
 fn run_bin(args: &[&str], stdin: Option<Vec<u8>>) -> (i32, String, String) {
     let exe = root().join("target/release/monolift-run");
     let mut c = Command::new(&exe);
-    c.args(args).stdin(if stdin.is_some() { Stdio::piped() } else { Stdio::null() }).stdout(Stdio::piped()).stderr(Stdio::piped());
-    let mut child = c.spawn().unwrap_or_else(|e| panic!("{}: {e} (cargo build --release first)", exe.display()));
+    c.args(args)
+        .stdin(if stdin.is_some() { Stdio::piped() } else { Stdio::null() })
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    let mut child = c
+        .spawn()
+        .unwrap_or_else(|e| panic!("{}: {e} (cargo build --release first)", exe.display()));
     if let Some(b) = stdin {
         let mut si = child.stdin.take().unwrap();
         std::thread::spawn(move || {
@@ -126,15 +187,24 @@ fn run_bin(args: &[&str], stdin: Option<Vec<u8>>) -> (i32, String, String) {
         });
     }
     let out = child.wait_with_output().unwrap();
-    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 fn frame_bytes(w: u32, h: u32, n: usize) -> Vec<u8> {
-    (0..n).flat_map(|i| encode_stdin_frame(&Frame::new(w, h, vec![(i * 40 % 256) as u8; (w * h * 3) as usize]))).collect()
+    (0..n)
+        .flat_map(|i| encode_stdin_frame(&Frame::new(w, h, vec![(i * 40 % 256) as u8; (w * h * 3) as usize])))
+        .collect()
 }
 
 fn backend_names() -> Vec<&'static str> {
-    backends().iter().map(|b| if *b == BackendKind::Tract { "tract" } else { "ort" }).collect()
+    backends()
+        .iter()
+        .map(|b| if *b == BackendKind::Tract { "tract" } else { "ort" })
+        .collect()
 }
 
 #[test]
@@ -143,7 +213,19 @@ fn stdin_run_emits_clamped_json_actions() {
     let art = Artifact::load(&f.artifact).unwrap();
     for be in backend_names() {
         let (code, out, err) = run_bin(
-            &["run", "--artifact", f.artifact.to_str().unwrap(), "--source", "stdin", "--instruction", &f.instruction, "--rate", "0", "--backend", be],
+            &[
+                "run",
+                "--artifact",
+                f.artifact.to_str().unwrap(),
+                "--source",
+                "stdin",
+                "--instruction",
+                &f.instruction,
+                "--rate",
+                "0",
+                "--backend",
+                be,
+            ],
             Some(frame_bytes(16, 16, 5)),
         );
         assert_eq!(code, 0, "{be}: {err}");
@@ -151,7 +233,12 @@ fn stdin_run_emits_clamped_json_actions() {
         assert_eq!(lines.len(), 5);
         for (i, l) in lines.iter().enumerate() {
             assert_eq!(l["step"].as_u64(), Some(i as u64));
-            let a: Vec<f64> = l["action"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+            let a: Vec<f64> = l["action"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect();
             assert_eq!(a.len(), 4);
             for (k, x) in a.iter().enumerate() {
                 assert!(*x >= art.manifest.action.low[k] as f64 && *x <= art.manifest.action.high[k] as f64);
@@ -168,7 +255,19 @@ fn udp_sink_on_loopback() {
     rx.set_read_timeout(Some(std::time::Duration::from_secs(20))).unwrap();
     let addr = format!("udp:{}", rx.local_addr().unwrap());
     let (code, out, err) = run_bin(
-        &["run", "--artifact", f.artifact.to_str().unwrap(), "--source", "stdin", "--instruction", &f.instruction, "--rate", "0", "--sink", &addr],
+        &[
+            "run",
+            "--artifact",
+            f.artifact.to_str().unwrap(),
+            "--source",
+            "stdin",
+            "--instruction",
+            &f.instruction,
+            "--rate",
+            "0",
+            "--sink",
+            &addr,
+        ],
         Some(frame_bytes(16, 16, 3)),
     );
     assert_eq!(code, 0, "{err}");
@@ -198,24 +297,53 @@ fn bad_inputs_have_their_documented_errors_and_exit_codes() {
     let a = f.artifact.to_str().unwrap();
     let run = |args: &[&str], stdin| run_bin(&[&["run", "--rate", "0"], args].concat(), stdin);
     // Unknown instruction: lists the available ones.
-    let (code, _, err) = run(&["--artifact", a, "--source", "stdin", "--instruction", "fly away"], None);
+    let (code, _, err) = run(
+        &["--artifact", a, "--source", "stdin", "--instruction", "fly away"],
+        None,
+    );
     assert_eq!(code, 2);
-    assert!(err.contains("unknown instruction \"fly away\"") && err.contains("\"reach the blue block\""), "{err}");
+    assert!(
+        err.contains("unknown instruction \"fly away\"") && err.contains("\"reach the blue block\""),
+        "{err}"
+    );
     // Wrong frame size on stdin: the safe action goes out, then exit 2.
-    let (code, out, err) = run(&["--artifact", a, "--source", "stdin", "--instruction", &f.instruction], Some(frame_bytes(8, 8, 1)));
+    let (code, out, err) = run(
+        &["--artifact", a, "--source", "stdin", "--instruction", &f.instruction],
+        Some(frame_bytes(8, 8, 1)),
+    );
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("frame 0 is 8x8, the artifact takes 16x16"), "{err}");
     assert!(out.contains("\"safe\":true"), "{out}");
     // Empty image directory, unreadable image.
     let empty = f.dir.join("empty");
     std::fs::create_dir_all(&empty).unwrap();
-    let (code, _, err) = run(&["--artifact", a, "--source", &format!("images:{}", empty.display()), "--instruction", &f.instruction], None);
+    let (code, _, err) = run(
+        &[
+            "--artifact",
+            a,
+            "--source",
+            &format!("images:{}", empty.display()),
+            "--instruction",
+            &f.instruction,
+        ],
+        None,
+    );
     assert_eq!(code, 2);
     assert!(err.contains("no png/jpg images"), "{err}");
     let bad = f.dir.join("bad_images");
     std::fs::create_dir_all(&bad).unwrap();
     std::fs::write(bad.join("000.png"), b"not a png").unwrap();
-    let (code, _, err) = run(&["--artifact", a, "--source", &format!("images:{}", bad.display()), "--instruction", &f.instruction], None);
+    let (code, _, err) = run(
+        &[
+            "--artifact",
+            a,
+            "--source",
+            &format!("images:{}", bad.display()),
+            "--instruction",
+            &f.instruction,
+        ],
+        None,
+    );
     assert_eq!(code, 2);
     assert!(err.contains("000.png: unreadable image"), "{err}");
     // A tampered manifest (bounds widened): refused, naming it.
@@ -224,7 +352,17 @@ fn bad_inputs_have_their_documented_errors_and_exit_codes() {
     let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&mpath).unwrap()).unwrap();
     v["action"]["high"] = serde_json::json!([5.0, 5.0, 5.0, 5.0]);
     std::fs::write(&mpath, serde_json::to_vec_pretty(&v).unwrap()).unwrap();
-    let (code, _, err) = run(&["--artifact", copy.to_str().unwrap(), "--source", "stdin", "--instruction", &f.instruction], None);
+    let (code, _, err) = run(
+        &[
+            "--artifact",
+            copy.to_str().unwrap(),
+            "--source",
+            "stdin",
+            "--instruction",
+            &f.instruction,
+        ],
+        None,
+    );
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("manifest.json") && err.contains("does not match"), "{err}");
     // Missing and tampered artifact files.
@@ -238,10 +376,23 @@ fn bad_inputs_have_their_documented_errors_and_exit_codes() {
             b[100] ^= 0xff;
             std::fs::write(&target, b).unwrap();
         }
-        let (code, _, err) = run(&["--artifact", copy.to_str().unwrap(), "--source", "stdin", "--instruction", &f.instruction], None);
+        let (code, _, err) = run(
+            &[
+                "--artifact",
+                copy.to_str().unwrap(),
+                "--source",
+                "stdin",
+                "--instruction",
+                &f.instruction,
+            ],
+            None,
+        );
         assert_eq!(code, 2, "{what}: {err}");
         assert!(err.contains("encoder.onnx"), "{what}: {err}");
-        assert!(err.contains(if damage == 0 { "missing" } else { "does not match" }), "{what}: {err}");
+        assert!(
+            err.contains(if damage == 0 { "missing" } else { "does not match" }),
+            "{what}: {err}"
+        );
     }
 }
 
@@ -266,11 +417,26 @@ impl FrameSource for Slow {
 fn a_slow_source_overruns_the_deadline_and_is_counted() {
     let f = fixture();
     let art = Artifact::load(&f.artifact).unwrap();
-    let mut p = Policy::new(&art, &f.instruction, BackendKind::Tract, Mode::Streaming, &BackendOptions::default()).unwrap();
-    let mut src = Slow { left: 4, delay: std::time::Duration::from_millis(30) };
+    let mut p = Policy::new(
+        &art,
+        &f.instruction,
+        BackendKind::Tract,
+        Mode::Streaming,
+        &BackendOptions::default(),
+    )
+    .unwrap();
+    let mut src = Slow {
+        left: 4,
+        delay: std::time::Duration::from_millis(30),
+    };
     let mut sink = JsonLines::new(Vec::new());
     let mut mapper = ActionMapper::new(art.manifest.action.clone(), SafeAction::Zero, None);
-    let lo = LoopOptions { rate_hz: Some(100.0), max_steps: None, retries: 0, retry_delay: Default::default() };
+    let lo = LoopOptions {
+        rate_hz: Some(100.0),
+        max_steps: None,
+        retries: 0,
+        retry_delay: Default::default(),
+    };
     let (s, r) = control::run(&mut p, &mut src, &mut sink, &mut mapper, &lo);
     r.unwrap();
     assert_eq!(s.steps, 4);
@@ -278,75 +444,100 @@ fn a_slow_source_overruns_the_deadline_and_is_counted() {
 }
 
 mod nan_model {
-    //! A tiny artifact whose policy outputs NaN: the runtime must send the safe action.
+    //! Tiny hand-made artifacts: a policy that outputs NaN (the runtime must send the safe
+    //! action), one whose outputs come std first (read by name, not position), one whose
+    //! std is int64 (its own error).
     use super::*;
+    use monolift_converter::onnx_build;
     use monolift_runtime::artifact::sha256_bytes;
     use monolift_runtime::manifest::*;
-    use onnx_protobuf::tensor_shape_proto::{dimension::Value as D, Dimension};
-    use onnx_protobuf::type_proto::{Tensor as TT, Value as TV};
+    use onnx_protobuf::tensor_proto::DataType;
     use onnx_protobuf::*;
 
-    fn vi(name: &str, elem: i32, dims: &[i64]) -> ValueInfoProto {
-        let mut shape = TensorShapeProto::new();
-        for &d in dims {
-            let mut dim = Dimension::new();
-            dim.value = Some(D::DimValue(d));
-            shape.dim.push(dim);
-        }
-        let mut tt = TT::new();
-        tt.elem_type = elem;
-        tt.shape = Some(shape).into();
-        let mut t = TypeProto::new();
-        t.value = Some(TV::TensorType(tt));
-        let mut v = ValueInfoProto::new();
-        v.name = name.into();
-        v.type_ = Some(t).into();
-        v
+    fn vi(name: &str, elem: DataType, dims: &[i64]) -> ValueInfoProto {
+        onnx_build::value_info_fixed(name, elem, dims)
     }
 
     fn node(op: &str, i: &[&str], o: &[&str]) -> NodeProto {
-        let mut n = NodeProto::new();
-        n.op_type = op.into();
-        n.name = o[0].into();
-        n.input = i.iter().map(|s| s.to_string()).collect();
-        n.output = o.iter().map(|s| s.to_string()).collect();
-        n
+        onnx_build::node(op, o[0], i, o, vec![])
     }
 
     fn init_f32(name: &str, dims: &[i64], v: &[f32]) -> TensorProto {
-        let mut t = TensorProto::new();
-        t.name = name.into();
-        t.dims = dims.to_vec();
-        t.data_type = 1;
-        t.float_data = v.to_vec();
-        t
+        onnx_build::tensor_f32(name, dims, v)
     }
 
     fn init_i64(name: &str, v: &[i64]) -> TensorProto {
-        let mut t = TensorProto::new();
-        t.name = name.into();
-        t.dims = vec![v.len() as i64];
-        t.data_type = 7;
-        t.int64_data = v.to_vec();
-        t
+        onnx_build::tensor_i64(name, &[v.len() as i64], v)
+    }
+
+    #[derive(Clone, Copy, PartialEq)]
+    pub enum Outputs {
+        /// mean = sqrt(-(s² + 1)) = NaN, std = 1
+        Nan,
+        /// outputs in the order std (2), mean (0.5)
+        StdFirst,
+        /// mean = 0.5, std = 1 as int64
+        IntStd,
     }
 
     pub fn artifact(dir: &Path) -> PathBuf {
+        artifact_of(dir, Outputs::Nan)
+    }
+
+    pub fn artifact_of(dir: &Path, outputs: Outputs) -> PathBuf {
         let mut g = GraphProto::new();
         g.name = "nan".into();
-        g.input.push(vi("rgb", 2, &[1, 3, 16, 16, 3]));
-        g.input.push(vi("instruction", 1, &[1, 384]));
-        g.output.push(vi("mean", 1, &[1, 4]));
-        g.output.push(vi("std", 1, &[1, 4]));
+        g.input.push(vi("rgb", DataType::UINT8, &[1, 3, 16, 16, 3]));
+        g.input.push(vi("instruction", DataType::FLOAT, &[1, 384]));
+        let std_elem = if outputs == Outputs::IntStd {
+            DataType::INT64
+        } else {
+            DataType::FLOAT
+        };
+        if outputs == Outputs::StdFirst {
+            g.output.push(vi("std", DataType::FLOAT, &[1, 4]));
+            g.output.push(vi("mean", DataType::FLOAT, &[1, 4]));
+        } else {
+            g.output.push(vi("mean", DataType::FLOAT, &[1, 4]));
+            g.output.push(vi("std", std_elem, &[1, 4]));
+        }
         g.initializer.push(init_f32("one", &[1, 1], &[1.0]));
+        g.initializer.push(init_f32("zero", &[1, 1], &[0.0]));
+        g.initializer.push(init_f32("half", &[1, 1], &[0.5]));
+        g.initializer.push(init_f32("two", &[1, 1], &[2.0]));
         g.initializer.push(init_i64("shape", &[1, 4]));
-        g.node.push(node("ReduceSum", &["instruction"], &["s"]));
-        g.node.push(node("Mul", &["s", "s"], &["sq"]));
-        g.node.push(node("Add", &["sq", "one"], &["p"]));
-        g.node.push(node("Neg", &["p"], &["n"]));
-        g.node.push(node("Sqrt", &["n"], &["nan"]));
-        g.node.push(node("Expand", &["nan", "shape"], &["mean"]));
-        g.node.push(node("Expand", &["one", "shape"], &["std"]));
+        match outputs {
+            Outputs::Nan => {
+                g.node.push(node("ReduceSum", &["instruction"], &["s"]));
+                g.node.push(node("Mul", &["s", "s"], &["sq"]));
+                g.node.push(node("Add", &["sq", "one"], &["p"]));
+                g.node.push(node("Neg", &["p"], &["n"]));
+                g.node.push(node("Sqrt", &["n"], &["nan"]));
+                g.node.push(node("Expand", &["nan", "shape"], &["mean"]));
+                g.node.push(node("Expand", &["one", "shape"], &["std"]));
+            }
+            // constants that still depend on the instruction (0 · Σ instruction + c): a graph
+            // whose outputs hang on no input is folded away by tract
+            Outputs::StdFirst | Outputs::IntStd => {
+                let int_std = outputs == Outputs::IntStd;
+                let (std_value, std_out) = if int_std { ("one", "std_f") } else { ("two", "std") };
+                g.node.push(node("ReduceSum", &["instruction"], &["s"]));
+                g.node.push(node("Mul", &["s", "zero"], &["z"]));
+                g.node.push(node("Add", &["z", "half"], &["m"]));
+                g.node.push(node("Add", &["z", std_value], &["d"]));
+                g.node.push(node("Expand", &["m", "shape"], &["mean"]));
+                g.node.push(node("Expand", &["d", "shape"], &[std_out]));
+                if int_std {
+                    g.node.push(onnx_build::node(
+                        "Cast",
+                        "std",
+                        &["std_f"],
+                        &["std"],
+                        vec![onnx_build::attr_type("to", DataType::INT64)],
+                    ));
+                }
+            }
+        }
         let mut m = ModelProto::new();
         m.ir_version = 8;
         let mut op = OperatorSetIdProto::new();
@@ -354,10 +545,18 @@ mod nan_model {
         m.opset_import.push(op);
         m.graph = Some(g).into();
         let bytes = m.write_to_bytes().unwrap();
-        let art = dir.join("nan-artifact");
+        let art = dir.join(match outputs {
+            Outputs::Nan => "nan-artifact",
+            Outputs::StdFirst => "std-first-artifact",
+            Outputs::IntStd => "int-std-artifact",
+        });
         std::fs::create_dir_all(&art).unwrap();
         std::fs::write(art.join("student.onnx"), &bytes).unwrap();
-        let spec = |n: &str, dt, s: &[u64]| TensorSpec { name: n.into(), dtype: dt, shape: s.iter().map(|&d| Dim::Fixed(d)).collect() };
+        let spec = |n: &str, dt, s: &[u64]| TensorSpec {
+            name: n.into(),
+            dtype: dt,
+            shape: s.iter().map(|&d| Dim::Fixed(d)).collect(),
+        };
         use monolift_runtime::tensor::DType::*;
         let mut manifest = Manifest {
             format_version: FORMAT_VERSION,
@@ -365,25 +564,68 @@ mod nan_model {
             models: Models {
                 full: ModelSpec {
                     file: "student.onnx".into(),
-                    inputs: vec![spec("rgb", Uint8, &[1, 3, 16, 16, 3]), spec("instruction", Float32, &[1, 384])],
-                    outputs: vec![spec("mean", Float32, &[1, 4]), spec("std", Float32, &[1, 4])],
-                    parameters: 3,
+                    inputs: vec![
+                        spec("rgb", Uint8, &[1, 3, 16, 16, 3]),
+                        spec("instruction", Float32, &[1, 384]),
+                    ],
+                    outputs: {
+                        let std_type = if outputs == Outputs::IntStd { Int64 } else { Float32 };
+                        let (mean, std) = (spec("mean", Float32, &[1, 4]), spec("std", std_type, &[1, 4]));
+                        if outputs == Outputs::StdFirst {
+                            vec![std, mean]
+                        } else {
+                            vec![mean, std]
+                        }
+                    },
+                    parameters: 7,
                 },
                 encoder: None,
                 temporal: None,
                 depth: None,
                 teacher: None,
             },
-            tensors: TensorNames { rgb: "rgb".into(), instruction: "instruction".into(), action_mean: "mean".into(), action_std: "std".into(), boundary: None, depth_heatmap: None, depth: None },
-            image: ImageSpec { height: 16, width: 16, channels: 3 },
+            tensors: TensorNames {
+                rgb: "rgb".into(),
+                instruction: "instruction".into(),
+                action_mean: "mean".into(),
+                action_std: "std".into(),
+                boundary: None,
+                depth_heatmap: None,
+                depth: None,
+            },
+            image: ImageSpec {
+                height: 16,
+                width: 16,
+                channels: 3,
+            },
             history: 3,
             history_padding: "repeat-first".into(),
-            action: ActionSpec { dim: 4, mean: vec![0.0; 4], std: vec![1.0; 4], low: vec![-1.0; 4], high: vec![1.0; 4] },
+            action: ActionSpec {
+                dim: 4,
+                mean: vec![0.0; 4],
+                std: vec![1.0; 4],
+                low: vec![-1.0; 4],
+                high: vec![1.0; 4],
+            },
             control_rate_hz: 20.0,
             instructions: [("go".to_string(), vec![0.1f32; 384])].into(),
             instruction_dim: 384,
-            files: [("student.onnx".to_string(), FileEntry { sha256: sha256_bytes(&bytes), bytes: bytes.len() as u64 })].into(),
-            provenance: Provenance { config_sha256: "-".into(), git_commit: "-".into(), train_step: 0, variant: "test".into(), source_sha256: "-".into(), compiler: "test".into() },
+            files: [(
+                "student.onnx".to_string(),
+                FileEntry {
+                    sha256: sha256_bytes(&bytes),
+                    bytes: bytes.len() as u64,
+                },
+            )]
+            .into(),
+            provenance: Provenance {
+                config_sha256: "-".into(),
+                git_commit: "-".into(),
+                train_step: 0,
+                variant: "test".into(),
+                source_sha256: "-".into(),
+                compiler: "test".into(),
+            },
             depth_estimator: None,
             dataset: None,
             manifest_sha256: String::new(),
@@ -400,7 +642,21 @@ fn a_nan_producing_model_never_reaches_the_controller() {
     let art = nan_model::artifact(d.path());
     for be in backend_names() {
         let (code, out, err) = run_bin(
-            &["run", "--artifact", art.to_str().unwrap(), "--source", "stdin", "--instruction", "go", "--rate", "0", "--mode", "full", "--backend", be],
+            &[
+                "run",
+                "--artifact",
+                art.to_str().unwrap(),
+                "--source",
+                "stdin",
+                "--instruction",
+                "go",
+                "--rate",
+                "0",
+                "--mode",
+                "full",
+                "--backend",
+                be,
+            ],
             Some(frame_bytes(16, 16, 4)),
         );
         assert_eq!(code, 0, "{be}: {err}");
@@ -411,6 +667,27 @@ fn a_nan_producing_model_never_reaches_the_controller() {
         }
         assert_eq!(out.lines().count(), 4);
         assert!(err.contains("4 non-finite"), "{be}: {err}");
+    }
+}
+
+#[test]
+fn the_policy_reads_its_outputs_by_the_manifests_names() {
+    use monolift_runtime::policy::PolicyError;
+    let d = tempfile::tempdir().unwrap();
+    let swapped = Artifact::load(&nan_model::artifact_of(d.path(), nan_model::Outputs::StdFirst)).unwrap();
+    let int_std = Artifact::load(&nan_model::artifact_of(d.path(), nan_model::Outputs::IntStd)).unwrap();
+    for kind in backends() {
+        let frame = Frame::new(16, 16, vec![7; 16 * 16 * 3]);
+        let mut p = Policy::new(&swapped, "go", kind, Mode::Full, &BackendOptions::default()).unwrap();
+        let g = p.step(&frame).unwrap();
+        assert_eq!((g.mean, g.std), (vec![0.5; 4], vec![2.0; 4]), "{kind:?}");
+        let mut p = Policy::new(&int_std, "go", kind, Mode::Full, &BackendOptions::default()).unwrap();
+        let e = p.step(&frame).unwrap_err();
+        assert!(matches!(e, PolicyError::OutputType { .. }), "{kind:?}: {e}");
+        assert_eq!(
+            e.to_string(),
+            "student.onnx: output 'std' is int64, the action distribution must be float32"
+        );
     }
 }
 
@@ -427,12 +704,33 @@ fn a_video_file_through_opencv() {
     let out = Command::new(python()).arg("-c").arg(script).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let (code, out, err) = run_bin(
-        &["run", "--artifact", f.artifact.to_str().unwrap(), "--source", &format!("video:{}", video.display()), "--instruction", &f.instruction, "--rate", "0"],
+        &[
+            "run",
+            "--artifact",
+            f.artifact.to_str().unwrap(),
+            "--source",
+            &format!("video:{}", video.display()),
+            "--instruction",
+            &f.instruction,
+            "--rate",
+            "0",
+        ],
         None,
     );
     assert_eq!(code, 0, "{err}");
     assert_eq!(out.lines().count(), 6, "{out}");
-    let (code, _, err) = run_bin(&["run", "--artifact", f.artifact.to_str().unwrap(), "--source", "video:/nonexistent.avi", "--instruction", &f.instruction], None);
+    let (code, _, err) = run_bin(
+        &[
+            "run",
+            "--artifact",
+            f.artifact.to_str().unwrap(),
+            "--source",
+            "video:/nonexistent.avi",
+            "--instruction",
+            &f.instruction,
+        ],
+        None,
+    );
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("/nonexistent.avi"), "{err}");
 }
@@ -449,7 +747,8 @@ fn resealed(name: &str, edit: impl FnOnce(&mut serde_json::Value, &Path)) -> Pat
     let files: Vec<String> = v["files"].as_object().unwrap().keys().cloned().collect();
     for file in files {
         if let Ok(b) = std::fs::read(copy.join(&file)) {
-            v["files"][&file] = serde_json::json!({"sha256": monolift_runtime::artifact::sha256_bytes(&b), "bytes": b.len()});
+            v["files"][&file] =
+                serde_json::json!({"sha256": monolift_runtime::artifact::sha256_bytes(&b), "bytes": b.len()});
         }
     }
     let bytes = match serde_json::from_value::<Manifest>(v.clone()) {
@@ -468,43 +767,130 @@ fn hostile_artifacts_are_refused_at_load_with_exit_2() {
     let f = fixture();
     type Edit = Box<dyn FnOnce(&mut serde_json::Value, &Path)>;
     let cases: Vec<(&str, Edit, &str)> = vec![
-        ("huge-image", Box::new(|v, _| { v["image"]["height"] = 1_000_000.into(); v["image"]["width"] = 1_000_000.into(); }),
-         "image 1000000x1000000 is outside 1..=4096 per side"),
-        ("huge-history", Box::new(|v, _| v["history"] = 1_000_000_000u64.into()), "history 1000000000 is outside 1..=256"),
-        ("other-history", Box::new(|v, _| v["history"] = 4.into()), "history is 4 in the manifest but student.onnx declares 3 in 'rgb'"),
-        ("other-image", Box::new(|v, _| { v["image"]["height"] = 32.into(); v["image"]["width"] = 32.into(); }),
-         "image.height is 32 in the manifest but"),
-        ("other-action-dim", Box::new(|v, _| {
-            v["action"]["dim"] = 5.into();
-            for k in ["mean", "low"] { v["action"][k] = serde_json::json!([0.0, 0.0, 0.0, 0.0, 0.0]); }
-            for k in ["std", "high"] { v["action"][k] = serde_json::json!([1.0, 1.0, 1.0, 1.0, 1.0]); }
-        }), "action.dim is 5 in the manifest but"),
-        ("other-instruction-dim", Box::new(|v, _| {
-            v["instruction_dim"] = 8.into();
-            for (_, e) in v["instructions"].as_object_mut().unwrap() { *e = serde_json::json!(vec![0.0f32; 8]); }
-        }), "instruction_dim is 8 in the manifest but"),
-        ("nan-bound", Box::new(|v, _| v["action"]["low"][0] = serde_json::Value::Null), "not a valid manifest"),
+        (
+            "huge-image",
+            Box::new(|v, _| {
+                v["image"]["height"] = 1_000_000.into();
+                v["image"]["width"] = 1_000_000.into();
+            }),
+            "image 1000000x1000000 is outside 1..=4096 per side",
+        ),
+        (
+            "huge-history",
+            Box::new(|v, _| v["history"] = 1_000_000_000u64.into()),
+            "history 1000000000 is outside 1..=256",
+        ),
+        (
+            "other-history",
+            Box::new(|v, _| v["history"] = 4.into()),
+            "history is 4 in the manifest but student.onnx declares 3 in 'rgb'",
+        ),
+        (
+            "other-image",
+            Box::new(|v, _| {
+                v["image"]["height"] = 32.into();
+                v["image"]["width"] = 32.into();
+            }),
+            "image.height is 32 in the manifest but",
+        ),
+        (
+            "other-action-dim",
+            Box::new(|v, _| {
+                v["action"]["dim"] = 5.into();
+                for k in ["mean", "low"] {
+                    v["action"][k] = serde_json::json!([0.0, 0.0, 0.0, 0.0, 0.0]);
+                }
+                for k in ["std", "high"] {
+                    v["action"][k] = serde_json::json!([1.0, 1.0, 1.0, 1.0, 1.0]);
+                }
+            }),
+            "action.dim is 5 in the manifest but",
+        ),
+        (
+            "other-instruction-dim",
+            Box::new(|v, _| {
+                v["instruction_dim"] = 8.into();
+                for (_, e) in v["instructions"].as_object_mut().unwrap() {
+                    *e = serde_json::json!(vec![0.0f32; 8]);
+                }
+            }),
+            "instruction_dim is 8 in the manifest but",
+        ),
+        (
+            "nan-bound",
+            Box::new(|v, _| v["action"]["low"][0] = serde_json::Value::Null),
+            "not a valid manifest",
+        ),
         // (an untrained export packages without a table; such an artifact loads, but runs nothing)
-        ("empty-instructions", Box::new(|v, _| v["instructions"] = serde_json::json!({})), "this artifact has no instruction table"),
-        ("lying-interface", Box::new(|v, _| v["models"]["full"]["inputs"][0]["shape"][1] = 7.into()),
-         "the manifest lists the inputs (rgb uint8 [batch, 7,"),
-        ("swapped-model", Box::new(|_, dir| std::fs::copy(dir.join("temporal.onnx"), dir.join("encoder.onnx")).map(|_| ()).unwrap()),
-         "encoder.onnx: the manifest lists the inputs (rgb"),
-        ("truncated-model", Box::new(|_, dir| {
-            let b = std::fs::read(dir.join("encoder.onnx")).unwrap();
-            std::fs::write(dir.join("encoder.onnx"), &b[..b.len() / 2]).unwrap();
-        }), "encoder.onnx: not an ONNX model"),
-        ("unhashed-model", Box::new(|v, _| { v["files"].as_object_mut().unwrap().remove("temporal.onnx"); }),
-         "model file temporal.onnx (temporal) is not hashed"),
-        ("traversal", Box::new(|v, _| { let e = v["files"]["encoder.onnx"].clone(); v["files"]["../encoder.onnx"] = e; }),
-         "is not a plain file name"),
-        ("unknown-target", Box::new(|v, _| v["target"] = "teacher".into()), "target \"teacher\" is not one this runtime runs"),
-        ("sensor-without-depth", Box::new(|v, _| v["target"] = "rgbd-sensor".into()), "needs a sensor depth tensor"),
+        (
+            "empty-instructions",
+            Box::new(|v, _| v["instructions"] = serde_json::json!({})),
+            "this artifact has no instruction table",
+        ),
+        (
+            "lying-interface",
+            Box::new(|v, _| v["models"]["full"]["inputs"][0]["shape"][1] = 7.into()),
+            "the manifest lists the inputs (rgb uint8 [batch, 7,",
+        ),
+        (
+            "swapped-model",
+            Box::new(|_, dir| {
+                std::fs::copy(dir.join("temporal.onnx"), dir.join("encoder.onnx"))
+                    .map(|_| ())
+                    .unwrap()
+            }),
+            "encoder.onnx: the manifest lists the inputs (rgb",
+        ),
+        (
+            "truncated-model",
+            Box::new(|_, dir| {
+                let b = std::fs::read(dir.join("encoder.onnx")).unwrap();
+                std::fs::write(dir.join("encoder.onnx"), &b[..b.len() / 2]).unwrap();
+            }),
+            "encoder.onnx: not an ONNX model",
+        ),
+        (
+            "unhashed-model",
+            Box::new(|v, _| {
+                v["files"].as_object_mut().unwrap().remove("temporal.onnx");
+            }),
+            "model file temporal.onnx (temporal) is not hashed",
+        ),
+        (
+            "traversal",
+            Box::new(|v, _| {
+                let e = v["files"]["encoder.onnx"].clone();
+                v["files"]["../encoder.onnx"] = e;
+            }),
+            "is not a plain file name",
+        ),
+        (
+            "unknown-target",
+            Box::new(|v, _| v["target"] = "teacher".into()),
+            "target \"teacher\" is not one this runtime runs",
+        ),
+        (
+            "sensor-without-depth",
+            Box::new(|v, _| v["target"] = "rgbd-sensor".into()),
+            "needs a sensor depth tensor",
+        ),
     ];
     for (name, edit, want) in cases {
         let art = resealed(name, edit);
-        for args in [vec!["run", "--rate", "0", "--artifact", art.to_str().unwrap(), "--source", "stdin", "--instruction", &f.instruction],
-                     vec!["info", "--artifact", art.to_str().unwrap()]] {
+        for args in [
+            vec![
+                "run",
+                "--rate",
+                "0",
+                "--artifact",
+                art.to_str().unwrap(),
+                "--source",
+                "stdin",
+                "--instruction",
+                &f.instruction,
+            ],
+            vec!["info", "--artifact", art.to_str().unwrap()],
+        ] {
             if name == "empty-instructions" && args[0] == "info" {
                 continue;
             }
@@ -527,8 +913,15 @@ fn hostile_artifacts_are_refused_at_load_with_exit_2() {
 }
 
 fn compile_bin(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(root().join("target/release/monolift-compile")).args(args).output().unwrap();
-    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    let out = Command::new(root().join("target/release/monolift-compile"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 #[test]
@@ -548,17 +941,36 @@ fn signed_artifacts_run_only_under_their_trusted_keys() {
     let (code, _, err) = compile_bin(&["keygen", "-o", k1.to_str().unwrap()]);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("not overwriting"), "{err}");
-    let pub1 = std::fs::read_to_string(format!("{}.pub", k1.display())).unwrap().trim().to_string();
+    let pub1 = std::fs::read_to_string(format!("{}.pub", k1.display()))
+        .unwrap()
+        .trim()
+        .to_string();
     let art = d.join("artifact");
     let joint = f.dir.join("joint.onnx");
-    let (code, _, err) = compile_bin(&["package", joint.to_str().unwrap(), "-o", art.to_str().unwrap(), "--sign", k1.to_str().unwrap()]);
+    let (code, _, err) = compile_bin(&[
+        "package",
+        joint.to_str().unwrap(),
+        "-o",
+        art.to_str().unwrap(),
+        "--sign",
+        k1.to_str().unwrap(),
+    ]);
     assert_eq!(code, 0, "{err}");
     let (code, out, _) = run_bin(&["info", "--artifact", art.to_str().unwrap()], None);
     assert_eq!(code, 0);
     assert!(out.contains(&format!("signed: ed25519 key {pub1}")), "{out}");
     let run = |artifact: &Path, keys: &[String]| {
-        let mut args = vec!["run".to_string(), "--rate".into(), "0".into(), "--artifact".into(), artifact.display().to_string(),
-                            "--source".into(), "stdin".into(), "--instruction".into(), f.instruction.clone()];
+        let mut args = vec![
+            "run".to_string(),
+            "--rate".into(),
+            "0".into(),
+            "--artifact".into(),
+            artifact.display().to_string(),
+            "--source".into(),
+            "stdin".into(),
+            "--instruction".into(),
+            f.instruction.clone(),
+        ];
         for k in keys {
             args.extend(["--trusted-key".to_string(), k.clone()]);
         }
@@ -568,7 +980,12 @@ fn signed_artifacts_run_only_under_their_trusted_keys() {
     let p1 = format!("{}.pub", k1.display());
     let p2 = format!("{}.pub", k2.display());
     // its own key (a file, or the directory of keys), no key at all: it runs
-    for keys in [vec![p1.clone()], vec![p2.clone(), p1.clone()], vec![d.display().to_string()], vec![]] {
+    for keys in [
+        vec![p1.clone()],
+        vec![p2.clone(), p1.clone()],
+        vec![d.display().to_string()],
+        vec![],
+    ] {
         let (code, out, err) = run(&art, &keys);
         assert_eq!(code, 0, "{keys:?}: {err}");
         assert_eq!(out.lines().count(), 2, "{out}");
@@ -576,7 +993,10 @@ fn signed_artifacts_run_only_under_their_trusted_keys() {
     // another key only: refused; an unsigned artifact under a trusted key: refused
     let (code, out, err) = run(&art, &[p2.clone()]);
     assert_eq!(code, 2, "{err}");
-    assert!(err.contains(&format!("signed by {pub1}, which is not a trusted key")) && out.is_empty(), "{err}");
+    assert!(
+        err.contains(&format!("signed by {pub1}, which is not a trusted key")) && out.is_empty(),
+        "{err}"
+    );
     let (code, _, err) = run(&f.artifact, &[p1.clone()]);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("unsigned artifact"), "{err}");
@@ -589,12 +1009,18 @@ fn signed_artifacts_run_only_under_their_trusted_keys() {
     std::fs::write(&mpath, serde_json::to_vec_pretty(&m).unwrap()).unwrap();
     let (code, _, err) = run(&copy, &[]);
     assert_eq!(code, 2, "{err}");
-    assert!(err.contains("signature.json: the signature does not match manifest.json"), "{err}");
+    assert!(
+        err.contains("signature.json: the signature does not match manifest.json"),
+        "{err}"
+    );
     // a bad key file is a clear error
     std::fs::write(d.join("bad.pub"), "not hex\n").unwrap();
     let (code, _, err) = run(&art, &[d.join("bad.pub").display().to_string()]);
     assert_eq!(code, 2, "{err}");
-    assert!(err.contains("--trusted-key") && err.contains("expected 64 hex digits"), "{err}");
+    assert!(
+        err.contains("--trusted-key") && err.contains("expected 64 hex digits"),
+        "{err}"
+    );
     let empty = d.join("no-keys");
     std::fs::create_dir_all(&empty).unwrap();
     let (code, _, err) = run(&art, &[empty.display().to_string()]);
@@ -603,14 +1029,28 @@ fn signed_artifacts_run_only_under_their_trusted_keys() {
     // a secret key of the wrong size: package refuses before writing anything
     std::fs::write(d.join("short.key"), "abcd\n").unwrap();
     let out2 = d.join("never");
-    let (code, _, err) = compile_bin(&["package", joint.to_str().unwrap(), "-o", out2.to_str().unwrap(), "--sign", d.join("short.key").to_str().unwrap()]);
+    let (code, _, err) = compile_bin(&[
+        "package",
+        joint.to_str().unwrap(),
+        "-o",
+        out2.to_str().unwrap(),
+        "--sign",
+        d.join("short.key").to_str().unwrap(),
+    ]);
     assert_eq!(code, 2, "{err}");
-    assert!(err.contains("short.key: expected 64 hex digits") && !out2.exists(), "{err}");
+    assert!(
+        err.contains("short.key: expected 64 hex digits") && !out2.exists(),
+        "{err}"
+    );
 }
 
 fn rss_kb(pid: u32) -> u64 {
     let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
-    s.lines().find(|l| l.starts_with("VmRSS:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse().ok()).unwrap_or(0)
+    s.lines()
+        .find(|l| l.starts_with("VmRSS:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0)
 }
 
 /// 100,000 steps of stdin frames through tract: every action finite and within bounds, and
@@ -624,7 +1064,17 @@ fn soak_100k_steps_flat_memory_and_bounded_actions() {
     let (low, high) = (art.manifest.action.low.clone(), art.manifest.action.high.clone());
     let exe = root().join("target/release/monolift-run");
     let mut child = Command::new(&exe)
-        .args(["run", "--artifact", f.artifact.to_str().unwrap(), "--source", "stdin", "--instruction", &f.instruction, "--rate", "0"])
+        .args([
+            "run",
+            "--artifact",
+            f.artifact.to_str().unwrap(),
+            "--source",
+            "stdin",
+            "--instruction",
+            &f.instruction,
+            "--rate",
+            "0",
+        ])
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -655,7 +1105,10 @@ fn soak_100k_steps_flat_memory_and_bounded_actions() {
         assert_eq!(v["safe"], serde_json::Value::Bool(false), "step {n}: {line}");
         for (k, x) in a.iter().enumerate() {
             let x = x.as_f64().unwrap();
-            assert!(x.is_finite() && x >= low[k] as f64 && x <= high[k] as f64, "step {n}: {line}");
+            assert!(
+                x.is_finite() && x >= low[k] as f64 && x <= high[k] as f64,
+                "step {n}: {line}"
+            );
         }
         n += 1;
         if n % 10_000 == 0 {

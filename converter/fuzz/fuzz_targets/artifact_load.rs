@@ -24,7 +24,11 @@ fn segments(mut data: &[u8]) -> Vec<&[u8]> {
 fn dir() -> &'static std::path::Path {
     static D: std::sync::OnceLock<std::path::PathBuf> = std::sync::OnceLock::new();
     D.get_or_init(|| {
-        let base = if std::path::Path::new("/dev/shm").is_dir() { "/dev/shm" } else { "/tmp" };
+        let base = if std::path::Path::new("/dev/shm").is_dir() {
+            "/dev/shm"
+        } else {
+            "/tmp"
+        };
         let d = std::path::PathBuf::from(base).join(format!("monolift-fuzz-artifact-{}", std::process::id()));
         std::fs::create_dir_all(&d).unwrap();
         d
@@ -43,12 +47,19 @@ fuzz_target!(|data: &[u8]| {
             let files: Vec<String> = m.models.all().iter().map(|(_, s)| s.file.clone()).collect();
             for (i, f) in files.iter().enumerate() {
                 // only plain names are written; the loader refuses the others before reading
-                if f.is_empty() || f.contains('/') || f.contains('\\') || f == ".." || f == "." || f == "manifest.json" {
+                if f.is_empty() || f.contains('/') || f.contains('\\') || f == ".." || f == "." || f == "manifest.json"
+                {
                     continue;
                 }
                 let bytes = segs.get(i + 1).copied().unwrap_or(&[]);
                 let _ = std::fs::write(d.join(f), bytes);
-                m.files.insert(f.clone(), FileEntry { sha256: sha256_bytes(bytes), bytes: bytes.len() as u64 });
+                m.files.insert(
+                    f.clone(),
+                    FileEntry {
+                        sha256: sha256_bytes(bytes),
+                        bytes: bytes.len() as u64,
+                    },
+                );
             }
             m.seal();
             serde_json::to_vec(&m).unwrap()

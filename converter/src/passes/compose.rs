@@ -18,67 +18,21 @@
 //! a value_info entry so it can be inspected or stripped to); nodes stay topologically
 //! sorted (glue and estimator first: they read only `rgb` and their own initializers).
 
+use onnx_protobuf::tensor_proto::DataType;
 use onnx_protobuf::{AttributeProto, GraphProto, ModelProto, NodeProto, TensorProto};
 
 use crate::contract as c;
 use crate::error::{Error, Result};
 use crate::inspect::declared;
+use crate::onnx_build::{
+    attr_float, attr_int, attr_ints, attr_str, attr_type, tensor_f32, tensor_f64, tensor_i64, tensor_u8,
+};
 use monolift_runtime::manifest::Dim;
 
 pub const DEPTH_PREFIX: &str = "depth_estimator/";
 const GLUE: &str = "heatmap/";
 const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
-
-fn attr_int(name: &str, v: i64) -> AttributeProto {
-    let mut a = AttributeProto::new();
-    a.name = name.into();
-    a.type_ = protobuf::EnumOrUnknown::from_i32(2);
-    a.i = v;
-    a
-}
-
-fn attr_ints(name: &str, v: &[i64]) -> AttributeProto {
-    let mut a = AttributeProto::new();
-    a.name = name.into();
-    a.type_ = protobuf::EnumOrUnknown::from_i32(7);
-    a.ints = v.to_vec();
-    a
-}
-
-fn attr_str(name: &str, v: &str) -> AttributeProto {
-    let mut a = AttributeProto::new();
-    a.name = name.into();
-    a.type_ = protobuf::EnumOrUnknown::from_i32(3);
-    a.s = v.as_bytes().to_vec();
-    a
-}
-
-fn attr_float(name: &str, v: f32) -> AttributeProto {
-    let mut a = AttributeProto::new();
-    a.name = name.into();
-    a.type_ = protobuf::EnumOrUnknown::from_i32(1);
-    a.f = v;
-    a
-}
-
-fn tensor_f32(name: &str, dims: &[i64], v: &[f32]) -> TensorProto {
-    let mut t = TensorProto::new();
-    t.name = name.into();
-    t.dims = dims.to_vec();
-    t.data_type = 1;
-    t.raw_data = v.iter().flat_map(|x| x.to_le_bytes()).collect();
-    t
-}
-
-fn tensor_i64(name: &str, v: &[i64]) -> TensorProto {
-    let mut t = TensorProto::new();
-    t.name = name.into();
-    t.dims = vec![v.len() as i64];
-    t.data_type = 7;
-    t.raw_data = v.iter().flat_map(|x| x.to_le_bytes()).collect();
-    t
-}
 
 /// Builds the glue nodes; every name gets the `heatmap/` prefix.
 struct Glue {
@@ -105,15 +59,11 @@ impl Glue {
         Self::name(name)
     }
     fn i64(&mut self, name: &str, v: &[i64]) -> String {
-        self.inits.push(tensor_i64(&Self::name(name), v));
+        self.inits.push(tensor_i64(&Self::name(name), &[v.len() as i64], v));
         Self::name(name)
     }
     fn f64(&mut self, name: &str, v: f64) -> String {
-        let mut t = TensorProto::new();
-        t.name = Self::name(name);
-        t.data_type = 11;
-        t.raw_data = v.to_le_bytes().to_vec();
-        self.inits.push(t);
+        self.inits.push(tensor_f64(&Self::name(name), &[], &[v]));
         Self::name(name)
     }
     /// `x` [F, 1, h, w] (inverse depth, f32, or f64 when `double`) -> `colours` [F, h, w, 3]
@@ -126,7 +76,11 @@ impl Glue {
         let lo = self.node("ReduceMin", "lo", &[x], red.clone());
         let hi = self.node("ReduceMax", "hi", &[x], red);
         let span = self.node("Sub", "span", &[&hi, &lo], vec![]);
-        let (nzero, none) = if double { (self.f64("zero64", 0.0), self.f64("one64", 1.0)) } else { (self.f32("zero", &[], &[0.0]), self.f32("one", &[], &[1.0])) };
+        let (nzero, none) = if double {
+            (self.f64("zero64", 0.0), self.f64("one64", 1.0))
+        } else {
+            (self.f32("zero", &[], &[0.0]), self.f32("one", &[], &[1.0]))
+        };
         let varies = self.node("Greater", "varies", &[&span, &nzero], vec![]);
         let safe = self.node("Where", "safe_span", &[&varies, &span, &none], vec![]);
         let shifted = self.node("Sub", "shifted", &[x, &lo], vec![]);
@@ -134,27 +88,31 @@ impl Glue {
         let mut unit01 = self.node("Where", "norm", &[&varies, &scaled, &nzero], vec![]);
         let zero = if double { self.f32("zero", &[], &[0.0]) } else { nzero };
         if double {
-            unit01 = self.node("Cast", "norm32", &[&unit01], vec![attr_int("to", 1)]);
+            unit01 = self.node("Cast", "norm32", &[&unit01], vec![attr_type("to", DataType::FLOAT)]);
         }
         let c255 = self.f32("c255", &[], &[255.0]);
         let x255 = self.node("Mul", "x255", &[&unit01, &c255], vec![]);
         let rounded = self.node("Round", "rounded", &[&x255], vec![]);
         let clipped = self.node("Clip", "clipped", &[&rounded, &zero, &c255], vec![]);
-        let idx = self.node("Cast", "index", &[&clipped], vec![attr_int("to", 7)]);
+        let idx = self.node("Cast", "index", &[&clipped], vec![attr_type("to", DataType::INT64)]);
         let axes1 = self.i64("squeeze_axes", &[1]);
         let idx3 = self.node("Squeeze", "index3", &[&idx, &axes1], vec![]);
-        let mut lut_t = TensorProto::new();
-        lut_t.name = Self::name("colormap");
-        lut_t.dims = vec![256, 3];
-        lut_t.data_type = 2;
-        lut_t.raw_data = lut.iter().flatten().copied().collect();
-        self.inits.push(lut_t);
-        self.node("Gather", "colours", &[&Self::name("colormap"), &idx3], vec![attr_int("axis", 0)])
+        let flat: Vec<u8> = lut.iter().flatten().copied().collect();
+        self.inits.push(tensor_u8(&Self::name("colormap"), &[256, 3], &flat));
+        self.node(
+            "Gather",
+            "colours",
+            &[&Self::name("colormap"), &idx3],
+            vec![attr_int("axis", 0)],
+        )
     }
     /// `sizes` for Resize: [frames of `x`, rest...] (the frame count stays dynamic).
     fn sizes(&mut self, tag: &str, x: &str, rest: &[i64]) -> String {
         let shape = self.node("Shape", &format!("{tag}_shape"), &[x], vec![]);
-        let (s0, s1) = (self.i64(&format!("{tag}_s0"), &[0]), self.i64(&format!("{tag}_s1"), &[1]));
+        let (s0, s1) = (
+            self.i64(&format!("{tag}_s0"), &[0]),
+            self.i64(&format!("{tag}_s1"), &[1]),
+        );
         let n = self.node("Slice", &format!("{tag}_n"), &[&shape, &s0, &s1], vec![]);
         let r = self.i64(&format!("{tag}_rest"), rest);
         self.node("Concat", &format!("{tag}_sizes"), &[&n, &r], vec![attr_int("axis", 0)])
@@ -182,7 +140,12 @@ fn prefix_graph(g: &mut GraphProto) {
     for t in &mut g.initializer {
         rename(&mut t.name);
     }
-    for v in g.input.iter_mut().chain(g.output.iter_mut()).chain(g.value_info.iter_mut()) {
+    for v in g
+        .input
+        .iter_mut()
+        .chain(g.output.iter_mut())
+        .chain(g.value_info.iter_mut())
+    {
         rename(&mut v.name);
     }
 }
@@ -194,7 +157,10 @@ pub fn estimator_side(depth: &ModelProto) -> Result<i64> {
 
 /// The depth estimator's input side S (its input must be [N, 3, S, S] float32).
 fn estimator_io(depth: &ModelProto) -> Result<(String, String, i64)> {
-    let g = depth.graph.as_ref().ok_or_else(|| Error::Invalid("the depth model has no graph".into()))?;
+    let g = depth
+        .graph
+        .as_ref()
+        .ok_or_else(|| Error::Invalid("the depth model has no graph".into()))?;
     let inits: std::collections::HashSet<&str> = g.initializer.iter().map(|t| t.name.as_str()).collect();
     let inputs: Vec<_> = g.input.iter().filter(|i| !inits.contains(i.name.as_str())).collect();
     if inputs.len() != 1 || g.output.len() != 1 {
@@ -204,7 +170,8 @@ fn estimator_io(depth: &ModelProto) -> Result<(String, String, i64)> {
             g.output.len()
         )));
     }
-    let (et, dims) = declared(inputs[0]).ok_or_else(|| Error::Invalid("the depth model's input is not a tensor".into()))?;
+    let (et, dims) =
+        declared(inputs[0]).ok_or_else(|| Error::Invalid("the depth model's input is not a tensor".into()))?;
     let side = match (et, dims.as_slice()) {
         (1, [_, Dim::Fixed(3), Dim::Fixed(h), Dim::Fixed(w)]) if h == w => *h as i64,
         _ => {
@@ -222,10 +189,18 @@ fn estimator_io(depth: &ModelProto) -> Result<(String, String, i64)> {
 /// size.
 pub fn compose_rgbd(teacher: &ModelProto, depth: &ModelProto, lut: &[[u8; 3]], h: i64, w: i64) -> Result<ModelProto> {
     if lut.len() != 256 {
-        return Err(Error::Metadata { key: c::META_HEATMAP_LUT.into(), detail: format!("{} colormap entries, expected 256", lut.len()) });
+        return Err(Error::Metadata {
+            key: c::META_HEATMAP_LUT.into(),
+            detail: format!("{} colormap entries, expected 256", lut.len()),
+        });
     }
     let (d_in, d_out, side) = estimator_io(depth)?;
-    let version = |m: &ModelProto| m.opset_import.iter().find(|o| o.domain.is_empty() || o.domain == "ai.onnx").map(|o| o.version);
+    let version = |m: &ModelProto| {
+        m.opset_import
+            .iter()
+            .find(|o| o.domain.is_empty() || o.domain == "ai.onnx")
+            .map(|o| o.version)
+    };
     if version(teacher) != version(depth) {
         return Err(Error::Invalid(format!(
             "the depth model uses opset {:?}, the teacher {:?}: export the depth model at the teacher's opset",
@@ -237,11 +212,14 @@ pub fn compose_rgbd(teacher: &ModelProto, depth: &ModelProto, lut: &[[u8; 3]], h
     prefix_graph(dm.graph.as_mut().unwrap());
     let (d_in, d_out) = (format!("{DEPTH_PREFIX}{d_in}"), format!("{DEPTH_PREFIX}{d_out}"));
 
-    let mut gl = Glue { nodes: vec![], inits: vec![] };
+    let mut gl = Glue {
+        nodes: vec![],
+        inits: vec![],
+    };
     // rgb -> normalised estimator input
     let frame_shape = gl.i64("frame_shape", &[-1, h, w, 3]);
     let frames = gl.node("Reshape", "frames", &[c::RGB, &frame_shape], vec![]);
-    let f = gl.node("Cast", "float", &[&frames], vec![attr_int("to", 1)]);
+    let f = gl.node("Cast", "float", &[&frames], vec![attr_type("to", DataType::FLOAT)]);
     let nchw = gl.node("Transpose", "nchw", &[&f], vec![attr_ints("perm", &[0, 3, 1, 2])]);
     let inv255 = gl.f32("inv255", &[], &[1.0 / 255.0]);
     let unit = gl.node("Mul", "unit", &[&nchw, &inv255], vec![]);
@@ -250,7 +228,11 @@ pub fn compose_rgbd(teacher: &ModelProto, depth: &ModelProto, lut: &[[u8; 3]], h
         "Resize",
         "up",
         &[&unit, "", "", &up_sizes],
-        vec![attr_str("mode", "cubic"), attr_str("coordinate_transformation_mode", "half_pixel"), attr_float("cubic_coeff_a", -0.75)],
+        vec![
+            attr_str("mode", "cubic"),
+            attr_str("coordinate_transformation_mode", "half_pixel"),
+            attr_float("cubic_coeff_a", -0.75),
+        ],
     );
     let mean = gl.f32("mean", &[1, 3, 1, 1], &IMAGENET_MEAN);
     let std = gl.f32("std", &[1, 3, 1, 1], &IMAGENET_STD);
@@ -269,7 +251,10 @@ pub fn compose_rgbd(teacher: &ModelProto, depth: &ModelProto, lut: &[[u8; 3]], h
         "Resize",
         "down",
         &[&d4, "", "", &down_sizes],
-        vec![attr_str("mode", "linear"), attr_str("coordinate_transformation_mode", "half_pixel")],
+        vec![
+            attr_str("mode", "linear"),
+            attr_str("coordinate_transformation_mode", "half_pixel"),
+        ],
     );
     let colours = gl.heatmap(&down, lut, false);
     // Back to rgb's own shape [B, H', h, w, 3]: the same graph then serves a window (H' = H)
@@ -283,7 +268,12 @@ pub fn compose_rgbd(teacher: &ModelProto, depth: &ModelProto, lut: &[[u8; 3]], h
 
     // Glue up to the estimator's input, the estimator, the rest of the glue, the teacher.
     let dg = dm.graph.take().unwrap();
-    let split = gl.nodes.iter().position(|n| n.output == vec![d_in.clone()]).expect("built above") + 1;
+    let split = gl
+        .nodes
+        .iter()
+        .position(|n| n.output == vec![d_in.clone()])
+        .expect("built above")
+        + 1;
     let post = gl.nodes.split_off(split);
     let nodes: Vec<NodeProto> = gl.nodes.into_iter().chain(dg.node).chain(post).chain([last]).collect();
     let inits: Vec<TensorProto> = gl.inits.into_iter().chain(dg.initializer).collect();
@@ -294,9 +284,17 @@ pub fn compose_rgbd(teacher: &ModelProto, depth: &ModelProto, lut: &[[u8; 3]], h
 /// input `depth_heatmap` goes, `extra_input` (if any) comes, and the heatmap keeps a
 /// value_info entry. Nodes stay topologically sorted: `nodes` read only graph inputs and
 /// their own initializers.
-fn feed_teacher(teacher: &ModelProto, nodes: Vec<NodeProto>, inits: Vec<TensorProto>, extra_input: Option<onnx_protobuf::ValueInfoProto>) -> Result<ModelProto> {
+fn feed_teacher(
+    teacher: &ModelProto,
+    nodes: Vec<NodeProto>,
+    inits: Vec<TensorProto>,
+    extra_input: Option<onnx_protobuf::ValueInfoProto>,
+) -> Result<ModelProto> {
     let mut out = teacher.clone();
-    let tg = out.graph.as_mut().ok_or_else(|| Error::Invalid("the teacher model has no graph".into()))?;
+    let tg = out
+        .graph
+        .as_mut()
+        .ok_or_else(|| Error::Invalid("the teacher model has no graph".into()))?;
     let mut heat_vi = tg
         .input
         .iter()
@@ -308,12 +306,18 @@ fn feed_teacher(teacher: &ModelProto, nodes: Vec<NodeProto>, inits: Vec<TensorPr
     tg.initializer.extend(inits);
     if let Some(vi) = extra_input {
         // Just before the instruction, so the order reads rgb, depth, instruction.
-        let at = tg.input.iter().position(|i| i.name == c::INSTRUCTION).unwrap_or(tg.input.len());
+        let at = tg
+            .input
+            .iter()
+            .position(|i| i.name == c::INSTRUCTION)
+            .unwrap_or(tg.input.len());
         tg.input.insert(at, vi);
     }
     // Keep its type so the heatmap can be inspected or stripped to, but leave the batch axis
     // unnamed: a runtime that fixes the input batch must not meet a second "batch" symbol.
-    if let Some(onnx_protobuf::type_proto::Value::TensorType(tt)) = heat_vi.type_.as_mut().and_then(|t| t.value.as_mut()) {
+    if let Some(onnx_protobuf::type_proto::Value::TensorType(tt)) =
+        heat_vi.type_.as_mut().and_then(|t| t.value.as_mut())
+    {
         if let Some(d0) = tt.shape.as_mut().and_then(|s| s.dim.first_mut()) {
             d0.value = None;
         }
@@ -337,26 +341,49 @@ pub const MIN_DEPTH: f64 = 1e-3;
 /// The normalisation runs in f64 like the Python, so the heatmaps match it exactly.
 pub fn compose_rgbd_sensor(teacher: &ModelProto, lut: &[[u8; 3]], h: i64, w: i64) -> Result<ModelProto> {
     if lut.len() != 256 {
-        return Err(Error::Metadata { key: c::META_HEATMAP_LUT.into(), detail: format!("{} colormap entries, expected 256", lut.len()) });
+        return Err(Error::Metadata {
+            key: c::META_HEATMAP_LUT.into(),
+            detail: format!("{} colormap entries, expected 256", lut.len()),
+        });
     }
-    let tg = teacher.graph.as_ref().ok_or_else(|| Error::Invalid("the teacher model has no graph".into()))?;
-    let rgb_vi = tg.input.iter().find(|i| i.name == c::RGB).ok_or_else(|| Error::Invalid(format!("the teacher graph has no '{}' input", c::RGB)))?;
+    let tg = teacher
+        .graph
+        .as_ref()
+        .ok_or_else(|| Error::Invalid("the teacher model has no graph".into()))?;
+    let rgb_vi = tg
+        .input
+        .iter()
+        .find(|i| i.name == c::RGB)
+        .ok_or_else(|| Error::Invalid(format!("the teacher graph has no '{}' input", c::RGB)))?;
     // depth: rgb's [B, H, h, w] without the channel axis, float32.
     let mut depth_vi = rgb_vi.clone();
     depth_vi.name = c::SENSOR_DEPTH.into();
     match depth_vi.type_.as_mut().and_then(|t| t.value.as_mut()) {
         Some(onnx_protobuf::type_proto::Value::TensorType(tt)) => {
-            tt.elem_type = 1;
+            tt.elem_type = DataType::FLOAT as i32;
             if let Some(shape) = tt.shape.as_mut() {
                 shape.dim.truncate(4);
             }
         }
-        _ => return Err(Error::Invalid(format!("the teacher's '{}' input is not a tensor", c::RGB))),
+        _ => {
+            return Err(Error::Invalid(format!(
+                "the teacher's '{}' input is not a tensor",
+                c::RGB
+            )))
+        }
     }
-    let mut gl = Glue { nodes: vec![], inits: vec![] };
+    let mut gl = Glue {
+        nodes: vec![],
+        inits: vec![],
+    };
     let frame_shape = gl.i64("sensor_frame_shape", &[-1, 1, h, w]);
     let frames = gl.node("Reshape", "sensor_frames", &[c::SENSOR_DEPTH, &frame_shape], vec![]);
-    let d64 = gl.node("Cast", "sensor_f64", &[&frames], vec![attr_int("to", 11)]);
+    let d64 = gl.node(
+        "Cast",
+        "sensor_f64",
+        &[&frames],
+        vec![attr_type("to", DataType::DOUBLE)],
+    );
     let min_depth = gl.f64("min_depth", MIN_DEPTH);
     let clamped = gl.node("Max", "clamped", &[&d64, &min_depth], vec![]);
     let one = gl.f64("numerator", 1.0);
@@ -382,6 +409,12 @@ pub fn lut_from_metadata(m: &ModelProto) -> Result<Vec<[u8; 3]>> {
         .metadata_props
         .iter()
         .find(|p| p.key == c::META_HEATMAP_LUT)
-        .ok_or_else(|| Error::Metadata { key: c::META_HEATMAP_LUT.into(), detail: "missing (re-export with this version of monolift_train)".into() })?;
-    serde_json::from_str(&v.value).map_err(|e| Error::Metadata { key: c::META_HEATMAP_LUT.into(), detail: e.to_string() })
+        .ok_or_else(|| Error::Metadata {
+            key: c::META_HEATMAP_LUT.into(),
+            detail: "missing (re-export with this version of monolift_train)".into(),
+        })?;
+    serde_json::from_str(&v.value).map_err(|e| Error::Metadata {
+        key: c::META_HEATMAP_LUT.into(),
+        detail: e.to_string(),
+    })
 }

@@ -12,7 +12,10 @@ use crate::error::{Error, Result};
 
 /// Set axis `axis` of graph input `name` to the fixed size `size`.
 pub fn fix_input_dim(m: &mut ModelProto, name: &str, axis: usize, size: i64) -> Result<()> {
-    let g = m.graph.as_mut().ok_or_else(|| Error::Invalid("the model has no graph".into()))?;
+    let g = m
+        .graph
+        .as_mut()
+        .ok_or_else(|| Error::Invalid("the model has no graph".into()))?;
     let vi = g
         .input
         .iter_mut()
@@ -41,5 +44,8 @@ pub fn set_dim(vi: &mut ValueInfoProto, axis: usize, v: DimValue) -> Result<()> 
 
 /// Drop every intermediate value_info entry. Returns how many went.
 pub fn drop_value_info(m: &mut ModelProto) -> usize {
-    m.graph.as_mut().map(|g| std::mem::take(&mut g.value_info).len()).unwrap_or(0)
+    m.graph
+        .as_mut()
+        .map(|g| std::mem::take(&mut g.value_info).len())
+        .unwrap_or(0)
 }

@@ -29,9 +29,20 @@ pub struct SplitReport {
 
 /// Split `student` (a model computing `outputs`) at `boundary`. `frame_axis` is the axis
 /// of the encoder inputs that holds frames (1 for [B, H, h, w, 3]); it is fixed to 1.
-pub fn split(student: &ModelProto, boundary: &str, outputs: &[String], frame_axis: usize) -> Result<(ModelProto, ModelProto, SplitReport)> {
-    let err = |detail: String| Error::Split { boundary: boundary.to_string(), detail };
-    let g = student.graph.as_ref().ok_or_else(|| Error::Invalid("the model has no graph".into()))?;
+pub fn split(
+    student: &ModelProto,
+    boundary: &str,
+    outputs: &[String],
+    frame_axis: usize,
+) -> Result<(ModelProto, ModelProto, SplitReport)> {
+    let err = |detail: String| Error::Split {
+        boundary: boundary.to_string(),
+        detail,
+    };
+    let g = student
+        .graph
+        .as_ref()
+        .ok_or_else(|| Error::Invalid("the model has no graph".into()))?;
     let idx = GraphIndex::new(g)?;
     if !idx.producer.contains_key(boundary) {
         return Err(err("no node produces it".into()));
@@ -57,7 +68,11 @@ pub fn split(student: &ModelProto, boundary: &str, outputs: &[String], frame_axi
     let mut temporal = student.clone();
     {
         let tg = temporal.graph.as_mut().expect("has a graph");
-        let producer = tg.node.iter().position(|n| n.output.iter().any(|o| o == boundary)).expect("checked above");
+        let producer = tg
+            .node
+            .iter()
+            .position(|n| n.output.iter().any(|o| o == boundary))
+            .expect("checked above");
         // The producer's output becomes a graph input: detach it from the node (which the
         // strip below then removes as dead, unless something else needs its other outputs).
         for o in tg.node[producer].output.iter_mut() {

@@ -67,7 +67,10 @@ pub fn strip(m: &mut ModelProto, outputs: &[String]) -> Result<StripReport> {
     if outputs.is_empty() {
         return Err(Error::EmptyResult { outputs: vec![] });
     }
-    let g = m.graph.as_ref().ok_or_else(|| Error::Invalid("the model has no graph".into()))?;
+    let g = m
+        .graph
+        .as_ref()
+        .ok_or_else(|| Error::Invalid("the model has no graph".into()))?;
     let idx = GraphIndex::new(g)?;
     let available = || g.output.iter().map(|o| o.name.as_str()).collect::<Vec<_>>().join(", ");
     let mut new_outputs: Vec<ValueInfoProto> = Vec::new();
@@ -75,18 +78,29 @@ pub fn strip(m: &mut ModelProto, outputs: &[String]) -> Result<StripReport> {
         if let Some(o) = g.output.iter().find(|o| &o.name == name) {
             new_outputs.push(o.clone());
         } else if idx.defines(name) {
-            let vi = g.value_info.iter().chain(g.input.iter()).find(|v| &v.name == name).ok_or_else(|| {
-                Error::UnknownOutput { name: format!("{name}' (exists, but has no type in value_info"), available: available() }
-            })?;
+            let vi = g
+                .value_info
+                .iter()
+                .chain(g.input.iter())
+                .find(|v| &v.name == name)
+                .ok_or_else(|| Error::UnknownOutput {
+                    name: format!("{name}' (exists, but has no type in value_info"),
+                    available: available(),
+                })?;
             new_outputs.push(vi.clone());
         } else {
-            return Err(Error::UnknownOutput { name: name.clone(), available: available() });
+            return Err(Error::UnknownOutput {
+                name: name.clone(),
+                available: available(),
+            });
         }
     }
     let targets: Vec<&str> = outputs.iter().map(String::as_str).collect();
     let (keep, sources) = idx.ancestors(&targets);
     if !keep.iter().any(|&k| k) {
-        return Err(Error::EmptyResult { outputs: outputs.to_vec() });
+        return Err(Error::EmptyResult {
+            outputs: outputs.to_vec(),
+        });
     }
 
     let mut rep = StripReport::default();
@@ -100,7 +114,12 @@ pub fn strip(m: &mut ModelProto, outputs: &[String]) -> Result<StripReport> {
             rep.removed_nodes += 1;
             *rep.removed_ops.entry(n.op_type.clone()).or_default() += 1;
             if n.op_type == "Constant" {
-                rep.removed_parameters += n.attribute.iter().filter_map(|a| a.t.as_ref()).map(tensor_elements).sum::<u64>();
+                rep.removed_parameters += n
+                    .attribute
+                    .iter()
+                    .filter_map(|a| a.t.as_ref())
+                    .map(tensor_elements)
+                    .sum::<u64>();
             }
         }
     }
@@ -144,7 +163,8 @@ pub fn strip(m: &mut ModelProto, outputs: &[String]) -> Result<StripReport> {
     // value_info and annotations of dead tensors.
     let before = g.value_info.len();
     let out_names: HashSet<&String> = outputs.iter().collect();
-    g.value_info.retain(|v| live.contains(&v.name) && !out_names.contains(&v.name));
+    g.value_info
+        .retain(|v| live.contains(&v.name) && !out_names.contains(&v.name));
     rep.removed_value_info = before - g.value_info.len();
     g.quantization_annotation.retain(|q| live.contains(&q.tensor_name));
 

@@ -1,51 +1,35 @@
 //! A small builder for test graphs (float32 tensors, a handful of ops), so cases read as
-//! the graph they describe rather than as protobuf literals.
+//! the graph they describe rather than as protobuf literals; its pieces are
+//! `monolift_converter::onnx_build`'s, which the compiler's own glue and the runtime suite
+//! use too.
 
-use onnx_protobuf::tensor_shape_proto::{dimension::Value as D, Dimension};
-use onnx_protobuf::type_proto::{Tensor as TT, Value as TV};
-use onnx_protobuf::{
-    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, StringStringEntryProto, TensorProto,
-    TensorShapeProto, TypeProto, ValueInfoProto,
-};
+use monolift_converter::onnx_build::{self, value_info, Extent};
+pub use onnx_protobuf::tensor_proto::DataType;
+use onnx_protobuf::{GraphProto, ModelProto, NodeProto, OperatorSetIdProto, StringStringEntryProto, ValueInfoProto};
 
 pub struct G {
     pub m: ModelProto,
 }
 
-pub fn vi(name: &str, elem: i32, dims: &[i64]) -> ValueInfoProto {
-    let mut shape = TensorShapeProto::new();
-    for &d in dims {
-        let mut dim = Dimension::new();
-        dim.value = Some(if d < 0 { D::DimParam("batch".into()) } else { D::DimValue(d) });
-        shape.dim.push(dim);
-    }
-    let mut tt = TT::new();
-    tt.elem_type = elem;
-    tt.shape = Some(shape).into();
-    let mut t = TypeProto::new();
-    t.value = Some(TV::TensorType(tt));
-    let mut v = ValueInfoProto::new();
-    v.name = name.into();
-    v.type_ = Some(t).into();
-    v
+/// A value info; a negative size is the symbol `batch`.
+pub fn vi(name: &str, elem: DataType, dims: &[i64]) -> ValueInfoProto {
+    let dims: Vec<Extent> = dims
+        .iter()
+        .map(|&d| {
+            if d < 0 {
+                Extent::Symbol("batch")
+            } else {
+                Extent::Fixed(d)
+            }
+        })
+        .collect();
+    value_info(name, elem, &dims)
 }
 
-pub fn f32_tensor(name: &str, dims: &[i64], data: &[f32]) -> TensorProto {
-    let mut t = TensorProto::new();
-    t.name = name.into();
-    t.dims = dims.to_vec();
-    t.data_type = 1;
-    t.raw_data = data.iter().flat_map(|x| x.to_le_bytes()).collect();
-    t
-}
+pub use monolift_converter::onnx_build::tensor_f32 as f32_tensor;
 
 pub fn node(op: &str, name: &str, inputs: &[&str], outputs: &[&str]) -> NodeProto {
-    let mut n = NodeProto::new();
-    n.op_type = op.into();
-    n.name = name.into();
-    n.input = inputs.iter().map(|s| s.to_string()).collect();
-    n.output = outputs.iter().map(|s| s.to_string()).collect();
-    n
+    onnx_build::node(op, name, inputs, outputs, vec![])
 }
 
 pub fn kv(k: &str, v: &str) -> StringStringEntryProto {
@@ -55,13 +39,7 @@ pub fn kv(k: &str, v: &str) -> StringStringEntryProto {
     e
 }
 
-pub fn graph_attr(name: &str, g: GraphProto) -> AttributeProto {
-    let mut a = AttributeProto::new();
-    a.name = name.into();
-    a.type_ = protobuf::EnumOrUnknown::from_i32(5); // GRAPH
-    a.g = Some(g).into();
-    a
-}
+pub use monolift_converter::onnx_build::attr_graph as graph_attr;
 
 impl G {
     pub fn new() -> G {
@@ -79,11 +57,11 @@ impl G {
         self.m.graph.as_mut().unwrap()
     }
     pub fn input(mut self, name: &str, dims: &[i64]) -> G {
-        self.g().input.push(vi(name, 1, dims));
+        self.g().input.push(vi(name, DataType::FLOAT, dims));
         self
     }
     pub fn output(mut self, name: &str, dims: &[i64]) -> G {
-        self.g().output.push(vi(name, 1, dims));
+        self.g().output.push(vi(name, DataType::FLOAT, dims));
         self
     }
     pub fn init(mut self, name: &str, dims: &[i64], data: &[f32]) -> G {
@@ -99,7 +77,7 @@ impl G {
         self
     }
     pub fn value_info(mut self, name: &str, dims: &[i64]) -> G {
-        self.g().value_info.push(vi(name, 1, dims));
+        self.g().value_info.push(vi(name, DataType::FLOAT, dims));
         self
     }
     pub fn opset(mut self, domain: &str, version: i64) -> G {
@@ -122,10 +100,24 @@ pub fn dump(m: &ModelProto) -> String {
     s += &format!("inputs: {}\n", names(&g.input));
     s += &format!("outputs: {}\n", names(&g.output));
     for n in &g.node {
-        let dom = if n.domain.is_empty() { String::new() } else { format!("{}::", n.domain) };
-        s += &format!("node {} = {dom}{}({}) -> {}", n.name, n.op_type, n.input.join(", "), n.output.join(", "));
+        let dom = if n.domain.is_empty() {
+            String::new()
+        } else {
+            format!("{}::", n.domain)
+        };
+        s += &format!(
+            "node {} = {dom}{}({}) -> {}",
+            n.name,
+            n.op_type,
+            n.input.join(", "),
+            n.output.join(", ")
+        );
         if !n.metadata_props.is_empty() {
-            let md: Vec<String> = n.metadata_props.iter().map(|p| format!("{}={}", p.key, p.value)).collect();
+            let md: Vec<String> = n
+                .metadata_props
+                .iter()
+                .map(|p| format!("{}={}", p.key, p.value))
+                .collect();
             s += &format!(" meta[{}]", md.join(","));
         }
         if !n.overload.is_empty() {
@@ -137,9 +129,23 @@ pub fn dump(m: &ModelProto) -> String {
         s += &format!("initializer {} {:?}\n", t.name, t.dims);
     }
     s += &format!("value_info: {}\n", names(&g.value_info));
-    let ops: Vec<String> = m.opset_import.iter().map(|o| format!("{}:{}", if o.domain.is_empty() { "ai.onnx" } else { &o.domain }, o.version)).collect();
+    let ops: Vec<String> = m
+        .opset_import
+        .iter()
+        .map(|o| {
+            format!(
+                "{}:{}",
+                if o.domain.is_empty() { "ai.onnx" } else { &o.domain },
+                o.version
+            )
+        })
+        .collect();
     s += &format!("opsets: {}\n", ops.join(", "));
-    let fs: Vec<String> = m.functions.iter().map(|f| format!("{}::{}", f.domain, f.name)).collect();
+    let fs: Vec<String> = m
+        .functions
+        .iter()
+        .map(|f| format!("{}::{}", f.domain, f.name))
+        .collect();
     s += &format!("functions: {}\n", fs.join(", "));
     s
 }

@@ -3,12 +3,10 @@
 //! runnable, `samples.json` (inputs and hand-computed outputs). The graph itself is built
 //! below with the builder. `UPDATE_GOLDEN=1 cargo test` rewrites the dumps.
 
-
-
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use crate::builder::{dump, graph_attr, kv, node, vi, G};
+use crate::builder::{dump, graph_attr, kv, node, vi, DataType, G};
 use monolift_converter::passes::strip::{strip, StripReport};
 use monolift_converter::{package, proto, validate};
 use monolift_runtime::backend::{self, BackendKind, BackendOptions};
@@ -36,7 +34,8 @@ fn run_case(name: &str, model: ModelProto, outputs: &[&str]) -> (ModelProto, Str
         std::fs::create_dir_all(&seeds).unwrap();
         std::fs::write(seeds.join(format!("{name}.onnx")), proto::encode(&model).unwrap()).unwrap();
     }
-    let want = std::fs::read_to_string(&exp_path).unwrap_or_else(|_| panic!("{} missing (UPDATE_GOLDEN=1)", exp_path.display()));
+    let want = std::fs::read_to_string(&exp_path)
+        .unwrap_or_else(|_| panic!("{} missing (UPDATE_GOLDEN=1)", exp_path.display()));
     assert_eq!(got, want, "dump of case {name} differs from {}", exp_path.display());
     let samples = dir.join("samples.json");
     if samples.exists() {
@@ -52,7 +51,14 @@ fn check_samples(m: &ModelProto, samples: &Path) {
     let path = tmp.path().join("m.onnx");
     proto::write_model(m, &path, None).unwrap();
     let spec = package::model_spec(m, "m.onnx").unwrap();
-    let mut be = backend::load(BackendKind::Tract, &path, &spec, &HashMap::new(), &BackendOptions::default()).unwrap();
+    let mut be = backend::load(
+        BackendKind::Tract,
+        &path,
+        &spec,
+        &HashMap::new(),
+        &BackendOptions::default(),
+    )
+    .unwrap();
     let inputs: Vec<Tensor> = spec
         .inputs
         .iter()
@@ -171,16 +177,23 @@ fn subgraph_captures_keep_their_producers() {
     let mut then_g = GraphProto::new();
     then_g.name = "then".into();
     then_g.node.push(node("Identity", "t", &["c"], &["t_out"]));
-    then_g.output.push(vi("t_out", 1, &[3]));
+    then_g.output.push(vi("t_out", DataType::FLOAT, &[3]));
     let mut else_g = GraphProto::new();
     else_g.name = "else".into();
     else_g.node.push(node("Identity", "e", &["x"], &["e_out"]));
-    else_g.output.push(vi("e_out", 1, &[3]));
+    else_g.output.push(vi("e_out", DataType::FLOAT, &[3]));
     let mut iff = node("If", "if", &["cond"], &["o"]);
     iff.attribute.push(graph_attr("then_branch", then_g));
     iff.attribute.push(graph_attr("else_branch", else_g));
-    let mut g = G::new().input("x", &[3]).node("Relu", "captured", &["x"], &["c"]).node("Neg", "dead", &["x"], &["d"]).push_node(iff).output("o", &[3]).output("d", &[3]).build();
-    g.graph.as_mut().unwrap().input.push(vi("cond", 9, &[]));
+    let mut g = G::new()
+        .input("x", &[3])
+        .node("Relu", "captured", &["x"], &["c"])
+        .node("Neg", "dead", &["x"], &["d"])
+        .push_node(iff)
+        .output("o", &[3])
+        .output("d", &[3])
+        .build();
+    g.graph.as_mut().unwrap().input.push(vi("cond", DataType::BOOL, &[]));
     let (s, _) = run_case("subgraph_capture", g, &["o"]);
     assert!(s.graph.node.iter().any(|n| n.name == "captured"));
 }

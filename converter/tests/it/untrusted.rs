@@ -1,8 +1,6 @@
 //! An ONNX file is attacker-controlled data: each malformed input gives an error naming
 //! the problem and exit code 2 (bad input), never a panic, and nothing is written.
 
-
-
 use std::path::Path;
 use std::process::Command;
 
@@ -11,7 +9,10 @@ use monolift_converter::proto;
 use onnx_protobuf::ModelProto;
 
 fn compile(args: &[&str]) -> (i32, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_monolift-compile")).args(args).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_monolift-compile"))
+        .args(args)
+        .output()
+        .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
     assert!(!stderr.contains("panicked"), "panic: {stderr}");
     (out.status.code().unwrap_or(-1), stderr)
@@ -22,7 +23,14 @@ fn expect_bad(dir: &Path, bytes: &[u8], needle: &str) {
     let p = dir.join("in.onnx");
     std::fs::write(&p, bytes).unwrap();
     let out = dir.join("out.onnx");
-    let (code, err) = compile(&["strip", p.to_str().unwrap(), "--outputs", "y", "-o", out.to_str().unwrap()]);
+    let (code, err) = compile(&[
+        "strip",
+        p.to_str().unwrap(),
+        "--outputs",
+        "y",
+        "-o",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(code, 2, "exit code for {needle:?}: {err}");
     assert!(err.contains(needle), "expected {needle:?} in: {err}");
     assert!(!out.exists(), "nothing may be written on bad input");
@@ -31,7 +39,12 @@ fn expect_bad(dir: &Path, bytes: &[u8], needle: &str) {
 }
 
 fn ok_model() -> ModelProto {
-    G::new().input("x", &[2]).init("w", &[2], &[1.0, 2.0]).node("Mul", "m", &["x", "w"], &["y"]).output("y", &[2]).build()
+    G::new()
+        .input("x", &[2])
+        .init("w", &[2], &[1.0, 2.0])
+        .node("Mul", "m", &["x", "w"], &["y"])
+        .output("y", &[2])
+        .build()
 }
 
 fn enc(m: &ModelProto) -> Vec<u8> {
@@ -41,7 +54,11 @@ fn enc(m: &ModelProto) -> Vec<u8> {
 #[test]
 fn garbage_and_truncated_bytes() {
     let d = tempfile::tempdir().unwrap();
-    expect_bad(d.path(), b"\xff\xff\xff\xff garbage \x00\x01", "not a valid ONNX protobuf");
+    expect_bad(
+        d.path(),
+        b"\xff\xff\xff\xff garbage \x00\x01",
+        "not a valid ONNX protobuf",
+    );
     let good = enc(&ok_model());
     expect_bad(d.path(), &good[..good.len() - 7], "not a valid ONNX protobuf");
     expect_bad(d.path(), b"", "the model has no graph");
@@ -49,14 +66,27 @@ fn garbage_and_truncated_bytes() {
 
 #[test]
 fn cycle() {
-    let m = G::new().input("x", &[2]).node("Add", "a", &["x", "z"], &["y"]).node("Relu", "b", &["y"], &["z"]).output("y", &[2]).build();
+    let m = G::new()
+        .input("x", &[2])
+        .node("Add", "a", &["x", "z"], &["y"])
+        .node("Relu", "b", &["y"], &["z"])
+        .output("y", &[2])
+        .build();
     expect_bad(tempfile::tempdir().unwrap().path(), &enc(&m), "cycle through node");
 }
 
 #[test]
 fn dangling_read() {
-    let m = G::new().input("x", &[2]).node("Add", "a", &["x", "ghost"], &["y"]).output("y", &[2]).build();
-    expect_bad(tempfile::tempdir().unwrap().path(), &enc(&m), "reads 'ghost', which nothing produces");
+    let m = G::new()
+        .input("x", &[2])
+        .node("Add", "a", &["x", "ghost"], &["y"])
+        .output("y", &[2])
+        .build();
+    expect_bad(
+        tempfile::tempdir().unwrap().path(),
+        &enc(&m),
+        "reads 'ghost', which nothing produces",
+    );
 }
 
 #[test]
@@ -64,7 +94,11 @@ fn raw_data_size_mismatch_and_overflowing_dims() {
     let d = tempfile::tempdir().unwrap();
     let mut m = ok_model();
     m.graph.as_mut().unwrap().initializer[0] = f32_tensor("w", &[3], &[1.0, 2.0]);
-    expect_bad(d.path(), &enc(&m), "raw_data has 8 bytes but dims [3] of float32 need 12");
+    expect_bad(
+        d.path(),
+        &enc(&m),
+        "raw_data has 8 bytes but dims [3] of float32 need 12",
+    );
     let mut m = ok_model();
     m.graph.as_mut().unwrap().initializer[0].dims = vec![i64::MAX, i64::MAX];
     expect_bad(d.path(), &enc(&m), "hold more than");
@@ -77,7 +111,7 @@ fn external(location: &str, offset: &str, length: &str) -> ModelProto {
     let mut m = ok_model();
     let t = &mut m.graph.as_mut().unwrap().initializer[0];
     t.raw_data.clear();
-    t.data_location = protobuf::EnumOrUnknown::from_i32(1);
+    t.data_location = onnx_protobuf::tensor_proto::DataLocation::EXTERNAL.into();
     t.external_data = vec![kv("location", location), kv("offset", offset), kv("length", length)];
     m
 }
@@ -88,7 +122,11 @@ fn external_data_locations() {
     expect_bad(d.path(), &enc(&external("/etc/passwd", "0", "8")), "is absolute");
     expect_bad(d.path(), &enc(&external("../secret.bin", "0", "8")), "contains '..'");
     std::fs::write(d.path().join("weights.bin"), [0u8; 8]).unwrap();
-    expect_bad(d.path(), &enc(&external("weights.bin", "4", "8")), "points past the end");
+    expect_bad(
+        d.path(),
+        &enc(&external("weights.bin", "4", "8")),
+        "points past the end",
+    );
     std::os::unix::fs::symlink(d.path().join("weights.bin"), d.path().join("link.bin")).unwrap();
     expect_bad(d.path(), &enc(&external("link.bin", "0", "8")), "is a symlink");
     // In range, a regular file: accepted.
@@ -113,10 +151,24 @@ fn unknown_output_and_no_overwrite() {
     let d = tempfile::tempdir().unwrap();
     let p = d.path().join("in.onnx");
     std::fs::write(&p, enc(&ok_model())).unwrap();
-    let (code, err) = compile(&["strip", p.to_str().unwrap(), "--outputs", "nope", "-o", d.path().join("o.onnx").to_str().unwrap()]);
+    let (code, err) = compile(&[
+        "strip",
+        p.to_str().unwrap(),
+        "--outputs",
+        "nope",
+        "-o",
+        d.path().join("o.onnx").to_str().unwrap(),
+    ]);
     assert_eq!(code, 2);
     assert!(err.contains("'nope' does not exist"), "{err}");
-    let (code, err) = compile(&["strip", p.to_str().unwrap(), "--outputs", "y", "-o", p.to_str().unwrap()]);
+    let (code, err) = compile(&[
+        "strip",
+        p.to_str().unwrap(),
+        "--outputs",
+        "y",
+        "-o",
+        p.to_str().unwrap(),
+    ]);
     assert_eq!(code, 4, "{err}");
     assert!(err.contains("refusing to overwrite the input"), "{err}");
 }
@@ -130,10 +182,15 @@ fn round_trip_keeps_node_metadata_overload_and_unknown_fields() {
     // A field number no onnx.proto defines (yet): kept as an unknown field.
     n.special_fields.mut_unknown_fields().add_varint(9999, 42);
     m.graph.as_mut().unwrap().metadata_props.push(kv("graph", "meta"));
-    m.graph.as_mut().unwrap().initializer[0].metadata_props.push(kv("tensor", "meta"));
+    m.graph.as_mut().unwrap().initializer[0]
+        .metadata_props
+        .push(kv("tensor", "meta"));
     let bytes = enc(&m);
     let back = proto::decode(&bytes, Path::new("mem")).unwrap();
     assert_eq!(back, m);
     assert_eq!(enc(&back), bytes, "byte-identical re-encode");
-    assert_eq!(back.graph.node[0].special_fields.unknown_fields().get(9999).is_some(), true);
+    assert_eq!(
+        back.graph.node[0].special_fields.unknown_fields().get(9999).is_some(),
+        true
+    );
 }

@@ -8,21 +8,19 @@ use std::path::Path;
 use crate::manifest::{Dim, ModelSpec};
 use crate::tensor::Tensor;
 
-#[cfg(feature = "tract")]
-pub mod conv;
-#[cfg(feature = "tract")]
-pub mod pool;
-#[cfg(feature = "tract")]
-pub mod tract;
-#[cfg(feature = "tract")]
-pub mod tract_packed;
 #[cfg(feature = "ort")]
 pub mod ort;
+#[cfg(feature = "tract")]
+pub mod tract;
 
 #[derive(Debug, thiserror::Error)]
 pub enum BackendError {
     #[error("{path}: {backend} could not load the model: {detail}")]
-    Load { backend: &'static str, path: String, detail: String },
+    Load {
+        backend: &'static str,
+        path: String,
+        detail: String,
+    },
     #[error("{backend}: inference failed: {detail}")]
     Run { backend: &'static str, detail: String },
     #[error("backend '{0}' is not in this build (rebuild monolift-runtime with `--features {0}`)")]
@@ -75,13 +73,35 @@ pub fn concrete_shape(dims: &[Dim], symbols: &HashMap<String, usize>) -> Result<
 /// the rgbd teacher's rgb, depth_heatmap, instruction); every input must be named once.
 pub fn input_slots(spec: &ModelSpec, names: &[&str]) -> Result<Vec<usize>, BackendError> {
     if names.len() != spec.inputs.len() {
-        return Err(BackendError::Shape(format!("{}: {} tensors named, the model takes {}", spec.file, names.len(), spec.inputs.len())));
+        return Err(BackendError::Shape(format!(
+            "{}: {} tensors named, the model takes {}",
+            spec.file,
+            names.len(),
+            spec.inputs.len()
+        )));
     }
     names
         .iter()
         .map(|n| {
-            spec.inputs.iter().position(|i| i.name == *n).ok_or_else(|| {
-                BackendError::Shape(format!("{}: the model has no input '{n}'", spec.file))
+            spec.inputs
+                .iter()
+                .position(|i| i.name == *n)
+                .ok_or_else(|| BackendError::Shape(format!("{}: the model has no input '{n}'", spec.file)))
+        })
+        .collect()
+}
+
+/// Where each of `names` sits among `spec`'s outputs (a backend returns them in that order).
+pub fn output_slots(spec: &ModelSpec, names: &[&str]) -> Result<Vec<usize>, BackendError> {
+    names
+        .iter()
+        .map(|n| {
+            spec.outputs.iter().position(|o| o.name == *n).ok_or_else(|| {
+                let have: Vec<&str> = spec.outputs.iter().map(|o| o.name.as_str()).collect();
+                BackendError::Shape(format!(
+                    "{}: the model has no output '{n}' (outputs: {have:?})",
+                    spec.file
+                ))
             })
         })
         .collect()
@@ -93,7 +113,9 @@ pub fn in_slots(slots: &[usize], tensors: Vec<Tensor>) -> Vec<Tensor> {
     for (&at, t) in slots.iter().zip(tensors) {
         out[at] = Some(t);
     }
-    out.into_iter().map(|t| t.expect("input_slots names every input once")).collect()
+    out.into_iter()
+        .map(|t| t.expect("input_slots names every input once"))
+        .collect()
 }
 
 /// Order named tensors as `spec`'s inputs.

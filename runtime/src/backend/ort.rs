@@ -41,17 +41,34 @@ fn env(threads: usize) -> Result<&'static (Environment, usize), BackendError> {
             .with_intra_threads(threads)
             .and_then(|p| p.with_inter_threads(1))
             .map_err(|e| e.to_string())?;
-        let env = ort::init_from(&path).map_err(|e| e.to_string())?.with_global_thread_pool(pool).build().map_err(|e| e.to_string())?;
+        let env = ort::init_from(&path)
+            .map_err(|e| e.to_string())?
+            .with_global_thread_pool(pool)
+            .build()
+            .map_err(|e| e.to_string())?;
         Ok((env, threads))
     });
-    made.as_ref().map_err(|detail| BackendError::Load { backend: "ort", path: Path::new(&path).display().to_string(), detail: detail.clone() })
+    made.as_ref().map_err(|detail| BackendError::Load {
+        backend: "ort",
+        path: Path::new(&path).display().to_string(),
+        detail: detail.clone(),
+    })
 }
 
 impl OrtBackend {
-    pub fn load(path: &Path, spec: &ModelSpec, symbols: &HashMap<String, usize>, opts: &BackendOptions) -> Result<OrtBackend, BackendError> {
+    pub fn load(
+        path: &Path,
+        spec: &ModelSpec,
+        symbols: &HashMap<String, usize>,
+        opts: &BackendOptions,
+    ) -> Result<OrtBackend, BackendError> {
         let threads = opts.threads.max(1);
         let (env, pool_threads) = env(threads)?;
-        let err = |e: ort::Error| BackendError::Load { backend: "ort", path: path.display().to_string(), detail: e.to_string() };
+        let err = |e: ort::Error| BackendError::Load {
+            backend: "ort",
+            path: path.display().to_string(),
+            detail: e.to_string(),
+        };
         let mut builder = Session::builder(env).map_err(err)?;
         if threads != *pool_threads {
             // Another thread count than the process's shared pool: a pool of its own, which
@@ -64,9 +81,17 @@ impl OrtBackend {
                 .map_err(|e| err(e.into()))?;
         }
         let session = builder.commit_from_file(path).map_err(err)?;
-        let shapes = spec.inputs.iter().map(|i| concrete_shape(&i.shape, symbols)).collect::<Result<_, _>>()?;
+        let shapes = spec
+            .inputs
+            .iter()
+            .map(|i| concrete_shape(&i.shape, symbols))
+            .collect::<Result<_, _>>()?;
         let input_names = spec.inputs.iter().map(|i| i.name.clone()).collect();
-        Ok(OrtBackend { session, shapes, input_names })
+        Ok(OrtBackend {
+            session,
+            shapes,
+            input_names,
+        })
     }
 }
 
@@ -87,11 +112,18 @@ impl Backend for OrtBackend {
     fn run(&mut self, inputs: Vec<Tensor>) -> Result<Vec<Tensor>, BackendError> {
         let run = |detail: String| BackendError::Run { backend: "ort", detail };
         if inputs.len() != self.shapes.len() {
-            return Err(BackendError::Shape(format!("{} inputs given, the model takes {}", inputs.len(), self.shapes.len())));
+            return Err(BackendError::Shape(format!(
+                "{} inputs given, the model takes {}",
+                inputs.len(),
+                self.shapes.len()
+            )));
         }
         for (i, (t, want)) in inputs.iter().zip(&self.shapes).enumerate() {
             if &t.shape != want {
-                return Err(BackendError::Shape(format!("input {i}: shape {:?}, expected {want:?}", t.shape)));
+                return Err(BackendError::Shape(format!(
+                    "input {i}: shape {:?}, expected {want:?}",
+                    t.shape
+                )));
             }
         }
         let mut feeds = Vec::with_capacity(inputs.len());
@@ -103,6 +135,10 @@ impl Backend for OrtBackend {
         for (_, v) in outputs.iter() {
             if let Ok((shape, data)) = v.try_extract_tensor::<u8>() {
                 out.push(Tensor::u8(shape.iter().map(|&d| d as usize).collect(), data.to_vec()));
+                continue;
+            }
+            if let Ok((shape, data)) = v.try_extract_tensor::<i64>() {
+                out.push(Tensor::i64(shape.iter().map(|&d| d as usize).collect(), data.to_vec()));
                 continue;
             }
             let (shape, data) = v.try_extract_tensor::<f32>().map_err(|e| run(e.to_string()))?;

@@ -1,6 +1,6 @@
 //! tract-onnx backend. The model is optimised once for the concrete input shapes; one
 //! `SimpleState` is kept and reused across steps. On a CPU with AVX-512F the convolutions
-//! and the large constant-weight products run on our packed kernels (`tract_packed`),
+//! and the large constant-weight products run on our packed kernels (`crate::ops`),
 //! split over a spinning pool of `threads` that every model of the process with that
 //! thread count shares, and tract's own ops run on the calling thread. Elsewhere (or with
 //! `MONOLIFT_TRACT_KERNELS=tract`) tract lowers everything itself and, with `threads > 1`,
@@ -58,14 +58,10 @@ impl TractBackend {
         // Our packed kernels take the convolutions and the large products and run them on
         // a spinning pool; tract's own ops then stay on the calling thread (its rayon pool
         // sleeps between ops and its wake-ups cost more than the second core gave).
-        let cpu = super::tract_packed::enabled();
+        let cpu = crate::ops::enabled();
         let packed = cpu.is_some();
         if let Some(cpu) = cpu {
-            super::tract_packed::replace_convolutions(&mut typed, opts.threads, cpu).map_err(err)?;
-            super::tract_packed::replace_linears(&mut typed, opts.threads, cpu).map_err(err)?;
-            super::tract_packed::replace_mean_var(&mut typed, opts.threads, cpu).map_err(err)?;
-            super::tract_packed::replace_max_pools(&mut typed, opts.threads, cpu).map_err(err)?;
-            super::tract_packed::replace_softmaxes(&mut typed, opts.threads, cpu).map_err(err)?;
+            crate::ops::replace_all(&mut typed, opts.threads, cpu).map_err(err)?;
         }
         typed.optimize().map_err(err)?;
         let mut run_opts = RunOptions::default();
@@ -84,8 +80,14 @@ impl TractBackend {
 fn shared_executor(threads: usize) -> tract_linalg::multithread::Executor {
     use std::sync::{Mutex, OnceLock};
     static POOLS: OnceLock<Mutex<HashMap<usize, tract_linalg::multithread::Executor>>> = OnceLock::new();
-    let mut pools = POOLS.get_or_init(Default::default).lock().unwrap_or_else(|p| p.into_inner());
-    pools.entry(threads).or_insert_with(|| tract_linalg::multithread::Executor::multithread(threads)).clone()
+    let mut pools = POOLS
+        .get_or_init(Default::default)
+        .lock()
+        .unwrap_or_else(|p| p.into_inner());
+    pools
+        .entry(threads)
+        .or_insert_with(|| tract_linalg::multithread::Executor::multithread(threads))
+        .clone()
 }
 
 fn to_tract(t: Tensor) -> Result<TValue, BackendError> {
@@ -102,12 +104,27 @@ fn from_tract(v: TValue) -> Result<Tensor, BackendError> {
     let t = v.into_tensor();
     let shape = t.shape().to_vec();
     if t.datum_type() == u8::datum_type() {
-        let view = t.to_plain_array_view::<u8>().map_err(|e| BackendError::Run { backend: "tract", detail: format!("{e}") })?;
+        let view = t.to_plain_array_view::<u8>().map_err(|e| BackendError::Run {
+            backend: "tract",
+            detail: format!("{e}"),
+        })?;
         return Ok(Tensor::u8(shape, view.iter().copied().collect()));
     }
-    let view = t
-        .to_plain_array_view::<f32>()
-        .map_err(|e| BackendError::Run { backend: "tract", detail: format!("non-f32 output: {e}") })?;
+    // An int64 output may come back as tract's symbolic dimension type (a Cast to int64
+    // is lowered to TDim); either reads out as i64.
+    if t.datum_type() == i64::datum_type() || t.datum_type() == tp::TDim::datum_type() {
+        let bad = |e: tp::TractError| BackendError::Run {
+            backend: "tract",
+            detail: format!("{e}"),
+        };
+        let t = t.cast_to::<i64>().map_err(bad)?;
+        let view = t.to_plain_array_view::<i64>().map_err(bad)?;
+        return Ok(Tensor::i64(shape, view.iter().copied().collect()));
+    }
+    let view = t.to_plain_array_view::<f32>().map_err(|e| BackendError::Run {
+        backend: "tract",
+        detail: format!("non-f32 output: {e}"),
+    })?;
     Ok(Tensor::f32(shape, view.iter().copied().collect()))
 }
 
@@ -128,7 +145,10 @@ impl TractBackend {
     /// the optimised plan: where tract's time goes, for `examples/tract_profile.rs`.
     pub fn profile(&mut self, inputs: Vec<Tensor>, runs: usize) -> Result<Vec<NodeTime>, BackendError> {
         let tv: TVec<TValue> = inputs.into_iter().map(to_tract).collect::<Result<_, _>>()?;
-        let run_err = |e: tp::TractError| BackendError::Run { backend: "tract", detail: format!("{e:#}") };
+        let run_err = |e: tp::TractError| BackendError::Run {
+            backend: "tract",
+            detail: format!("{e:#}"),
+        };
         self.state.run(tv.clone()).map_err(run_err)?;
         let n = self.state.plan().model().nodes().len();
         let mut nanos = vec![0u128; n];
@@ -164,18 +184,25 @@ impl Backend for TractBackend {
 
     fn run(&mut self, inputs: Vec<Tensor>) -> Result<Vec<Tensor>, BackendError> {
         if inputs.len() != self.shapes.len() {
-            return Err(BackendError::Shape(format!("{} inputs given, the model takes {}", inputs.len(), self.shapes.len())));
+            return Err(BackendError::Shape(format!(
+                "{} inputs given, the model takes {}",
+                inputs.len(),
+                self.shapes.len()
+            )));
         }
         for (i, (t, want)) in inputs.iter().zip(&self.shapes).enumerate() {
             if &t.shape != want {
-                return Err(BackendError::Shape(format!("input {i}: shape {:?}, the model was planned for {want:?}", t.shape)));
+                return Err(BackendError::Shape(format!(
+                    "input {i}: shape {:?}, the model was planned for {want:?}",
+                    t.shape
+                )));
             }
         }
         let tv: TVec<TValue> = inputs.into_iter().map(to_tract).collect::<Result<_, _>>()?;
-        let out = self
-            .state
-            .run(tv)
-            .map_err(|e| BackendError::Run { backend: "tract", detail: format!("{e:#}") })?;
+        let out = self.state.run(tv).map_err(|e| BackendError::Run {
+            backend: "tract",
+            detail: format!("{e:#}"),
+        })?;
         out.into_iter().map(from_tract).collect()
     }
 }
@@ -190,7 +217,11 @@ mod tests {
             Executor::MultiThread(p) => p,
             other => panic!("not a private pool: {other:?}"),
         };
-        let (a, b, c) = (pool(super::shared_executor(2)), pool(super::shared_executor(2)), pool(super::shared_executor(3)));
+        let (a, b, c) = (
+            pool(super::shared_executor(2)),
+            pool(super::shared_executor(2)),
+            pool(super::shared_executor(3)),
+        );
         assert!(std::sync::Arc::ptr_eq(&a, &b));
         assert!(!std::sync::Arc::ptr_eq(&a, &c));
         assert_eq!((a.current_num_threads(), c.current_num_threads()), (2, 3));

@@ -1,5 +1,5 @@
 //! A small fork-join pool whose workers spin briefly between jobs, for the convolutions and
-//! matrix products the runtime runs itself (`conv.rs`, `tract_packed.rs`).
+//! matrix products the runtime runs itself (the ops of [`super`]).
 //!
 //! A policy step is a few dozen parallel operations separated by short serial ones
 //! (normalisations, reshapes). A pool whose workers go to sleep after each job pays a
@@ -97,8 +97,7 @@ impl SpinPool {
         // SAFETY: workers read `job` only after the bump below and are done with it before
         // this function returns (the wait on `done`), so the erased lifetime never shows.
         unsafe {
-            let erased: Job =
-                std::mem::transmute::<&(dyn Fn(usize) + Sync), &'static (dyn Fn(usize) + Sync)>(f);
+            let erased: Job = std::mem::transmute::<&(dyn Fn(usize) + Sync), &'static (dyn Fn(usize) + Sync)>(f);
             *s.job.get() = Some(erased);
         }
         s.done.store(0, Ordering::Relaxed);

@@ -1,5 +1,5 @@
 //! A direct f32 NCHW convolution and a constant-weight product on one AVX-512
-//! register-blocked kernel, for the tract backend (`tract_packed.rs` swaps them in for
+//! register-blocked kernel, for the tract backend (the ops in [`super`] swap them in for
 //! tract's own lowering).
 //!
 //! Why it exists: tract 0.23 lowers these convolutions to a lazy im2col feeding its matrix
@@ -19,6 +19,9 @@
 //! Several threads split the output positions between them, each with its own column
 //! scratch. The arithmetic order per output (sum over `k` in order, then `+ bias`) does
 //! not depend on the thread count, so 1 and 2 threads give identical bits.
+//!
+//! One file of ~700 lines because the packing, the column gather and the kernels share one
+//! layout (`a[panel][k][MR]`, `b[k][NR]`): a change to one is a change to all of them.
 
 /// Output channels per kernel tile.
 pub const MR: usize = 8;
@@ -47,14 +50,7 @@ pub struct ConvGeometry {
 impl ConvGeometry {
     /// A square `k × k` convolution of a square `hw × hw` input, the same stride and zero
     /// padding on both axes, no dilation.
-    pub fn square(
-        c_in: usize,
-        hw: usize,
-        c_out: usize,
-        k: usize,
-        stride: usize,
-        pad: usize,
-    ) -> ConvGeometry {
+    pub fn square(c_in: usize, hw: usize, c_out: usize, k: usize, stride: usize, pad: usize) -> ConvGeometry {
         let out = (hw + 2 * pad - k) / stride + 1;
         ConvGeometry {
             c_in,
@@ -116,7 +112,7 @@ pub struct PackedConv {
 }
 
 /// Proof that this CPU has AVX-512F: [`Avx512::detect`] is the only way to make one, and
-/// the passes that put our packed ops into a graph (`tract_packed::replace_*`) each take
+/// the passes that put our packed ops into a graph (`ops::*::replace_*`) each take
 /// one, so no op with AVX-512 kernels can be built into a model on a CPU without them.
 #[derive(Clone, Copy, Debug)]
 pub struct Avx512 {
@@ -183,9 +179,7 @@ impl PackedConv {
         for ci in 0..geo.c_in {
             for ky in 0..geo.kh {
                 for kx in 0..geo.kw {
-                    deltas.push(
-                        (ci * hp * wp + ky * geo.dilation.0 * wp + kx * geo.dilation.1) as u32,
-                    );
+                    deltas.push((ci * hp * wp + ky * geo.dilation.0 * wp + kx * geo.dilation.1) as u32);
                 }
             }
         }
@@ -328,11 +322,7 @@ impl PackedLinear {
     /// `w` row-major `k × n`.
     pub fn new(m: usize, k: usize, n: usize, w: &[f32]) -> Result<PackedLinear, String> {
         if w.len() != k * n {
-            return Err(format!(
-                "weights have {} values, {k}×{n} needs {}",
-                w.len(),
-                k * n
-            ));
+            return Err(format!("weights have {} values, {k}×{n} needs {}", w.len(), k * n));
         }
         if m == 0 || k == 0 || n == 0 {
             return Err("empty product".into());
@@ -357,11 +347,7 @@ impl PackedLinear {
     /// Adds `bias[j]` to every row's column `j` (`bias.len() == n`).
     pub fn with_bias(mut self, bias: &[f32]) -> Result<PackedLinear, String> {
         if bias.len() != self.n {
-            return Err(format!(
-                "bias has {} values for {} columns",
-                bias.len(),
-                self.n
-            ));
+            return Err(format!("bias has {} values for {} columns", bias.len(), self.n));
         }
         let mut b = vec![0u32; self.n_panels() * NR];
         for (d, v) in b.iter_mut().zip(bias) {
@@ -434,13 +420,7 @@ impl PackedLinear {
 /// guarantees both for inputs of the shape it was built for.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn pack_panel(
-    deltas: &[u32],
-    segs: &[Segment],
-    sw: usize,
-    padded: &[f32],
-    scratch: &mut [f32],
-) {
+unsafe fn pack_panel(deltas: &[u32], segs: &[Segment], sw: usize, padded: &[f32], scratch: &mut [f32]) {
     use std::arch::x86_64::*;
     let mask = |n: usize| -> __mmask16 {
         if n >= 16 {
@@ -592,7 +572,7 @@ unsafe fn kernel<const R: usize>(
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::backend::pool::share;
+    use crate::ops::pool::share;
 
     fn reference(g: &ConvGeometry, x: &[f32], w: &[f32], bias: &[f32]) -> Vec<f32> {
         let mut out = vec![0f64; g.c_out * g.n()];
@@ -603,10 +583,8 @@ pub(crate) mod tests {
                     for ci in 0..g.c_in {
                         for ky in 0..g.kh {
                             for kx in 0..g.kw {
-                                let iy = (oy * g.stride.0 + ky * g.dilation.0) as isize
-                                    - g.pad_before.0 as isize;
-                                let ix = (ox * g.stride.1 + kx * g.dilation.1) as isize
-                                    - g.pad_before.1 as isize;
+                                let iy = (oy * g.stride.0 + ky * g.dilation.0) as isize - g.pad_before.0 as isize;
+                                let ix = (ox * g.stride.1 + kx * g.dilation.1) as isize - g.pad_before.1 as isize;
                                 if iy < 0 || ix < 0 || iy >= g.h as isize || ix >= g.w as isize {
                                     continue;
                                 }
@@ -622,7 +600,7 @@ pub(crate) mod tests {
         out.into_iter().map(|v| v as f32).collect()
     }
 
-    /// Seeded values in [-1, 1) (xorshift), shared with `tract_packed`'s tests.
+    /// Seeded values in [-1, 1) (xorshift), shared with the ops' tests.
     pub(crate) fn values(n: usize, seed: u64) -> Vec<f32> {
         let mut s = seed.wrapping_mul(0x9e3779b97f4a7c15) | 1;
         (0..n)
@@ -643,11 +621,7 @@ pub(crate) mod tests {
         let conv = PackedConv::new(g.clone(), &w, &bias).unwrap();
         let mut got = vec![f32::NAN; want.len()];
         conv.run(&x, &mut got, &mut Vec::new(), &mut Vec::new());
-        let worst = want
-            .iter()
-            .zip(&got)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0f32, f32::max);
+        let worst = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
         let tol = 1e-5 * (g.k() as f32).sqrt();
         assert!(worst <= tol, "{g:?}: max |diff| {worst} > {tol}");
     }
@@ -681,10 +655,7 @@ pub(crate) mod tests {
             let x = values(m * k, 5);
             let w = values(k * n, 6);
             let bias = values(n, 7);
-            let lin = PackedLinear::new(m, k, n, &w)
-                .unwrap()
-                .with_bias(&bias)
-                .unwrap();
+            let lin = PackedLinear::new(m, k, n, &w).unwrap().with_bias(&bias).unwrap();
             let mut got = vec![f32::NAN; m * n];
             lin.run(&x, &mut got);
             let tiles = lin.m_panels() * lin.n_panels();
@@ -715,8 +686,7 @@ pub(crate) mod tests {
 
     #[test]
     fn thread_split_covers_every_panel_once() {
-        let conv =
-            PackedConv::new(ConvGeometry::square(2, 20, 2, 3, 1, 1), &values(36, 4), &[]).unwrap();
+        let conv = PackedConv::new(ConvGeometry::square(2, 20, 2, 3, 1, 1), &values(36, 4), &[]).unwrap();
         for threads in 1..5 {
             let mut next = 0;
             for t in 0..threads {
@@ -730,8 +700,7 @@ pub(crate) mod tests {
 
     #[test]
     fn refuses_a_kernel_of_the_wrong_size() {
-        let err =
-            PackedConv::new(ConvGeometry::square(2, 8, 4, 3, 1, 1), &[0.0; 10], &[]).unwrap_err();
+        let err = PackedConv::new(ConvGeometry::square(2, 8, 4, 3, 1, 1), &[0.0; 10], &[]).unwrap_err();
         assert!(err.contains("kernel has 10 values"), "{err}");
     }
 }
