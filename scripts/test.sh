@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Command two: every test, Rust and Python, then a bounded fuzzing run. .ci/run calls it.
+# Command two: the style checks, every test, Rust and Python, then a bounded fuzzing run. .ci/run calls it.
 #   MONOLIFT_FUZZ_SECONDS  fuzzing time (default 60)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -9,6 +9,9 @@ bash scripts/setup.sh
 # LeRobot's own environment: the import-lerobot tests write their datasets with it.
 bash scripts/setup-lerobot.sh
 export MONOLIFT_PYTHON_BIN="$root/.venv/bin/python"
+# This checkout's package, whatever .venv's .pth names: a frozen worktree that shares the venv
+# (scripts/frozen-run.sh) points it at its own copy when its setup runs.
+export PYTHONPATH="$root/train_py${PYTHONPATH:+:$PYTHONPATH}"
 # The onnxruntime the wheel ships: the ort backend loads it at run time.
 ORT_DYLIB_PATH="$(ls "$root"/.venv/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.1.* | head -1)"
 export ORT_DYLIB_PATH
@@ -16,6 +19,13 @@ export MUJOCO_GL="${MUJOCO_GL:-egl}"
 # Release profile: the same build the quickstart uses. Both optional backends/sources are
 # built and tested: ort (onnxruntime) and camera (OpenCV).
 features="monolift-integration/ort,monolift-integration/camera"
+echo "== lint"
+# One line width (120) and one style: rustfmt.toml, ruff.toml; CONTRIBUTING.md says how to fix.
+cargo fmt --all --check
+(cd converter/fuzz && cargo fmt --check)
+"$root/.venv/bin/python" -m pip install --quiet --disable-pip-version-check -r train_py/requirements-dev.txt
+"$root/.venv/bin/ruff" check train_py benches scripts
+"$root/.venv/bin/ruff" format --check train_py benches scripts
 echo "== cargo build"
 cargo build --release --workspace --features "$features"
 echo "== cargo test"
