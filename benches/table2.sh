@@ -22,9 +22,8 @@ threads="${MONOLIFT_BENCH_THREADS:-1}"
 mode="${MONOLIFT_BENCH_MODE:-streaming}"
 py=.venv/bin/python
 mkdir -p "$out"
-if [[ ! -x target/release/monolift-run || ! -x target/release/monolift-compile ]]; then
-  cargo build --release -p monolift-converter -p monolift-runtime
-fi
+# the bench subcommand is behind the runtime's `bench` feature (the controller's build leaves it out)
+cargo build --release -p monolift-converter -p monolift-runtime --features monolift-runtime/bench
 sets=(--set data.synthetic=true --set "data.tasks=[]" --set "data.path=$out/synthetic128.hdf5" --set train.steps=2
       --set train.batch_size=4 --set train.log_every=1)
 for v in trikd rgb-only; do
@@ -49,4 +48,5 @@ for v in $variants; do
   ./target/release/monolift-run bench --artifact "$out/trikd/artifact" --baseline "$out/rgbd-$v" \
     --rgb-only "$out/rgb-only/artifact" --iters "${MONOLIFT_BENCH_ITERS:-$n}" --warmup 2 \
     --backend "$backend" --threads "$threads" --mode "$mode" --out "$out/bench-$v-$backend-$mode-${threads}t"
+  $py benches/table2_chart.py "$out/bench-$v-$backend-$mode-${threads}t"
 done

@@ -17,7 +17,7 @@ say() { echo "== [quickstart $(( $(date +%s) - t0 )) s] $*"; }
 say "system packages"; bash scripts/system-deps.sh
 say "python environment"; bash scripts/setup.sh
 say "release build (tract only: the default, pure-Rust runtime)"
-cargo build --release -p monolift-converter -p monolift-runtime
+cargo build --release -p monolift-converter -p monolift-runtime --features monolift-runtime/bench
 say "collect -> train -> export -> strip/split/package -> verify"
 ./target/release/monolift-compile build --config "$cfg" --out "$out"
 
@@ -49,6 +49,7 @@ if [[ ! "$out/rgbd/manifest.json" -nt "$out/joint.onnx" || ! "$out/rgbd/manifest
 fi
 ./target/release/monolift-run bench --artifact "$out/artifact" --baseline "$out/rgbd" \
   --rgb-only "$out/rgb-only/artifact" --iters 10 --warmup 2 --out "$out/bench" > /dev/null
+.venv/bin/python benches/table2_chart.py "$out/bench"
 
 .venv/bin/python - "$out" <<'PY'
 import json, sys

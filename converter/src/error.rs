@@ -44,11 +44,11 @@ pub enum Error {
     #[error("verification failed: {0}")]
     Verify(String),
     #[error(transparent)]
-    Artifact(#[from] monolift_runtime::artifact::ArtifactError),
+    Artifact(#[from] monolift_artifact::ArtifactError),
     #[error(transparent)]
     Backend(#[from] monolift_runtime::backend::BackendError),
     #[error(transparent)]
-    Npz(#[from] monolift_runtime::npz::NpzError),
+    Npz(#[from] crate::npz::NpzError),
     #[error(transparent)]
     Policy(#[from] monolift_runtime::policy::PolicyError),
     #[error("stage '{stage}' failed: {detail}")]
@@ -57,7 +57,7 @@ pub enum Error {
 
 impl Error {
     pub fn exit_code(&self) -> i32 {
-        use monolift_runtime::artifact::ArtifactError as A;
+        use monolift_artifact::ArtifactError as A;
         match self {
             Error::Write { .. } | Error::WouldOverwriteInput { .. } => exit::WRITE_FAILED,
             Error::Verify(_) => exit::VERIFY_FAILED,

@@ -9,7 +9,7 @@ use serde::Serialize;
 use crate::error::{Error, Result};
 use crate::graph::GraphIndex;
 use crate::validate::dtype_name;
-use monolift_runtime::manifest::Dim;
+use monolift_artifact::manifest::Dim;
 
 #[derive(Debug, Serialize)]
 pub struct IoInfo {
@@ -58,7 +58,7 @@ pub fn tensor_elements(t: &TensorProto) -> u64 {
 /// A value's declared tensor type: element type and dims (an unknown dim is
 /// `Dim::Symbol("?")`, no shape at all is an empty list). `None` for a non-tensor or
 /// missing type.
-pub use monolift_runtime::declared::declared;
+pub use monolift_artifact::declared::declared;
 
 pub fn io_info(v: &ValueInfoProto) -> IoInfo {
     let (dtype, shape) = match declared(v) {

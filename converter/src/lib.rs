@@ -10,6 +10,7 @@
 //! - [`validate`]: checks on untrusted models (cycles, dangling reads, tensor sizes,
 //!   external data);
 //! - [`inspect`]: the interface/ops/parameters/dependencies report;
+//! - [`npz`]: reading the export's `golden.npz` samples (for `verify` and the tests);
 //! - [`onnx_build`]: attributes, initialisers, value infos and nodes made by hand (the
 //!   compose pass's glue and every test graph), with the generated enums;
 //! - [`passes`]: the rewrites — `strip` (dead code towards chosen outputs), `split`
@@ -25,6 +26,7 @@ pub mod contract;
 pub mod error;
 pub mod graph;
 pub mod inspect;
+pub mod npz;
 pub mod onnx_build;
 pub mod package;
 pub mod passes;

@@ -1,11 +1,12 @@
 //! monolift-compile: flags -> settings -> library call -> report. Exit codes are
 //! documented in `--help` (see `error::exit`).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use monolift_artifact::Target;
 use monolift_converter::error::exit;
 use monolift_converter::{inspect, package, passes, pipeline, proto, validate, verify, Error};
 
@@ -81,8 +82,8 @@ enum Cmd {
         /// depth estimator composed in front; needs --depth-model); `rgbd-sensor` (the
         /// RGB+Depth baseline on a depth sensor's metric depth, float32 metres, made into the
         /// heatmap in the graph: what the closed-loop evaluator feeds from the simulator).
-        #[arg(long, default_value = "student", value_parser = ["student", "rgbd", "rgbd-sensor"])]
-        target: String,
+        #[arg(long, value_enum, default_value_t = Target::Student)]
+        target: Target,
         /// Depth-estimator ONNX for --target rgbd (image batch [N,3,S,S] -> depth [N,S,S]),
         /// e.g. from `python -m monolift_train export-depth`.
         #[arg(long)]
@@ -143,7 +144,7 @@ enum Cmd {
     },
 }
 
-fn load(path: &PathBuf, max: u64) -> Result<onnx_protobuf::ModelProto, Error> {
+fn load(path: &Path, max: u64) -> Result<onnx_protobuf::ModelProto, Error> {
     let m = proto::read_model(path, max)?;
     validate::validate(&m, path.parent())?;
     Ok(m)
@@ -211,7 +212,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             println!("{}", serde_json::to_string_pretty(&rep)?);
         }
         Cmd::Keygen { out } => {
-            let pk = monolift_runtime::signature::keygen(&out).map_err(Error::Invalid)?;
+            let pk = monolift_artifact::signature::keygen(&out).map_err(Error::Invalid)?;
             println!(
                 "{}",
                 serde_json::json!({"secret_key": out, "public_key_file": format!("{}.pub", out.display()), "public_key": pk})
@@ -227,12 +228,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             sign,
         } => {
             let root = pipeline::find_root().unwrap_or_else(|| PathBuf::from("."));
-            let target = match (target.as_str(), depth_model) {
-                ("rgbd", Some(d)) => package::Target::Rgbd { depth_model: d },
-                ("rgbd", None) => anyhow::bail!(Error::Invalid("--target rgbd needs --depth-model DEPTH.onnx".into())),
+            let target = match (target, depth_model) {
+                (Target::Rgbd, Some(d)) => package::Deploy::Rgbd { depth_model: d },
+                (Target::Rgbd, None) => {
+                    anyhow::bail!(Error::Invalid("--target rgbd needs --depth-model DEPTH.onnx".into()))
+                }
                 (_, Some(_)) => anyhow::bail!(Error::Invalid("--depth-model is only for --target rgbd".into())),
-                ("rgbd-sensor", None) => package::Target::RgbdSensor,
-                _ => package::Target::Student,
+                (Target::RgbdSensor, None) => package::Deploy::RgbdSensor,
+                (Target::Student, None) => package::Deploy::Student,
             };
             let opts = package::PackageOptions {
                 git_commit: pipeline::git_commit(&root),
@@ -241,19 +244,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             };
             if let Some(key) = &sign {
                 // read the key before packaging: a bad key file fails before anything is written
-                monolift_runtime::signature::sign(b"", key).map_err(Error::Invalid)?;
+                monolift_artifact::signature::sign(b"", key).map_err(Error::Invalid)?;
             }
             let rep = package::package(&joint, &out, &opts)?;
             println!("{}", serde_json::to_string_pretty(&rep)?);
             if let Some(key) = &sign {
-                let mpath = out.join(monolift_runtime::manifest::MANIFEST_FILE);
+                let mpath = out.join(monolift_artifact::manifest::MANIFEST_FILE);
                 let bytes = std::fs::read(&mpath).map_err(|source| Error::Read {
                     path: mpath.clone(),
                     source,
                 })?;
-                let sig = monolift_runtime::signature::sign(&bytes, key).map_err(Error::Invalid)?;
+                let sig = monolift_artifact::signature::sign(&bytes, key).map_err(Error::Invalid)?;
                 let text = serde_json::to_vec_pretty(&sig)?;
-                proto::write_atomic(&out.join(monolift_runtime::signature::SIGNATURE_FILE), &text)?;
+                proto::write_atomic(&out.join(monolift_artifact::signature::SIGNATURE_FILE), &text)?;
                 eprintln!("[package] signed with ed25519 key {}", sig.public_key);
             }
             if !no_verify {

@@ -12,12 +12,11 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use monolift_runtime::artifact::sha256_bytes;
-use monolift_runtime::manifest::{
-    ActionSpec, DatasetSource, DepthEstimator, FileEntry, ImageSpec, Manifest, ModelSpec, Models, Provenance,
-    TensorNames, TensorSpec, FORMAT_VERSION, MANIFEST_FILE,
+use monolift_artifact::hash::sha256_bytes;
+use monolift_artifact::manifest::{
+    ActionSpec, DType, DatasetSource, DepthEstimator, FileEntry, HistoryPadding, ImageSpec, Manifest, ModelSpec,
+    Models, Provenance, Target, TensorNames, TensorSpec, FORMAT_VERSION, MANIFEST_FILE,
 };
-use monolift_runtime::tensor::DType;
 use onnx_protobuf::{ModelProto, ValueInfoProto};
 use serde::Serialize;
 
@@ -42,7 +41,7 @@ pub struct ExportMeta {
     pub action: ActionSpec,
     pub boundary: Option<String>,
     pub train_step: u64,
-    pub padding: String,
+    pub padding: HistoryPadding,
     pub control_rate_hz: f64,
     pub instructions: BTreeMap<String, Vec<f32>>,
     pub dataset: Option<DatasetSource>,
@@ -81,14 +80,14 @@ fn json<T: serde::de::DeserializeOwned>(meta: &BTreeMap<&str, &str>, key: &str) 
 /// (`loss.variant = "rgbd"`, no student) the baseline on sensor depth. A teacher trained on
 /// estimated heatmaps (`data.depth_source = "depth-anything-v2:..."`) needs that estimator
 /// at inference: `package --target rgbd --depth-model` with its export.
-pub fn build_target(joint: &ModelProto) -> Result<Target> {
+pub fn build_target(joint: &ModelProto) -> Result<Deploy> {
     let meta = meta_map(joint);
     if get(&meta, c::META_VARIANT)? != "rgbd" {
-        return Ok(Target::Student);
+        return Ok(Deploy::Student);
     }
     let cfg: serde_json::Value = json(&meta, c::META_CONFIG)?;
     match cfg.pointer("/data/depth_source").and_then(|v| v.as_str()) {
-        Some("sim") | None => Ok(Target::RgbdSensor),
+        Some("sim") | None => Ok(Deploy::RgbdSensor),
         Some(other) => Err(Error::Invalid(format!(
             "the rgbd variant was trained on heatmaps from {other:?}, so it needs that estimator at inference: \
              export it (`python -m monolift_train export-depth --weights DIR -o depth.onnx`) and run \
@@ -144,7 +143,10 @@ impl ExportMeta {
             action,
             boundary: meta.get(c::META_ENCODER_BOUNDARY).map(|s| s.to_string()),
             train_step: parse(&meta, c::META_TRAIN_STEP)?,
-            padding: get(&meta, c::META_PAD_MODE)?.to_string(),
+            padding: HistoryPadding::parse(get(&meta, c::META_PAD_MODE)?).map_err(|detail| Error::Metadata {
+                key: c::META_PAD_MODE.into(),
+                detail,
+            })?,
             control_rate_hz: parse(&meta, c::META_CONTROL_RATE)?,
             instructions: json(&meta, c::META_INSTRUCTIONS)?,
             dataset: if meta.contains_key(c::META_DATASET) {
@@ -237,9 +239,10 @@ pub struct PackageReport {
     pub files: BTreeMap<String, FileEntry>,
 }
 
-/// What the artifact deploys.
+/// What the artifact deploys, with what its build needs: the manifest's [`Target`] plus,
+/// for `rgbd`, the depth estimator to compose in front of the teacher.
 #[derive(Clone, Debug, PartialEq)]
-pub enum Target {
+pub enum Deploy {
     /// The MonoLift student: RGB only (`--target student`).
     Student,
     /// The RGB+Depth baseline with a depth estimator composed in front of the teacher: RGB
@@ -250,13 +253,13 @@ pub enum Target {
     RgbdSensor,
 }
 
-impl Target {
+impl Deploy {
     /// The manifest's `target`.
-    pub fn name(&self) -> &'static str {
+    pub fn target(&self) -> Target {
         match self {
-            Target::Student => "student",
-            Target::Rgbd { .. } => "rgbd",
-            Target::RgbdSensor => "rgbd-sensor",
+            Deploy::Student => Target::Student,
+            Deploy::Rgbd { .. } => Target::Rgbd,
+            Deploy::RgbdSensor => Target::RgbdSensor,
         }
     }
 }
@@ -264,7 +267,7 @@ impl Target {
 pub struct PackageOptions {
     pub git_commit: String,
     pub max_bytes: u64,
-    pub target: Target,
+    pub target: Deploy,
 }
 
 pub const RGBD_FILE: &str = "rgbd.onnx";
@@ -293,9 +296,9 @@ pub fn package(joint_path: &Path, out: &Path, opts: &PackageOptions) -> Result<P
         }
     }
     match &opts.target {
-        Target::Rgbd { depth_model } => return package_rgbd(&joint, &joint_bytes, &meta, Some(depth_model), out, opts),
-        Target::RgbdSensor => return package_rgbd(&joint, &joint_bytes, &meta, None, out, opts),
-        Target::Student => {}
+        Deploy::Rgbd { depth_model } => return package_rgbd(&joint, &joint_bytes, &meta, Some(depth_model), out, opts),
+        Deploy::RgbdSensor => return package_rgbd(&joint, &joint_bytes, &meta, None, out, opts),
+        Deploy::Student => {}
     }
     let sg = student_graphs(&joint, &meta)?;
 
@@ -330,7 +333,7 @@ pub fn package(joint_path: &Path, out: &Path, opts: &PackageOptions) -> Result<P
     let compiler = format!("monolift-compile {}", env!("CARGO_PKG_VERSION"));
     let file_entries = write_artifact(
         out,
-        "student",
+        Target::Student,
         models,
         tensors,
         &meta,
@@ -440,7 +443,7 @@ fn package_rgbd(
     };
     let file_entries = write_artifact(
         out,
-        opts.target.name(),
+        opts.target.target(),
         models,
         tensors,
         meta,
@@ -485,7 +488,7 @@ fn depth_per_frame(composed: &ModelProto, input: &str) -> Result<ModelProto> {
 #[allow(clippy::too_many_arguments)]
 fn write_artifact(
     out: &Path,
-    target: &str,
+    target: Target,
     models: Models,
     tensors: TensorNames,
     meta: &ExportMeta,
@@ -509,7 +512,7 @@ fn write_artifact(
         .collect();
     let mut manifest = Manifest {
         format_version: FORMAT_VERSION,
-        target: target.into(),
+        target,
         models,
         tensors,
         image: ImageSpec {
@@ -518,7 +521,7 @@ fn write_artifact(
             channels: 3,
         },
         history: meta.history,
-        history_padding: meta.padding.clone(),
+        history_padding: meta.padding,
         action: meta.action.clone(),
         control_rate_hz: meta.control_rate_hz,
         instruction_dim: 384,

@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
-use monolift_runtime::artifact::sha256_bytes;
+use monolift_artifact::hash::sha256_bytes;
 
 use crate::error::{Error, Result};
 
@@ -207,7 +207,7 @@ pub fn build(o: &BuildOptions) -> Result<()> {
     // The compiler itself is an input of this stage: a rebuilt monolift-compile repackages.
     let me = std::env::current_exe()
         .ok()
-        .and_then(|p| monolift_runtime::artifact::sha256_file(&p).ok())
+        .and_then(|p| monolift_artifact::hash::sha256_file(&p).ok())
         .unwrap_or_default();
     let k = chain(&format!("package/{me}"));
     if stamps.fresh("package", &k, &[&artifact.join("manifest.json")]) {
@@ -223,7 +223,7 @@ pub fn build(o: &BuildOptions) -> Result<()> {
                 target: target.clone(),
             },
         )?;
-        if target == crate::package::Target::Student {
+        if target == crate::package::Deploy::Student {
             eprintln!(
                 "[package] {} — student {} parameters, removed {} teacher nodes ({} parameters), inputs removed: {:?}",
                 artifact.display(),
@@ -236,7 +236,7 @@ pub fn build(o: &BuildOptions) -> Result<()> {
             eprintln!(
                 "[package] {} — {} baseline: rgbd.onnx {} parameters (depth from the sensor, heatmap in the graph)",
                 artifact.display(),
-                target.name(),
+                target.target(),
                 rep.parameters["rgbd"]
             );
         }

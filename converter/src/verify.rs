@@ -13,15 +13,15 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use monolift_runtime::artifact::Artifact;
+use monolift_artifact::{Artifact, Target};
 use monolift_runtime::backend::{self, BackendKind, BackendOptions};
 use monolift_runtime::frame::Frame;
-use monolift_runtime::npz::read_npz;
 use monolift_runtime::policy::{Mode, Policy};
 use monolift_runtime::tensor::Tensor;
 use serde::Serialize;
 
 use crate::error::{Error, Result};
+use crate::npz::read_npz;
 
 /// Tolerance of the split pair against the full-window model (same backend, same
 /// weights; only the batching of the matrix products differs).
@@ -173,7 +173,7 @@ pub fn verify(artifact_dir: &Path, golden_path: &Path, tolerance: f32) -> Result
         .first()
         .ok_or_else(|| Error::Verify("golden rgb is a scalar".into()))?;
     let mut checks = Vec::new();
-    if m.target == "rgbd-sensor" {
+    if m.target == Target::RgbdSensor {
         checks.extend(verify_sensor(&art, &golden, golden_path, tolerance)?);
         let ok = checks.iter().all(|c| c.ok);
         return Ok(VerifyReport { samples: b, checks, ok });
@@ -181,7 +181,7 @@ pub fn verify(artifact_dir: &Path, golden_path: &Path, tolerance: f32) -> Result
     let sm = samples(&art, rgb, instr, None)?;
     // (1) The full-window model, each sample's window as the policy builds it.
     let (fm, fs) = through_policy(&sm, Mode::Full)?;
-    if m.target == "rgbd" {
+    if m.target == Target::Rgbd {
         // The golden teacher outputs were computed from random heatmaps, not from the
         // composed depth path: there is no torch reference here (the integration test
         // compares the composition with the Python pipeline). Check it runs and is finite.

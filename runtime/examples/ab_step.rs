@@ -15,7 +15,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use monolift_runtime::artifact::Artifact;
+use monolift_artifact::Artifact;
 use monolift_runtime::backend::{BackendKind, BackendOptions};
 use monolift_runtime::frame::Frame;
 use monolift_runtime::policy::{Mode, Policy};

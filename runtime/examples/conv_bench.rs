@@ -10,7 +10,7 @@
 use std::time::Instant;
 
 use monolift_runtime::ops::kernels::{supported, ConvGeometry, PackedConv};
-use monolift_runtime::ops::pool::share;
+use monolift_runtime::pool::share;
 
 fn main() {
     let runs: usize = std::env::args().nth(1).map(|s| s.parse().expect("RUNS")).unwrap_or(50);
@@ -103,7 +103,7 @@ fn bench_linear(runs: usize, threads: usize, (m, k, n): (usize, usize, usize)) {
         .collect();
     let lin = PackedLinear::new(m, k, n, &w).unwrap();
     let mut y = vec![0f32; m * n];
-    let pool = monolift_runtime::ops::pool::shared_pool(threads);
+    let pool = monolift_runtime::pool::shared_pool(threads);
     let (mut t1, mut tn) = (Vec::new(), Vec::new());
     for i in 0..runs + 3 {
         let t = Instant::now();
@@ -162,7 +162,7 @@ fn run_threads(
             .unwrap()
         });
     } else {
-        let pool = monolift_runtime::ops::pool::shared_pool(threads);
+        let pool = monolift_runtime::pool::shared_pool(threads);
         let cols: Vec<std::sync::Mutex<&mut Vec<f32>>> = cols.iter_mut().map(std::sync::Mutex::new).collect();
         pool.run(&|t| {
             let mut c = cols[t].lock().unwrap();

@@ -10,7 +10,7 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 
-use monolift_runtime::artifact::Artifact;
+use monolift_artifact::Artifact;
 use monolift_runtime::backend::tract::TractBackend;
 use monolift_runtime::backend::{concrete_shape, Backend, BackendOptions};
 use monolift_runtime::tensor::{DType, Tensor};
@@ -84,7 +84,7 @@ fn main() -> anyhow::Result<()> {
         e.1 += 1;
     }
     let mut ops: Vec<_> = by_op.into_iter().collect();
-    ops.sort_by(|a, b| b.1 .0.cmp(&a.1 .0));
+    ops.sort_by_key(|o| std::cmp::Reverse(o.1 .0));
     println!("\n{:<28} {:>6} {:>9} {:>6}", "op", "nodes", "ms/run", "share");
     for (op, (ns, count)) in &ops {
         println!(
@@ -94,7 +94,7 @@ fn main() -> anyhow::Result<()> {
         );
     }
     let mut top: Vec<_> = nodes.iter().collect();
-    top.sort_by(|a, b| b.nanos.cmp(&a.nanos));
+    top.sort_by_key(|n| std::cmp::Reverse(n.nanos));
     println!("\n{:<6} {:<24} {:>9} {:>6}  name", "node", "op", "ms/run", "share");
     for n in top.iter().take(25) {
         println!(

@@ -5,8 +5,8 @@
 //! result is never emitted: the configured safe action goes out instead and the event is
 //! counted.
 
-use crate::manifest::ActionSpec;
 use crate::policy::Gaussian;
+use monolift_artifact::manifest::ActionSpec;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum SafeAction {

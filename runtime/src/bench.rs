@@ -1,22 +1,23 @@
 //! `monolift-run bench`: the paper's Table 2 (deployment efficiency) measured on this
-//! machine. One process times the MonoLift student, the RGB+Depth baseline (depth estimator
-//! + heatmap + fused teacher, RGB in) and optionally the RGB-only variant, on the same
+//! machine. One process times the MonoLift student, the RGB+Depth baseline (depth
+//! estimator, heatmap and fused teacher, RGB in) and optionally the RGB-only variant, on the same
 //! frames, through the same `Policy::step` the control loop runs.
 //!
 //! Frames are synthetic (a seeded generator) at the artifacts' size; the same sequence
 //! goes to every model. Per model: load, `warmup` steps (not timed: the window fills and
-//! the backends settle), then `iters` timed steps; p50/p99 over those.
+//! the backends settle), then `iters` timed steps; p50/p99 over those. It writes
+//! `table2.json` and `table2.md`; `benches/table2_chart.py DIR` draws `table2.png` from the
+//! JSON.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::artifact::{Artifact, ArtifactError};
 use crate::backend::{BackendKind, BackendOptions};
-use crate::chart::{bar_chart, Bar};
 use crate::frame::Frame;
 use crate::policy::{Mode, Policy, PolicyError};
+use monolift_artifact::{Artifact, ArtifactError, Target};
 
 #[derive(Debug, thiserror::Error)]
 pub enum BenchError {
@@ -173,20 +174,20 @@ pub fn run(inp: &Inputs, o: &BenchOptions) -> Result<Table, BenchError> {
     let base = Artifact::load(inp.baseline)?;
     let rgb = inp.rgb_only.map(Artifact::load).transpose()?;
     let mm = &mono.manifest;
-    if mm.target != "student" {
+    if mm.target != Target::Student {
         return Err(BenchError::Mismatch(format!(
             "{}: --artifact must be a MonoLift student artifact, this one's target is '{}'",
             inp.monolift.display(),
             mm.target
         )));
     }
-    if base.manifest.target == "rgbd" && base.manifest.depth_estimator.is_none() {
+    if base.manifest.target == Target::Rgbd && base.manifest.depth_estimator.is_none() {
         return Err(BenchError::Mismatch(format!(
             "{}: this rgbd artifact does not say which depth estimator it holds (packaged by an older monolift-compile); package it again",
             inp.baseline.display()
         )));
     }
-    if base.manifest.target != "rgbd" {
+    if base.manifest.target != Target::Rgbd {
         return Err(BenchError::Mismatch(format!(
             "{}: --baseline has no depth estimator (target '{}'); make the RGB+Depth baseline with \
              `monolift-compile package JOINT.onnx -o DIR --target rgbd --depth-model depth.onnx`",
@@ -196,7 +197,7 @@ pub fn run(inp: &Inputs, o: &BenchOptions) -> Result<Table, BenchError> {
     }
     let mut others = vec![(inp.baseline, &base)];
     if let (Some(p), Some(a)) = (inp.rgb_only, rgb.as_ref()) {
-        if a.manifest.target != "student" {
+        if a.manifest.target != Target::Student {
             return Err(BenchError::Mismatch(format!(
                 "{}: --rgb-only must be a student artifact, its target is '{}'",
                 p.display(),
@@ -272,7 +273,7 @@ pub fn run(inp: &Inputs, o: &BenchOptions) -> Result<Table, BenchError> {
         rows.push(Row {
             model: label,
             artifact: dir.display().to_string(),
-            target: art.manifest.target.clone(),
+            target: art.manifest.target.to_string(),
             variant: art.manifest.provenance.variant.clone(),
             p50_ms: percentile(&t, 0.5),
             p99_ms: percentile(&t, 0.99),
@@ -340,35 +341,16 @@ impl Table {
         s
     }
 
-    /// Write table2.json, table2.md and table2.png into `dir`.
+    /// Write table2.json and table2.md into `dir`.
     pub fn write(&self, dir: &Path) -> Result<Vec<PathBuf>, BenchError> {
         let werr = |path: &Path| {
             let path = path.to_path_buf();
             move |source| BenchError::Write { path, source }
         };
         std::fs::create_dir_all(dir).map_err(werr(dir))?;
-        let (j, m, p) = (dir.join("table2.json"), dir.join("table2.md"), dir.join("table2.png"));
+        let (j, m) = (dir.join("table2.json"), dir.join("table2.md"));
         std::fs::write(&j, serde_json::to_vec_pretty(self).expect("serialisable")).map_err(werr(&j))?;
         std::fs::write(&m, self.markdown()).map_err(werr(&m))?;
-        let bars: Vec<Bar> = self
-            .rows
-            .iter()
-            .map(|r| Bar {
-                label: r.model.clone(),
-                value: r.p50_ms,
-                text: format!("{:.1} ms, {:.1}M", r.p50_ms, r.parameters_m),
-            })
-            .collect();
-        let title = format!(
-            "Per-step time p50, {} {}t {}, log scale",
-            self.backend, self.threads, self.mode
-        );
-        bar_chart(&title, "ms per step", &bars)
-            .save(&p)
-            .map_err(|e| BenchError::Write {
-                path: p.clone(),
-                source: std::io::Error::other(e),
-            })?;
-        Ok(vec![j, m, p])
+        Ok(vec![j, m])
     }
 }

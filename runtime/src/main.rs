@@ -5,8 +5,8 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand};
+use monolift_artifact::Artifact;
 use monolift_runtime::action::{ActionMapper, SafeAction};
-use monolift_runtime::artifact::Artifact;
 use monolift_runtime::backend::{BackendKind, BackendOptions};
 use monolift_runtime::control::{self, LoopOptions, RunError};
 use monolift_runtime::policy::{Mode, Policy, PolicyError};
@@ -49,7 +49,9 @@ enum Cmd {
     /// Run the policy on a frame source and emit actions.
     Run(RunArgs),
     /// Table 2 on this machine: per-step time and parameters of the MonoLift student, the
-    /// RGB+Depth baseline and (optionally) the RGB-only variant, on the same frames.
+    /// RGB+Depth baseline and (optionally) the RGB-only variant, on the same frames
+    /// (built with the cargo feature `bench`; the controller's build leaves it out).
+    #[cfg(feature = "bench")]
     Bench(BenchArgs),
     /// Print an artifact's manifest summary and its instructions (verifies the hashes).
     Info {
@@ -121,6 +123,7 @@ struct RunArgs {
     summary_json: Option<PathBuf>,
 }
 
+#[cfg(feature = "bench")]
 #[derive(Args)]
 struct BenchArgs {
     /// The MonoLift student artifact (`monolift-compile package`).
@@ -143,11 +146,12 @@ struct BenchArgs {
     /// Seed of the synthetic frames.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Where table2.json, table2.md and table2.png go.
+    /// Where table2.json and table2.md go (`benches/table2_chart.py DIR` draws table2.png).
     #[arg(long, default_value = "bench")]
     out: PathBuf,
 }
 
+#[cfg(feature = "bench")]
 fn bench(a: BenchArgs) -> ExitCode {
     use monolift_runtime::bench::{self, BenchError, BenchOptions, Inputs};
     let e = &a.engine;
@@ -203,7 +207,7 @@ fn run(a: RunArgs) -> ExitCode {
         Ok(x) => x,
         Err(e) => return fail(exit::BAD_INPUT, e),
     };
-    match monolift_runtime::signature::trusted_keys(&a.trusted_keys) {
+    match monolift_artifact::signature::trusted_keys(&a.trusted_keys) {
         Ok(keys) => {
             if let Err(e) = art.require_trusted(&keys) {
                 return fail(exit::BAD_INPUT, e);
@@ -273,6 +277,7 @@ fn run(a: RunArgs) -> ExitCode {
 fn main() -> ExitCode {
     match Cli::parse().cmd {
         Cmd::Run(a) => run(a),
+        #[cfg(feature = "bench")]
         Cmd::Bench(a) => bench(a),
         Cmd::Info { artifact } => match Artifact::load(&artifact) {
             Ok(a) => {

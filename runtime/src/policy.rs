@@ -18,11 +18,11 @@
 use std::collections::HashMap;
 use std::collections::VecDeque;
 
-use crate::artifact::Artifact;
 use crate::backend::{self, Backend, BackendError, BackendKind, BackendOptions};
 use crate::frame::Frame;
-use crate::manifest::Manifest;
 use crate::tensor::{DType, Tensor};
+use monolift_artifact::manifest::{HistoryPadding, Manifest};
+use monolift_artifact::Artifact;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Mode {
@@ -48,8 +48,6 @@ pub enum PolicyError {
     },
     #[error("artifact has no streaming pair (encoder.onnx + temporal.onnx); use --mode full")]
     NoStreaming,
-    #[error("artifact history padding {0:?} is not supported (this runtime implements \"repeat-first\")")]
-    Padding(String),
     #[error("this artifact (target rgbd-sensor) takes a depth image with every frame; feed frames with depth (stdin framing MLD1)")]
     NeedsDepth,
     #[error("the frame's depth image has {got} values, the artifact takes {want} (one per pixel)")]
@@ -117,8 +115,10 @@ impl Policy {
         opts: &BackendOptions,
     ) -> Result<Policy, PolicyError> {
         let m = art.manifest.clone();
-        if m.history_padding != "repeat-first" {
-            return Err(PolicyError::Padding(m.history_padding.clone()));
+        // the window below implements each padding the format has (one today); a new one
+        // must be implemented here before this compiles
+        match m.history_padding {
+            HistoryPadding::RepeatFirst => {}
         }
         let instruction = art.instruction(instruction).map_err(PolicyError::Instruction)?.to_vec();
         let h = m.history;

@@ -1,8 +1,6 @@
 //! A small owned tensor: the runtime's currency between frame sources, backends and
 //! the policy. Row-major, no strides.
 
-use std::fmt;
-
 /// Element data of a [`Tensor`].
 #[derive(Clone, Debug, PartialEq)]
 pub enum TensorData {
@@ -18,24 +16,8 @@ pub struct Tensor {
     pub data: TensorData,
 }
 
-/// Element types that appear in MonoLift graphs' inputs and outputs.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum DType {
-    Float32,
-    Uint8,
-    Int64,
-}
-
-impl fmt::Display for DType {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            DType::Float32 => "float32",
-            DType::Uint8 => "uint8",
-            DType::Int64 => "int64",
-        })
-    }
-}
+/// Element types of the graphs' inputs and outputs (the manifest's, defined with it).
+pub use monolift_artifact::DType;
 
 impl Tensor {
     pub fn f32(shape: Vec<usize>, data: Vec<f32>) -> Tensor {

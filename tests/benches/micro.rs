@@ -7,9 +7,9 @@
 use std::path::PathBuf;
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
+use monolift_artifact::Artifact;
 use monolift_converter::{contract, passes::strip::strip, proto};
 use monolift_integration::root;
-use monolift_runtime::artifact::Artifact;
 use monolift_runtime::backend::{BackendKind, BackendOptions};
 use monolift_runtime::frame::Frame;
 use monolift_runtime::policy::{Mode, Policy};

@@ -10,10 +10,10 @@ use std::alloc::{GlobalAlloc, Layout};
 use std::sync::atomic::{AtomicI64, AtomicU64, Ordering::Relaxed};
 use std::sync::Mutex;
 
+use monolift_artifact::Artifact;
 use monolift_converter::package::{package, PackageOptions};
 use monolift_converter::proto;
 use monolift_integration::{backends, trained_export};
-use monolift_runtime::artifact::Artifact;
 use monolift_runtime::backend::BackendOptions;
 use monolift_runtime::frame::Frame;
 use monolift_runtime::policy::{Mode, Policy};
@@ -62,7 +62,7 @@ fn the_step_reaches_a_steady_state_heap() {
         &PackageOptions {
             git_commit: "test".into(),
             max_bytes: proto::DEFAULT_MAX_BYTES,
-            target: monolift_converter::package::Target::Student,
+            target: monolift_converter::package::Deploy::Student,
         },
     )
     .unwrap();

@@ -6,10 +6,10 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 
+use monolift_artifact::Artifact;
 use monolift_converter::package::{package, PackageOptions};
 use monolift_converter::proto;
 use monolift_integration::{backends, monolift_train, python, root, tiny_toml};
-use monolift_runtime::artifact::Artifact;
 use monolift_runtime::backend::{BackendKind, BackendOptions};
 use monolift_runtime::frame::Frame;
 use monolift_runtime::policy::{Mode, Policy};
@@ -26,8 +26,8 @@ fn pkg(joint: &Path, out: &Path, depth: Option<&Path>) {
     let o = PackageOptions {
         git_commit: "test".into(),
         max_bytes: proto::DEFAULT_MAX_BYTES,
-        target: depth.map_or(monolift_converter::package::Target::Student, |d| {
-            monolift_converter::package::Target::Rgbd {
+        target: depth.map_or(monolift_converter::package::Deploy::Student, |d| {
+            monolift_converter::package::Deploy::Rgbd {
                 depth_model: d.to_path_buf(),
             }
         }),
@@ -178,8 +178,13 @@ fn bench_writes_table2_with_parameters_counted_from_the_onnx_files() {
             "{md}"
         );
         assert_eq!(stdout, md, "stdout carries the Markdown table");
-        let png = image::open(out.path().join("table2.png")).unwrap();
-        assert!(png.width() > 600 && png.height() > 150);
+        // the runtime writes the table only; benches/table2_chart.py draws it (its own test)
+        let mut written: Vec<_> = std::fs::read_dir(out.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        written.sort();
+        assert_eq!(written, ["table2.json", "table2.md"]);
     }
     // The depth estimator's own count in the manifest, against the estimator graph alone.
     let a = Artifact::load(&f.rgbd).unwrap();

@@ -4,9 +4,9 @@
 use std::path::Path;
 use std::process::Command;
 
+use monolift_artifact::Artifact;
 use monolift_converter::{contract, inspect, package, proto, validate};
 use monolift_integration::{export, monolift_train, ort_compare, root, tiny_toml};
-use monolift_runtime::artifact::Artifact;
 
 fn compile(args: &[&str]) -> (i32, String, String) {
     let exe = root().join("target/release/monolift-compile");
@@ -169,7 +169,7 @@ fn mt15_student_is_8_5m_parameters() {
         &package::PackageOptions {
             git_commit: "test".into(),
             max_bytes: proto::DEFAULT_MAX_BYTES,
-            target: monolift_converter::package::Target::Student,
+            target: monolift_converter::package::Deploy::Student,
         },
     )
     .unwrap();
@@ -262,7 +262,7 @@ fn rgbd_target_composes_depth_estimator_heatmap_and_teacher() {
     ]);
     assert_eq!(code, 0, "{stdout}\n{err}");
     let a = Artifact::load(&art).unwrap();
-    assert_eq!(a.manifest.target, "rgbd");
+    assert_eq!(a.manifest.target, monolift_artifact::Target::Rgbd);
     let inputs: Vec<&str> = a.manifest.models.full.inputs.iter().map(|i| i.name.as_str()).collect();
     assert_eq!(
         inputs,
@@ -279,7 +279,7 @@ fn rgbd_target_composes_depth_estimator_heatmap_and_teacher() {
         .unwrap();
     assert!(got.status.success(), "{}", String::from_utf8_lossy(&got.stderr));
     let got: serde_json::Value = serde_json::from_slice(&got.stdout).unwrap();
-    let want = monolift_runtime::npz::read_npz(&reference).unwrap();
+    let want = monolift_converter::npz::read_npz(&reference).unwrap();
     for name in [contract::TEACHER_ACTION_MEAN, contract::TEACHER_ACTION_STD] {
         let w = want[name].as_f32().unwrap();
         let g: Vec<f64> = got[name]["data"]

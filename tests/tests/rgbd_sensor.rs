@@ -7,13 +7,13 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::OnceLock;
 
-use monolift_converter::package::{build_target, package, PackageOptions, Target};
+use monolift_artifact::Artifact;
+use monolift_converter::npz::read_npz;
+use monolift_converter::package::{build_target, package, Deploy, PackageOptions};
 use monolift_converter::proto;
 use monolift_integration::{backends, python, root, trained_export};
-use monolift_runtime::artifact::Artifact;
 use monolift_runtime::backend::BackendOptions;
 use monolift_runtime::frame::Frame;
-use monolift_runtime::npz::read_npz;
 use monolift_runtime::policy::{Mode, Policy, PolicyError};
 use monolift_runtime::source::encode_stdin_frame;
 
@@ -34,7 +34,7 @@ fn fixture() -> &'static Fixture {
         let joint = dir.join("joint.onnx");
         // What `monolift-compile build` picks for this export.
         let target = build_target(&proto::read_model(&joint, proto::DEFAULT_MAX_BYTES).unwrap()).unwrap();
-        assert_eq!(target, Target::RgbdSensor);
+        assert_eq!(target, Deploy::RgbdSensor);
         let artifact = dir.join("artifact");
         package(
             &joint,
@@ -75,7 +75,7 @@ fn frames_of_sample(golden: &Path, s: usize) -> Vec<Frame> {
 fn the_artifact_verifies_with_heatmaps_equal_to_python() {
     let f = fixture();
     let m = Artifact::load(&f.artifact).unwrap().manifest;
-    assert_eq!(m.target, "rgbd-sensor");
+    assert_eq!(m.target, monolift_artifact::Target::RgbdSensor);
     assert_eq!(m.tensors.depth.as_deref(), Some("depth"));
     assert!(m.depth_estimator.is_none());
     let names: Vec<&str> = m.models.full.inputs.iter().map(|i| i.name.as_str()).collect();

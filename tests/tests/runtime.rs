@@ -8,15 +8,15 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::OnceLock;
 
+use monolift_artifact::Artifact;
+use monolift_converter::npz::read_npz;
 use monolift_converter::package::{package, PackageOptions};
 use monolift_converter::proto;
 use monolift_integration::{backends, python, root, trained_export};
 use monolift_runtime::action::{ActionMapper, SafeAction};
-use monolift_runtime::artifact::Artifact;
 use monolift_runtime::backend::{BackendKind, BackendOptions};
 use monolift_runtime::control::{self, LoopOptions};
 use monolift_runtime::frame::Frame;
-use monolift_runtime::npz::read_npz;
 use monolift_runtime::policy::{Mode, Policy};
 use monolift_runtime::sink::JsonLines;
 use monolift_runtime::source::{encode_stdin_frame, FrameSource, SourceError};
@@ -43,7 +43,7 @@ fn fixture() -> &'static Fixture {
             &PackageOptions {
                 git_commit: "test".into(),
                 max_bytes: proto::DEFAULT_MAX_BYTES,
-                target: monolift_converter::package::Target::Student,
+                target: monolift_converter::package::Deploy::Student,
             },
         )
         .unwrap();
@@ -448,9 +448,9 @@ mod nan_model {
     //! action), one whose outputs come std first (read by name, not position), one whose
     //! std is int64 (its own error).
     use super::*;
+    use monolift_artifact::hash::sha256_bytes;
+    use monolift_artifact::manifest::*;
     use monolift_converter::onnx_build;
-    use monolift_runtime::artifact::sha256_bytes;
-    use monolift_runtime::manifest::*;
     use onnx_protobuf::tensor_proto::DataType;
     use onnx_protobuf::*;
 
@@ -560,7 +560,7 @@ mod nan_model {
         use monolift_runtime::tensor::DType::*;
         let mut manifest = Manifest {
             format_version: FORMAT_VERSION,
-            target: "student".into(),
+            target: Target::Student,
             models: Models {
                 full: ModelSpec {
                     file: "student.onnx".into(),
@@ -599,7 +599,7 @@ mod nan_model {
                 channels: 3,
             },
             history: 3,
-            history_padding: "repeat-first".into(),
+            history_padding: HistoryPadding::RepeatFirst,
             action: ActionSpec {
                 dim: 4,
                 mean: vec![0.0; 4],
@@ -738,7 +738,7 @@ fn a_video_file_through_opencv() {
 /// Rewrite a copy of the fixture's manifest with `edit`, fix the hashes of the files it
 /// lists and re-seal it: what someone who can write the artifact can always do.
 fn resealed(name: &str, edit: impl FnOnce(&mut serde_json::Value, &Path)) -> PathBuf {
-    use monolift_runtime::manifest::Manifest;
+    use monolift_artifact::manifest::Manifest;
     let f = fixture();
     let copy = copy_artifact(&f.artifact, &f.dir.join(format!("hostile-{name}")));
     let mpath = copy.join("manifest.json");
@@ -748,7 +748,7 @@ fn resealed(name: &str, edit: impl FnOnce(&mut serde_json::Value, &Path)) -> Pat
     for file in files {
         if let Ok(b) = std::fs::read(copy.join(&file)) {
             v["files"][&file] =
-                serde_json::json!({"sha256": monolift_runtime::artifact::sha256_bytes(&b), "bytes": b.len()});
+                serde_json::json!({"sha256": monolift_artifact::hash::sha256_bytes(&b), "bytes": b.len()});
         }
     }
     let bytes = match serde_json::from_value::<Manifest>(v.clone()) {
@@ -867,7 +867,7 @@ fn hostile_artifacts_are_refused_at_load_with_exit_2() {
         (
             "unknown-target",
             Box::new(|v, _| v["target"] = "teacher".into()),
-            "target \"teacher\" is not one this runtime runs",
+            "unknown variant `teacher`, expected one of `student`, `rgbd`, `rgbd-sensor`",
         ),
         (
             "sensor-without-depth",
@@ -991,19 +991,19 @@ fn signed_artifacts_run_only_under_their_trusted_keys() {
         assert_eq!(out.lines().count(), 2, "{out}");
     }
     // another key only: refused; an unsigned artifact under a trusted key: refused
-    let (code, out, err) = run(&art, &[p2.clone()]);
+    let (code, out, err) = run(&art, std::slice::from_ref(&p2));
     assert_eq!(code, 2, "{err}");
     assert!(
         err.contains(&format!("signed by {pub1}, which is not a trusted key")) && out.is_empty(),
         "{err}"
     );
-    let (code, _, err) = run(&f.artifact, &[p1.clone()]);
+    let (code, _, err) = run(&f.artifact, std::slice::from_ref(&p1));
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("unsigned artifact"), "{err}");
     // a manifest edited and re-sealed after signing: the signature no longer verifies, even untrusted
     let copy = copy_artifact(&art, &d.join("edited"));
     let mpath = copy.join("manifest.json");
-    let mut m: monolift_runtime::manifest::Manifest = serde_json::from_slice(&std::fs::read(&mpath).unwrap()).unwrap();
+    let mut m: monolift_artifact::manifest::Manifest = serde_json::from_slice(&std::fs::read(&mpath).unwrap()).unwrap();
     m.action.high = vec![5.0; m.action.dim];
     m.seal();
     std::fs::write(&mpath, serde_json::to_vec_pretty(&m).unwrap()).unwrap();
@@ -1111,7 +1111,7 @@ fn soak_100k_steps_flat_memory_and_bounded_actions() {
             );
         }
         n += 1;
-        if n % 10_000 == 0 {
+        if n.is_multiple_of(10_000) {
             rss.push(rss_kb(pid));
         }
     }

@@ -8,8 +8,8 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use monolift_runtime::artifact::{sha256_bytes, Artifact};
-use monolift_runtime::manifest::{FileEntry, Manifest};
+use monolift_artifact::manifest::{FileEntry, Manifest};
+use monolift_artifact::{hash::sha256_bytes, Artifact};
 
 fn segments(mut data: &[u8]) -> Vec<&[u8]> {
     let mut out = Vec::new();

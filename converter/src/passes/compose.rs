@@ -27,7 +27,7 @@ use crate::inspect::declared;
 use crate::onnx_build::{
     attr_float, attr_int, attr_ints, attr_str, attr_type, tensor_f32, tensor_f64, tensor_i64, tensor_u8,
 };
-use monolift_runtime::manifest::Dim;
+use monolift_artifact::manifest::Dim;
 
 pub const DEPTH_PREFIX: &str = "depth_estimator/";
 const GLUE: &str = "heatmap/";

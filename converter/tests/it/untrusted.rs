@@ -189,8 +189,5 @@ fn round_trip_keeps_node_metadata_overload_and_unknown_fields() {
     let back = proto::decode(&bytes, Path::new("mem")).unwrap();
     assert_eq!(back, m);
     assert_eq!(enc(&back), bytes, "byte-identical re-encode");
-    assert_eq!(
-        back.graph.node[0].special_fields.unknown_fields().get(9999).is_some(),
-        true
-    );
+    assert!(back.graph.node[0].special_fields.unknown_fields().get(9999).is_some());
 }

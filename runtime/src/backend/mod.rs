@@ -5,8 +5,8 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use crate::manifest::{Dim, ModelSpec};
 use crate::tensor::Tensor;
+use monolift_artifact::manifest::{Dim, ModelSpec};
 
 #[cfg(feature = "ort")]
 pub mod ort;

@@ -13,8 +13,8 @@ use ort::session::Session;
 use ort::value::{DynValue, Tensor as OrtTensor};
 
 use super::{concrete_shape, Backend, BackendError, BackendOptions};
-use crate::manifest::ModelSpec;
 use crate::tensor::{Tensor, TensorData};
+use monolift_artifact::manifest::ModelSpec;
 
 pub struct OrtBackend {
     session: Session,
@@ -73,12 +73,12 @@ impl OrtBackend {
         if threads != *pool_threads {
             // Another thread count than the process's shared pool: a pool of its own, which
             // does not spin (it would compete with the shared one's threads).
-            builder = builder
-                .with_independent_thread_pool()
-                .and_then(|b| b.with_intra_threads(threads))
-                .and_then(|b| b.with_inter_threads(1))
-                .and_then(|b| b.with_intra_op_spinning(false))
-                .map_err(|e| err(e.into()))?;
+            // (each step its own `?`: ort's builder errors carry the builder, too large to chain)
+            let own = |e: ort::Error<_>| err(e.into());
+            builder = builder.with_independent_thread_pool().map_err(own)?;
+            builder = builder.with_intra_threads(threads).map_err(own)?;
+            builder = builder.with_inter_threads(1).map_err(own)?;
+            builder = builder.with_intra_op_spinning(false).map_err(own)?;
         }
         let session = builder.commit_from_file(path).map_err(err)?;
         let shapes = spec

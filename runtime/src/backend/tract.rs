@@ -16,8 +16,8 @@ use tract_onnx::tract_core::model::typed::TypedSimpleState;
 use tract_onnx::tract_core::runtime::RunOptions;
 
 use super::{concrete_shape, Backend, BackendError, BackendOptions};
-use crate::manifest::ModelSpec;
 use crate::tensor::{DType, Tensor, TensorData};
+use monolift_artifact::manifest::ModelSpec;
 
 pub struct TractBackend {
     state: TypedSimpleState,

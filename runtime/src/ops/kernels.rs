@@ -572,7 +572,7 @@ unsafe fn kernel<const R: usize>(
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use crate::ops::pool::share;
+    use crate::pool::share;
 
     fn reference(g: &ConvGeometry, x: &[f32], w: &[f32], bias: &[f32]) -> Vec<f32> {
         let mut out = vec![0f64; g.c_out * g.n()];

@@ -33,11 +33,10 @@ pub mod kernels;
 pub mod linear;
 pub mod max_pool;
 pub mod mean_var;
-pub mod pool;
 pub mod softmax;
 
+use crate::pool::{share, shared_pool, SpinPool};
 pub use kernels::Avx512;
-use pool::{share, shared_pool, SpinPool};
 
 /// Per-model scratch: the padded input and one column buffer per thread.
 #[derive(Debug, Default)]

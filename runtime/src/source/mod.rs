@@ -14,6 +14,10 @@ use std::path::{Path, PathBuf};
 
 use crate::frame::Frame;
 
+/// OpenCV VideoCapture sources; the one module that imports OpenCV.
+#[cfg(feature = "camera")]
+pub mod camera;
+
 pub const STDIN_MAGIC: &[u8; 4] = b"MLF1";
 /// A frame with depth after its RGB.
 pub const STDIN_MAGIC_DEPTH: &[u8; 4] = b"MLD1";
@@ -68,9 +72,9 @@ pub fn open(spec: &str, size: (u32, u32)) -> Result<Box<dyn FrameSource>, Source
     match kind {
         "images" => Ok(Box::new(ImageDir::open(Path::new(arg))?)),
         #[cfg(feature = "camera")]
-        "video" => Ok(Box::new(crate::camera::CaptureSource::video(arg)?)),
+        "video" => Ok(Box::new(camera::CaptureSource::video(arg)?)),
         #[cfg(feature = "camera")]
-        "camera" => Ok(Box::new(crate::camera::CaptureSource::camera(arg)?)),
+        "camera" => Ok(Box::new(camera::CaptureSource::camera(arg)?)),
         #[cfg(not(feature = "camera"))]
         "video" | "camera" => Err(SourceError::NotBuilt(spec.into())),
         _ => Err(SourceError::Spec(spec.into())),

@@ -13,8 +13,8 @@ use opencv::core::{Mat, MatTraitConst, MatTraitConstManual};
 use opencv::prelude::*;
 use opencv::{imgproc, videoio};
 
+use super::{FrameSource, SourceError};
 use crate::frame::Frame;
-use crate::source::{FrameSource, SourceError};
 
 fn to_frame(bgr: &Mat) -> Result<Frame, String> {
     let mut rgb = Mat::default();

@@ -9,12 +9,10 @@
 //! [`crate::declared`]) must be the one the manifest lists, whose shapes must in turn agree
 //! with the manifest's image size, H, action and instruction dimensions.
 
-use std::io::Read;
 use std::path::{Path, PathBuf};
 
-use sha2::{Digest, Sha256};
-
-use crate::manifest::{Dim, Manifest, ModelSpec, TensorSpec, FORMAT_VERSION, MANIFEST_FILE};
+use crate::hash::{sha256_bytes, sha256_file};
+use crate::manifest::{Dim, Manifest, ModelSpec, Target, TensorSpec, FORMAT_VERSION, MANIFEST_FILE};
 
 /// Upper bounds on what a manifest may ask for; anything above is refused at load.
 pub mod limits {
@@ -33,9 +31,6 @@ pub mod limits {
     /// The control rate, Hz.
     pub const MAX_CONTROL_RATE_HZ: f64 = 10_000.0;
 }
-
-/// The targets this runtime runs.
-pub const TARGETS: [&str; 3] = ["student", "rgbd", "rgbd-sensor"];
 
 #[derive(Debug, thiserror::Error)]
 pub enum ArtifactError {
@@ -70,29 +65,6 @@ pub struct Artifact {
     pub manifest: Manifest,
     /// Hex public key of the valid signature beside the manifest, if there is one.
     pub signer: Option<String>,
-}
-
-/// sha256 of a file, hex.
-pub fn sha256_file(path: &Path) -> Result<String, std::io::Error> {
-    let mut f = std::fs::File::open(path)?;
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 16];
-    loop {
-        let n = f.read(&mut buf)?;
-        if n == 0 {
-            break;
-        }
-        h.update(&buf[..n]);
-    }
-    Ok(hex(&h.finalize()))
-}
-
-pub fn sha256_bytes(b: &[u8]) -> String {
-    hex(&Sha256::digest(b))
-}
-
-fn hex(b: &[u8]) -> String {
-    b.iter().map(|x| format!("{x:02x}")).collect()
 }
 
 impl Artifact {
@@ -285,22 +257,14 @@ fn show(specs: &[TensorSpec]) -> String {
 /// Bounds and the manifest's internal consistency (no file is read).
 fn check_manifest(m: &Manifest) -> Result<(), String> {
     use limits::*;
-    if !TARGETS.contains(&m.target.as_str()) {
+    use std::cmp::Ordering::{Equal, Less};
+    // the target itself is an enum: an unknown one fails to parse, naming those known
+    let sensor = m.target == Target::RgbdSensor;
+    if sensor != m.tensors.depth.is_some() {
         return Err(format!(
-            "target {:?} is not one this runtime runs ({})",
+            "target \"{}\" {} a sensor depth tensor ('tensors.depth')",
             m.target,
-            TARGETS.join(", ")
-        ));
-    }
-    if (m.target == "rgbd-sensor") != m.tensors.depth.is_some() {
-        return Err(format!(
-            "target {:?} {} a sensor depth tensor ('tensors.depth')",
-            m.target,
-            if m.target == "rgbd-sensor" {
-                "needs"
-            } else {
-                "must not have"
-            }
+            if sensor { "needs" } else { "must not have" }
         ));
     }
     let img = &m.image;
@@ -330,7 +294,12 @@ fn check_manifest(m: &Manifest) -> Result<(), String> {
     if !(finite(&a.mean) && finite(&a.low) && finite(&a.high)) {
         return Err("action mean and bounds must be finite".into());
     }
-    if a.low.iter().zip(&a.high).any(|(l, h)| !(l <= h)) || a.std.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+    if a.low
+        .iter()
+        .zip(&a.high)
+        .any(|(l, h)| !matches!(l.partial_cmp(h), Some(Less | Equal)))
+        || a.std.iter().any(|s| !(s.is_finite() && *s > 0.0))
+    {
         return Err("action bounds must satisfy low <= high and std > 0".into());
     }
     if !(m.control_rate_hz > 0.0 && m.control_rate_hz <= MAX_CONTROL_RATE_HZ) {

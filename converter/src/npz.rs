@@ -1,5 +1,6 @@
 //! Reading `.npz` files (numpy's `savez`: a zip of `.npy` members, stored uncompressed),
-//! as written by `monolift_train export` for `golden.npz`.
+//! as written by `monolift_train export` for `golden.npz`. Only `verify` and the tests read
+//! golden files, so this reader lives in the compiler, out of the edge binary.
 //!
 //! Supported `.npy`: format versions 1–3, C order, dtypes `<f4`, `|u1`, `<i8`.
 
@@ -7,7 +8,7 @@ use std::collections::BTreeMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
-use crate::tensor::{Tensor, TensorData};
+use monolift_runtime::tensor::{Tensor, TensorData};
 
 #[derive(Debug, thiserror::Error)]
 pub enum NpzError {

@@ -9,8 +9,7 @@ use onnx_protobuf::type_proto::Value as TypeValue;
 use onnx_protobuf::{ModelProto, ValueInfoProto};
 use protobuf::Message;
 
-use crate::manifest::{Dim, TensorSpec};
-use crate::tensor::DType;
+use crate::manifest::{DType, Dim, TensorSpec};
 
 /// The declared interface of one model file: (inputs, outputs).
 pub type Interface = (Vec<TensorSpec>, Vec<TensorSpec>);

@@ -1,5 +1,6 @@
 //! A small fork-join pool whose workers spin briefly between jobs, for the convolutions and
-//! matrix products the runtime runs itself (the ops of [`super`]).
+//! matrix products the runtime runs itself (the ops of `crate::ops`). It holds no tract or
+//! CPU-specific code, so it builds without the `tract` feature and runs under Miri.
 //!
 //! A policy step is a few dozen parallel operations separated by short serial ones
 //! (normalisations, reshapes). A pool whose workers go to sleep after each job pays a
