@@ -28,6 +28,10 @@ cargo fmt --all --check
 "$root/.venv/bin/ruff" format --check train_py benches scripts
 echo "== cargo build"
 cargo build --release --workspace --features "$features"
+echo "== clippy"
+# Every crate, target and optional feature; a warning fails CI (the release profile, so the
+# build scripts' outputs, OpenCV's bindings among them, are the build's).
+cargo clippy --release --workspace --all-targets --features "$features" -- -D warnings
 echo "== cargo test"
 cargo test --release --workspace --features "$features"
 echo "== pytest"
@@ -37,5 +41,7 @@ echo "== pytest"
 # The product never mixes them either: collection and evaluation render in worker processes.
 (cd train_py && "$root/.venv/bin/python" -m pytest -q --ignore=tests/test_collect.py --ignore=tests/test_eval_sim.py)
 (cd train_py && "$root/.venv/bin/python" -m pytest -q tests/test_collect.py tests/test_eval_sim.py)
+echo "== miri"
+bash scripts/miri.sh
 echo "== fuzz"
 bash scripts/fuzz.sh
