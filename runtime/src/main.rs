@@ -16,8 +16,15 @@ use monolift_runtime::source::{self, SourceError};
 /// Every Rust allocation of the runtime goes through free lists: after the first step the
 /// control loop's allocations (tract's per-node tensors among them) are recycled blocks,
 /// not system allocations (`monolift_runtime::recycle`).
+#[cfg(not(feature = "mimalloc"))]
 #[global_allocator]
 static ALLOCATOR: monolift_runtime::recycle::Recycling = monolift_runtime::recycle::Recycling;
+
+/// The alternative (cargo feature `mimalloc`): no spin lock shared between threads, but
+/// memory goes back to the system between steps (README, "Ours, glibc's or mimalloc?").
+#[cfg(feature = "mimalloc")]
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 const AFTER_HELP: &str = "\
 Backends: tract (default, pure Rust). ort needs a build with `--features ort` and the

@@ -51,7 +51,9 @@ fn class(size: usize) -> (usize, usize) {
 /// are a free-list push or pop (a few instructions, no system call), and in `monolift-run`
 /// the threads that allocate are the control loop, the camera reader and the kernels'
 /// pool, which normally share one priority; give them different real-time priorities on one
-/// core and this lock can stall the higher one. Not yet measured against mimalloc (issue 19).
+/// core and this lock can stall the higher one. Against glibc and mimalloc (README, "Ours,
+/// glibc's or mimalloc?"): the same step time here; mimalloc faults ≈ 25 pages back in per
+/// step and has no shared lock (`--features mimalloc`).
 struct Locked<T> {
     lock: AtomicBool,
     value: UnsafeCell<T>,
