@@ -19,7 +19,10 @@ tail is not idle: when no unit fits, the next one's build (the frozen commit's o
 lands before it; its run directory (checkpoint, metrics, provenance) is kept under
 ``DIR/<variant>-seed<k>/`` (committed), and the next session — on this machine or on a fresh
 checkout — restores it and resumes, which the frozen trainer makes bit-identical to a run that
-was never stopped (its test: kill and resume matches an uninterrupted run). Every record names
+was never stopped (its test: kill and resume matches an uninterrupted run). A unit started
+because it was expected to fit, that will not end before the session does after all (the
+machine was paused or slower), is stopped by hand just after a checkpoint and carried with
+``carry --unit VARIANT-seedK --seconds N``, as carry-over would have carried it. Every record names
 the machine it trained on and the precision the frozen trainer chose there; a host that would
 train at another precision than the recorded units (bf16 where they ran fp32) is refused.
 
@@ -624,10 +627,28 @@ def cmd_machine(args) -> None:
     print(f"{p}: machine {r['machine']['cpu']}, precision {r['machine']['precision']} (noted afterwards)")
 
 
+def cmd_carry(args) -> None:
+    """Carry a unit by hand: its build was stopped (after a checkpoint) because it would not end
+    before the session does; its run directory goes to the carry as carry-over would put it."""
+    _table, _seeds, base, _common, protocol = setup(args)
+    v, sep, seed = args.unit.rpartition("-seed")
+    if not sep or not seed.isdigit() or v not in {u for u, _ in S.STUDIES[args.study]}:
+        raise UnitError(f"--unit {args.unit!r} is not VARIANT-seedK of the {args.study} study")
+    if int(seed) not in [int(x) for x in args.seeds.split(",")]:
+        raise UnitError(f"--unit {args.unit!r}: seed {seed} is not one of the study's seeds")
+    if (Path(args.records) / args.unit / "record.json").exists():
+        raise UnitError(f"{args.unit} is recorded: nothing to carry")
+    d = Path(args.out) / args.unit
+    meta = save_carry(Path(args.carry), v, int(seed), d, base, protocol, args.seconds, machine_facts(base))
+    if meta is None:
+        raise UnitError(f"{d / 'run/last.pt'}: no checkpoint, nothing to carry")
+    print(f"== carry: {v} seed {seed} at step {meta['step']}/{meta['steps']} kept in {Path(args.carry) / args.unit}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name in ("run", "table", "machine"):
+    for name in ("run", "table", "machine", "carry"):
         s = sub.add_parser(name)
         s.add_argument("--study", default="hard")
         s.add_argument("--config", required=True)
@@ -656,13 +677,18 @@ def main(argv=None) -> int:
     m = sub.choices["machine"]
     m.add_argument("--unit", required=True, help="VARIANT-seedK, a record without its machine")
     m.add_argument("--evidence", required=True, help="why this host is the one the unit trained on")
+    c = sub.choices["carry"]
+    c.add_argument("--unit", required=True, help="VARIANT-seedK, whose build was stopped after a checkpoint")
+    c.add_argument("--out", required=True, help="the study's working directory")
+    c.add_argument("--carry", required=True)
+    c.add_argument("--seconds", type=int, required=True, help="how long this session built the unit")
     t = sub.choices["table"]
     t.add_argument("--out", required=True)
     t.add_argument("--log", required=True, help="results/log.jsonl to append the study's row to")
     t.add_argument("--allow-mixed", action="store_true")
     args = ap.parse_args(argv)
     try:
-        {"run": cmd_run, "table": cmd_table, "machine": cmd_machine}[args.cmd](args)
+        {"run": cmd_run, "table": cmd_table, "machine": cmd_machine, "carry": cmd_carry}[args.cmd](args)
     except (UnitError, S.StudyError) as e:
         print(f"study_units: {e}", file=sys.stderr)
         return 2

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import datetime as dt
 import importlib.util
 import json
@@ -390,3 +391,38 @@ def _building_fake(u):
         }
 
     return fake
+
+
+def test_a_stopped_unit_is_carried_by_hand_as_carry_over_would(study_setup, capsys):
+    from monolift_train import checkpoint as ckpt_io
+
+    tmp, cfg, _ = study_setup
+    u = _units()
+    run = tmp / "out/rgbd-seed1/run"
+    run.mkdir(parents=True)
+    keys = ("model", "optimizer", "scheduler", "config", "rng_torch")
+    ckpt_io.save_atomic({"format": ckpt_io.CHECKPOINT_FORMAT, "step": 6, **dict.fromkeys(keys, {})}, run / "last.pt")
+    (run / "metrics.csv").write_text("step,loss\n5,1.0\n")
+    common = ["--out", str(tmp / "out"), "--carry", str(tmp / "carry"), "--seconds", "123"]
+    assert u.main(["carry", *_args(cfg, tmp), "--unit", "rgbd-seed1", *common]) == 0
+    meta = json.loads((tmp / "carry/rgbd-seed1/carry.json").read_text())
+    assert (meta["variant"], meta["seed"], meta["step"], meta["steps"]) == ("rgbd", 1, 6, 10)
+    assert meta["last_pt_sha256"] == u.sha256_file(run / "last.pt")
+    assert [s["seconds"] for s in meta["sessions"]] == [123] and "precision" in meta["sessions"][0]["machine"]
+    assert (tmp / "carry/rgbd-seed1/metrics.csv").read_text() == "step,loss\n5,1.0\n"
+    # what the next session's run restores: the same protocol
+    ns = argparse.Namespace(study="hard", config=str(cfg), seeds="0,1,2", episodes=5, set=[])
+    _, _, _, _, protocol = u.setup(ns)
+    assert u.load_carry(tmp / "carry", protocol)[("rgbd", 1)]["step"] == 6
+    capsys.readouterr()
+    for unit, want in [
+        ("teacher-seed1", "is not VARIANT-seedK"),
+        ("rgbd-seed9", "seed 9 is not one of the study's seeds"),
+        ("trikd-seed0", "no checkpoint, nothing to carry"),
+    ]:
+        assert u.main(["carry", *_args(cfg, tmp), "--unit", unit, *common]) == 2
+        assert want in capsys.readouterr().err, unit
+    (tmp / "records/rgbd-seed1").mkdir(parents=True)
+    (tmp / "records/rgbd-seed1/record.json").write_text("{}")
+    assert u.main(["carry", *_args(cfg, tmp), "--unit", "rgbd-seed1", *common]) == 2
+    assert "is recorded: nothing to carry" in capsys.readouterr().err
