@@ -5,7 +5,8 @@
 //! - [`hash`]: sha256 of files and bytes, hex (the manifest's `files` and self-hash);
 //! - [`manifest`]: the `manifest.json` schema — every field name exists once on the Rust
 //!   side — with the closed sets it uses as enums: [`Target`], [`HistoryPadding`],
-//!   [`DType`], and the graph tensor names ([`TensorNames`]);
+//!   [`DType`], [`Precision`], [`GraphForm`], [`CalibrationMethod`], and the graph tensor
+//!   names ([`TensorNames`]); a quantised artifact's per-backend graphs ([`Quantization`]);
 //! - [`declared`]: a model file's own declared interface, read with the generated ONNX
 //!   protobuf types;
 //! - [`signature`]: ed25519 signatures over the sealed manifest, keys and trusted keys;
@@ -24,6 +25,7 @@ pub mod signature;
 
 pub use load::{limits, Artifact, ArtifactError};
 pub use manifest::{
-    ActionSpec, DType, DatasetSource, DepthEstimator, Dim, FileEntry, HistoryPadding, ImageSpec, Manifest, ModelSpec,
-    Models, Provenance, Target, TensorNames, TensorSpec, FORMAT_VERSION, MANIFEST_FILE,
+    ActionSpec, Calibration, CalibrationMethod, DType, DatasetSource, DepthEstimator, Dim, FileEntry, GraphForm,
+    HistoryPadding, ImageSpec, LowPrecisionGraphs, Manifest, ModelSpec, Models, Precision, Provenance, Quantization,
+    QuantizationCheck, Target, TensorNames, TensorSpec, FORMAT_VERSION, FORMAT_VERSION_QUANTIZED, MANIFEST_FILE,
 };

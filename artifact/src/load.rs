@@ -12,7 +12,9 @@
 use std::path::{Path, PathBuf};
 
 use crate::hash::{sha256_bytes, sha256_file};
-use crate::manifest::{Dim, Manifest, ModelSpec, Target, TensorSpec, FORMAT_VERSION, MANIFEST_FILE};
+use crate::manifest::{
+    Dim, Manifest, ModelSpec, Target, TensorSpec, FORMAT_VERSION, FORMAT_VERSION_QUANTIZED, MANIFEST_FILE,
+};
 
 /// Upper bounds on what a manifest may ask for; anything above is refused at load.
 pub mod limits {
@@ -40,7 +42,7 @@ pub enum ArtifactError {
     Io { path: PathBuf, source: std::io::Error },
     #[error("{path}: not a valid manifest: {detail}")]
     BadManifest { path: PathBuf, detail: String },
-    #[error("{path}: manifest format version {found}, this build reads {expected}")]
+    #[error("{path}: manifest format version {found}, this build reads {FORMAT_VERSION} to {expected}")]
     Version { path: PathBuf, found: u32, expected: u32 },
     #[error("{path}: listed in the manifest but missing (incomplete artifact)")]
     Missing { path: PathBuf },
@@ -90,11 +92,11 @@ impl Artifact {
             detail: e.to_string(),
         })?;
         let found = raw.get("format_version").and_then(|v| v.as_u64()).unwrap_or(0) as u32;
-        if found != FORMAT_VERSION {
+        if !(FORMAT_VERSION..=FORMAT_VERSION_QUANTIZED).contains(&found) {
             return Err(ArtifactError::Version {
                 path: mpath,
                 found,
-                expected: FORMAT_VERSION,
+                expected: FORMAT_VERSION_QUANTIZED,
             });
         }
         let manifest: Manifest = serde_json::from_value(raw).map_err(|e| ArtifactError::BadManifest {
@@ -115,8 +117,7 @@ impl Artifact {
             detail,
         })?;
         let models: std::collections::BTreeMap<&str, &ModelSpec> = manifest
-            .models
-            .all()
+            .all_models()
             .into_iter()
             .map(|(_, m)| (m.file.as_str(), m))
             .collect();
@@ -338,16 +339,85 @@ fn check_manifest(m: &Manifest) -> Result<(), String> {
             m.files.len()
         ));
     }
-    for (role, spec) in m.models.all() {
+    for (role, spec) in m.all_models() {
         if !m.files.contains_key(&spec.file) {
             return Err(format!("model file {} ({role}) is not hashed in 'files'", spec.file));
         }
     }
+    check_precision(m)?;
     if m.models.encoder.is_some() != m.models.temporal.is_some() {
         return Err("the streaming pair needs both 'encoder' and 'temporal'".into());
     }
     if m.models.depth.is_some() != m.models.teacher.is_some() {
         return Err("the RGB+Depth streaming pair needs both 'depth' and 'teacher'".into());
+    }
+    Ok(())
+}
+
+/// A low-precision artifact: format version 2, graphs for at least one backend, each backend
+/// with the float32 graphs' roles and interfaces in files of its own.
+fn check_precision(m: &Manifest) -> Result<(), String> {
+    let need = m.required_format_version();
+    if m.format_version != need {
+        return Err(format!(
+            "format_version {} but {} needs {need}",
+            m.format_version,
+            if need == FORMAT_VERSION {
+                "a float32 artifact".to_string()
+            } else {
+                format!("an artifact with {} graphs", m.precision)
+            }
+        ));
+    }
+    let Some(q) = &m.quantization else {
+        if !m.precision.is_fp32() {
+            return Err(format!("a {} artifact without its 'quantization' graphs", m.precision));
+        }
+        return Ok(());
+    };
+    if m.precision.is_fp32() {
+        return Err("'quantization' graphs in an artifact whose precision is fp32".into());
+    }
+    if q.backends().is_empty() {
+        return Err(format!("a {} artifact with graphs for no backend", m.precision));
+    }
+    if !(q.tolerance.is_finite() && q.tolerance > 0.0) {
+        return Err(format!(
+            "quantization.tolerance {} is not a positive number",
+            q.tolerance
+        ));
+    }
+    let mut files: std::collections::BTreeSet<&str> = m.models.all().iter().map(|(_, s)| s.file.as_str()).collect();
+    for (backend, g) in q.backends() {
+        let fp32 = m.models.all();
+        let low = g.models.all();
+        fn roles(v: &[(&'static str, &ModelSpec)]) -> Vec<&'static str> {
+            v.iter().map(|(r, _)| *r).collect()
+        }
+        if roles(&fp32) != roles(&low) {
+            return Err(format!(
+                "the {backend} {} graphs have the roles {:?}, the float32 ones {:?}",
+                m.precision,
+                roles(&low),
+                roles(&fp32)
+            ));
+        }
+        for ((role, a), (_, b)) in fp32.iter().zip(&low) {
+            if a.inputs != b.inputs || a.outputs != b.outputs {
+                return Err(format!(
+                    "{} ({backend} {role}) does not have the interface of {}: {} -> {} against {} -> {}",
+                    b.file,
+                    a.file,
+                    show(&b.inputs),
+                    show(&b.outputs),
+                    show(&a.inputs),
+                    show(&a.outputs)
+                ));
+            }
+            if !files.insert(b.file.as_str()) {
+                return Err(format!("{} ({backend} {role}) is listed for two graphs", b.file));
+            }
+        }
     }
     Ok(())
 }

@@ -9,8 +9,11 @@ use std::fmt;
 
 use serde::{Deserialize, Serialize};
 
-/// The manifest format this build reads and writes. Bump on any incompatible change.
+/// The manifest format of a float32 artifact. Bump on any incompatible change.
 pub const FORMAT_VERSION: u32 = 1;
+/// The format of an artifact with low-precision graphs ([`Manifest::quantization`]): a build
+/// that reads only version 1 refuses it at load instead of running its float32 graphs.
+pub const FORMAT_VERSION_QUANTIZED: u32 = 2;
 pub const MANIFEST_FILE: &str = "manifest.json";
 
 /// What an artifact deploys (`--target` of `monolift-compile package`).
@@ -74,6 +77,152 @@ impl HistoryPadding {
 impl fmt::Display for HistoryPadding {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.as_str())
+    }
+}
+
+/// Numeric precision of the graphs an artifact runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// float32 everywhere (what the compiler packages).
+    #[default]
+    Fp32,
+    /// int8 weights (per output channel) and activations (per tensor, calibrated on
+    /// demonstration frames), int32 accumulation; normalisation, softmax and the head's
+    /// output stay float32.
+    Int8,
+}
+
+impl Precision {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Precision::Fp32 => "fp32",
+            Precision::Int8 => "int8",
+        }
+    }
+
+    pub fn is_fp32(&self) -> bool {
+        *self == Precision::Fp32
+    }
+}
+
+impl fmt::Display for Precision {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// How a low-precision graph writes its quantisation: each backend runs integer kernels
+/// only for the form it fuses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum GraphForm {
+    /// Float Conv/MatMul between DequantizeLinear and QuantizeLinear (int8 weights and
+    /// activations, S8S8): onnxruntime fuses each group into one integer kernel.
+    Qdq,
+    /// QLinearConv / QLinearMatMul: tract runs these in integer kernels (it lowers a QDQ
+    /// convolution to a float one between the quantise and dequantise steps).
+    QOperator,
+}
+
+impl GraphForm {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            GraphForm::Qdq => "qdq",
+            GraphForm::QOperator => "q-operator",
+        }
+    }
+}
+
+/// How activation ranges were chosen from the calibration frames.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum CalibrationMethod {
+    /// The smallest and largest value seen.
+    Minmax,
+    /// A symmetric percentile of |x| (`percentile`), clipping rare outliers.
+    Percentile,
+    /// The range whose quantised histogram is closest (KL divergence) to the float one.
+    Entropy,
+}
+
+impl CalibrationMethod {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            CalibrationMethod::Minmax => "minmax",
+            CalibrationMethod::Percentile => "percentile",
+            CalibrationMethod::Entropy => "entropy",
+        }
+    }
+}
+
+impl fmt::Display for CalibrationMethod {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// The demonstration frames the activation ranges were calibrated on.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Calibration {
+    /// The dataset's file name (where it was, not a path the edge needs).
+    pub file: String,
+    /// sha256 of the dataset file.
+    pub sha256: String,
+    /// Frames the encoder saw.
+    pub frames: u64,
+    /// H-frame windows the temporal head and the full-window model saw.
+    pub windows: u64,
+    pub method: CalibrationMethod,
+    /// The percentile of `percentile` calibration (e.g. 99.99).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub percentile: Option<f64>,
+    /// Seed of the window draw.
+    pub seed: u64,
+}
+
+/// One backend's low-precision graphs, in the form that backend fuses.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LowPrecisionGraphs {
+    pub form: GraphForm,
+    /// The same roles as the manifest's float32 `models`, each with the same interface.
+    pub models: Models,
+}
+
+/// What `verify` measured: a low-precision graph set against the float32 graphs on the
+/// same backend, in the controller's units (action = x * std + mean).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct QuantizationCheck {
+    /// `tract` or `ort`
+    pub backend: String,
+    /// `mean` or `std` of the action distribution, through the streaming pair
+    pub output: String,
+    pub max_abs_diff: f32,
+    pub mean_abs_diff: f32,
+    pub tolerance: f32,
+}
+
+/// The low-precision graphs of a quantised artifact (`monolift-compile quantize`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Quantization {
+    pub calibration: Calibration,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tract: Option<LowPrecisionGraphs>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ort: Option<LowPrecisionGraphs>,
+    /// Max |diff| allowed per action dimension against the float32 graphs.
+    pub tolerance: f32,
+    /// The comparison the compiler made before packaging (each within `tolerance`).
+    pub checks: Vec<QuantizationCheck>,
+}
+
+impl Quantization {
+    /// The backends that have graphs, with them.
+    pub fn backends(&self) -> Vec<(&'static str, &LowPrecisionGraphs)> {
+        [("tract", &self.tract), ("ort", &self.ort)]
+            .into_iter()
+            .filter_map(|(name, g)| g.as_ref().map(|g| (name, g)))
+            .collect()
     }
 }
 
@@ -286,6 +435,13 @@ pub struct Manifest {
     /// An imported dataset's origin (name, version, fps, camera key); absent for Meta-World.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub dataset: Option<DatasetSource>,
+    /// The precision the artifact runs (`fp32` unless `monolift-compile quantize` made it).
+    #[serde(default, skip_serializing_if = "Precision::is_fp32")]
+    pub precision: Precision,
+    /// A low-precision artifact's graphs per backend and how they were made; `models` then
+    /// holds the float32 graphs they were made from and verified against.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub quantization: Option<Quantization>,
     /// sha256 of this manifest's own JSON (compact, this struct's field order) written with
     /// this field empty: the bounds, statistics and table are checked like the files.
     #[serde(default)]
@@ -303,6 +459,52 @@ impl Manifest {
                 format!("unknown instruction {text:?}; available: {}", known.join(", "))
             }
         })
+    }
+
+    /// The format version this manifest needs: 2 once it has low-precision graphs.
+    pub fn required_format_version(&self) -> u32 {
+        if self.quantization.is_some() || !self.precision.is_fp32() {
+            FORMAT_VERSION_QUANTIZED
+        } else {
+            FORMAT_VERSION
+        }
+    }
+
+    /// Every model file's spec with its role, the low-precision graphs' too (`tract:encoder`).
+    pub fn all_models(&self) -> Vec<(String, &ModelSpec)> {
+        let mut v: Vec<(String, &ModelSpec)> = self.models.all().into_iter().map(|(r, m)| (r.to_string(), m)).collect();
+        if let Some(q) = &self.quantization {
+            for (backend, g) in q.backends() {
+                v.extend(g.models.all().into_iter().map(|(r, m)| (format!("{backend}:{r}"), m)));
+            }
+        }
+        v
+    }
+
+    /// The graphs `backend` (`tract`, `ort`) runs: the float32 ones of a float32 artifact,
+    /// else that backend's low-precision ones; never the float32 ones in their place.
+    pub fn models_for(&self, backend: &str) -> Result<&Models, String> {
+        if self.precision.is_fp32() {
+            return Ok(&self.models);
+        }
+        let q = self
+            .quantization
+            .as_ref()
+            .ok_or_else(|| format!("a {} artifact without its 'quantization' graphs", self.precision))?;
+        q.backends()
+            .into_iter()
+            .find(|(name, _)| *name == backend)
+            .map(|(_, g)| &g.models)
+            .ok_or_else(|| {
+                let have: Vec<&str> = q.backends().into_iter().map(|(n, _)| n).collect();
+                format!(
+                    "this artifact is {} and has no {} graphs for backend '{backend}' (it has them for: {}); \
+                     quantise it for that backend (`monolift-compile quantize --backends {backend}`) or run it on one of those",
+                    self.precision,
+                    self.precision,
+                    have.join(", ")
+                )
+            })
     }
 
     /// The self-hash: sha256 of the compact JSON of a copy with `manifest_sha256` empty.
@@ -393,6 +595,8 @@ mod tests {
             },
             depth_estimator: None,
             dataset: None,
+            precision: Precision::Fp32,
+            quantization: None,
             manifest_sha256: String::new(),
         }
     }
@@ -450,6 +654,81 @@ mod tests {
         for t in Target::ALL {
             assert_eq!(serde_json::to_value(t).unwrap(), t.as_str());
         }
+    }
+
+    fn quantized(m: &Manifest) -> Manifest {
+        let mut q = m.clone();
+        let low = |file: &str| ModelSpec {
+            file: file.into(),
+            ..m.models.full.clone()
+        };
+        q.precision = Precision::Int8;
+        q.format_version = FORMAT_VERSION_QUANTIZED;
+        q.quantization = Some(Quantization {
+            calibration: Calibration {
+                file: "demos.hdf5".into(),
+                sha256: "d".into(),
+                frames: 256,
+                windows: 64,
+                method: CalibrationMethod::Percentile,
+                percentile: Some(99.99),
+                seed: 0,
+            },
+            tract: Some(LowPrecisionGraphs {
+                form: GraphForm::QOperator,
+                models: Models {
+                    full: low("rgbd.int8.tract.onnx"),
+                    encoder: None,
+                    temporal: None,
+                    depth: None,
+                    teacher: None,
+                },
+            }),
+            ort: None,
+            tolerance: 0.05,
+            checks: vec![],
+        });
+        q
+    }
+
+    #[test]
+    fn a_float32_manifest_is_written_as_before_and_a_quantized_one_needs_version_2() {
+        let m = manifest();
+        let text = serde_json::to_string(&m).unwrap();
+        // the new fields are absent from a float32 manifest: its bytes and self-hash are
+        // those of a build without them
+        assert!(!text.contains("precision") && !text.contains("quantization"), "{text}");
+        assert_eq!(m.required_format_version(), FORMAT_VERSION);
+        let q = quantized(&m);
+        assert_eq!(q.required_format_version(), FORMAT_VERSION_QUANTIZED);
+        let text = serde_json::to_string(&q).unwrap();
+        for name in [
+            "\"precision\":\"int8\"",
+            "\"form\":\"q-operator\"",
+            "\"method\":\"percentile\"",
+        ] {
+            assert!(text.contains(name), "{name} in {text}");
+        }
+        let back: Manifest = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, q);
+        let roles: Vec<String> = q.all_models().into_iter().map(|(r, _)| r).collect();
+        assert_eq!(roles, ["full", "depth", "teacher", "tract:full"]);
+    }
+
+    #[test]
+    fn each_backend_gets_its_own_graphs_or_a_refusal_never_the_float32_ones() {
+        let m = manifest();
+        assert_eq!(m.models_for("ort").unwrap(), &m.models);
+        let q = quantized(&m);
+        assert_eq!(q.models_for("tract").unwrap().full.file, "rgbd.int8.tract.onnx");
+        let e = q.models_for("ort").unwrap_err();
+        assert!(
+            e.contains("int8") && e.contains("'ort'") && e.contains("for: tract"),
+            "{e}"
+        );
+        let mut none = q.clone();
+        none.quantization = None;
+        assert!(none.models_for("tract").unwrap_err().contains("without"));
     }
 
     #[test]

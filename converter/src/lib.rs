@@ -17,7 +17,10 @@
 //!   (encoder | temporal at the boundary), `shapes` (declared shapes);
 //! - [`package`]: the artifact directory and its manifest;
 //! - [`verify`]: numerical check of an artifact against the export's golden samples,
-//!   through the runtime crate's policy on its tract backend.
+//!   through the runtime crate's policy on its tract backend, and of a low-precision
+//!   artifact's graphs against its float32 ones;
+//! - [`quantize`]: an int8 artifact from a float32 one (a Python stage calibrates and
+//!   writes the graphs; this module validates, packages and verifies them).
 //!
 //! All rewrites operate on the protobuf messages themselves (`onnx_protobuf` types): they
 //! are the one internal form, so whatever a pass does not touch is written back as read.
@@ -33,6 +36,8 @@ pub mod passes;
 #[cfg(feature = "verify")]
 pub mod pipeline;
 pub mod proto;
+#[cfg(feature = "verify")]
+pub mod quantize;
 pub mod validate;
 #[cfg(feature = "verify")]
 pub mod verify;

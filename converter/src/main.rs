@@ -6,9 +6,10 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use monolift_artifact::Target;
+use monolift_artifact::{CalibrationMethod, Precision, Target};
 use monolift_converter::error::exit;
-use monolift_converter::{inspect, package, passes, pipeline, proto, validate, verify, Error};
+use monolift_converter::{inspect, package, passes, pipeline, proto, quantize, validate, verify, Error};
+use monolift_runtime::backend::{self, BackendKind};
 
 const AFTER_HELP: &str = "\
 Exit codes: 0 ok; 1 internal error; 2 bad input (unreadable, oversized or invalid ONNX,
@@ -100,7 +101,9 @@ enum Cmd {
         out: PathBuf,
     },
     /// Run golden.npz through an artifact with tract: max |diff| <= tolerance against the
-    /// torch outputs, and the streaming pair equal to the full-window student.
+    /// torch outputs, and the streaming pair equal to the full-window student. An int8
+    /// artifact: those checks on its float32 graphs, then each backend's int8 graphs
+    /// against them on the check windows, within the manifest's tolerance.
     Verify {
         artifact: PathBuf,
         /// Golden samples (default: ARTIFACT/../golden.npz).
@@ -108,8 +111,47 @@ enum Cmd {
         golden: Option<PathBuf>,
         #[arg(long, default_value_t = 1e-4)]
         tolerance: f32,
+        /// An int8 artifact's check windows (default: ARTIFACT.check.npz, which quantize wrote).
+        #[arg(long)]
+        windows: Option<PathBuf>,
         #[arg(long)]
         json: bool,
+    },
+    /// An int8 artifact from a float32 student artifact: activation ranges calibrated on
+    /// demonstration frames, weights per output channel, one graph per backend in the form it
+    /// runs in integer kernels (ort: QDQ; tract: QLinearConv/QLinearMatMul). Each int8 graph
+    /// is verified against the float32 one on windows the calibration did not see before
+    /// anything is written; over --tolerance, nothing is (exit 3).
+    Quantize {
+        /// The float32 artifact directory (`package` wrote it).
+        artifact: PathBuf,
+        #[arg(short = 'o', long = "out")]
+        out: PathBuf,
+        #[arg(long, value_enum, default_value_t = Precision::Int8)]
+        precision: Precision,
+        /// Demonstrations at the artifact's image size (e.g. the training HDF5).
+        #[arg(long, value_name = "DATA.hdf5")]
+        calibration: PathBuf,
+        /// Calibration frame budget (H frames per window).
+        #[arg(long, default_value_t = 256)]
+        frames: u32,
+        #[arg(long, value_enum, default_value_t = CalibrationMethod::Percentile)]
+        method: CalibrationMethod,
+        /// The percentile of |x| for --method percentile.
+        #[arg(long, default_value_t = 99.99)]
+        percentile: f64,
+        /// Backends to make (and verify) graphs for; ort needs a build with it.
+        #[arg(long, value_enum, value_delimiter = ',', default_values_t = default_backends())]
+        backends: Vec<BackendKind>,
+        /// Windows held out of the calibration to verify on.
+        #[arg(long, default_value_t = 16)]
+        check_windows: u32,
+        /// Seed of the calibration and check windows' draw.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Max |diff| of the action mean and std against float32, controller units.
+        #[arg(long, default_value_t = quantize::INT8_TOLERANCE)]
+        tolerance: f32,
     },
     /// Meta-World scripted-expert demonstrations with simulator depth (runs
     /// `python -m monolift_train collect` in the project's environment).
@@ -268,10 +310,69 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             artifact,
             golden,
             tolerance,
+            windows,
             json,
         } => {
             let golden = golden.unwrap_or_else(|| artifact.join("..").join("golden.npz"));
-            report_verify(verify::verify(&artifact, &golden, tolerance)?, json)?;
+            let mut rep = verify::verify(&artifact, &golden, tolerance)?;
+            let art = monolift_artifact::Artifact::load(&artifact)?;
+            if let Some(q) = &art.manifest.quantization {
+                let windows = windows.unwrap_or_else(|| quantize::check_windows_path(&artifact));
+                let mut kinds = Vec::new();
+                for (name, _) in q.backends() {
+                    match default_backends().into_iter().find(|k| k.as_str() == name) {
+                        Some(k) => kinds.push(k),
+                        None => eprintln!(
+                            "note: the {} {name} graphs are not checked: this build has no {name} backend",
+                            art.manifest.precision
+                        ),
+                    }
+                }
+                for c in verify::verify_quantized(&art, &windows, &kinds)? {
+                    rep.checks.push(verify::Check {
+                        what: format!(
+                            "{} {} {} vs fp32 (action units)",
+                            art.manifest.precision, c.backend, c.output
+                        ),
+                        max_abs_diff: c.max_abs_diff,
+                        tolerance: c.tolerance,
+                        ok: verify::within(&c),
+                    });
+                }
+                rep.ok = rep.checks.iter().all(|c| c.ok);
+            }
+            report_verify(rep, json)?;
+        }
+        Cmd::Quantize {
+            artifact,
+            out,
+            precision,
+            calibration,
+            frames,
+            method,
+            percentile,
+            backends,
+            check_windows,
+            seed,
+            tolerance,
+        } => {
+            let root = pipeline::find_root().context("cannot find the repository root (set MONOLIFT_ROOT)")?;
+            let opts = quantize::QuantizeOptions {
+                python: pipeline::default_python(&root),
+                root,
+                precision,
+                calibration,
+                frames,
+                method,
+                percentile,
+                backends,
+                seed,
+                check_windows,
+                tolerance,
+                max_bytes: cli.max_bytes,
+            };
+            let rep = quantize::quantize(&artifact, &out, &opts)?;
+            println!("{}", serde_json::to_string_pretty(&rep)?);
         }
         Cmd::Collect {
             config,
@@ -315,6 +416,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// The backends this build has: tract, and ort when built with it.
+fn default_backends() -> Vec<BackendKind> {
+    [BackendKind::Tract, BackendKind::Ort]
+        .into_iter()
+        .filter(|&k| backend::built(k))
+        .collect()
 }
 
 fn report_verify(rep: verify::VerifyReport, json: bool) -> anyhow::Result<()> {

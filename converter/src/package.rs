@@ -537,6 +537,8 @@ fn write_artifact(
         },
         depth_estimator,
         dataset: meta.dataset.clone(),
+        precision: monolift_artifact::Precision::Fp32,
+        quantization: None,
         manifest_sha256: String::new(),
     };
     manifest.seal();
@@ -572,16 +574,34 @@ pub fn write_dir_atomic(out: &Path, files: &[(&str, Vec<u8>)]) -> Result<()> {
         for (n, bytes) in files {
             std::fs::write(tmp.join(n), bytes).map_err(werr(&tmp.join(n)))?;
         }
-        let old = parent.join(format!(".{name}.{}.old", std::process::id()));
-        if out.exists() {
-            std::fs::rename(out, &old).map_err(werr(out))?;
-        }
-        std::fs::rename(&tmp, out).map_err(werr(out))?;
-        let _ = std::fs::remove_dir_all(&old);
-        Ok(())
+        replace_dir(&tmp, out)
     })();
     if result.is_err() {
         let _ = std::fs::remove_dir_all(&tmp);
     }
     result
+}
+
+/// Put the finished directory `tmp` (a sibling of `out`) in place of `out` by renames: a
+/// reader sees the old directory or the new one, never a mix.
+pub fn replace_dir(tmp: &Path, out: &Path) -> Result<()> {
+    let werr = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| Error::Write { path, source }
+    };
+    let parent = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "artifact".into());
+    let old = parent.join(format!(".{name}.{}.old", std::process::id()));
+    if out.exists() {
+        std::fs::rename(out, &old).map_err(werr(out))?;
+    }
+    std::fs::rename(tmp, out).map_err(werr(out))?;
+    let _ = std::fs::remove_dir_all(&old);
+    Ok(())
 }

@@ -85,13 +85,43 @@ fn run(stage: &str, cmd: &mut Command) -> Result<()> {
 
 /// Run `python -m monolift_train ARGS` with `python`, from the repo root.
 pub fn python_stage<S: AsRef<std::ffi::OsStr>>(python: &Path, root: &Path, stage: &str, args: &[S]) -> Result<()> {
+    run(stage, &mut python_command(python, root, args))
+}
+
+fn python_command<S: AsRef<std::ffi::OsStr>>(python: &Path, root: &Path, args: &[S]) -> Command {
     let mut c = Command::new(python);
     c.arg("-m")
         .arg("monolift_train")
         .args(args)
         .current_dir(root)
         .env("PYTHONUNBUFFERED", "1");
-    run(stage, &mut c)
+    c
+}
+
+/// [`python_stage`] for a stage whose exit code 2 means bad input (the Python side's
+/// `EXIT_BAD_INPUT`; its message is on stderr): that is an [`Error::Invalid`] here too.
+pub fn python_stage_input<S: AsRef<std::ffi::OsStr>>(
+    python: &Path,
+    root: &Path,
+    stage: &str,
+    args: &[S],
+) -> Result<()> {
+    let mut c = python_command(python, root, args);
+    eprintln!("[{stage}] {:?}", c);
+    let status = c.status().map_err(|e| Error::Stage {
+        stage: stage.into(),
+        detail: format!("cannot start: {e}"),
+    })?;
+    match status.code() {
+        Some(0) => Ok(()),
+        Some(2) => Err(Error::Invalid(format!(
+            "stage '{stage}' refused its input (the reason is above)"
+        ))),
+        _ => Err(Error::Stage {
+            stage: stage.into(),
+            detail: format!("exited with {status}"),
+        }),
+    }
 }
 
 struct Stamps {

@@ -13,7 +13,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use monolift_artifact::{Artifact, Target};
+use monolift_artifact::{Artifact, ModelSpec, Precision, QuantizationCheck, Target};
 use monolift_runtime::backend::{self, BackendKind, BackendOptions};
 use monolift_runtime::frame::Frame;
 use monolift_runtime::policy::{Mode, Policy};
@@ -137,13 +137,12 @@ fn samples(art: &Artifact, rgb: &Tensor, instr: &Tensor, depth: Option<&Tensor>)
 /// its H frames; the last step's mean and std (the distribution the controller acts on),
 /// stacked over the samples as `[batch, action_dim]`.
 fn through_policy(sm: &Samples, mode: Mode) -> Result<(Tensor, Tensor)> {
-    let mut p = Policy::new(
-        &sm.art,
-        &golden_name(0),
-        BackendKind::Tract,
-        mode,
-        &BackendOptions::default(),
-    )?;
+    through_policy_on(sm, mode, BackendKind::Tract)
+}
+
+/// [`through_policy`] on the backend `kind`.
+fn through_policy_on(sm: &Samples, mode: Mode, kind: BackendKind) -> Result<(Tensor, Tensor)> {
+    let mut p = Policy::new(&sm.art, &golden_name(0), kind, mode, &BackendOptions::default())?;
     let (mut mean, mut std) = (Vec::new(), Vec::new());
     for (s, frames) in sm.frames.iter().enumerate() {
         p.reset();
@@ -160,8 +159,19 @@ fn through_policy(sm: &Samples, mode: Mode) -> Result<(Tensor, Tensor)> {
     Ok((Tensor::f32(vec![b, a], mean), Tensor::f32(vec![b, a], std)))
 }
 
+/// The float32 graphs of `art` as an artifact of their own: what a low-precision artifact
+/// was made from and is compared with (the artifact itself if it is float32).
+pub fn float32_view(art: &Artifact) -> Artifact {
+    let mut a = art.clone();
+    a.manifest.precision = Precision::Fp32;
+    a.manifest.quantization = None;
+    a
+}
+
+/// The golden checks run on the float32 graphs; a low-precision artifact's own graphs are
+/// checked against those by [`verify_quantized`].
 pub fn verify(artifact_dir: &Path, golden_path: &Path, tolerance: f32) -> Result<VerifyReport> {
-    let art = Artifact::load(artifact_dir)?;
+    let art = float32_view(&Artifact::load(artifact_dir)?);
     let m = &art.manifest;
     let golden = read_npz(golden_path)?;
     let rgb = get(&golden, &m.tensors.rgb, golden_path)?;
@@ -386,4 +396,134 @@ fn verify_sensor(
         SPLIT_TOLERANCE,
     )?;
     Ok(checks)
+}
+
+/// Largest and mean |a - b| of two `[batch, action_dim]` outputs in the controller's units
+/// (the graph's x times the manifest's action std: for the mean and for the std alike).
+fn action_diff(a: &Tensor, b: &Tensor, action_std: &[f32]) -> Result<(f32, f32)> {
+    let (Some(x), Some(y)) = (a.as_f32(), b.as_f32()) else {
+        return Err(Error::Verify("action outputs are not float32".into()));
+    };
+    if a.shape != b.shape || x.is_empty() || x.len() % action_std.len() != 0 {
+        return Err(Error::Verify(format!(
+            "action outputs {:?} and {:?} do not match the {}-d action",
+            a.shape,
+            b.shape,
+            action_std.len()
+        )));
+    }
+    let (mut max, mut sum) = (0.0f32, 0.0f64);
+    for (k, (p, q)) in x.iter().zip(y).enumerate() {
+        let d = (p - q).abs() * action_std[k % action_std.len()];
+        if d.is_nan() || d > max {
+            max = d; // a NaN stays
+        }
+        sum += d as f64;
+    }
+    Ok((max, (sum / x.len() as f64) as f32))
+}
+
+/// A low-precision artifact's graphs against its float32 graphs, per backend in `backends`,
+/// on the windows of `windows` (an npz of rgb `[W, H, h, w, 3]` and instruction `[W, D]`
+/// under the artifact's tensor names, e.g. the check windows `quantize` kept out of the
+/// calibration): each window through the policy in both modes, the action mean and std
+/// compared in the controller's units. Each result carries the artifact's tolerance.
+pub fn verify_quantized(art: &Artifact, windows: &Path, backends: &[BackendKind]) -> Result<Vec<QuantizationCheck>> {
+    let m = &art.manifest;
+    let q = m.quantization.as_ref().ok_or_else(|| {
+        Error::Verify(format!(
+            "{}: a float32 artifact has no low-precision graphs",
+            art.dir.display()
+        ))
+    })?;
+    let w = read_npz(windows)?;
+    let sm = samples(
+        art,
+        get(&w, &m.tensors.rgb, windows)?,
+        get(&w, &m.tensors.instruction, windows)?,
+        None,
+    )?;
+    let reference = Samples {
+        art: float32_view(&sm.art),
+        frames: sm.frames.clone(),
+    };
+    let mut checks = Vec::new();
+    let (rgb, instr) = (
+        get(&w, &m.tensors.rgb, windows)?,
+        get(&w, &m.tensors.instruction, windows)?,
+    );
+    for &kind in backends {
+        let low = m.models_for(kind.as_str()).map_err(Error::Verify)?;
+        // The streaming pair through the policy, as the robot runs it; the full-window graph
+        // once per window on the backend (the policy would run it at each of the H steps
+        // that fill the window, and only the last one is compared).
+        let pairs = [
+            (
+                "streaming",
+                through_policy_on(&reference, Mode::Streaming, kind)?,
+                through_policy_on(&sm, Mode::Streaming, kind)?,
+            ),
+            (
+                "full window",
+                full_window(art, &m.models.full, kind, rgb, instr)?,
+                full_window(art, &low.full, kind, rgb, instr)?,
+            ),
+        ];
+        for (label, (fm, fs), (qm, qs)) in pairs {
+            for (output, a, b) in [("mean", &qm, &fm), ("std", &qs, &fs)] {
+                let (max_abs_diff, mean_abs_diff) = action_diff(a, b, &m.action.std)?;
+                checks.push(QuantizationCheck {
+                    backend: kind.as_str().into(),
+                    output: format!("{label} {output}"),
+                    max_abs_diff,
+                    mean_abs_diff,
+                    tolerance: q.tolerance,
+                });
+            }
+        }
+    }
+    Ok(checks)
+}
+
+/// `spec` (a full-window graph of `art`) on `kind`, once per window of `rgb` `[W, H, h, w, 3]`
+/// with its instruction: the action mean and std stacked as `[W, action_dim]`.
+fn full_window(
+    art: &Artifact,
+    spec: &ModelSpec,
+    kind: BackendKind,
+    rgb: &Tensor,
+    instr: &Tensor,
+) -> Result<(Tensor, Tensor)> {
+    let m = &art.manifest;
+    let syms: HashMap<String, usize> = [("batch".to_string(), 1), ("frames".to_string(), m.history)].into();
+    let mut model = backend::load(kind, &art.path_of(spec), spec, &syms, &BackendOptions::default())?;
+    let [mean_at, std_at] = backend::output_slots(spec, &[&m.tensors.action_mean, &m.tensors.action_std])?[..] else {
+        unreachable!("two names give two slots")
+    };
+    let w = *rgb.shape.first().unwrap_or(&0);
+    let (mut mean, mut std) = (Vec::new(), Vec::new());
+    for k in 0..w {
+        let inputs = backend::by_name(
+            spec,
+            vec![
+                (m.tensors.rgb.as_str(), rgb.slice0(k, 1)),
+                (m.tensors.instruction.as_str(), instr.slice0(k, 1)),
+            ],
+        )?;
+        let out = model.run(inputs)?;
+        let f = |t: &Tensor| {
+            t.as_f32()
+                .map(|v| v.to_vec())
+                .ok_or_else(|| Error::Verify(format!("{}: the action is not float32", spec.file)))
+        };
+        mean.extend(f(&out[mean_at])?);
+        std.extend(f(&out[std_at])?);
+    }
+    let a = m.action.dim;
+    Ok((Tensor::f32(vec![w, a], mean), Tensor::f32(vec![w, a], std)))
+}
+
+/// A check within its tolerance (a NaN never is).
+pub fn within(c: &QuantizationCheck) -> bool {
+    c.max_abs_diff.is_finite() && c.max_abs_diff <= c.tolerance
 }

@@ -25,9 +25,9 @@ fn main() -> anyhow::Result<()> {
     let runs: usize = args.get(2).map(|s| s.parse()).transpose()?.unwrap_or(20);
     let threads: usize = args.get(3).map(|s| s.parse()).transpose()?.unwrap_or(1);
     let art = Artifact::load(&dir)?;
-    let (_, spec) = art
-        .manifest
-        .models
+    // the graphs tract runs: an int8 artifact's own, not its float32 reference
+    let models = art.manifest.models_for("tract").map_err(|e| anyhow::anyhow!(e))?;
+    let (_, spec) = models
         .all()
         .into_iter()
         .find(|(r, _)| *r == role)

@@ -39,6 +39,9 @@ pub enum PolicyError {
     Backend(#[from] BackendError),
     #[error("{0}")]
     Instruction(String),
+    /// The artifact's precision has no graphs for the chosen backend.
+    #[error("{0}")]
+    Precision(String),
     #[error("frame is {got_w}x{got_h}, the policy takes {want_w}x{want_h}")]
     FrameSize {
         got_w: u32,
@@ -125,23 +128,23 @@ impl Policy {
         let window: HashMap<String, usize> = [("batch".to_string(), 1), ("frames".to_string(), h)].into();
         let frame: HashMap<String, usize> = [("batch".to_string(), 1), ("frames".to_string(), 1)].into();
         let sensor = m.tensors.depth.clone();
+        // a low-precision artifact runs the graphs quantised for this backend, or nothing
+        let models = m.models_for(kind.as_str()).map_err(PolicyError::Precision)?.clone();
+        if let Some(w) = backend::precision_warning(kind, m.precision) {
+            eprintln!("{w}");
+        }
         let engine = match mode {
             Mode::Full => Engine::Full {
-                full: backend::load(kind, &art.path_of(&m.models.full), &m.models.full, &window, opts)?,
+                full: backend::load(kind, &art.path_of(&models.full), &models.full, &window, opts)?,
                 sensor: match &sensor {
                     Some(d) => Some(backend::input_slots(
-                        &m.models.full,
+                        &models.full,
                         &[&m.tensors.rgb, d, &m.tensors.instruction],
                     )?),
                     None => None,
                 },
             },
-            Mode::Streaming => match (
-                &m.models.encoder,
-                &m.models.temporal,
-                &m.models.depth,
-                &m.models.teacher,
-            ) {
+            Mode::Streaming => match (&models.encoder, &models.temporal, &models.depth, &models.teacher) {
                 (Some(es), Some(ts), _, _) => Engine::Student {
                     encoder: backend::load(kind, &art.path_of(es), es, &frame, opts)?,
                     temporal: backend::load(kind, &art.path_of(ts), ts, &window, opts)?,
@@ -160,8 +163,8 @@ impl Policy {
                 _ => return Err(PolicyError::NoStreaming),
             },
         };
-        let last = match (&engine, &m.models.temporal, &m.models.teacher) {
-            (Engine::Full { .. }, _, _) => &m.models.full,
+        let last = match (&engine, &models.temporal, &models.teacher) {
+            (Engine::Full { .. }, _, _) => &models.full,
             (Engine::Student { .. }, Some(ts), _) | (Engine::Rgbd { .. }, _, Some(ts)) => ts,
             _ => return Err(PolicyError::NoStreaming),
         };

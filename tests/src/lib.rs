@@ -99,6 +99,27 @@ pub fn export(config: &Path, out: &Path, checkpoint: Option<&Path>) {
     monolift_train(&args);
 }
 
+/// Run a release binary of the workspace (`monolift-compile`, `monolift-run`) with null
+/// stdin: (exit code, stdout, stderr).
+pub fn run_release(bin: &str, args: &[&str]) -> (i32, String, String) {
+    let exe = root().join("target/release").join(bin);
+    let out = Command::new(&exe)
+        .args(args)
+        .stdin(std::process::Stdio::null())
+        .output()
+        .unwrap_or_else(|e| panic!("{}: {e} (cargo build --release first)", exe.display()));
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// `monolift-compile ARGS` (the release build): (exit code, stdout, stderr).
+pub fn compile(args: &[&str]) -> (i32, String, String) {
+    run_release("monolift-compile", args)
+}
+
 pub fn ort_compare(a: &Path, b: &Path, golden: &Path) -> serde_json::Value {
     let out = Command::new(python())
         .arg(root().join("tests/py/ort_compare.py"))

@@ -6,25 +6,7 @@ use std::process::Command;
 
 use monolift_artifact::Artifact;
 use monolift_converter::{contract, inspect, package, proto, validate};
-use monolift_integration::{export, monolift_train, ort_compare, root, tiny_toml};
-
-fn compile(args: &[&str]) -> (i32, String, String) {
-    let exe = root().join("target/release/monolift-compile");
-    let exe = if exe.exists() {
-        exe
-    } else {
-        root().join("target/debug/monolift-compile")
-    };
-    let out = Command::new(exe)
-        .args(args)
-        .output()
-        .expect("monolift-compile (cargo build it first)");
-    (
-        out.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
+use monolift_integration::{compile, export, monolift_train, ort_compare, root, tiny_toml};
 
 #[test]
 fn contract_matches_python() {

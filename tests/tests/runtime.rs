@@ -12,7 +12,7 @@ use monolift_artifact::Artifact;
 use monolift_converter::npz::read_npz;
 use monolift_converter::package::{package, PackageOptions};
 use monolift_converter::proto;
-use monolift_integration::{backends, python, root, trained_export};
+use monolift_integration::{backends, compile, python, root, trained_export};
 use monolift_runtime::action::{ActionMapper, SafeAction};
 use monolift_runtime::backend::{BackendKind, BackendOptions};
 use monolift_runtime::control::{self, LoopOptions};
@@ -628,6 +628,8 @@ mod nan_model {
             },
             depth_estimator: None,
             dataset: None,
+            precision: monolift_artifact::Precision::Fp32,
+            quantization: None,
             manifest_sha256: String::new(),
         };
         manifest.seal();
@@ -912,18 +914,6 @@ fn hostile_artifacts_are_refused_at_load_with_exit_2() {
     assert_eq!(code, 0, "{err}");
 }
 
-fn compile_bin(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(root().join("target/release/monolift-compile"))
-        .args(args)
-        .output()
-        .unwrap();
-    (
-        out.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
-}
-
 #[test]
 fn signed_artifacts_run_only_under_their_trusted_keys() {
     let f = fixture();
@@ -932,13 +922,13 @@ fn signed_artifacts_run_only_under_their_trusted_keys() {
     std::fs::create_dir_all(&d).unwrap();
     let (k1, k2) = (d.join("ops.key"), d.join("other.key"));
     for k in [&k1, &k2] {
-        let (code, out, err) = compile_bin(&["keygen", "-o", k.to_str().unwrap()]);
+        let (code, out, err) = compile(&["keygen", "-o", k.to_str().unwrap()]);
         assert_eq!(code, 0, "{err}");
         assert!(out.contains("public_key"), "{out}");
     }
     use std::os::unix::fs::PermissionsExt;
     assert_eq!(std::fs::metadata(&k1).unwrap().permissions().mode() & 0o777, 0o600);
-    let (code, _, err) = compile_bin(&["keygen", "-o", k1.to_str().unwrap()]);
+    let (code, _, err) = compile(&["keygen", "-o", k1.to_str().unwrap()]);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("not overwriting"), "{err}");
     let pub1 = std::fs::read_to_string(format!("{}.pub", k1.display()))
@@ -947,7 +937,7 @@ fn signed_artifacts_run_only_under_their_trusted_keys() {
         .to_string();
     let art = d.join("artifact");
     let joint = f.dir.join("joint.onnx");
-    let (code, _, err) = compile_bin(&[
+    let (code, _, err) = compile(&[
         "package",
         joint.to_str().unwrap(),
         "-o",
@@ -1029,7 +1019,7 @@ fn signed_artifacts_run_only_under_their_trusted_keys() {
     // a secret key of the wrong size: package refuses before writing anything
     std::fs::write(d.join("short.key"), "abcd\n").unwrap();
     let out2 = d.join("never");
-    let (code, _, err) = compile_bin(&[
+    let (code, _, err) = compile(&[
         "package",
         joint.to_str().unwrap(),
         "-o",

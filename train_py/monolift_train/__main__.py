@@ -327,6 +327,24 @@ def cmd_probe(args) -> None:
         print(f"  {kind:<10}" + "".join(f"{x[t]:>9.3f}" for t in r["targets"]))
 
 
+def cmd_quantize(args) -> None:
+    from .quantize import quantize
+
+    r = quantize(
+        args.artifact,
+        args.calibration,
+        args.out_dir,
+        frames=args.frames,
+        method=args.method,
+        percentile=args.percentile,
+        backends=tuple(args.backends.split(",")),
+        seed=args.seed,
+        threads=args.threads,
+        check_windows=args.check_windows,
+    )
+    print(json.dumps(r, indent=2))
+
+
 def cmd_params(args) -> None:
     from .model import MonoLift, format_breakdown, parameter_breakdown
 
@@ -521,6 +539,25 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_probe)
 
+    s = sub.add_parser(
+        "quantize",
+        help="int8 graphs of a packaged student artifact, calibrated on demonstration frames "
+        "(monolift-compile quantize packages and verifies them)",
+    )
+    s.add_argument("--artifact", required=True, help="the float32 artifact directory")
+    s.add_argument("--calibration", required=True, help="demonstration HDF5 at the artifact's image size")
+    s.add_argument("--out-dir", required=True, help="where the int8 graphs and quantize.json go")
+    s.add_argument("--frames", type=int, default=256, help="frame budget (default 256; H frames per window)")
+    s.add_argument("--method", default="percentile", help="minmax | percentile | entropy (default percentile)")
+    s.add_argument("--percentile", type=float, default=99.99, help="for --method percentile (default 99.99)")
+    s.add_argument("--backends", default="ort,tract", help="comma-separated: ort (QDQ), tract (QLinear ops)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the calibration windows' draw")
+    s.add_argument("--threads", type=int, default=1, help="onnxruntime threads for the calibration runs")
+    s.add_argument(
+        "--check-windows", type=int, default=16, help="windows the calibration does not see, for verify (default 16)"
+    )
+    s.set_defaults(fn=cmd_quantize)
+
     s = with_config(sub.add_parser("params", help="parameter count per module"))
     s.add_argument("--json", action="store_true")
     s.set_defaults(fn=cmd_params)
@@ -535,6 +572,7 @@ def main(argv: list[str] | None = None) -> int:
     from .dataset import DatasetError
     from .evaluate import EvalError
     from .export import ExportError
+    from .quantize import QuantizeError
     from .render import RenderError
     from .study import StudyError
     from .train import TrainingError
@@ -550,6 +588,7 @@ def main(argv: list[str] | None = None) -> int:
         EvalError,
         StudyError,
         TrainingError,
+        QuantizeError,
     ) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT

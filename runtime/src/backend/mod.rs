@@ -44,6 +44,48 @@ pub enum BackendKind {
     Ort,
 }
 
+impl BackendKind {
+    /// The name `--backend` and an artifact's per-backend graphs use.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            BackendKind::Tract => "tract",
+            BackendKind::Ort => "ort",
+        }
+    }
+}
+
+/// Whether this build has the backend `kind` (its cargo feature).
+pub fn built(kind: BackendKind) -> bool {
+    match kind {
+        BackendKind::Tract => cfg!(feature = "tract"),
+        BackendKind::Ort => cfg!(feature = "ort"),
+    }
+}
+
+/// Whether this CPU has int8 dot-product instructions (AVX-512-VNNI, AVX-VNNI, AMX-INT8;
+/// aarch64: the dot-product extension), read from `/proc/cpuinfo` (Linux).
+pub fn int8_dot_product() -> bool {
+    let Ok(text) = std::fs::read_to_string("/proc/cpuinfo") else {
+        return false;
+    };
+    text.lines()
+        .filter(|l| l.starts_with("flags") || l.starts_with("Features"))
+        .flat_map(|l| l.split_whitespace())
+        .any(|f| matches!(f, "avx512_vnni" | "avx_vnni" | "amx_int8" | "asimddp"))
+}
+
+/// A warning for a low-precision artifact on a backend and CPU where it was measured slower
+/// than float32, or `None`.
+pub fn precision_warning(kind: BackendKind, precision: monolift_artifact::Precision) -> Option<String> {
+    (kind == BackendKind::Tract && !precision.is_fp32() && !int8_dot_product()).then(|| {
+        format!(
+            "warning: tract runs {precision} without int8 dot-product instructions on this CPU (no AVX-512-VNNI, \
+             AVX-VNNI, AMX-INT8 or aarch64 dot product): on an AVX2 CPU (Zen 3) its int8 step measured 28-54x slower \
+             than float32 (README); --backend ort, or the float32 artifact, is faster here"
+        )
+    })
+}
+
 #[derive(Clone, Debug)]
 pub struct BackendOptions {
     /// Intra-op threads; 1 = single-threaded.

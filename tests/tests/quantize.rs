@@ -1,0 +1,245 @@
+//! `monolift-compile quantize`: a trained tiny student through the Python calibration, the
+//! int8 graphs packaged and verified, then run by the runtime on each backend this build has.
+
+use std::path::Path;
+
+use monolift_artifact::hash::sha256_file;
+use monolift_artifact::{Artifact, GraphForm, Precision, FORMAT_VERSION_QUANTIZED};
+use monolift_converter::{proto, verify};
+use monolift_integration::{backends, compile, run_release, trained_export};
+use monolift_runtime::backend::{BackendKind, BackendOptions};
+use monolift_runtime::frame::Frame;
+use monolift_runtime::policy::{Mode, Policy, PolicyError};
+
+fn ops(path: &Path) -> Vec<String> {
+    let m = proto::read_model(path, proto::DEFAULT_MAX_BYTES).unwrap();
+    m.graph.node.iter().map(|n| n.op_type.clone()).collect()
+}
+
+fn count(ops: &[String], op: &str) -> usize {
+    ops.iter().filter(|o| o.as_str() == op).count()
+}
+
+/// The actions of `frames` through a policy of `art` on `kind`, streaming.
+fn actions(art: &Artifact, kind: BackendKind, frames: &[Frame]) -> Result<Vec<f32>, PolicyError> {
+    let mut p = Policy::new(
+        art,
+        "reach the red block",
+        kind,
+        Mode::Streaming,
+        &BackendOptions::default(),
+    )?;
+    let mut out = Vec::new();
+    for f in frames {
+        out.extend(p.step(f)?.mean);
+    }
+    Ok(out)
+}
+
+#[test]
+fn an_int8_artifact_is_calibrated_verified_and_runs_its_own_graphs_on_each_backend() {
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path();
+    trained_export(dir, "rgb-only");
+    let (fp32, int8) = (dir.join("artifact"), dir.join("artifact-int8"));
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let (code, out, err) = compile(&["package", &s(&dir.join("joint.onnx")), "-o", &s(&fp32)]);
+    assert_eq!(code, 0, "{out}\n{err}");
+    let data = dir.join("tiny.hdf5");
+    let have: Vec<&str> = backends().iter().map(|b| b.as_str()).collect();
+    let quantize = |out: &Path, backends: &str| {
+        compile(&[
+            "quantize",
+            &s(&fp32),
+            "-o",
+            &s(out),
+            "--calibration",
+            &s(&data),
+            "--frames",
+            "24",
+            "--check-windows",
+            "8",
+            "--backends",
+            backends,
+        ])
+    };
+    let (code, out, err) = quantize(&int8, &have.join(","));
+    assert_eq!(code, 0, "{out}\n{err}");
+
+    let a = Artifact::load(&int8).unwrap();
+    let m = &a.manifest;
+    assert_eq!(
+        (m.precision, m.format_version),
+        (Precision::Int8, FORMAT_VERSION_QUANTIZED)
+    );
+    let q = m.quantization.as_ref().unwrap();
+    // the calibration is recorded: the data's hash, ceil(24 / H) windows of H = 3 frames
+    assert_eq!(q.calibration.sha256, sha256_file(&data).unwrap());
+    assert_eq!((q.calibration.windows, q.calibration.frames), (8, 24));
+    // every backend's graphs were compared with the float32 ones, in both modes, within the tolerance
+    assert_eq!(q.checks.len(), 4 * have.len(), "{:?}", q.checks);
+    for c in &q.checks {
+        assert!(verify::within(c) && c.mean_abs_diff <= c.max_abs_diff, "{c:?}");
+    }
+    // each backend's graphs are in the form it runs in integer kernels
+    for (name, g) in q.backends() {
+        let enc = ops(&int8.join(&g.models.encoder.as_ref().unwrap().file));
+        let tmp = ops(&int8.join(&g.models.temporal.as_ref().unwrap().file));
+        let convs = count(&ops(&fp32.join("encoder.onnx")), "Conv");
+        assert!(convs > 0);
+        match g.form {
+            GraphForm::QOperator => {
+                assert_eq!(name, "tract");
+                assert_eq!(count(&enc, "QLinearConv"), convs, "every convolution in int8: {enc:?}");
+                assert_eq!(count(&enc, "Conv"), 0);
+                assert!(count(&tmp, "QLinearMatMul") > 0, "{tmp:?}");
+            }
+            GraphForm::Qdq => {
+                assert_eq!(name, "ort");
+                assert_eq!(count(&enc, "Conv"), convs);
+                assert_eq!(count(&enc, "QLinearConv"), 0);
+                assert!(
+                    count(&enc, "DequantizeLinear") >= 2 * convs,
+                    "weights and inputs: {enc:?}"
+                );
+            }
+        }
+    }
+
+    // the runtime runs the int8 graphs (their actions are not the float32 ones, and within
+    // the tolerance of them), on each backend
+    let g = monolift_converter::npz::read_npz(&dir.join("artifact-int8.check.npz")).unwrap();
+    let rgb = g["rgb"].as_u8().unwrap();
+    let frame_len = 16 * 16 * 3;
+    let frames: Vec<Frame> = (0..6)
+        .map(|k| Frame::new(16, 16, rgb[k * frame_len..(k + 1) * frame_len].to_vec()))
+        .collect();
+    let reference = verify::float32_view(&a);
+    for &kind in &backends() {
+        let want = actions(&reference, kind, &frames).unwrap();
+        let got = actions(&a, kind, &frames).unwrap();
+        assert_ne!(got, want, "{kind:?} ran the float32 graphs");
+        let worst = got
+            .iter()
+            .zip(&want)
+            .enumerate()
+            .map(|(k, (x, y))| (x - y).abs() * m.action.std[k % m.action.dim])
+            .fold(0.0f32, f32::max);
+        assert!(worst <= q.tolerance, "{kind:?}: {worst}");
+    }
+
+    // `verify` re-checks the float32 graphs against torch and the int8 ones against them
+    let (code, out, err) = compile(&["verify", &s(&int8)]);
+    assert_eq!(code, 0, "{out}\n{err}");
+    assert!(out.contains("int8 tract streaming mean vs fp32"), "{out}");
+
+    // an artifact with graphs for tract only refuses ort at load, naming both
+    let only_tract = dir.join("artifact-int8-tract");
+    let (code, out, err) = quantize(&only_tract, "tract");
+    assert_eq!(code, 0, "{out}\n{err}");
+    let t = Artifact::load(&only_tract).unwrap();
+    let e = Policy::new(
+        &t,
+        "reach the red block",
+        BackendKind::Ort,
+        Mode::Streaming,
+        &BackendOptions::default(),
+    )
+    .err()
+    .expect("no int8 graphs for ort");
+    assert!(matches!(e, PolicyError::Precision(_)), "{e}");
+    assert!(
+        e.to_string().contains("'ort'") && e.to_string().contains("for: tract"),
+        "{e}"
+    );
+    let (code, _, err) = run_release(
+        "monolift-run",
+        &[
+            "run",
+            "--artifact",
+            &s(&only_tract),
+            "--backend",
+            "ort",
+            "--source",
+            "stdin",
+            "--instruction",
+            "reach the red block",
+        ],
+    );
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("no int8 graphs for backend 'ort'"), "{err}");
+}
+
+#[test]
+fn quantize_refuses_bad_calibration_data_and_packages_nothing_over_the_tolerance() {
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path();
+    trained_export(dir, "rgb-only");
+    let (fp32, int8) = (dir.join("artifact"), dir.join("artifact-int8"));
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let (code, out, err) = compile(&["package", &s(&dir.join("joint.onnx")), "-o", &s(&fp32)]);
+    assert_eq!(code, 0, "{out}\n{err}");
+    let q = |data: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "quantize".to_string(),
+            s(&fp32),
+            "-o".into(),
+            s(&int8),
+            "--calibration".into(),
+            s(data),
+            "--frames".into(),
+            "12".into(),
+            "--check-windows".into(),
+            "4".into(),
+            "--backends".into(),
+            "tract".into(),
+        ];
+        args.extend(extra.iter().map(|a| a.to_string()));
+        compile(&args.iter().map(|a| a.as_str()).collect::<Vec<_>>())
+    };
+    // frames of another size
+    let big = dir.join("big.hdf5");
+    monolift_integration::monolift_train(&[
+        "synth",
+        "--config",
+        &s(&dir.join("tiny-rgb-only.toml")),
+        "--set",
+        "model.image_size=24",
+        "--out",
+        &s(&big),
+    ]);
+    let (code, _, err) = q(&big, &[]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("calibration frames are 24x24") && err.contains("takes 16x16"),
+        "{err}"
+    );
+    // no calibration file
+    let (code, _, err) = q(&dir.join("missing.hdf5"), &[]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("calibration data not found"), "{err}");
+    // an int8 graph further from float32 than the tolerance: exit 3, nothing written
+    let (code, _, err) = q(&dir.join("tiny.hdf5"), &["--tolerance", "1e-9"]);
+    assert_eq!(code, 3, "{err}");
+    assert!(err.contains("nothing was written"), "{err}");
+    assert!(!int8.exists() && !dir.join("artifact-int8.check.npz").exists());
+    let leftovers: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().contains(".quantize"))
+        .collect();
+    assert!(leftovers.is_empty(), "staging left behind: {leftovers:?}");
+    // an int8 artifact is not quantised again
+    let (code, out, err) = q(&dir.join("tiny.hdf5"), &[]);
+    assert_eq!(code, 0, "{out}\n{err}");
+    let again = compile(&[
+        "quantize",
+        &s(&int8),
+        "-o",
+        &s(&dir.join("twice")),
+        "--calibration",
+        &s(&dir.join("tiny.hdf5")),
+    ]);
+    assert_eq!(again.0, 2, "{}", again.2);
+    assert!(again.2.contains("already int8"), "{}", again.2);
+}

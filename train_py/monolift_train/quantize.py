@@ -1,0 +1,244 @@
+"""int8 post-training quantisation of a packaged artifact's graphs, calibrated on
+demonstration frames (``monolift-compile quantize`` runs this stage and packages,
+verifies and hashes what it writes).
+
+Per float32 graph of the artifact (``student.onnx``, ``encoder.onnx``, ``temporal.onnx``)
+and per backend, one int8 graph in the form that backend runs in integer kernels:
+
+- ``ort``: QDQ, int8 activations and weights (S8S8), weights per output channel. Only Conv,
+  MatMul and Gemm are quantised; onnxruntime fuses each DequantizeLinear -> op ->
+  QuantizeLinear group into one integer kernel (VNNI where the CPU has it).
+- ``tract``: QLinearConv / QLinearMatMul (tract lowers a QDQ convolution to a float one
+  between the quantise and dequantise steps, so only this form runs in its int8 kernels).
+  Gemm stays float32 (its quantised form is a com.microsoft op tract does not have).
+
+Everything else (GroupNorm's arithmetic, LayerNorm, softmax, GELU, the head's softplus)
+stays float32. Weights are quantised symmetrically per channel; activations per tensor, with
+ranges from the calibration windows: ``minmax``, ``percentile`` (of |x|) or ``entropy``
+(onnxruntime's calibrators).
+
+Calibration windows are drawn with a seeded generator from the dataset's (demo, step)
+positions and padded the way training and the runtime pad (the first frame repeated). The
+encoder sees every frame of those windows; the temporal head sees the float32 encoder's
+tokens of each window; the full-window model sees the windows. ``check.npz`` holds further
+windows from the positions the calibration did not draw: the compiler verifies the int8
+graphs against the float32 ones on them.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from . import names
+from .dataset import DatasetError, read_dataset
+from .provenance import sha256_file
+from .windows import Windows
+
+METHODS = ("minmax", "percentile", "entropy")
+BACKENDS = ("ort", "tract")
+DEFAULT_PERCENTILE = 99.99
+REPORT = "quantize.json"
+CHECK = "check.npz"
+
+
+class QuantizeError(ValueError):
+    """A calibration set or artifact that cannot be quantised; the message names which."""
+
+
+def _camera(path: Path) -> str:
+    try:
+        with h5py.File(path, "r") as f:
+            cam = f[names.DS_DATA].attrs.get(names.DS_ATTR_CAMERA)
+    except (OSError, KeyError) as e:
+        raise QuantizeError(f"{path}: not a demonstration file ({e})") from None
+    if cam is None:
+        raise QuantizeError(f"{path}: data.attrs has no '{names.DS_ATTR_CAMERA}' (which camera's frames to use)")
+    return cam.decode() if isinstance(cam, bytes) else str(cam)
+
+
+class _Feeds:
+    """onnxruntime's CalibrationDataReader protocol over a list of input dicts."""
+
+    def __init__(self, feeds: list[dict]):
+        self._feeds = feeds
+        self._it = iter(feeds)
+
+    def get_next(self):
+        return next(self._it, None)
+
+    def rewind(self):
+        self._it = iter(self._feeds)
+
+
+def calibration_windows(manifest: dict, data: Path, frames: int, seed: int, check: int = 0):
+    """(rgb (W, H, h, w, 3) uint8, instruction (W, D) float32) of W = ceil(frames / H) windows,
+    and ``check`` more windows drawn from the other positions (for verify), the same way."""
+    if frames < 1:
+        raise QuantizeError(f"--frames must be at least 1, got {frames}")
+    try:
+        demos = read_dataset(data, _camera(data))
+    except DatasetError as e:
+        raise QuantizeError(f"calibration data: {e}") from None
+    want = (int(manifest["image"]["height"]), int(manifest["image"]["width"]))
+    if demos.image_size != want:
+        raise QuantizeError(
+            f"{data}: calibration frames are {demos.image_size[0]}x{demos.image_size[1]} (h x w), "
+            f"the artifact takes {want[0]}x{want[1]}"
+        )
+    if len(demos.rgb) == 0:
+        raise QuantizeError(f"{data}: no frames to calibrate on")
+    table = {t: np.asarray(e, np.float32) for t, e in manifest["instructions"].items()}
+    try:
+        win = Windows(demos, int(manifest["history"]), table)
+    except DatasetError as e:
+        raise QuantizeError(f"calibration data: {e} (the artifact's instruction table has {sorted(table)})") from None
+    h = int(manifest["history"])
+    n = min(len(win), -(-frames // h))
+    order = np.random.default_rng(seed).permutation(len(win))
+    rgb, _, instr, _ = win.batch(np.sort(order[:n]), need_heatmap=False)
+    rest = np.sort(order[n : n + check])
+    if check and len(rest) == 0:
+        raise QuantizeError(
+            f"{data}: all {len(win)} windows went to calibration, none is left to check the int8 graphs on "
+            f"(lower --frames below {len(win) * h})"
+        )
+    c_rgb, _, c_instr, _ = win.batch(rest, need_heatmap=False)
+    return rgb, instr, c_rgb, c_instr
+
+
+def _spec(manifest: dict, role: str) -> dict | None:
+    return manifest["models"].get(role)
+
+
+def _feeds(manifest: dict, artifact: Path, rgb: np.ndarray, instr: np.ndarray, threads: int) -> dict[str, list[dict]]:
+    """Per role, the calibration inputs by input name."""
+    import onnxruntime as ort
+
+    t = manifest["tensors"]
+    out = {}
+    if _spec(manifest, "full"):
+        out["full"] = [{t["rgb"]: rgb[i : i + 1], t["instruction"]: instr[i : i + 1]} for i in range(len(rgb))]
+    enc = _spec(manifest, "encoder")
+    if enc:
+        frames = rgb.reshape(-1, 1, *rgb.shape[2:])  # every frame of every window, one per call
+        out["encoder"] = [{t["rgb"]: frames[i : i + 1]} for i in range(len(frames))]
+        tmp = _spec(manifest, "temporal")
+        if tmp:
+            opts = ort.SessionOptions()
+            opts.intra_op_num_threads = threads
+            s = ort.InferenceSession(str(artifact / enc["file"]), opts, providers=["CPUExecutionProvider"])
+            h = rgb.shape[1]
+            toks = np.concatenate([s.run(None, f)[0] for f in out["encoder"]])  # (W*H, N, D)
+            toks = toks.reshape(len(rgb), h, *toks.shape[1:])
+            out["temporal"] = [{t["boundary"]: toks[i], t["instruction"]: instr[i : i + 1]} for i in range(len(rgb))]
+    return out
+
+
+def _quantize_one(src: Path, dst: Path, feeds: list[dict], backend: str, method: str, percentile: float) -> None:
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+
+    calib = {
+        "minmax": CalibrationMethod.MinMax,
+        "percentile": CalibrationMethod.Percentile,
+        "entropy": CalibrationMethod.Entropy,
+    }[method]
+    extra = {"WeightSymmetric": True}
+    if method == "percentile":
+        extra["CalibPercentile"] = percentile
+    if backend == "ort":
+        fmt, ops = QuantFormat.QDQ, ["Conv", "MatMul", "Gemm"]
+        extra["QDQOpTypePerChannelSupportToAxis"] = {"MatMul": 1}
+    else:
+        fmt, ops = QuantFormat.QOperator, ["Conv", "MatMul"]
+    quantize_static(
+        str(src),
+        str(dst),
+        _Feeds(feeds),
+        quant_format=fmt,
+        op_types_to_quantize=ops,
+        per_channel=True,
+        activation_type=QuantType.QInt8,
+        weight_type=QuantType.QInt8,
+        calibrate_method=calib,
+        extra_options=extra,
+    )
+
+
+def op_counts(path: Path) -> dict[str, int]:
+    import onnx
+
+    m = onnx.load(str(path), load_external_data=False)
+    counts: dict[str, int] = {}
+    for n in m.graph.node:
+        k = (n.domain + "::" if n.domain not in ("", "ai.onnx") else "") + n.op_type
+        counts[k] = counts.get(k, 0) + 1
+    return dict(sorted(counts.items()))
+
+
+def quantize(
+    artifact: str | Path,
+    data: str | Path,
+    out_dir: str | Path,
+    frames: int = 256,
+    method: str = "percentile",
+    percentile: float = DEFAULT_PERCENTILE,
+    backends: tuple[str, ...] = BACKENDS,
+    seed: int = 0,
+    threads: int = 1,
+    check_windows: int = 16,
+) -> dict:
+    """Write the int8 graphs of ``artifact`` for ``backends``, ``quantize.json`` and the
+    check windows (``check.npz``: windows the calibration did not see) into ``out_dir``;
+    return the report."""
+    artifact, data, out_dir = Path(artifact), Path(data), Path(out_dir)
+    if method not in METHODS:
+        raise QuantizeError(f"calibration method must be one of {METHODS}, got {method!r}")
+    bad = [b for b in backends if b not in BACKENDS]
+    if bad or not backends:
+        raise QuantizeError(f"backends must be among {BACKENDS}, got {list(backends)}")
+    if not 50.0 < percentile <= 100.0:
+        raise QuantizeError(f"--percentile must be in (50, 100], got {percentile}")
+    try:
+        manifest = json.loads((artifact / "manifest.json").read_text())
+    except (OSError, ValueError) as e:
+        raise QuantizeError(f"{artifact}: no readable manifest.json ({e})") from None
+    if manifest.get("target") != "student":
+        raise QuantizeError(f"{artifact}: target {manifest.get('target')!r}; only student artifacts are quantised")
+    if manifest.get("precision", "fp32") != "fp32":
+        raise QuantizeError(f"{artifact}: already {manifest['precision']}; quantise the float32 artifact")
+    if not data.is_file():
+        raise QuantizeError(f"{data}: calibration data not found")
+    rgb, instr, c_rgb, c_instr = calibration_windows(manifest, data, frames, seed, check_windows)
+    feeds = _feeds(manifest, artifact, rgb, instr, threads)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    graphs: dict[str, dict] = {}
+    for role, role_feeds in feeds.items():
+        src = artifact / manifest["models"][role]["file"]
+        stem = src.name.removesuffix(".onnx")
+        graphs[role] = {}
+        for b in backends:
+            dst = out_dir / f"{stem}.int8.{b}.onnx"
+            _quantize_one(src, dst, role_feeds, b, method, percentile)
+            graphs[role][b] = {"file": dst.name, "ops": op_counts(dst)}
+            print(f"[quantize] {src.name} -> {dst.name} ({b}, {len(role_feeds)} calibration inputs)", flush=True)
+    report = {
+        "calibration": {
+            "file": data.name,
+            "sha256": sha256_file(data),
+            "frames": int(rgb.shape[0] * rgb.shape[1]),
+            "windows": int(rgb.shape[0]),
+            "method": method,
+            "percentile": percentile if method == "percentile" else None,
+            "seed": seed,
+        },
+        "graphs": graphs,
+    }
+    t = manifest["tensors"]
+    np.savez(out_dir / CHECK, **{t["rgb"]: c_rgb, t["instruction"]: c_instr})
+    report["check"] = {"file": CHECK, "windows": int(len(c_rgb))}
+    (out_dir / REPORT).write_text(json.dumps(report, indent=2))
+    return report

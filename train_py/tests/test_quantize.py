@@ -1,0 +1,80 @@
+"""The int8 stage's calibration windows and its refusals (the graphs themselves are tested
+end to end through monolift-compile in tests/tests/quantize.rs)."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+
+from monolift_train import names
+from monolift_train.dataset import read_dataset
+from monolift_train.quantize import QuantizeError, calibration_windows, quantize
+from monolift_train.synth import make_dataset
+
+
+def _manifest(data, size: int, history: int = 3) -> dict:
+    demos = read_dataset(data, "corner2")
+    table = {t: [0.5] * 4 for t in demos.unique_instructions()}
+    return {"image": {"height": size, "width": size, "channels": 3}, "history": history, "instructions": table}
+
+
+def test_calibration_and_check_windows_are_disjoint_seeded_and_padded_like_training(tmp_path):
+    data = make_dataset(tmp_path / "d.hdf5", 16, 1, 6, seed=3, camera="corner2")
+    m = _manifest(data, 16)
+    demos = read_dataset(data, "corner2")
+    rgb, instr, c_rgb, c_instr = calibration_windows(m, data, frames=10, seed=0, check=5)
+    # ceil(10 / H) windows of H frames; the check windows come from the other positions
+    assert rgb.shape == (4, 3, 16, 16, 3) and rgb.dtype == np.uint8
+    assert c_rgb.shape == (5, 3, 16, 16, 3) and instr.shape == (4, 4) and c_instr.shape == (5, 4)
+
+    # each window is frames t-2, t-1, t of one demo, the first frame repeated before the start;
+    # find every window among the dataset's (demo, step) positions to check it, and its position
+    def position(w):
+        for d in range(len(demos.demo_names)):
+            lo, hi = demos.offsets[d], demos.offsets[d + 1]
+            for t in range(hi - lo):
+                idx = [lo + max(t + k, 0) for k in (-2, -1, 0)]
+                if np.array_equal(demos.rgb[idx], w):
+                    return (d, t)
+        raise AssertionError("a window that is not a training window")
+
+    calib = {position(w) for w in rgb}
+    check = {position(w) for w in c_rgb}
+    assert len(calib) == 4 and len(check) == 5 and not calib & check
+    again = calibration_windows(m, data, frames=10, seed=0, check=5)
+    assert all(np.array_equal(a, b) for a, b in zip(again, (rgb, instr, c_rgb, c_instr)))
+    other = calibration_windows(m, data, frames=10, seed=1, check=5)
+    assert not np.array_equal(other[0], rgb)
+
+
+def test_calibration_data_of_another_size_or_without_frames_or_check_windows_is_refused(tmp_path):
+    data = make_dataset(tmp_path / "d.hdf5", 24, 1, 4, seed=0, camera="corner2")
+    with pytest.raises(QuantizeError, match=r"calibration frames are 24x24 .* the artifact takes 16x16"):
+        calibration_windows(_manifest(data, 16), data, frames=8, seed=0)
+    empty = tmp_path / "empty.hdf5"
+    with h5py.File(empty, "w") as f:
+        f.create_group(names.DS_DATA).attrs[names.DS_ATTR_CAMERA] = "corner2"
+    with pytest.raises(QuantizeError, match="no demos"):
+        calibration_windows(_manifest(data, 24), empty, frames=8, seed=0)
+    total = len(read_dataset(data, "corner2").rgb)  # one window per frame
+    with pytest.raises(QuantizeError, match="none is left to check"):
+        calibration_windows(_manifest(data, 24), data, frames=3 * total, seed=0, check=4)
+    with pytest.raises(QuantizeError, match="--frames must be at least 1"):
+        calibration_windows(_manifest(data, 24), data, frames=0, seed=0)
+
+
+def test_quantize_refuses_what_it_cannot_make_before_reading_any_graph(tmp_path):
+    data = make_dataset(tmp_path / "d.hdf5", 16, 1, 4, seed=0, camera="corner2")
+    art = tmp_path / "art"
+    art.mkdir()
+    (art / "manifest.json").write_text('{"target": "rgbd-sensor"}')
+    with pytest.raises(QuantizeError, match="only student artifacts"):
+        quantize(art, data, tmp_path / "out")
+    (art / "manifest.json").write_text('{"target": "student", "precision": "int8"}')
+    with pytest.raises(QuantizeError, match="already int8"):
+        quantize(art, data, tmp_path / "out")
+    with pytest.raises(QuantizeError, match="method must be one of"):
+        quantize(art, data, tmp_path / "out", method="mse")
+    with pytest.raises(QuantizeError, match="backends must be among"):
+        quantize(art, data, tmp_path / "out", backends=("tensorrt",))
