@@ -80,7 +80,7 @@ pub fn precision_warning(kind: BackendKind, precision: monolift_artifact::Precis
     (kind == BackendKind::Tract && !precision.is_fp32() && !int8_dot_product()).then(|| {
         format!(
             "warning: tract runs {precision} without int8 dot-product instructions on this CPU (no AVX-512-VNNI, \
-             AVX-VNNI, AMX-INT8 or aarch64 dot product): on an AVX2 CPU (Zen 3) its int8 step measured 28-54x slower \
+             AVX-VNNI, AMX-INT8 or aarch64 dot product): on an AVX2 CPU (Zen 3) its int8 step measured 27-45x slower \
              than float32 (README); --backend ort, or the float32 artifact, is faster here"
         )
     })
