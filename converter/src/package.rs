@@ -554,20 +554,14 @@ fn parameters_of(m: &ModelProto) -> u64 {
 
 /// Write `files` into a fresh directory and move it to `out` (replacing an old one).
 pub fn write_dir_atomic(out: &Path, files: &[(&str, Vec<u8>)]) -> Result<()> {
-    let parent = out
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
     let werr = |path: &Path| {
         let path = path.to_path_buf();
         move |source| Error::Write { path, source }
     };
-    std::fs::create_dir_all(parent).map_err(werr(parent))?;
-    let name = out
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "artifact".into());
-    let tmp = parent.join(format!(".{name}.{}.tmp", std::process::id()));
+    let tmp = sibling(out, "tmp");
+    if let Some(parent) = tmp.parent() {
+        std::fs::create_dir_all(parent).map_err(werr(parent))?;
+    }
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir(&tmp).map_err(werr(&tmp))?;
     let result = (|| {
@@ -582,13 +576,8 @@ pub fn write_dir_atomic(out: &Path, files: &[(&str, Vec<u8>)]) -> Result<()> {
     result
 }
 
-/// Put the finished directory `tmp` (a sibling of `out`) in place of `out` by renames: a
-/// reader sees the old directory or the new one, never a mix.
-pub fn replace_dir(tmp: &Path, out: &Path) -> Result<()> {
-    let werr = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| Error::Write { path, source }
-    };
+/// A hidden working path beside `out` for this process: `PARENT/.NAME.PID.WHAT`.
+pub fn sibling(out: &Path, what: &str) -> PathBuf {
     let parent = out
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
@@ -597,7 +586,17 @@ pub fn replace_dir(tmp: &Path, out: &Path) -> Result<()> {
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| "artifact".into());
-    let old = parent.join(format!(".{name}.{}.old", std::process::id()));
+    parent.join(format!(".{name}.{}.{what}", std::process::id()))
+}
+
+/// Put the finished directory `tmp` (a sibling of `out`) in place of `out` by renames: a
+/// reader sees the old directory or the new one, never a mix.
+pub fn replace_dir(tmp: &Path, out: &Path) -> Result<()> {
+    let werr = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| Error::Write { path, source }
+    };
+    let old = sibling(out, "old");
     if out.exists() {
         std::fs::rename(out, &old).map_err(werr(out))?;
     }

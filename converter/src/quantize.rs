@@ -160,15 +160,7 @@ pub fn quantize(artifact_dir: &Path, out: &Path, o: &QuantizeOptions) -> Result<
             return Err(Error::WouldOverwriteInput { path: out.into() });
         }
     }
-    let parent = out
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = out
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "artifact".into());
-    let staging = parent.join(format!(".{name}.{}.quantize", std::process::id()));
+    let staging = package::sibling(out, "quantize");
     let _ = std::fs::remove_dir_all(&staging);
     std::fs::create_dir_all(&staging).map_err(|source| Error::Write {
         path: staging.clone(),

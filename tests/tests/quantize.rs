@@ -1,7 +1,7 @@
 //! `monolift-compile quantize`: a trained tiny student through the Python calibration, the
 //! int8 graphs packaged and verified, then run by the runtime on each backend this build has.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use monolift_artifact::hash::sha256_file;
 use monolift_artifact::{Artifact, GraphForm, Precision, FORMAT_VERSION_QUANTIZED};
@@ -36,15 +36,24 @@ fn actions(art: &Artifact, kind: BackendKind, frames: &[Frame]) -> Result<Vec<f3
     Ok(out)
 }
 
+fn s(p: &Path) -> String {
+    p.to_str().unwrap().to_string()
+}
+
+/// A tiny trained RGB-only student packaged in `dir`: (its artifact, where the int8 one goes).
+fn packaged(dir: &Path) -> (PathBuf, PathBuf) {
+    trained_export(dir, "rgb-only");
+    let (fp32, int8) = (dir.join("artifact"), dir.join("artifact-int8"));
+    let (code, out, err) = compile(&["package", &s(&dir.join("joint.onnx")), "-o", &s(&fp32)]);
+    assert_eq!(code, 0, "{out}\n{err}");
+    (fp32, int8)
+}
+
 #[test]
 fn an_int8_artifact_is_calibrated_verified_and_runs_its_own_graphs_on_each_backend() {
     let d = tempfile::tempdir().unwrap();
     let dir = d.path();
-    trained_export(dir, "rgb-only");
-    let (fp32, int8) = (dir.join("artifact"), dir.join("artifact-int8"));
-    let s = |p: &Path| p.to_str().unwrap().to_string();
-    let (code, out, err) = compile(&["package", &s(&dir.join("joint.onnx")), "-o", &s(&fp32)]);
-    assert_eq!(code, 0, "{out}\n{err}");
+    let (fp32, int8) = packaged(dir);
     let data = dir.join("tiny.hdf5");
     let have: Vec<&str> = backends().iter().map(|b| b.as_str()).collect();
     let quantize = |out: &Path, backends: &str| {
@@ -174,11 +183,7 @@ fn an_int8_artifact_is_calibrated_verified_and_runs_its_own_graphs_on_each_backe
 fn quantize_refuses_bad_calibration_data_and_packages_nothing_over_the_tolerance() {
     let d = tempfile::tempdir().unwrap();
     let dir = d.path();
-    trained_export(dir, "rgb-only");
-    let (fp32, int8) = (dir.join("artifact"), dir.join("artifact-int8"));
-    let s = |p: &Path| p.to_str().unwrap().to_string();
-    let (code, out, err) = compile(&["package", &s(&dir.join("joint.onnx")), "-o", &s(&fp32)]);
-    assert_eq!(code, 0, "{out}\n{err}");
+    let (fp32, int8) = packaged(dir);
     let q = |data: &Path, extra: &[&str]| {
         let mut args = vec![
             "quantize".to_string(),
