@@ -426,8 +426,9 @@ fn action_diff(a: &Tensor, b: &Tensor, action_std: &[f32]) -> Result<(f32, f32)>
 /// A low-precision artifact's graphs against its float32 graphs, per backend in `backends`,
 /// on the windows of `windows` (an npz of rgb `[W, H, h, w, 3]` and instruction `[W, D]`
 /// under the artifact's tensor names, e.g. the check windows `quantize` kept out of the
-/// calibration): each window through the policy in both modes, the action mean and std
-/// compared in the controller's units. Each result carries the artifact's tolerance.
+/// calibration): the streaming pair through the policy and the full-window graph once per
+/// window, the action mean and std compared in the controller's units. Each result carries
+/// the artifact's tolerance.
 pub fn verify_quantized(art: &Artifact, windows: &Path, backends: &[BackendKind]) -> Result<Vec<QuantizationCheck>> {
     let m = &art.manifest;
     let q = m.quantization.as_ref().ok_or_else(|| {
@@ -437,21 +438,16 @@ pub fn verify_quantized(art: &Artifact, windows: &Path, backends: &[BackendKind]
         ))
     })?;
     let w = read_npz(windows)?;
-    let sm = samples(
-        art,
+    let (rgb, instr) = (
         get(&w, &m.tensors.rgb, windows)?,
         get(&w, &m.tensors.instruction, windows)?,
-        None,
-    )?;
+    );
+    let sm = samples(art, rgb, instr, None)?;
     let reference = Samples {
         art: float32_view(&sm.art),
         frames: sm.frames.clone(),
     };
     let mut checks = Vec::new();
-    let (rgb, instr) = (
-        get(&w, &m.tensors.rgb, windows)?,
-        get(&w, &m.tensors.instruction, windows)?,
-    );
     for &kind in backends {
         let low = m.models_for(kind.as_str()).map_err(Error::Verify)?;
         // The streaming pair through the policy, as the robot runs it; the full-window graph
