@@ -185,8 +185,21 @@ pub struct Calibration {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LowPrecisionGraphs {
     pub form: GraphForm,
+    /// Bits of the quantised weights: 8, or 7 where onnxruntime on an x86 CPU without VNNI
+    /// would saturate its int16 pair sums (`quantize --ort-weight-bits`). Written only when
+    /// not 8, so the manifests of 8-bit graphs are those of builds without the field.
+    #[serde(default = "eight_bits", skip_serializing_if = "is_eight_bits")]
+    pub weight_bits: u8,
     /// The same roles as the manifest's float32 `models`, each with the same interface.
     pub models: Models,
+}
+
+fn eight_bits() -> u8 {
+    8
+}
+
+fn is_eight_bits(b: &u8) -> bool {
+    *b == 8
 }
 
 /// What `verify` measured: a low-precision graph set against the float32 graphs on the
@@ -676,6 +689,7 @@ mod tests {
             },
             tract: Some(LowPrecisionGraphs {
                 form: GraphForm::QOperator,
+                weight_bits: 8,
                 models: Models {
                     full: low("rgbd.int8.tract.onnx"),
                     encoder: None,
@@ -711,6 +725,15 @@ mod tests {
         }
         let back: Manifest = serde_json::from_str(&text).unwrap();
         assert_eq!(back, q);
+        // 8-bit weights are not written (the manifests of builds before the field); 7 is
+        let graphs = |q: &Manifest| q.quantization.as_ref().unwrap().tract.clone().unwrap();
+        assert!(!text.contains("weight_bits"), "{text}");
+        let mut seven = q.clone();
+        seven.quantization.as_mut().unwrap().tract.as_mut().unwrap().weight_bits = 7;
+        let text7 = serde_json::to_string(&seven).unwrap();
+        assert!(text7.contains("\"weight_bits\":7"), "{text7}");
+        assert_eq!(graphs(&serde_json::from_str(&text7).unwrap()).weight_bits, 7);
+        assert_ne!(seven.content_hash(), q.content_hash());
         let roles: Vec<String> = q.all_models().into_iter().map(|(r, _)| r).collect();
         assert_eq!(roles, ["full", "depth", "teacher", "tract:full"]);
     }

@@ -152,6 +152,12 @@ enum Cmd {
         /// Max |diff| of the action mean and std against float32, controller units.
         #[arg(long, default_value_t = quantize::INT8_TOLERANCE)]
         tolerance: f32,
+        /// Weight bits of the onnxruntime graphs. 7: onnxruntime on an x86 CPU without VNNI
+        /// adds pairs of u8 x s8 products in saturating int16 (VPMADDUBSW), which 8-bit weights
+        /// overflow; 8: for targets with VNNI or an ARM dot product. tract's are always 8
+        /// (its integer kernels accumulate in int32).
+        #[arg(long, default_value_t = 7, value_parser = clap::value_parser!(u8).range(7..=8))]
+        ort_weight_bits: u8,
     },
     /// Meta-World scripted-expert demonstrations with simulator depth (runs
     /// `python -m monolift_train collect` in the project's environment).
@@ -355,6 +361,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             check_windows,
             seed,
             tolerance,
+            ort_weight_bits,
         } => {
             let root = pipeline::find_root().context("cannot find the repository root (set MONOLIFT_ROOT)")?;
             let opts = quantize::QuantizeOptions {
@@ -369,6 +376,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 seed,
                 check_windows,
                 tolerance,
+                ort_weight_bits,
                 max_bytes: cli.max_bytes,
             };
             let rep = quantize::quantize(&artifact, &out, &opts)?;

@@ -12,7 +12,8 @@
 //!
 //! ```text
 //! OUT/student.onnx, encoder.onnx, temporal.onnx    the float32 graphs, as they were
-//! OUT/<graph>.int8.ort.onnx                        QDQ (S8S8), per-channel weights
+//! OUT/<graph>.int8.ort.onnx                        QDQ (S8S8), per-channel weights (7-bit
+//!                                                  by default: --ort-weight-bits)
 //! OUT/<graph>.int8.tract.onnx                      QLinearConv / QLinearMatMul
 //! OUT/manifest.json                                precision int8, format version 2
 //! OUT.check.npz                                    the check windows (for `verify`)
@@ -62,6 +63,8 @@ pub struct QuantizeOptions {
     pub seed: u64,
     pub check_windows: u32,
     pub tolerance: f32,
+    /// Weight bits of the onnxruntime graphs (7 or 8; tract's are 8).
+    pub ort_weight_bits: u8,
     pub max_bytes: u64,
 }
 
@@ -81,6 +84,8 @@ struct StageReport {
     calibration: Calibration,
     /// role -> backend -> graph
     graphs: BTreeMap<String, BTreeMap<String, StageGraph>>,
+    /// backend -> weight bits
+    weight_bits: BTreeMap<String, u8>,
     check: StageCheck,
 }
 
@@ -107,6 +112,12 @@ pub fn quantize(artifact_dir: &Path, out: &Path, o: &QuantizeOptions) -> Result<
         return Err(Error::Invalid(format!(
             "--precision {}: quantize makes int8 artifacts (a float32 artifact is what `package` writes)",
             o.precision
+        )));
+    }
+    if !matches!(o.ort_weight_bits, 7 | 8) {
+        return Err(Error::Invalid(format!(
+            "--ort-weight-bits {}: 7 or 8",
+            o.ort_weight_bits
         )));
     }
     if !(o.tolerance.is_finite() && o.tolerance > 0.0) {
@@ -206,6 +217,8 @@ fn build(
         o.seed.to_string(),
         "--check-windows".into(),
         o.check_windows.to_string(),
+        "--ort-weight-bits".into(),
+        o.ort_weight_bits.to_string(),
     ];
     // the stage's exit 2 is bad input (wrong image size, no frames): ours too
     pipeline::python_stage_input(&o.python, &o.root, "quantize", &args)?;
@@ -264,8 +277,13 @@ fn build(
             depth: None,
             teacher: None,
         };
+        let weight_bits = *stage.weight_bits.get(kind.as_str()).ok_or_else(|| Error::Stage {
+            stage: "quantize".into(),
+            detail: format!("quantize.json gives no weight bits for {}", kind.as_str()),
+        })?;
         let g = Some(LowPrecisionGraphs {
             form: form(kind),
+            weight_bits,
             models,
         });
         match kind {

@@ -16,6 +16,30 @@ fn ops(path: &Path) -> Vec<String> {
     m.graph.node.iter().map(|n| n.op_type.clone()).collect()
 }
 
+/// The largest |q| of the int8 weight tensors (rank >= 2: not the zero points) of a graph.
+fn largest_int8_weight(path: &Path) -> i32 {
+    let m = proto::read_model(path, proto::DEFAULT_MAX_BYTES).unwrap();
+    let int8 = 3; // TensorProto.INT8
+    let mut seen = 0;
+    let mut largest = 0;
+    for t in m
+        .graph
+        .initializer
+        .iter()
+        .filter(|t| t.data_type == int8 && t.dims.len() >= 2)
+    {
+        seen += 1;
+        let q: Vec<i32> = if t.raw_data.is_empty() {
+            t.int32_data.clone()
+        } else {
+            t.raw_data.iter().map(|&b| b as i8 as i32).collect()
+        };
+        largest = q.iter().fold(largest, |a, &x| a.max(x.abs()));
+    }
+    assert!(seen > 0, "{}: no int8 weights", path.display());
+    largest
+}
+
 fn count(ops: &[String], op: &str) -> usize {
     ops.iter().filter(|o| o.as_str() == op).count()
 }
@@ -96,6 +120,16 @@ fn an_int8_artifact_is_calibrated_verified_and_runs_its_own_graphs_on_each_backe
         let tmp = ops(&int8.join(&g.models.temporal.as_ref().unwrap().file));
         let convs = count(&ops(&fp32.join("encoder.onnx")), "Conv");
         assert!(convs > 0);
+        // symmetric per channel: some channel's largest weight is the end of the range,
+        // 7 bits ([-64, 64]) for onnxruntime by default, 8 ([-127, 127]) for tract
+        let want = if name == "ort" { (7, 64) } else { (8, 127) };
+        assert_eq!(
+            (
+                g.weight_bits,
+                largest_int8_weight(&int8.join(&g.models.encoder.as_ref().unwrap().file))
+            ),
+            want
+        );
         match g.form {
             GraphForm::QOperator => {
                 assert_eq!(name, "tract");

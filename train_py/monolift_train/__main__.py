@@ -341,6 +341,7 @@ def cmd_quantize(args) -> None:
         seed=args.seed,
         threads=args.threads,
         check_windows=args.check_windows,
+        ort_weight_bits=args.ort_weight_bits,
     )
     print(json.dumps(r, indent=2))
 
@@ -555,6 +556,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--threads", type=int, default=1, help="onnxruntime threads for the calibration runs")
     s.add_argument(
         "--check-windows", type=int, default=16, help="windows the calibration does not see, for verify (default 16)"
+    )
+    s.add_argument(
+        "--ort-weight-bits",
+        type=int,
+        default=7,
+        help="weight bits of the ort graphs: 7 (default) cannot saturate onnxruntime's int16 pair sums on "
+        "x86 CPUs without VNNI; 8 for VNNI or ARM targets",
     )
     s.set_defaults(fn=cmd_quantize)
 

@@ -7,7 +7,12 @@ and per backend, one int8 graph in the form that backend runs in integer kernels
 
 - ``ort``: QDQ, int8 activations and weights (S8S8), weights per output channel. Only Conv,
   MatMul and Gemm are quantised; onnxruntime fuses each DequantizeLinear -> op ->
-  QuantizeLinear group into one integer kernel (VNNI where the CPU has it).
+  QuantizeLinear group into one integer kernel (VNNI where the CPU has it). Its weights are
+  7-bit by default (``ort_weight_bits``): on an x86 CPU without VNNI onnxruntime multiplies
+  with VPMADDUBSW, which adds two u8 x s8 products into a saturating int16, and 255 x 127 x 2
+  overflows it (7 bits, [-64, 64]: 255 x 64 x 2 does not). Measured on a trained reduced-protocol student on an
+  AVX2 CPU: 8-bit weights put the action mean 0.14 off the float32 one, 7-bit weights 0.047.
+  8 is for targets with VNNI or an ARM dot product, which accumulate in int32.
 - ``tract``: QLinearConv / QLinearMatMul (tract lowers a QDQ convolution to a float one
   between the quantise and dequantise steps, so only this form runs in its int8 kernels).
   Gemm stays float32 (its quantised form is a com.microsoft op tract does not have).
@@ -40,6 +45,7 @@ from .windows import Windows
 
 METHODS = ("minmax", "percentile", "entropy")
 BACKENDS = ("ort", "tract")
+WEIGHT_BITS = (7, 8)
 DEFAULT_PERCENTILE = 99.99
 REPORT = "quantize.json"
 CHECK = "check.npz"
@@ -138,7 +144,9 @@ def _feeds(manifest: dict, artifact: Path, rgb: np.ndarray, instr: np.ndarray, t
     return out
 
 
-def _quantize_one(src: Path, dst: Path, feeds: list[dict], backend: str, method: str, percentile: float) -> None:
+def _quantize_one(
+    src: Path, dst: Path, feeds: list[dict], backend: str, method: str, percentile: float, weight_bits: int = 8
+) -> None:
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     calib = {
@@ -161,6 +169,7 @@ def _quantize_one(src: Path, dst: Path, feeds: list[dict], backend: str, method:
         quant_format=fmt,
         op_types_to_quantize=ops,
         per_channel=True,
+        reduce_range=weight_bits == 7,  # onnxruntime's name for 7-bit weights
         activation_type=QuantType.QInt8,
         weight_type=QuantType.QInt8,
         calibrate_method=calib,
@@ -190,6 +199,7 @@ def quantize(
     seed: int = 0,
     threads: int = 1,
     check_windows: int = 16,
+    ort_weight_bits: int = 7,
 ) -> dict:
     """Write the int8 graphs of ``artifact`` for ``backends``, ``quantize.json`` and the
     check windows (``check.npz``: windows the calibration did not see) into ``out_dir``;
@@ -200,6 +210,8 @@ def quantize(
     bad = [b for b in backends if b not in BACKENDS]
     if bad or not backends:
         raise QuantizeError(f"backends must be among {BACKENDS}, got {list(backends)}")
+    if ort_weight_bits not in WEIGHT_BITS:
+        raise QuantizeError(f"ort weight bits must be one of {WEIGHT_BITS}, got {ort_weight_bits}")
     if not 50.0 < percentile <= 100.0:
         raise QuantizeError(f"--percentile must be in (50, 100], got {percentile}")
     try:
@@ -216,13 +228,14 @@ def quantize(
     feeds = _feeds(manifest, artifact, rgb, instr, threads)
     out_dir.mkdir(parents=True, exist_ok=True)
     graphs: dict[str, dict] = {}
+    weight_bits = {b: ort_weight_bits if b == "ort" else 8 for b in backends}
     for role, role_feeds in feeds.items():
         src = artifact / manifest["models"][role]["file"]
         stem = src.name.removesuffix(".onnx")
         graphs[role] = {}
         for b in backends:
             dst = out_dir / f"{stem}.int8.{b}.onnx"
-            _quantize_one(src, dst, role_feeds, b, method, percentile)
+            _quantize_one(src, dst, role_feeds, b, method, percentile, weight_bits[b])
             graphs[role][b] = {"file": dst.name, "ops": op_counts(dst)}
             print(f"[quantize] {src.name} -> {dst.name} ({b}, {len(role_feeds)} calibration inputs)", flush=True)
     report = {
@@ -236,6 +249,7 @@ def quantize(
             "seed": seed,
         },
         "graphs": graphs,
+        "weight_bits": weight_bits,
     }
     t = manifest["tensors"]
     np.savez(out_dir / CHECK, **{t["rgb"]: c_rgb, t["instruction"]: c_instr})

@@ -78,3 +78,5 @@ def test_quantize_refuses_what_it_cannot_make_before_reading_any_graph(tmp_path)
         quantize(art, data, tmp_path / "out", method="mse")
     with pytest.raises(QuantizeError, match="backends must be among"):
         quantize(art, data, tmp_path / "out", backends=("tensorrt",))
+    with pytest.raises(QuantizeError, match="ort weight bits must be one of"):
+        quantize(art, data, tmp_path / "out", ort_weight_bits=6)
