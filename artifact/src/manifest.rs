@@ -208,7 +208,8 @@ fn is_eight_bits(b: &u8) -> bool {
 pub struct QuantizationCheck {
     /// `tract` or `ort`
     pub backend: String,
-    /// `mean` or `std` of the action distribution, through the streaming pair
+    /// `streaming mean`, `streaming std`, `full window mean` or `full window std`: the
+    /// action distribution's mean or std through the streaming pair or the full-window graph
     pub output: String,
     pub max_abs_diff: f32,
     pub mean_abs_diff: f32,

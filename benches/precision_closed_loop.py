@@ -1,0 +1,194 @@
+"""Issue 18's closed-loop check: does quantisation change what the policy does? The reduced
+protocol's TriKD and RGB-only artifacts of one training seed, each as packaged (float32) and
+quantised to int8 (`monolift-compile quantize`, calibrated on the training demonstrations),
+driven through `monolift-run` on each backend over the same evaluation episodes. Success of
+each int8 run is set against the 95% Wilson interval of the float32 run of its backend, and
+the episodes are paired: how many flipped from success to failure and back (float32 on ort
+against float32 on tract gives the same figures for the backends' rounding alone).
+
+usage: .venv/bin/python benches/precision_closed_loop.py [--config models/reduced.toml]
+       [--out out/precision] [--seed 0] [--episodes 25] [--variants trikd,rgb-only]
+       [--runs fp32:tract,fp32:ort,int8:tract,int8:ort] [--table-only]
+
+Resumable: `monolift-compile build` skips its finished stages, an int8 artifact already there
+is kept, and `eval` keeps the finished episodes of the same artifact. Writes OUT/table.md and
+OUT/table.json. The ort runs need monolift-run and monolift-compile built with the `ort`
+feature; ORT_DYLIB_PATH defaults to the onnxruntime of .venv.
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "train_py"))
+
+from monolift_train.evaluate import wilson  # noqa: E402
+
+RUNS = "fp32:tract,fp32:ort,int8:tract,int8:ort"
+
+
+def environment() -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO / "train_py")
+    env.setdefault("MUJOCO_GL", "egl")
+    env.setdefault("MONOLIFT_PYTHON_BIN", str(REPO / ".venv/bin/python"))
+    if "ORT_DYLIB_PATH" not in env:
+        libs = sorted((REPO / ".venv/lib").glob("python3*/site-packages/onnxruntime/capi/libonnxruntime.so.1.*"))
+        if libs:
+            env["ORT_DYLIB_PATH"] = str(libs[0])
+    return env
+
+
+def sh(cmd: list, env: dict) -> None:
+    cmd = [str(c) for c in cmd]
+    print("+ " + " ".join(cmd), file=sys.stderr, flush=True)
+    subprocess.run(cmd, check=True, env=env, cwd=REPO)
+
+
+def episodes(run_dir: Path) -> dict:
+    """(task, episode) -> success of the finished episodes in an eval directory."""
+    log = run_dir / "episodes.jsonl"
+    if not log.exists():
+        return {}
+    rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    return {(r["task"], r["episode"]): bool(r["success"]) for r in rows if not r.get("error")}
+
+
+def verify_error(artifact: Path, backend: str) -> float | None:
+    """The largest max |diff| of the action mean (streaming or full window) that quantize
+    recorded for BACKEND."""
+    try:
+        m = json.loads((artifact / "manifest.json").read_text())
+    except OSError:
+        return None
+    checks = [c for c in (m.get("quantization") or {}).get("checks", []) if c["backend"] == backend]
+    means = [c["max_abs_diff"] for c in checks if c["output"].endswith("mean")]
+    return max(means) if means else None
+
+
+def compare(reference: dict, other: dict) -> dict:
+    """Success of OTHER against the Wilson interval of REFERENCE, on the episodes both ran."""
+    both = sorted(set(reference) & set(other))
+    k_ref = sum(reference[e] for e in both)
+    k = sum(other[e] for e in both)
+    n = len(both)
+    lo, hi = wilson(k_ref, n)
+    return {
+        "episodes": n,
+        "reference_success": k_ref,
+        "success": k,
+        "reference_ci95": [lo, hi],
+        "inside": n > 0 and lo <= k / n <= hi,
+        "lost": sum(reference[e] and not other[e] for e in both),
+        "gained": sum(other[e] and not reference[e] for e in both),
+    }
+
+
+def table(out: Path, variants: list[str], seed: int, runs: list[tuple[str, str]]) -> tuple[str, list[dict]]:
+    rows = []
+    for v in variants:
+        d = out / f"{v}-seed{seed}"
+        done = {(p, b): episodes(d / f"eval-{p}-{b}") for p, b in runs}
+        for p, b in runs:
+            eps = done[(p, b)]
+            k, n = sum(eps.values()), len(eps)
+            lo, hi = wilson(k, n)
+            tasks = sorted({t for t, _ in eps})
+            row = {
+                "variant": v,
+                "seed": seed,
+                "precision": p,
+                "backend": b,
+                "success": k,
+                "episodes": n,
+                "ci95": [lo, hi],
+                "per_task": {t: sum(s for (tt, _), s in eps.items() if tt == t) for t in tasks},
+                "verify_max_abs_diff": verify_error(d / "artifact-int8", b) if p == "int8" else None,
+            }
+            # an int8 run against the float32 run of its backend; float32 on ort against
+            # float32 on tract (how often the backends' rounding alone flips an episode)
+            ref = done.get(("fp32", b)) if p != "fp32" else done.get(("fp32", "tract")) if b != "tract" else None
+            if ref:
+                row["against"] = {"reference": f"fp32 {b if p != 'fp32' else 'tract'}"} | compare(ref, eps)
+            rows.append(row)
+    lines = [
+        "| variant | precision | backend | success | 95% Wilson | per task | verify max abs diff (mean) "
+        "| against its reference (int8: fp32 on its backend; fp32 ort: fp32 tract): inside the reference's "
+        "interval? successes lost / gained, same episodes |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in rows:
+        n = r["episodes"]
+        rate = f"{r['success']}/{n} = {r['success'] / n:.0%}" if n else "—"
+        ci = f"{r['ci95'][0]:.0%}–{r['ci95'][1]:.0%}" if n else "—"
+        per = ", ".join(f"{t.removesuffix('-v3')} {s}" for t, s in r["per_task"].items())
+        ver = f"{r['verify_max_abs_diff']:.4f}" if r["verify_max_abs_diff"] is not None else ""
+        c = r.get("against")
+        against = f"{'yes' if c['inside'] else 'NO'}; {c['lost']} / {c['gained']}" if c else ""
+        lines.append(
+            f"| {r['variant']} seed {r['seed']} | {r['precision']} | {r['backend']} | {rate} | {ci} | {per} | {ver} | {against} |"
+        )
+    return "\n".join(lines) + "\n", rows
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", default="models/reduced.toml")
+    p.add_argument("--out", default="out/precision")
+    p.add_argument("--seed", type=int, default=0, help="training seed")
+    p.add_argument("--episodes", type=int, default=25, help="evaluation episodes per task")
+    p.add_argument("--variants", default="trikd,rgb-only")
+    p.add_argument("--runs", default=RUNS, help="PRECISION:BACKEND pairs")
+    p.add_argument("--table-only", action="store_true", help="write the table of what is there; run nothing")
+    a = p.parse_args()
+    out = (REPO / a.out) if not Path(a.out).is_absolute() else Path(a.out)
+    variants = [v for v in a.variants.split(",") if v]
+    runs = []
+    for r in a.runs.split(","):
+        prec, _, backend = r.partition(":")
+        if prec not in ("fp32", "int8") or backend not in ("tract", "ort"):
+            raise SystemExit(f"--runs: {r!r} is not PRECISION:BACKEND (fp32|int8 : tract|ort)")
+        runs.append((prec, backend))
+    if not a.table_only:
+        from monolift_train.config import load
+        from monolift_train.paths import resolve
+
+        cfg = load(a.config)
+        calibration = resolve(cfg.data.path)
+        env = environment()
+        compile_bin, python = REPO / "target/release/monolift-compile", REPO / ".venv/bin/python"
+        for v in variants:
+            d = out / f"{v}-seed{a.seed}"
+            sh(
+                [compile_bin, "build", "--config", a.config, "--out", d]
+                + ["--set", f"loss.variant={v}", "--set", f"train.seed={a.seed}"],
+                env,
+            )
+            int8 = d / "artifact-int8"
+            if any(prec == "int8" for prec, _ in runs) and not (int8 / "manifest.json").exists():
+                backends = sorted({b for prec, b in runs if prec == "int8"})
+                sh(
+                    [compile_bin, "quantize", d / "artifact", "-o", int8, "--calibration", calibration]
+                    + ["--backends", ",".join(backends)],
+                    env,
+                )
+            for prec, backend in runs:
+                art = int8 if prec == "int8" else d / "artifact"
+                sh(
+                    [python, "-m", "monolift_train", "eval", "--config", a.config, "--artifact", art]
+                    + ["--episodes", a.episodes, "--backend", backend, "--out", d / f"eval-{prec}-{backend}"],
+                    env,
+                )
+    md, rows = table(out, variants, a.seed, runs)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text(md)
+    (out / "table.json").write_text(json.dumps(rows, indent=2))
+    print(md)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,113 @@
+"""benches/precision_closed_loop.py --table-only: int8 closed-loop runs set against the
+float32 run of their backend, on the episodes both ran."""
+
+import json
+import subprocess
+
+from conftest import PYTHON, REPO
+
+SCRIPT = REPO / "benches" / "precision_closed_loop.py"
+
+
+def write_eval(d, successes, task="door-open-v3", error_at=None):
+    d.mkdir(parents=True)
+    rows = []
+    for k, s in enumerate(successes):
+        rows.append({"task": task, "episode": k, "success": bool(s), "error": "died" if k == error_at else None})
+    (d / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_table_pairs_episodes_and_uses_the_fp32_interval(tmp_path):
+    run = tmp_path / "trikd-seed0"
+    fp32 = [1, 1, 1, 1, 1, 1, 1, 0, 0, 0]  # 7/10: Wilson 95% 39.7%-89.2%
+    write_eval(run / "eval-fp32-tract", fp32)
+    # two successes lost (episodes 0, 1), one gained (episode 7): 6/10, inside
+    write_eval(run / "eval-int8-tract", [0, 0, 1, 1, 1, 1, 1, 1, 0, 0])
+    write_eval(run / "eval-fp32-ort", fp32)
+    # 1/10 and one episode that failed to run (not counted, and not paired)
+    write_eval(run / "eval-int8-ort", [1, 0, 0, 0, 0, 0, 0, 0, 0, 0], error_at=9)
+    (run / "artifact-int8").mkdir()
+    checks = [
+        {
+            "backend": "tract",
+            "output": "streaming mean",
+            "max_abs_diff": 0.0075,
+            "mean_abs_diff": 0.001,
+            "tolerance": 0.05,
+        },
+        {
+            "backend": "tract",
+            "output": "full window mean",
+            "max_abs_diff": 0.0125,
+            "mean_abs_diff": 0.002,
+            "tolerance": 0.05,
+        },
+        {
+            "backend": "tract",
+            "output": "streaming std",
+            "max_abs_diff": 0.03,
+            "mean_abs_diff": 0.002,
+            "tolerance": 0.05,
+        },
+        {
+            "backend": "ort",
+            "output": "streaming mean",
+            "max_abs_diff": 0.0147,
+            "mean_abs_diff": 0.002,
+            "tolerance": 0.05,
+        },
+    ]
+    (run / "artifact-int8" / "manifest.json").write_text(json.dumps({"quantization": {"checks": checks}}))
+    r = subprocess.run(
+        [str(PYTHON), str(SCRIPT), "--out", str(tmp_path), "--variants", "trikd", "--table-only"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    rows = {(x["precision"], x["backend"]): x for x in json.loads((tmp_path / "table.json").read_text())}
+    assert (rows[("fp32", "tract")]["success"], rows[("fp32", "tract")]["episodes"]) == (7, 10)
+    lo, hi = rows[("fp32", "tract")]["ci95"]
+    assert abs(lo - 0.3968) < 1e-3 and abs(hi - 0.8922) < 1e-3
+    t = rows[("int8", "tract")]
+    assert (t["success"], t["verify_max_abs_diff"]) == (6, 0.0125)
+    assert t["against"] | {"reference_ci95": None} == {
+        "reference": "fp32 tract",
+        "episodes": 10,
+        "reference_success": 7,
+        "success": 6,
+        "reference_ci95": None,
+        "inside": True,
+        "lost": 2,
+        "gained": 1,
+    }
+    o = rows[("int8", "ort")]
+    assert (o["success"], o["episodes"]) == (1, 9)
+    # paired on the 9 episodes both ran: fp32 had 7 of them; 6 lost, none gained
+    a = o["against"]
+    assert a["reference"] == "fp32 ort"
+    assert (a["episodes"], a["reference_success"], a["success"], a["inside"], a["lost"], a["gained"]) == (
+        9,
+        7,
+        1,
+        False,
+        6,
+        0,
+    )
+    # the backends against each other at float32: the same episodes, nothing flipped
+    f = rows[("fp32", "ort")]["against"]
+    assert (f["reference"], f["lost"], f["gained"], f["inside"]) == ("fp32 tract", 0, 0, True)
+    assert "against" not in rows[("fp32", "tract")]
+    md = (tmp_path / "table.md").read_text()
+    assert "| trikd seed 0 | int8 | tract | 6/10 = 60% | " in md and "yes; 2 / 1" in md
+    assert "NO; 6 / 0" in md
+
+
+def test_runs_are_checked(tmp_path):
+    r = subprocess.run(
+        [str(PYTHON), str(SCRIPT), "--out", str(tmp_path), "--runs", "int4:tract", "--table-only"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode != 0 and "int4:tract" in r.stderr
