@@ -11,7 +11,10 @@ usage: .venv/bin/python benches/precision_closed_loop.py [--config models/reduce
        [--runs fp32:tract,fp32:ort,int8:tract,int8:ort] [--table-only]
 
 Resumable: `monolift-compile build` skips its finished stages, an int8 artifact already there
-is kept, and `eval` keeps the finished episodes of the same artifact. Writes OUT/table.md and
+is kept, and `eval` keeps the finished episodes of the same artifact. A quantisation that
+verify refuses (exit 3: an int8 graph over the tolerance) is a result too: its figures go to
+OUT/VARIANT-seedS/quantize-refused.txt and into the table, and that variant's int8 runs are
+skipped. Writes OUT/table.md and
 OUT/table.json. The ort runs need monolift-run and monolift-compile built with the `ort`
 feature; ORT_DYLIB_PATH defaults to the onnxruntime of .venv.
 """
@@ -19,6 +22,7 @@ feature; ORT_DYLIB_PATH defaults to the onnxruntime of .venv.
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -43,10 +47,38 @@ def environment() -> dict:
     return env
 
 
-def sh(cmd: list, env: dict) -> None:
+REFUSED = "quantize-refused.txt"
+# quantize's verify lines: "[quantize] int8 tract   streaming mean      max |diff| 6.354e-2  ..."
+VERIFY_LINE = re.compile(r"^\[quantize\] int8 (\w+)\s+(.+?)\s+max \|diff\| (\S+)\s.*\s(ok|FAILED)$")
+
+
+def sh(cmd: list, env: dict, refusable: bool = False) -> subprocess.CompletedProcess:
+    """Run CMD; with REFUSABLE, exit 3 (nothing packaged) is returned with its stderr, not raised."""
     cmd = [str(c) for c in cmd]
     print("+ " + " ".join(cmd), file=sys.stderr, flush=True)
-    subprocess.run(cmd, check=True, env=env, cwd=REPO)
+    if not refusable:
+        return subprocess.run(cmd, check=True, env=env, cwd=REPO)
+    r = subprocess.run(cmd, env=env, cwd=REPO, stderr=subprocess.PIPE, text=True)
+    sys.stderr.write(r.stderr)
+    if r.returncode not in (0, 3):
+        raise subprocess.CalledProcessError(r.returncode, cmd, stderr=r.stderr)
+    return r
+
+
+def refusal(run_dir: Path) -> dict:
+    """backend -> (largest max |diff| of its checks, whether any was over the tolerance), from
+    the verify lines of a refused quantisation; {} if none was refused."""
+    f = run_dir / REFUSED
+    if not f.exists():
+        return {}
+    out = {}
+    for line in f.read_text().splitlines():
+        m = VERIFY_LINE.match(line.strip())
+        if m:
+            backend, diff, failed = m.group(1), float(m.group(3)), m.group(4) == "FAILED"
+            worst, over = out.get(backend, (0.0, False))
+            out[backend] = (max(worst, diff), over or failed)
+    return out
 
 
 def episodes(run_dir: Path) -> dict:
@@ -93,8 +125,16 @@ def table(out: Path, variants: list[str], seed: int, runs: list[tuple[str, str]]
     for v in variants:
         d = out / f"{v}-seed{seed}"
         done = {(p, b): episodes(d / f"eval-{p}-{b}") for p, b in runs}
+        refused = refusal(d) if not (d / "artifact-int8" / "manifest.json").exists() else {}
         for p, b in runs:
             eps = done[(p, b)]
+            if p == "int8" and refused:
+                worst, over = refused.get(b, (None, False))
+                rows.append(
+                    {"variant": v, "seed": seed, "precision": p, "backend": b, "not_packaged": True}
+                    | {"verify_max_abs_diff": worst, "over_tolerance": over}
+                )
+                continue
             k, n = sum(eps.values()), len(eps)
             lo, hi = wilson(k, n)
             tasks = sorted({t for t, _ in eps})
@@ -122,6 +162,14 @@ def table(out: Path, variants: list[str], seed: int, runs: list[tuple[str, str]]
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
+        if r.get("not_packaged"):
+            ver = f"{r['verify_max_abs_diff']:.4f}" if r["verify_max_abs_diff"] is not None else ""
+            why = "over the tolerance" if r["over_tolerance"] else "within, but another backend's was not"
+            lines.append(
+                f"| {r['variant']} seed {r['seed']} | int8 | {r['backend']} | not packaged: verify refused it "
+                f"(this backend {why}) | | | {ver} | |"
+            )
+            continue
         n = r["episodes"]
         rate = f"{r['success']}/{n} = {r['success'] / n:.0%}" if n else "—"
         ci = f"{r['ci95'][0]:.0%}–{r['ci95'][1]:.0%}" if n else "—"
@@ -171,12 +219,21 @@ def main():
             int8 = d / "artifact-int8"
             if any(prec == "int8" for prec, _ in runs) and not (int8 / "manifest.json").exists():
                 backends = sorted({b for prec, b in runs if prec == "int8"})
-                sh(
+                r = sh(
                     [compile_bin, "quantize", d / "artifact", "-o", int8, "--calibration", calibration]
                     + ["--backends", ",".join(backends)],
                     env,
+                    refusable=True,
                 )
+                if r.returncode == 3:
+                    lines = [x for x in r.stderr.splitlines() if x.startswith(("[quantize] int8", "error:"))]
+                    (d / REFUSED).write_text("\n".join(lines) + "\n")
+                    print(f"{v} seed {a.seed}: int8 not packaged (verify refused it); its int8 runs are skipped")
+                else:
+                    (d / REFUSED).unlink(missing_ok=True)
             for prec, backend in runs:
+                if prec == "int8" and not (int8 / "manifest.json").exists():
+                    continue
                 art = int8 if prec == "int8" else d / "artifact"
                 sh(
                     [python, "-m", "monolift_train", "eval", "--config", a.config, "--artifact", art]

@@ -111,3 +111,31 @@ def test_runs_are_checked(tmp_path):
         timeout=120,
     )
     assert r.returncode != 0 and "int4:tract" in r.stderr
+
+
+def test_a_refused_quantisation_is_a_row_with_its_verify_figures(tmp_path):
+    run = tmp_path / "trikd-seed1"
+    write_eval(run / "eval-fp32-tract", [1, 0, 1])
+    write_eval(run / "eval-fp32-ort", [1, 0, 1])
+    # quantize's own lines (exit 3): ort within on std but over on mean; tract within
+    (run / "quantize-refused.txt").write_text(
+        "[quantize] int8 ort     streaming mean      max |diff| 5.081e-2  mean 1.526e-2  tolerance 5e-2  FAILED\n"
+        "[quantize] int8 ort     streaming std       max |diff| 2.699e-2  mean 4.602e-3  tolerance 5e-2  ok\n"
+        "[quantize] int8 tract   full window mean    max |diff| 4.040e-2  mean 1.066e-2  tolerance 5e-2  ok\n"
+        "error: verification failed: ...\n"
+    )
+    r = subprocess.run(
+        [str(PYTHON), str(SCRIPT), "--out", str(tmp_path), "--variants", "trikd", "--seed", "1", "--table-only"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    rows = {(x["precision"], x["backend"]): x for x in json.loads((tmp_path / "table.json").read_text())}
+    assert rows[("fp32", "tract")]["success"] == 2
+    o, t = rows[("int8", "ort")], rows[("int8", "tract")]
+    assert (o["not_packaged"], o["verify_max_abs_diff"], o["over_tolerance"]) == (True, 0.05081, True)
+    assert (t["not_packaged"], t["verify_max_abs_diff"], t["over_tolerance"]) == (True, 0.0404, False)
+    md = (tmp_path / "table.md").read_text()
+    assert "| trikd seed 1 | int8 | ort | not packaged: verify refused it (this backend over the tolerance)" in md
+    assert "(this backend within, but another backend's was not)" in md
