@@ -19,8 +19,15 @@ and per backend, one int8 graph in the form that backend runs in integer kernels
 
 Everything else (GroupNorm's arithmetic, LayerNorm, softmax, GELU, the head's softplus)
 stays float32. Weights are quantised symmetrically per channel; activations per tensor, with
-ranges from the calibration windows: ``minmax``, ``percentile`` (of |x|) or ``entropy``
-(onnxruntime's calibrators).
+ranges from the calibration windows: ``minmax``, ``percentile`` (the central
+``percentile`` % of the values: (100 - p) / 2 % clipped at each end) or ``entropy``
+(onnxruntime's calibrators). ``entropy`` picks, per tensor, the clipping range whose
+int8 version of the value histogram is closest (KL divergence) to the histogram itself.
+onnxruntime's ``quantize_static`` builds that calibrator with 128 histogram bins and 128
+quantised bins, for which its threshold search has a single candidate, the whole range: its
+"entropy" is min-max. So this stage runs the entropy calibrator itself with
+``ENTROPY_BINS`` histogram bins and ``ENTROPY_QUANTIZED_BINS`` (one per int8 level) and hands
+the ranges to ``quantize_static`` through its calibration cache.
 
 Calibration windows are drawn with a seeded generator from the dataset's (demo, step)
 positions and padded the way training and the runtime pad (the first frame repeated). The
@@ -33,6 +40,7 @@ graphs against the float32 ones on them.
 from __future__ import annotations
 
 import json
+import tempfile
 from pathlib import Path
 
 import h5py
@@ -47,6 +55,8 @@ METHODS = ("minmax", "percentile", "entropy")
 BACKENDS = ("ort", "tract")
 WEIGHT_BITS = (7, 8)
 DEFAULT_PERCENTILE = 99.99
+ENTROPY_BINS = 2048
+ENTROPY_QUANTIZED_BINS = 256
 REPORT = "quantize.json"
 CHECK = "check.npz"
 
@@ -147,7 +157,8 @@ def _feeds(manifest: dict, artifact: Path, rgb: np.ndarray, instr: np.ndarray, t
 def _quantize_one(
     src: Path, dst: Path, feeds: list[dict], backend: str, method: str, percentile: float, weight_bits: int = 8
 ) -> None:
-    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat
+    from onnxruntime.quantization.calibrate import save_tensors_data
 
     calib = {
         "minmax": CalibrationMethod.MinMax,
@@ -162,6 +173,34 @@ def _quantize_one(
         extra["QDQOpTypePerChannelSupportToAxis"] = {"MatMul": 1}
     else:
         fmt, ops = QuantFormat.QOperator, ["Conv", "MatMul"]
+    with tempfile.TemporaryDirectory(prefix="monolift-calib.") as tmp:
+        cache = None
+        if method == "entropy":
+            cache = Path(tmp) / "ranges.json"
+            save_tensors_data(_entropy_ranges(src, feeds, ops, Path(tmp)), cache)
+        _quantize_static(src, dst, feeds, fmt, ops, weight_bits, calib, extra, cache)
+
+
+def _entropy_ranges(src: Path, feeds: list[dict], ops: list[str], tmp: Path):
+    """Per-tensor ranges from onnxruntime's entropy calibrator, with enough bins that its
+    search over clipping thresholds has candidates (``ENTROPY_BINS // 2 -
+    ENTROPY_QUANTIZED_BINS // 2 + 1`` of them) instead of the one its defaults leave."""
+    from onnxruntime.quantization import CalibrationMethod, create_calibrator
+
+    cal = create_calibrator(
+        src,
+        ops,
+        augmented_model_path=str(tmp / "augmented.onnx"),
+        calibrate_method=CalibrationMethod.Entropy,
+        extra_options={"num_bins": ENTROPY_BINS, "num_quantized_bins": ENTROPY_QUANTIZED_BINS},
+    )
+    cal.collect_data(_Feeds(feeds))
+    return cal.compute_data()
+
+
+def _quantize_static(src, dst, feeds, fmt, ops, weight_bits, calib, extra, cache) -> None:
+    from onnxruntime.quantization import QuantType, quantize_static
+
     quantize_static(
         str(src),
         str(dst),
@@ -174,6 +213,7 @@ def _quantize_one(
         weight_type=QuantType.QInt8,
         calibrate_method=calib,
         extra_options=extra,
+        calibration_cache_path=cache,
     )
 
 

@@ -9,7 +9,7 @@ import pytest
 
 from monolift_train import names
 from monolift_train.dataset import read_dataset
-from monolift_train.quantize import QuantizeError, calibration_windows, quantize
+from monolift_train.quantize import QuantizeError, _quantize_one, calibration_windows, quantize
 from monolift_train.synth import make_dataset
 
 
@@ -80,3 +80,46 @@ def test_quantize_refuses_what_it_cannot_make_before_reading_any_graph(tmp_path)
         quantize(art, data, tmp_path / "out", backends=("tensorrt",))
     with pytest.raises(QuantizeError, match="ort weight bits must be one of"):
         quantize(art, data, tmp_path / "out", ort_weight_bits=6)
+
+
+def _input_scale(path) -> float:
+    import onnx
+    from onnx import numpy_helper
+
+    m = onnx.load(str(path))
+    init = {i.name: numpy_helper.to_array(i) for i in m.graph.initializer}
+    (q,) = [n for n in m.graph.node if n.op_type == "QuantizeLinear" and n.input[0] == "x"]
+    return float(init[q.input[1]])
+
+
+def test_entropy_calibration_clips_an_outlier_that_minmax_keeps(tmp_path):
+    # onnxruntime's quantize_static gives its entropy calibrator 128 bins for 128 quantised
+    # bins: one candidate threshold, the whole range, i.e. min-max. Ours must search.
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(0)
+    w = numpy_helper.from_array(rng.standard_normal((64, 8)).astype(np.float32), "w")
+    g = helper.make_graph(
+        [helper.make_node("MatMul", ["x", "w"], ["y"])],
+        "g",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 64])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 8])],
+        [w],
+    )
+    src = tmp_path / "m.onnx"
+    onnx.save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]), str(src))
+    x = rng.standard_normal((200, 1, 64)).astype(np.float32)
+    x[17, 0, 5] = 200.0  # one value in 12,800, 50 sigma out
+    feeds = [{"x": x[i]} for i in range(len(x))]
+    scale = {}
+    for method in ("minmax", "entropy"):
+        dst = tmp_path / f"{method}.onnx"
+        _quantize_one(src, dst, feeds, "ort", method, 99.99, 7)
+        scale[method] = _input_scale(dst)
+    # min-max, asymmetric int8: the range [min(x, 0), max(x)] over 255 steps
+    assert scale["minmax"] == pytest.approx((200.0 - min(float(x.min()), 0.0)) / 255, rel=1e-5)
+    # entropy clips the outlier yet keeps the bulk (+-4 sigma). Its candidate thresholds step
+    # by one histogram bin (range / 2048) from 256 bins (ENTROPY_QUANTIZED_BINS) up, so here
+    # the smallest is about 200 / 8 = 25: it cannot clip tighter than that.
+    assert 8.0 / 255 < scale["entropy"] < scale["minmax"] / 2
