@@ -140,9 +140,10 @@ impl GraphForm {
 pub enum CalibrationMethod {
     /// The smallest and largest value seen.
     Minmax,
-    /// A symmetric percentile of |x| (`percentile`), clipping rare outliers.
+    /// The central `percentile` % of the values seen: (100 - `percentile`) / 2 % clipped at each end.
     Percentile,
-    /// The range whose quantised histogram is closest (KL divergence) to the float one.
+    /// The range whose quantised histogram is closest (KL divergence) to the float one
+    /// (2,048-bin histogram, 256 quantised bins: one per int8 level).
     Entropy,
 }
 

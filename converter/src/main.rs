@@ -135,9 +135,9 @@ enum Cmd {
         /// Calibration frame budget (H frames per window).
         #[arg(long, default_value_t = 256)]
         frames: u32,
-        #[arg(long, value_enum, default_value_t = CalibrationMethod::Percentile)]
+        #[arg(long, value_enum, default_value_t = CalibrationMethod::Minmax)]
         method: CalibrationMethod,
-        /// The percentile of |x| for --method percentile.
+        /// The share of values kept (central, %) for --method percentile.
         #[arg(long, default_value_t = 99.99)]
         percentile: f64,
         /// Backends to make (and verify) graphs for; ort needs a build with it.

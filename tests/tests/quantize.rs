@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use monolift_artifact::hash::sha256_file;
-use monolift_artifact::{Artifact, GraphForm, Precision, FORMAT_VERSION_QUANTIZED};
+use monolift_artifact::{Artifact, CalibrationMethod, GraphForm, Precision, FORMAT_VERSION_QUANTIZED};
 use monolift_converter::{proto, verify};
 use monolift_integration::{backends, compile, run_release, trained_export};
 use monolift_runtime::backend::{BackendKind, BackendOptions};
@@ -109,6 +109,11 @@ fn an_int8_artifact_is_calibrated_verified_and_runs_its_own_graphs_on_each_backe
     // the calibration is recorded: the data's hash, ceil(24 / H) windows of H = 3 frames
     assert_eq!(q.calibration.sha256, sha256_file(&data).unwrap());
     assert_eq!((q.calibration.windows, q.calibration.frames), (8, 24));
+    // the default method (results/calibration-methods.md), with no percentile beside it
+    assert_eq!(
+        (q.calibration.method, q.calibration.percentile),
+        (CalibrationMethod::Minmax, None)
+    );
     // every backend's graphs were compared with the float32 ones, in both modes, within the tolerance
     assert_eq!(q.checks.len(), 4 * have.len(), "{:?}", q.checks);
     for c in &q.checks {

@@ -233,7 +233,7 @@ def quantize(
     data: str | Path,
     out_dir: str | Path,
     frames: int = 256,
-    method: str = "percentile",
+    method: str = "minmax",
     percentile: float = DEFAULT_PERCENTILE,
     backends: tuple[str, ...] = BACKENDS,
     seed: int = 0,
