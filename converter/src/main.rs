@@ -132,8 +132,9 @@ enum Cmd {
         /// Demonstrations at the artifact's image size (e.g. the training HDF5).
         #[arg(long, value_name = "DATA.hdf5")]
         calibration: PathBuf,
-        /// Calibration frame budget (H frames per window).
-        #[arg(long, default_value_t = 256)]
+        /// Calibration frame budget (H frames per window); a smaller file calibrates on
+        /// every window the check windows leave.
+        #[arg(long, default_value_t = 4096)]
         frames: u32,
         #[arg(long, value_enum, default_value_t = CalibrationMethod::Minmax)]
         method: CalibrationMethod,

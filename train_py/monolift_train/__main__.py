@@ -548,7 +548,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--artifact", required=True, help="the float32 artifact directory")
     s.add_argument("--calibration", required=True, help="demonstration HDF5 at the artifact's image size")
     s.add_argument("--out-dir", required=True, help="where the int8 graphs and quantize.json go")
-    s.add_argument("--frames", type=int, default=256, help="frame budget (default 256; H frames per window)")
+    s.add_argument("--frames", type=int, default=4096, help="frame budget (default 4096; H frames per window)")
     s.add_argument("--method", default="minmax", help="minmax | percentile | entropy (default minmax)")
     s.add_argument("--percentile", type=float, default=99.99, help="for --method percentile (default 99.99)")
     s.add_argument("--backends", default="ort,tract", help="comma-separated: ort (QDQ), tract (QLinear ops)")

@@ -55,6 +55,8 @@ METHODS = ("minmax", "percentile", "entropy")
 BACKENDS = ("ort", "tract")
 WEIGHT_BITS = (7, 8)
 DEFAULT_PERCENTILE = 99.99
+# results/calibration-methods.md: 4,096 frames put int8 closer to float32 than 256 or 1,024
+DEFAULT_FRAMES = 4096
 ENTROPY_BINS = 2048
 ENTROPY_QUANTIZED_BINS = 256
 REPORT = "quantize.json"
@@ -91,8 +93,9 @@ class _Feeds:
 
 
 def calibration_windows(manifest: dict, data: Path, frames: int, seed: int, check: int = 0):
-    """(rgb (W, H, h, w, 3) uint8, instruction (W, D) float32) of W = ceil(frames / H) windows,
-    and ``check`` more windows drawn from the other positions (for verify), the same way."""
+    """(rgb (W, H, h, w, 3) uint8, instruction (W, D) float32) of W = ceil(frames / H) windows
+    (or, in a smaller file, every window but ``check``), and ``check`` more windows drawn from
+    the other positions (for verify), the same way."""
     if frames < 1:
         raise QuantizeError(f"--frames must be at least 1, got {frames}")
     try:
@@ -113,15 +116,16 @@ def calibration_windows(manifest: dict, data: Path, frames: int, seed: int, chec
     except DatasetError as e:
         raise QuantizeError(f"calibration data: {e} (the artifact's instruction table has {sorted(table)})") from None
     h = int(manifest["history"])
-    n = min(len(win), -(-frames // h))
+    if len(win) <= check:
+        raise QuantizeError(
+            f"{data}: {len(win)} windows, too few for {check} check windows and at least one to calibrate on "
+            f"(lower --check-windows below {len(win)})"
+        )
+    # a budget, not a demand: a smaller file calibrates on every window the check leaves
+    n = min(len(win) - check, -(-frames // h))
     order = np.random.default_rng(seed).permutation(len(win))
     rgb, _, instr, _ = win.batch(np.sort(order[:n]), need_heatmap=False)
     rest = np.sort(order[n : n + check])
-    if check and len(rest) == 0:
-        raise QuantizeError(
-            f"{data}: all {len(win)} windows went to calibration, none is left to check the int8 graphs on "
-            f"(lower --frames below {len(win) * h})"
-        )
     c_rgb, _, c_instr, _ = win.batch(rest, need_heatmap=False)
     return rgb, instr, c_rgb, c_instr
 
@@ -232,7 +236,7 @@ def quantize(
     artifact: str | Path,
     data: str | Path,
     out_dir: str | Path,
-    frames: int = 256,
+    frames: int = DEFAULT_FRAMES,
     method: str = "minmax",
     percentile: float = DEFAULT_PERCENTILE,
     backends: tuple[str, ...] = BACKENDS,

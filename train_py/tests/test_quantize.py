@@ -58,8 +58,13 @@ def test_calibration_data_of_another_size_or_without_frames_or_check_windows_is_
     with pytest.raises(QuantizeError, match="no demos"):
         calibration_windows(_manifest(data, 24), empty, frames=8, seed=0)
     total = len(read_dataset(data, "corner2").rgb)  # one window per frame
-    with pytest.raises(QuantizeError, match="none is left to check"):
-        calibration_windows(_manifest(data, 24), data, frames=3 * total, seed=0, check=4)
+    with pytest.raises(QuantizeError, match=f"{total} windows, too few for {total} check windows"):
+        calibration_windows(_manifest(data, 24), data, frames=8, seed=0, check=total)
+    # a budget larger than the file: every window but the check ones, none of them twice
+    rgb, _, c_rgb, _ = calibration_windows(_manifest(data, 24), data, frames=3 * total, seed=0, check=4)
+    assert (len(rgb), len(c_rgb)) == (total - 4, 4)
+    flat = np.concatenate([rgb, c_rgb]).reshape(total, -1)
+    assert len(np.unique(flat, axis=0)) == total
     with pytest.raises(QuantizeError, match="--frames must be at least 1"):
         calibration_windows(_manifest(data, 24), data, frames=0, seed=0)
 
