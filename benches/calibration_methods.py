@@ -7,7 +7,7 @@ side, with whether verify packaged the graphs and how long quantize took.
 
 usage: .venv/bin/python benches/calibration_methods.py --artifacts DIR[,DIR...]
        [--config models/reduced.toml] [--out out/calibration] [--methods minmax,percentile,entropy]
-       [--frames 256[,1024,...]] [--check-windows 64 | --common-windows 64] [--table-only]
+       [--frames 4096[,256,...]] [--check-windows 64 | --common-windows 64] [--table-only]
 
 With --check-windows (the default) each quantisation is judged on the windows it held out
 itself, by quantize's own verify. With --common-windows N every quantisation of an artifact is
@@ -18,7 +18,8 @@ its own) and `monolift-compile verify --windows` gives the figures (max |diff| o
 is then whether every max is within 0.05, the default tolerance.
 
 Each artifact is labelled by its parent directory's name (out/precision/trikd-seed0/artifact:
-trikd-seed0); its runs go to OUT/LABEL/METHOD (256 frames) or OUT/LABEL/METHOD-fFRAMES.
+trikd-seed0); its runs go to OUT/LABEL/METHOD-fFRAMES (--frames: quantize's default budget
+unless given).
 Resumable: a run with its verify.txt (and, with --common-windows, common.json) is not run
 again. Writes OUT/table.md and OUT/table.json. Needs monolift-compile built with the `ort`
 feature for the ort graphs; ORT_DYLIB_PATH defaults to the onnxruntime of .venv.
@@ -34,8 +35,11 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benches"))
+sys.path.insert(0, str(REPO / "train_py"))
 
 from precision_closed_loop import VERIFY_LINE, environment, sh  # noqa: E402
+
+from monolift_train.quantize import DEFAULT_FRAMES  # noqa: E402
 
 METHODS = "minmax,percentile,entropy"
 VERIFY = "verify.txt"
@@ -74,7 +78,7 @@ def read_common(path: Path) -> dict:
 
 
 def run_dir(out: Path, label: str, method: str, frames: int) -> Path:
-    return out / label / (method if frames == 256 else f"{method}-f{frames}")
+    return out / label / f"{method}-f{frames}"
 
 
 def table(out: Path, labels: list[str], methods: list[str], budgets: list[int]) -> tuple[str, list[dict]]:
@@ -124,7 +128,7 @@ def main():
     p.add_argument("--config", default="models/reduced.toml", help="its data.path is the calibration set")
     p.add_argument("--out", default="out/calibration")
     p.add_argument("--methods", default=METHODS)
-    p.add_argument("--frames", default="256", help="calibration frame budgets, comma-separated")
+    p.add_argument("--frames", default=str(DEFAULT_FRAMES), help="calibration frame budgets, comma-separated")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--check-windows", type=int, default=64, help="each run on the windows it held out")
     g.add_argument("--common-windows", type=int, help="every run of an artifact on the same N windows")

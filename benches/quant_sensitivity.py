@@ -7,7 +7,7 @@ largest |int8 - fp32| of the action mean over its dimensions, in action units (x
 the table gives its max and mean over the windows (drawn as `quantize` draws them).
 
 usage: .venv/bin/python benches/quant_sensitivity.py ARTIFACT [--calibration DATA.hdf5]
-       [--method minmax|percentile] [--check-windows 64] [--frames 256] [--out FILE.md]
+       [--method minmax|percentile] [--check-windows 64] [--frames 4096] [--out FILE.md]
 """
 
 import argparse
@@ -21,7 +21,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "train_py"))
 
-from monolift_train.quantize import DEFAULT_PERCENTILE, _Feeds, _feeds, calibration_windows  # noqa: E402
+from monolift_train.quantize import DEFAULT_FRAMES, DEFAULT_PERCENTILE, _Feeds, _feeds, calibration_windows  # noqa: E402
 
 OPS = ["Conv", "MatMul", "Gemm"]
 
@@ -32,7 +32,7 @@ def main():
     p.add_argument("--calibration", type=Path, default=REPO / "data/reduced.hdf5")
     p.add_argument("--method", choices=("minmax", "percentile"), default="minmax")
     p.add_argument("--check-windows", type=int, default=64)
-    p.add_argument("--frames", type=int, default=256)
+    p.add_argument("--frames", type=int, default=DEFAULT_FRAMES)
     p.add_argument("--weight-bits", type=int, choices=(7, 8), default=7)
     p.add_argument("--out", type=Path, help="also write the table here")
     a = p.parse_args()
@@ -94,7 +94,7 @@ def main():
 
     every = error(quantized(tmp / "all.onnx"))
     lines = [
-        f"{a.artifact}, {len(c_rgb)} check windows, {a.method}, {a.weight_bits}-bit weights: "
+        f"{a.artifact}, {len(c_rgb)} check windows, {a.method} on {a.frames} frames, {a.weight_bits}-bit weights: "
         f"every node quantised {every[0]:.4f} ({every[1]:.4f})",
         "",
         "| node | alone quantised: max (mean) | all but it quantised: max (mean) |",

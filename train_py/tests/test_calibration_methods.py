@@ -20,7 +20,7 @@ def write(d, rc, seconds, checks):
 def test_table_reads_each_methods_verify_figures(tmp_path):
     out = tmp_path / "cal"
     write(
-        out / "trikd-seed0" / "minmax",
+        out / "trikd-seed0" / "minmax-f256",
         0,
         61.5,
         [
@@ -31,10 +31,11 @@ def test_table_reads_each_methods_verify_figures(tmp_path):
             ("ort", "full window mean", "4.100e-2", "7.100e-3"),
         ],
     )
-    write(out / "trikd-seed0" / "entropy", 3, 140.0, [("tract", "streaming mean", "6.354e-2", "1.103e-2")])
+    write(out / "trikd-seed0" / "entropy-f256", 3, 140.0, [("tract", "streaming mean", "6.354e-2", "1.103e-2")])
     arts = f"{tmp_path}/trikd-seed0/artifact"
     r = subprocess.run(
-        [PYTHON, SCRIPT, "--artifacts", arts, "--out", out, "--methods", "minmax,percentile,entropy", "--table-only"],
+        [PYTHON, SCRIPT, "--artifacts", arts, "--out", out, "--methods", "minmax,percentile,entropy"]
+        + ["--frames", "256", "--table-only"],
         capture_output=True,
         text=True,
         cwd=REPO,
@@ -62,14 +63,14 @@ def test_common_windows_replace_each_runs_own_figures(tmp_path):
     # "packaged" is whether every max is within the default tolerance
     out = tmp_path / "cal"
     for frames, rc in ((256, 0), (1024, 0)):
-        d = out / "rgb-only-seed1" / ("minmax" if frames == 256 else f"minmax-f{frames}")
+        d = out / "rgb-only-seed1" / f"minmax-f{frames}"
         write(d, rc, 30.0, [("tract", "streaming mean", "9.000e-1", "1.000e-3")])  # its own check: ignored
     common = {
         256: [("tract", "streaming mean", 0.07), ("tract", "streaming std", 0.01), ("ort", "streaming mean", 0.02)],
         1024: [("tract", "streaming mean", 0.04), ("tract", "streaming std", 0.01), ("ort", "streaming mean", 0.03)],
     }
     for frames, checks in common.items():
-        d = out / "rgb-only-seed1" / ("minmax" if frames == 256 else f"minmax-f{frames}")
+        d = out / "rgb-only-seed1" / f"minmax-f{frames}"
         rows = [
             {"what": "golden rgb sample 0 action mean (tract)", "max_abs_diff": 1e-6, "tolerance": 1e-4, "ok": True}
         ]
