@@ -26,8 +26,9 @@ int8 version of the value histogram is closest (KL divergence) to the histogram 
 onnxruntime's ``quantize_static`` builds that calibrator with 128 histogram bins and 128
 quantised bins, for which its threshold search has a single candidate, the whole range: its
 "entropy" is min-max. So this stage runs the entropy calibrator itself with
-``ENTROPY_BINS`` histogram bins and ``ENTROPY_QUANTIZED_BINS`` (one per int8 level) and hands
-the ranges to ``quantize_static`` through its calibration cache.
+``ENTROPY_BINS`` histogram bins and ``ENTROPY_QUANTIZED_BINS`` (one per int8 level), and the
+percentile one too (in chunks, to bound memory), and hands the ranges to ``quantize_static``
+through its calibration cache.
 
 Calibration windows are drawn with a seeded generator from the dataset's (demo, step)
 positions and padded the way training and the runtime pad (the first frame repeated). The
@@ -58,6 +59,7 @@ DEFAULT_PERCENTILE = 99.99
 # results/calibration-methods.md: 4,096 frames put int8 closer to float32 than 256 or 1,024
 DEFAULT_FRAMES = 4096
 ENTROPY_BINS = 2048
+CALIBRATION_CHUNK = 512  # inputs per collect_data call of the histogram calibrators
 ENTROPY_QUANTIZED_BINS = 256
 REPORT = "quantize.json"
 CHECK = "check.npz"
@@ -179,26 +181,34 @@ def _quantize_one(
         fmt, ops = QuantFormat.QOperator, ["Conv", "MatMul"]
     with tempfile.TemporaryDirectory(prefix="monolift-calib.") as tmp:
         cache = None
-        if method == "entropy":
+        if method != "minmax":
             cache = Path(tmp) / "ranges.json"
-            save_tensors_data(_entropy_ranges(src, feeds, ops, Path(tmp)), cache)
+            save_tensors_data(_histogram_ranges(src, feeds, ops, Path(tmp), method, percentile), cache)
         _quantize_static(src, dst, feeds, fmt, ops, weight_bits, calib, extra, cache)
 
 
-def _entropy_ranges(src: Path, feeds: list[dict], ops: list[str], tmp: Path):
-    """Per-tensor ranges from onnxruntime's entropy calibrator, with enough bins that its
-    search over clipping thresholds has candidates (``ENTROPY_BINS // 2 -
-    ENTROPY_QUANTIZED_BINS // 2 + 1`` of them) instead of the one its defaults leave."""
+def _histogram_ranges(src: Path, feeds: list[dict], ops: list[str], tmp: Path, method: str, percentile: float):
+    """Per-tensor ranges from onnxruntime's percentile or entropy calibrator, fed
+    ``CALIBRATION_CHUNK`` inputs at a time. Its histogram calibrators keep every calibrated
+    activation of what one ``collect_data`` call reads until it ends (≈ 0.5 MB a frame for
+    the reduced student's encoder, several times that at 128 px): in chunks the histograms
+    grow chunk by chunk instead (onnxruntime merges them, adding bins of the first chunk's
+    width where a later one reaches further), and a budget up to one chunk is calibrated
+    exactly as in one call. The entropy calibrator gets enough bins that its search over
+    clipping thresholds has candidates (``ENTROPY_BINS // 2 - ENTROPY_QUANTIZED_BINS // 2 +
+    1``) instead of the one quantize_static's defaults leave."""
     from onnxruntime.quantization import CalibrationMethod, create_calibrator
 
+    if method == "entropy":
+        calib = CalibrationMethod.Entropy
+        extra = {"num_bins": ENTROPY_BINS, "num_quantized_bins": ENTROPY_QUANTIZED_BINS}
+    else:  # what quantize_static would build for CalibPercentile
+        calib, extra = CalibrationMethod.Percentile, {"percentile": percentile}
     cal = create_calibrator(
-        src,
-        ops,
-        augmented_model_path=str(tmp / "augmented.onnx"),
-        calibrate_method=CalibrationMethod.Entropy,
-        extra_options={"num_bins": ENTROPY_BINS, "num_quantized_bins": ENTROPY_QUANTIZED_BINS},
+        src, ops, augmented_model_path=str(tmp / "augmented.onnx"), calibrate_method=calib, extra_options=extra
     )
-    cal.collect_data(_Feeds(feeds))
+    for i in range(0, len(feeds), CALIBRATION_CHUNK):
+        cal.collect_data(_Feeds(feeds[i : i + CALIBRATION_CHUNK]))
     return cal.compute_data()
 
 

@@ -97,9 +97,8 @@ def _input_scale(path) -> float:
     return float(init[q.input[1]])
 
 
-def test_entropy_calibration_clips_an_outlier_that_minmax_keeps(tmp_path):
-    # onnxruntime's quantize_static gives its entropy calibrator 128 bins for 128 quantised
-    # bins: one candidate threshold, the whole range, i.e. min-max. Ours must search.
+def _outlier_model(tmp_path):
+    """A MatMul on x (1, 64), and 200 calibration inputs of N(0, 1) with one value at 200."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -116,7 +115,13 @@ def test_entropy_calibration_clips_an_outlier_that_minmax_keeps(tmp_path):
     onnx.save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]), str(src))
     x = rng.standard_normal((200, 1, 64)).astype(np.float32)
     x[17, 0, 5] = 200.0  # one value in 12,800, 50 sigma out
-    feeds = [{"x": x[i]} for i in range(len(x))]
+    return src, x, [{"x": x[i]} for i in range(len(x))]
+
+
+def test_entropy_calibration_clips_an_outlier_that_minmax_keeps(tmp_path):
+    # onnxruntime's quantize_static gives its entropy calibrator 128 bins for 128 quantised
+    # bins: one candidate threshold, the whole range, i.e. min-max. Ours must search.
+    src, x, feeds = _outlier_model(tmp_path)
     scale = {}
     for method in ("minmax", "entropy"):
         dst = tmp_path / f"{method}.onnx"
@@ -128,3 +133,33 @@ def test_entropy_calibration_clips_an_outlier_that_minmax_keeps(tmp_path):
     # by one histogram bin (range / 2048) from 256 bins (ENTROPY_QUANTIZED_BINS) up, so here
     # the smallest is about 200 / 8 = 25: it cannot clip tighter than that.
     assert 8.0 / 255 < scale["entropy"] < scale["minmax"] / 2
+
+
+def test_percentile_calibration_is_onnxruntimes_in_one_chunk_and_close_to_it_in_many(tmp_path, monkeypatch):
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+
+    from monolift_train import quantize as q
+
+    src, x, feeds = _outlier_model(tmp_path)
+    # onnxruntime's own percentile path, as this stage called it before it ran the calibrator
+    quantize_static(
+        str(src),
+        str(tmp_path / "ort.onnx"),
+        q._Feeds(feeds),
+        quant_format=QuantFormat.QDQ,
+        op_types_to_quantize=["Conv", "MatMul", "Gemm"],
+        per_channel=True,
+        reduce_range=True,
+        activation_type=QuantType.QInt8,
+        weight_type=QuantType.QInt8,
+        calibrate_method=CalibrationMethod.Percentile,
+        extra_options={"WeightSymmetric": True, "CalibPercentile": 99.9},
+    )
+    theirs = _input_scale(tmp_path / "ort.onnx")
+    _quantize_one(src, tmp_path / "one.onnx", feeds, "ort", "percentile", 99.9, 7)  # 200 inputs: one chunk
+    assert _input_scale(tmp_path / "one.onnx") == theirs
+    # 99.9 keeps the central 99.9%: 6.4 values cut at each end, the outlier among them
+    assert theirs < 10.0 / 255
+    monkeypatch.setattr(q, "CALIBRATION_CHUNK", 30)  # 7 chunks, the outlier in the first
+    _quantize_one(src, tmp_path / "many.onnx", feeds, "ort", "percentile", 99.9, 7)
+    assert _input_scale(tmp_path / "many.onnx") == pytest.approx(theirs, rel=0.03)
