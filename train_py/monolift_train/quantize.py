@@ -59,8 +59,8 @@ DEFAULT_PERCENTILE = 99.99
 # results/calibration-methods.md: 4,096 frames put int8 closer to float32 than 256 or 1,024
 DEFAULT_FRAMES = 4096
 ENTROPY_BINS = 2048
-CALIBRATION_CHUNK = 512  # inputs per collect_data call of the histogram calibrators
 ENTROPY_QUANTIZED_BINS = 256
+CALIBRATION_CHUNK = 512  # inputs per collect_data call of the histogram calibrators
 REPORT = "quantize.json"
 CHECK = "check.npz"
 
