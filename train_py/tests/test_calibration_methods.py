@@ -17,6 +17,14 @@ def write(d, rc, seconds, checks):
     (d / "verify.txt").write_text("\n".join(lines + [f"rc {rc}", f"seconds {seconds}"]) + "\n")
 
 
+def table_only(artifact, out, *args) -> list[dict]:
+    """The bench's --table-only run over what is in OUT; its table.json rows."""
+    cmd = [PYTHON, SCRIPT, "--artifacts", artifact, "--out", out, *args, "--table-only"]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
+    assert r.returncode == 0, r.stderr
+    return json.loads((out / "table.json").read_text())
+
+
 def test_table_reads_each_methods_verify_figures(tmp_path):
     out = tmp_path / "cal"
     write(
@@ -32,16 +40,9 @@ def test_table_reads_each_methods_verify_figures(tmp_path):
         ],
     )
     write(out / "trikd-seed0" / "entropy-f256", 3, 140.0, [("tract", "streaming mean", "6.354e-2", "1.103e-2")])
-    arts = f"{tmp_path}/trikd-seed0/artifact"
-    r = subprocess.run(
-        [PYTHON, SCRIPT, "--artifacts", arts, "--out", out, "--methods", "minmax,percentile,entropy"]
-        + ["--frames", "256", "--table-only"],
-        capture_output=True,
-        text=True,
-        cwd=REPO,
+    rows = table_only(
+        tmp_path / "trikd-seed0" / "artifact", out, "--methods", "minmax,percentile,entropy", "--frames", "256"
     )
-    assert r.returncode == 0, r.stderr
-    rows = json.loads((out / "table.json").read_text())
     assert [(x["method"], x["packaged"], x["seconds"]) for x in rows] == [
         ("minmax", True, 61.5),
         ("entropy", False, 140.0),
@@ -79,16 +80,8 @@ def test_common_windows_replace_each_runs_own_figures(tmp_path):
             for b, o, v in checks
         ]
         (d / "common.json").write_text(json.dumps({"samples": 4, "checks": rows, "ok": True}))
-    arts = f"{tmp_path}/rgb-only-seed1/artifact"
-    r = subprocess.run(
-        [PYTHON, SCRIPT, "--artifacts", arts, "--out", out, "--methods", "minmax", "--frames", "1024,256"]
-        + ["--common-windows", "64", "--table-only"],
-        capture_output=True,
-        text=True,
-        cwd=REPO,
-    )
-    assert r.returncode == 0, r.stderr
-    rows = json.loads((out / "table.json").read_text())
+    art = tmp_path / "rgb-only-seed1" / "artifact"
+    rows = table_only(art, out, "--methods", "minmax", "--frames", "1024,256", "--common-windows", "64")
     got = [(x["frames"], x["packaged"], x["common_windows"]) for x in rows]
     assert got == [(256, False, True), (1024, True, True)]
     assert rows[0]["tract streaming mean"] == [0.07, None]
