@@ -21,7 +21,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "train_py"))
 
-from monolift_train.quantize import DEFAULT_FRAMES, DEFAULT_PERCENTILE, _Feeds, _feeds, calibration_windows  # noqa: E402
+from monolift_train.quantize import (  # noqa: E402
+    DEFAULT_FRAMES,
+    DEFAULT_PERCENTILE,
+    _feeds,
+    _quantize_static,
+    calibration_windows,
+)
 
 OPS = ["Conv", "MatMul", "Gemm"]
 
@@ -39,7 +45,7 @@ def main():
 
     import onnx
     import onnxruntime as ort
-    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat
 
     m = json.loads((a.artifact / "manifest.json").read_text())
     t = m["tensors"]
@@ -56,22 +62,7 @@ def main():
         extra["CalibPercentile"] = DEFAULT_PERCENTILE
 
     def quantized(dst: Path, include=(), exclude=()) -> Path:
-        quantize_static(
-            str(src),
-            str(dst),
-            _Feeds(feeds),
-            quant_format=QuantFormat.QDQ,
-            op_types_to_quantize=OPS,
-            per_channel=True,
-            reduce_range=a.weight_bits == 7,
-            activation_type=QuantType.QInt8,
-            weight_type=QuantType.QInt8,
-            calibrate_method=calib,
-            extra_options=extra,
-            calibration_cache_path=cache,
-            nodes_to_quantize=list(include),
-            nodes_to_exclude=list(exclude),
-        )
+        _quantize_static(src, dst, feeds, QuantFormat.QDQ, OPS, a.weight_bits, calib, extra, cache, include, exclude)
         return dst
 
     def means(path: Path) -> np.ndarray:

@@ -212,7 +212,9 @@ def _histogram_ranges(src: Path, feeds: list[dict], ops: list[str], tmp: Path, m
     return cal.compute_data()
 
 
-def _quantize_static(src, dst, feeds, fmt, ops, weight_bits, calib, extra, cache) -> None:
+def _quantize_static(src, dst, feeds, fmt, ops, weight_bits, calib, extra, cache, include=(), exclude=()) -> None:
+    """onnxruntime's quantize_static with this stage's settings; ``include`` / ``exclude``
+    name nodes to quantise alone / leave float32 (benches/quant_sensitivity.py)."""
     from onnxruntime.quantization import QuantType, quantize_static
 
     quantize_static(
@@ -228,6 +230,8 @@ def _quantize_static(src, dst, feeds, fmt, ops, weight_bits, calib, extra, cache
         calibrate_method=calib,
         extra_options=extra,
         calibration_cache_path=cache,
+        nodes_to_quantize=list(include),
+        nodes_to_exclude=list(exclude),
     )
 
 
