@@ -48,8 +48,11 @@ def environment() -> dict:
 
 
 REFUSED = "quantize-refused.txt"
-# quantize's verify lines: "[quantize] int8 tract   streaming mean      max |diff| 6.354e-2  ..."
-VERIFY_LINE = re.compile(r"^\[quantize\] int8 (\w+)\s+(.+?)\s+max \|diff\| (\S+)\s.*\s(ok|FAILED)$")
+# quantize's verify lines: "[quantize] int8 tract   streaming mean      max |diff| 6.354e-2  q95 3.1e-2  ..."
+# (the gate's quantile and its figure since the quantile gate; before it, the max was gated)
+VERIFY_LINE = re.compile(
+    r"^\[quantize\] int8 (\w+)\s+(.+?)\s+max \|diff\| (\S+)\s+(?:(q[\d.]+|max) (\S+)\s+)?.*\s(ok|FAILED)$"
+)
 
 
 def sh(cmd: list, env: dict, refusable: bool = False) -> subprocess.CompletedProcess:
@@ -66,8 +69,9 @@ def sh(cmd: list, env: dict, refusable: bool = False) -> subprocess.CompletedPro
 
 
 def refusal(run_dir: Path) -> dict:
-    """backend -> (largest max |diff| of its checks, whether any was over the tolerance), from
-    the verify lines of a refused quantisation; {} if none was refused."""
+    """backend -> {"max": largest max |diff| of its checks, "gated": largest gate statistic
+    (None for lines of the max gate), "gate": its label, "over": whether any check was over
+    the tolerance}, from the verify lines of a refused quantisation; {} if none was refused."""
     f = run_dir / REFUSED
     if not f.exists():
         return {}
@@ -75,9 +79,12 @@ def refusal(run_dir: Path) -> dict:
     for line in f.read_text().splitlines():
         m = VERIFY_LINE.match(line.strip())
         if m:
-            backend, diff, failed = m.group(1), float(m.group(3)), m.group(4) == "FAILED"
-            worst, over = out.get(backend, (0.0, False))
-            out[backend] = (max(worst, diff), over or failed)
+            backend, diff, label, gated, failed = m.group(1), float(m.group(3)), m.group(4), m.group(5), m.group(6)
+            r = out.setdefault(backend, {"max": 0.0, "gated": None, "gate": label or "max", "over": False})
+            r["max"] = max(r["max"], diff)
+            if gated is not None:
+                r["gated"] = max(r["gated"] or 0.0, float(gated))
+            r["over"] = r["over"] or failed == "FAILED"
     return out
 
 
@@ -90,16 +97,34 @@ def episodes(run_dir: Path) -> dict:
     return {(r["task"], r["episode"]): bool(r["success"]) for r in rows if not r.get("error")}
 
 
-def verify_error(artifact: Path, backend: str) -> float | None:
+def verify_error(artifact: Path, backend: str) -> tuple[float | None, float | None, str]:
     """The largest max |diff| of the action mean (streaming or full window) that quantize
-    recorded for BACKEND."""
+    recorded for BACKEND, the largest gate statistic of those checks (None for a manifest of
+    the max gate) and the gate's label (q95, max)."""
     try:
         m = json.loads((artifact / "manifest.json").read_text())
     except OSError:
-        return None
-    checks = [c for c in (m.get("quantization") or {}).get("checks", []) if c["backend"] == backend]
-    means = [c["max_abs_diff"] for c in checks if c["output"].endswith("mean")]
-    return max(means) if means else None
+        return None, None, "max"
+    q = m.get("quantization") or {}
+    checks = [c for c in q.get("checks", []) if c["backend"] == backend and c["output"].endswith("mean")]
+    quantile = q.get("gate_quantile")
+    label = "max" if quantile is None or quantile >= 1 else f"q{quantile * 100:g}"
+    gated = [c["quantile_abs_diff"] for c in checks if c.get("quantile_abs_diff") is not None]
+    return (
+        max(c["max_abs_diff"] for c in checks) if checks else None,
+        max(gated) if gated else None,
+        label,
+    )
+
+
+def verify_cell(r: dict) -> str:
+    """'0.0635' (the max gate), or '0.0635 (q95 0.0310)'."""
+    if r.get("verify_max_abs_diff") is None:
+        return ""
+    cell = f"{r['verify_max_abs_diff']:.4f}"
+    if r.get("verify_gated") is not None:
+        cell += f" ({r['gate']} {r['verify_gated']:.4f})"
+    return cell
 
 
 def compare(reference: dict, other: dict) -> dict:
@@ -129,10 +154,11 @@ def table(out: Path, variants: list[str], seed: int, runs: list[tuple[str, str]]
         for p, b in runs:
             eps = done[(p, b)]
             if p == "int8" and refused:
-                worst, over = refused.get(b, (None, False))
+                r = refused.get(b, {"max": None, "gated": None, "gate": "max", "over": False})
                 rows.append(
                     {"variant": v, "seed": seed, "precision": p, "backend": b, "not_packaged": True}
-                    | {"verify_max_abs_diff": worst, "over_tolerance": over}
+                    | {"verify_max_abs_diff": r["max"], "verify_gated": r["gated"], "gate": r["gate"]}
+                    | {"over_tolerance": r["over"]}
                 )
                 continue
             k, n = sum(eps.values()), len(eps)
@@ -147,8 +173,9 @@ def table(out: Path, variants: list[str], seed: int, runs: list[tuple[str, str]]
                 "episodes": n,
                 "ci95": [lo, hi],
                 "per_task": {t: sum(s for (tt, _), s in eps.items() if tt == t) for t in tasks},
-                "verify_max_abs_diff": verify_error(d / "artifact-int8", b) if p == "int8" else None,
             }
+            worst, gated, gate = verify_error(d / "artifact-int8", b) if p == "int8" else (None, None, "max")
+            row |= {"verify_max_abs_diff": worst, "verify_gated": gated, "gate": gate}
             # an int8 run against the float32 run of its backend; float32 on ort against
             # float32 on tract (how often the backends' rounding alone flips an episode)
             ref = done.get(("fp32", b)) if p != "fp32" else done.get(("fp32", "tract")) if b != "tract" else None
@@ -156,14 +183,15 @@ def table(out: Path, variants: list[str], seed: int, runs: list[tuple[str, str]]
                 row["against"] = {"reference": f"fp32 {b if p != 'fp32' else 'tract'}"} | compare(ref, eps)
             rows.append(row)
     lines = [
-        "| variant | precision | backend | success | 95% Wilson | per task | verify max abs diff (mean) "
+        "| variant | precision | backend | success | 95% Wilson | per task | verify: max abs diff of the mean "
+        "(the gate's statistic) "
         "| against its reference (int8: fp32 on its backend; fp32 ort: fp32 tract): inside the reference's "
         "interval? successes lost / gained, same episodes |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         if r.get("not_packaged"):
-            ver = f"{r['verify_max_abs_diff']:.4f}" if r["verify_max_abs_diff"] is not None else ""
+            ver = verify_cell(r)
             why = "over the tolerance" if r["over_tolerance"] else "within, but another backend's was not"
             lines.append(
                 f"| {r['variant']} seed {r['seed']} | int8 | {r['backend']} | not packaged: verify refused it "
@@ -174,7 +202,7 @@ def table(out: Path, variants: list[str], seed: int, runs: list[tuple[str, str]]
         rate = f"{r['success']}/{n} = {r['success'] / n:.0%}" if n else "—"
         ci = f"{r['ci95'][0]:.0%}–{r['ci95'][1]:.0%}" if n else "—"
         per = ", ".join(f"{t.removesuffix('-v3')} {s}" for t, s in r["per_task"].items())
-        ver = f"{r['verify_max_abs_diff']:.4f}" if r["verify_max_abs_diff"] is not None else ""
+        ver = verify_cell(r)
         c = r.get("against")
         against = f"{'yes' if c['inside'] else 'NO'}; {c['lost']} / {c['gained']}" if c else ""
         lines.append(

@@ -387,6 +387,11 @@ fn check_precision(m: &Manifest) -> Result<(), String> {
             q.tolerance
         ));
     }
+    if let Some(g) = q.gate_quantile {
+        if !(g > 0.0 && g <= 1.0) {
+            return Err(format!("quantization.gate_quantile {g} is not in (0, 1]"));
+        }
+    }
     let mut files: std::collections::BTreeSet<&str> = m.models.all().iter().map(|(_, s)| s.file.as_str()).collect();
     for (backend, g) in q.backends() {
         let fp32 = m.models.all();

@@ -214,7 +214,20 @@ pub struct QuantizationCheck {
     pub output: String,
     pub max_abs_diff: f32,
     pub mean_abs_diff: f32,
+    /// The gate's statistic: the `Quantization::gate_quantile` quantile (nearest rank) over
+    /// the check windows of each window's largest |diff| across the action dimensions.
+    /// Absent in manifests written before the quantile gate (they were gated on the max).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub quantile_abs_diff: Option<f32>,
     pub tolerance: f32,
+}
+
+impl QuantizationCheck {
+    /// What the gate compares with `tolerance`: the quantile, or the max where the check has
+    /// none.
+    pub fn gated(&self) -> f32 {
+        self.quantile_abs_diff.unwrap_or(self.max_abs_diff)
+    }
 }
 
 /// The low-precision graphs of a quantised artifact (`monolift-compile quantize`).
@@ -225,8 +238,14 @@ pub struct Quantization {
     pub tract: Option<LowPrecisionGraphs>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ort: Option<LowPrecisionGraphs>,
-    /// Max |diff| allowed per action dimension against the float32 graphs.
+    /// The largest |diff| allowed per action dimension against the float32 graphs, for the
+    /// `gate_quantile` share of the check windows.
     pub tolerance: f32,
+    /// The quantile of the windows' errors that the gate compares with `tolerance` (0.95:
+    /// 95% of the check windows within it; 1: every window). Absent in manifests written
+    /// before the quantile gate, which gated on the max.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gate_quantile: Option<f32>,
     /// The comparison the compiler made before packaging (each within `tolerance`).
     pub checks: Vec<QuantizationCheck>,
 }
@@ -702,6 +721,7 @@ mod tests {
             }),
             ort: None,
             tolerance: 0.05,
+            gate_quantile: None,
             checks: vec![],
         });
         q
@@ -738,6 +758,31 @@ mod tests {
         assert_ne!(seven.content_hash(), q.content_hash());
         let roles: Vec<String> = q.all_models().into_iter().map(|(r, _)| r).collect();
         assert_eq!(roles, ["full", "depth", "teacher", "tract:full"]);
+        // a manifest of the max gate (before the quantile) reads and writes as it was; the
+        // quantile gate records its quantile and each check's quantile, which is what it gates
+        assert!(
+            !text.contains("gate_quantile") && !text.contains("quantile_abs_diff"),
+            "{text}"
+        );
+        let mut gated = q.clone();
+        let check = |quantile| QuantizationCheck {
+            backend: "tract".into(),
+            output: "streaming mean".into(),
+            max_abs_diff: 0.08,
+            mean_abs_diff: 0.01,
+            quantile_abs_diff: quantile,
+            tolerance: 0.05,
+        };
+        let qz = gated.quantization.as_mut().unwrap();
+        qz.gate_quantile = Some(0.95);
+        qz.checks = vec![check(Some(0.03))];
+        let text = serde_json::to_string(&gated).unwrap();
+        assert!(
+            text.contains("\"gate_quantile\":0.95") && text.contains("\"quantile_abs_diff\":0.03"),
+            "{text}"
+        );
+        assert_eq!(serde_json::from_str::<Manifest>(&text).unwrap(), gated);
+        assert_eq!((check(Some(0.03)).gated(), check(None).gated()), (0.03, 0.08));
     }
 
     #[test]

@@ -121,7 +121,8 @@ enum Cmd {
     /// demonstration frames, weights per output channel, one graph per backend in the form it
     /// runs in integer kernels (ort: QDQ; tract: QLinearConv/QLinearMatMul). Each int8 graph
     /// is verified against the float32 one on windows the calibration did not see before
-    /// anything is written; over --tolerance, nothing is (exit 3).
+    /// anything is written; over --tolerance on the --gate-quantile share of them, nothing
+    /// is (exit 3).
     Quantize {
         /// The float32 artifact directory (`package` wrote it).
         artifact: PathBuf,
@@ -145,14 +146,20 @@ enum Cmd {
         #[arg(long, value_enum, value_delimiter = ',', default_values_t = default_backends())]
         backends: Vec<BackendKind>,
         /// Windows held out of the calibration to verify on.
-        #[arg(long, default_value_t = 16)]
+        #[arg(long, default_value_t = quantize::CHECK_WINDOWS)]
         check_windows: u32,
         /// Seed of the calibration and check windows' draw.
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Max |diff| of the action mean and std against float32, controller units.
+        /// Largest |diff| of the action mean and std against float32 (controller units, any
+        /// action dimension) allowed on the --gate-quantile share of the check windows.
         #[arg(long, default_value_t = quantize::INT8_TOLERANCE)]
         tolerance: f32,
+        /// Which quantile of the check windows' errors (nearest rank) must be within
+        /// --tolerance: 0.95 lets the 5% largest through (a max over windows grows with their
+        /// number); 1 gates on the largest. The max and mean are measured either way.
+        #[arg(long, default_value_t = quantize::GATE_QUANTILE)]
+        gate_quantile: f32,
         /// Weight bits of the onnxruntime graphs. 7: onnxruntime on an x86 CPU without VNNI
         /// adds pairs of u8 x s8 products in saturating int16 (VPMADDUBSW), which 8-bit weights
         /// overflow; 8: for targets with VNNI or an ARM dot product. tract's are always 8
@@ -342,6 +349,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                             art.manifest.precision, c.backend, c.output
                         ),
                         max_abs_diff: c.max_abs_diff,
+                        quantile: q
+                            .gate_quantile
+                            .zip(c.quantile_abs_diff)
+                            .map(|(quantile, abs_diff)| verify::QuantileGate { quantile, abs_diff }),
                         tolerance: c.tolerance,
                         ok: verify::within(&c),
                     });
@@ -362,6 +373,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             check_windows,
             seed,
             tolerance,
+            gate_quantile,
             ort_weight_bits,
         } => {
             let root = pipeline::find_root().context("cannot find the repository root (set MONOLIFT_ROOT)")?;
@@ -377,6 +389,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 seed,
                 check_windows,
                 tolerance,
+                gate_quantile,
                 ort_weight_bits,
                 max_bytes: cli.max_bytes,
             };
@@ -440,13 +453,21 @@ fn report_verify(rep: verify::VerifyReport, json: bool) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&rep)?);
     } else {
         for c in &rep.checks {
-            println!(
-                "{:<44} max |diff| {:.3e}  tolerance {:.0e}  {}",
-                c.what,
-                c.max_abs_diff,
-                c.tolerance,
-                if c.ok { "ok" } else { "FAILED" }
-            );
+            let ok = if c.ok { "ok" } else { "FAILED" };
+            match &c.quantile {
+                Some(g) => println!(
+                    "{:<44} {} |diff| {:.3e} (max {:.3e})  tolerance {:.0e}  {ok}",
+                    c.what,
+                    quantize::quantile_label(g.quantile),
+                    g.abs_diff,
+                    c.max_abs_diff,
+                    c.tolerance,
+                ),
+                None => println!(
+                    "{:<44} max |diff| {:.3e}  tolerance {:.0e}  {ok}",
+                    c.what, c.max_abs_diff, c.tolerance,
+                ),
+            }
         }
     }
     if !rep.ok {

@@ -8,7 +8,9 @@
 //! (the float32 graphs stay: the reference the int8 ones are verified against and were made
 //! from), verifies every int8 graph against the float32 one on each backend on the check
 //! windows, and only then records the figures in the manifest and renames the directory
-//! into place. An int8 graph off by more than the tolerance is not packaged (exit 3).
+//! into place. An int8 graph off by more than the tolerance on more than the gate's share of
+//! the windows (the 95th percentile of the per-window errors by default) is not packaged
+//! (exit 3).
 //!
 //! ```text
 //! OUT/student.onnx, encoder.onnx, temporal.onnx    the float32 graphs, as they were
@@ -34,11 +36,32 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result};
 use crate::{package, pipeline, proto, verify};
 
-/// Default tolerance of an int8 graph against its float32 graph: max |diff| of the action
-/// mean and std per dimension, in the controller's units. Meta-World actions span [-1, 1]
-/// per dimension, so this is 2.5% of the range; the figures `verify` measured are in the
-/// manifest beside it.
+/// Default tolerance of an int8 graph against its float32 graph: |diff| of the action mean
+/// and std in any dimension, in the controller's units, on the `GATE_QUANTILE` share of the
+/// check windows. Meta-World actions span [-1, 1] per dimension, so this is 2.5% of the
+/// range; the figures `verify` measured are in the manifest beside it.
 pub const INT8_TOLERANCE: f32 = 0.05;
+
+/// Default gate quantile: the 95th percentile (nearest rank) of the check windows' errors,
+/// each window's error its largest over the action dimensions. On trained students the
+/// int8 error is heavy-tailed, so the max over W windows grows with W (the same graphs: 0.040
+/// over 16 windows, 0.072 over 64), and a gate on it judged the draw rather than the graphs;
+/// a quantile converges as windows are added (results/int8-gate.md).
+pub const GATE_QUANTILE: f32 = 0.95;
+
+/// Default number of check windows: at 16, the 95th percentile by nearest rank is the max; at
+/// 64 it leaves the 3 largest out.
+pub const CHECK_WINDOWS: u32 = 64;
+
+/// `q95` for 0.95, `max` for 1, `q99.5` for 0.995.
+pub fn quantile_label(q: f32) -> String {
+    if q >= 1.0 {
+        "max".into()
+    } else {
+        let p = format!("{:.3}", q * 100.0);
+        format!("q{}", p.trim_end_matches('0').trim_end_matches('.'))
+    }
+}
 
 /// What `OUT.check.npz` is called for an artifact directory `out`.
 pub fn check_windows_path(out: &Path) -> PathBuf {
@@ -63,6 +86,8 @@ pub struct QuantizeOptions {
     pub seed: u64,
     pub check_windows: u32,
     pub tolerance: f32,
+    /// The quantile of the check windows' errors gated on (`GATE_QUANTILE`; 1: the max).
+    pub gate_quantile: f32,
     /// Weight bits of the onnxruntime graphs (7 or 8; tract's are 8).
     pub ort_weight_bits: u8,
     pub max_bytes: u64,
@@ -124,6 +149,13 @@ pub fn quantize(artifact_dir: &Path, out: &Path, o: &QuantizeOptions) -> Result<
         return Err(Error::Invalid(format!(
             "--tolerance {} is not a positive number",
             o.tolerance
+        )));
+    }
+    if !(o.gate_quantile > 0.0 && o.gate_quantile <= 1.0) {
+        return Err(Error::Invalid(format!(
+            "--gate-quantile {} is not in (0, 1] (0.95: the 95th percentile of the check windows' \
+             errors; 1: the largest)",
+            o.gate_quantile
         )));
     }
     let art = Artifact::load(artifact_dir)?;
@@ -236,6 +268,7 @@ fn build(
         tract: None,
         ort: None,
         tolerance: o.tolerance,
+        gate_quantile: Some(o.gate_quantile),
         checks: Vec::new(),
     };
     for &kind in backends {
@@ -311,13 +344,15 @@ fn build(
     // verify the staged artifact as the runtime loads it (hashes, interfaces, precision)
     let staged = Artifact::load(staging)?;
     let checks = verify::verify_quantized(&staged, &check, backends)?;
+    let label = quantile_label(o.gate_quantile);
     for c in &checks {
         eprintln!(
-            "[quantize] {} {:<7} {:<19} max |diff| {:.3e}  mean {:.3e}  tolerance {:.0e}  {}",
+            "[quantize] {} {:<7} {:<19} max |diff| {:.3e}  {label} {:.3e}  mean {:.3e}  tolerance {:.0e}  {}",
             manifest.precision,
             c.backend,
             c.output,
             c.max_abs_diff,
+            c.gated(),
             c.mean_abs_diff,
             c.tolerance,
             if verify::within(c) { "ok" } else { "FAILED" }
@@ -328,16 +363,20 @@ fn build(
         .filter(|c| !verify::within(c))
         .map(|c| {
             format!(
-                "{} {} {:.3e} > {:.0e}",
-                c.backend, c.output, c.max_abs_diff, c.tolerance
+                "{} {} {label} {:.3e} > {:.0e}",
+                c.backend,
+                c.output,
+                c.gated(),
+                c.tolerance
             )
         })
         .collect();
     if !failed.is_empty() {
         return Err(Error::Verify(format!(
             "the {} graphs differ from the float32 ones by more than the tolerance (action units) on \
-             the check windows: {}; nothing was written to {}",
+             the check windows ({label} over {} windows): {}; nothing was written to {}",
             manifest.precision,
+            o.check_windows,
             failed.join("; "),
             out.display()
         )));

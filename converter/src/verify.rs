@@ -31,8 +31,19 @@ pub const SPLIT_TOLERANCE: f32 = 1e-5;
 pub struct Check {
     pub what: String,
     pub max_abs_diff: f32,
+    /// A check gated on a quantile of per-window errors (a low-precision graph against the
+    /// float32 one) rather than on `max_abs_diff`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub quantile: Option<QuantileGate>,
     pub tolerance: f32,
     pub ok: bool,
+}
+
+#[derive(Debug, Serialize)]
+pub struct QuantileGate {
+    /// e.g. 0.95: the 95th percentile (nearest rank) over the windows
+    pub quantile: f32,
+    pub abs_diff: f32,
 }
 
 #[derive(Debug, Serialize)]
@@ -54,6 +65,7 @@ fn check(checks: &mut Vec<Check>, what: String, a: &Tensor, b: &Tensor, tol: f32
     checks.push(Check {
         what,
         max_abs_diff: d,
+        quantile: None,
         tolerance: tol,
         ok: d <= tol && d.is_finite(),
     });
@@ -201,6 +213,7 @@ pub fn verify(artifact_dir: &Path, golden_path: &Path, tolerance: f32) -> Result
         checks.push(Check {
             what: "rgbd model runs under tract: finite, right shapes".into(),
             max_abs_diff: 0.0,
+            quantile: None,
             tolerance,
             ok: finite && fm.shape == want_mean.shape && fs.shape == want_std.shape,
         });
@@ -260,6 +273,7 @@ pub fn verify(artifact_dir: &Path, golden_path: &Path, tolerance: f32) -> Result
             checks.push(Check {
                 what: "encoder per frame vs torch boundary".into(),
                 max_abs_diff: d,
+                quantile: None,
                 tolerance,
                 ok: d <= tolerance && d.is_finite(),
             });
@@ -398,29 +412,63 @@ fn verify_sensor(
     Ok(checks)
 }
 
-/// Largest and mean |a - b| of two `[batch, action_dim]` outputs in the controller's units
-/// (the graph's x times the manifest's action std: for the mean and for the std alike).
-fn action_diff(a: &Tensor, b: &Tensor, action_std: &[f32]) -> Result<(f32, f32)> {
+/// How far two `[windows, action_dim]` outputs are apart in the controller's units (the
+/// graph's x times the manifest's action std: for the mean and for the std alike).
+struct ActionDiff {
+    /// The largest |a - b| of any window and dimension (a NaN stays).
+    max: f32,
+    /// The mean |a - b| over windows and dimensions.
+    mean: f32,
+    /// Per window, the largest |a - b| over the action dimensions.
+    per_window: Vec<f32>,
+}
+
+fn action_diff(a: &Tensor, b: &Tensor, action_std: &[f32]) -> Result<ActionDiff> {
     let (Some(x), Some(y)) = (a.as_f32(), b.as_f32()) else {
         return Err(Error::Verify("action outputs are not float32".into()));
     };
-    if a.shape != b.shape || x.is_empty() || x.len() % action_std.len() != 0 {
+    let dim = action_std.len();
+    if a.shape != b.shape || x.is_empty() || x.len() % dim != 0 {
         return Err(Error::Verify(format!(
             "action outputs {:?} and {:?} do not match the {}-d action",
-            a.shape,
-            b.shape,
-            action_std.len()
+            a.shape, b.shape, dim
         )));
     }
-    let (mut max, mut sum) = (0.0f32, 0.0f64);
-    for (k, (p, q)) in x.iter().zip(y).enumerate() {
-        let d = (p - q).abs() * action_std[k % action_std.len()];
-        if d.is_nan() || d > max {
-            max = d; // a NaN stays
+    let mut sum = 0.0f64;
+    let mut per_window = Vec::with_capacity(x.len() / dim);
+    for (p, q) in x.chunks(dim).zip(y.chunks(dim)) {
+        let mut worst = 0.0f32;
+        for (k, (u, v)) in p.iter().zip(q).enumerate() {
+            let d = (u - v).abs() * action_std[k];
+            if d.is_nan() || d > worst {
+                worst = d; // a NaN stays
+            }
+            sum += d as f64;
         }
-        sum += d as f64;
+        per_window.push(worst);
     }
-    Ok((max, (sum / x.len() as f64) as f32))
+    let max = per_window
+        .iter()
+        .copied()
+        .fold(0.0f32, |m, d| if d.is_nan() || d > m { d } else { m });
+    Ok(ActionDiff {
+        max,
+        mean: (sum / x.len() as f64) as f32,
+        per_window,
+    })
+}
+
+/// The `q` quantile of `values` by nearest rank: the ceil(q * n)-th smallest (q = 1: the
+/// largest; at 64 values and q = 0.95, the 61st). A NaN counts as larger than any number,
+/// so a quantile that reaches one is NaN (and never within a tolerance).
+pub fn nearest_rank(values: &[f32], q: f32) -> f32 {
+    if values.is_empty() {
+        return f32::NAN;
+    }
+    let mut v = values.to_vec();
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap_or_else(|| a.is_nan().cmp(&b.is_nan())));
+    let rank = ((q as f64 * v.len() as f64).ceil() as usize).clamp(1, v.len());
+    v[rank - 1]
 }
 
 /// A low-precision artifact's graphs against its float32 graphs, per backend in `backends`,
@@ -428,7 +476,8 @@ fn action_diff(a: &Tensor, b: &Tensor, action_std: &[f32]) -> Result<(f32, f32)>
 /// under the artifact's tensor names, e.g. the check windows `quantize` kept out of the
 /// calibration): the streaming pair through the policy and the full-window graph once per
 /// window, the action mean and std compared in the controller's units. Each result carries
-/// the artifact's tolerance.
+/// the artifact's tolerance and, under a quantile gate (`gate_quantile`), that quantile of the
+/// windows' errors (each window's largest over the action dimensions).
 pub fn verify_quantized(art: &Artifact, windows: &Path, backends: &[BackendKind]) -> Result<Vec<QuantizationCheck>> {
     let m = &art.manifest;
     let q = m.quantization.as_ref().ok_or_else(|| {
@@ -467,12 +516,13 @@ pub fn verify_quantized(art: &Artifact, windows: &Path, backends: &[BackendKind]
         ];
         for (label, (fm, fs), (qm, qs)) in pairs {
             for (output, a, b) in [("mean", &qm, &fm), ("std", &qs, &fs)] {
-                let (max_abs_diff, mean_abs_diff) = action_diff(a, b, &m.action.std)?;
+                let d = action_diff(a, b, &m.action.std)?;
                 checks.push(QuantizationCheck {
                     backend: kind.as_str().into(),
                     output: format!("{label} {output}"),
-                    max_abs_diff,
-                    mean_abs_diff,
+                    max_abs_diff: d.max,
+                    mean_abs_diff: d.mean,
+                    quantile_abs_diff: q.gate_quantile.map(|g| nearest_rank(&d.per_window, g)),
                     tolerance: q.tolerance,
                 });
             }
@@ -519,7 +569,58 @@ fn full_window(
     Ok((Tensor::f32(vec![w, a], mean), Tensor::f32(vec![w, a], std)))
 }
 
-/// A check within its tolerance (a NaN never is).
+/// A check within its tolerance (a NaN never is): its quantile (or, for a manifest of the
+/// max gate, its max), and a NaN anywhere in the windows fails it whatever the quantile.
 pub fn within(c: &QuantizationCheck) -> bool {
-    c.max_abs_diff.is_finite() && c.max_abs_diff <= c.tolerance
+    let d = c.gated();
+    d.is_finite() && d <= c.tolerance && !c.max_abs_diff.is_nan()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_nearest_rank_quantile_is_the_ceil_q_n_th_smallest() {
+        let v: Vec<f32> = (1..=64).rev().map(|k| k as f32).collect(); // 64, 63, ..., 1
+        assert_eq!(nearest_rank(&v, 0.95), 61.0); // ceil(60.8)
+        assert_eq!(nearest_rank(&v, 1.0), 64.0);
+        assert_eq!(nearest_rank(&v, 0.5), 32.0);
+        assert_eq!(nearest_rank(&v[..16], 0.95), 64.0); // 16 windows: the 16th, the max
+        assert_eq!(nearest_rank(&[3.0], 0.01), 3.0);
+        assert!(nearest_rank(&[], 0.95).is_nan());
+        // a NaN ranks above every number
+        let with_nan = [1.0, f32::NAN, 2.0, 3.0];
+        assert_eq!(nearest_rank(&with_nan, 0.75), 3.0);
+        assert!(nearest_rank(&with_nan, 1.0).is_nan());
+    }
+
+    #[test]
+    fn action_diff_is_in_controller_units_per_window() {
+        // 3 windows of a 2-d action, std (2, 0.5)
+        let a = Tensor::f32(vec![3, 2], vec![0.0, 0.0, 1.0, 1.0, 0.0, 4.0]);
+        let b = Tensor::f32(vec![3, 2], vec![0.1, 0.0, 1.0, 1.2, 0.3, 0.0]);
+        let d = action_diff(&a, &b, &[2.0, 0.5]).unwrap();
+        let want = [0.2, 0.1, 2.0]; // max(0.1*2, 0), max(0, 0.2*0.5), max(0.3*2, 4*0.5)
+        for (g, w) in d.per_window.iter().zip(want) {
+            assert!((g - w).abs() < 1e-6, "{:?}", d.per_window);
+        }
+        assert!((d.max - 2.0).abs() < 1e-6);
+        // (0.2 + 0 + 0 + 0.1 + 0.6 + 2.0) / 6
+        assert!((d.mean - 2.9 / 6.0).abs() < 1e-6, "{}", d.mean);
+        let mut q = QuantizationCheck {
+            backend: "tract".into(),
+            output: "streaming mean".into(),
+            max_abs_diff: d.max,
+            mean_abs_diff: d.mean,
+            quantile_abs_diff: Some(nearest_rank(&d.per_window, 0.6)), // the 2nd: 0.2
+            tolerance: 0.5,
+        };
+        assert!(within(&q), "{q:?}");
+        q.quantile_abs_diff = None; // the max gate: 2.0
+        assert!(!within(&q));
+        q.quantile_abs_diff = Some(0.2);
+        q.max_abs_diff = f32::NAN;
+        assert!(!within(&q));
+    }
 }

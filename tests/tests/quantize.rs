@@ -116,8 +116,12 @@ fn an_int8_artifact_is_calibrated_verified_and_runs_its_own_graphs_on_each_backe
     );
     // every backend's graphs were compared with the float32 ones, in both modes, within the tolerance
     assert_eq!(q.checks.len(), 4 * have.len(), "{:?}", q.checks);
+    // gated on the 95th percentile of the windows' errors, which over 8 windows (nearest
+    // rank: the 8th smallest) is the max
+    assert_eq!(q.gate_quantile, Some(0.95));
     for c in &q.checks {
         assert!(verify::within(c) && c.mean_abs_diff <= c.max_abs_diff, "{c:?}");
+        assert_eq!(c.quantile_abs_diff, Some(c.max_abs_diff), "{c:?}");
     }
     // each backend's graphs are in the form it runs in integer kernels
     for (name, g) in q.backends() {
@@ -179,7 +183,10 @@ fn an_int8_artifact_is_calibrated_verified_and_runs_its_own_graphs_on_each_backe
     // `verify` re-checks the float32 graphs against torch and the int8 ones against them
     let (code, out, err) = compile(&["verify", &s(&int8)]);
     assert_eq!(code, 0, "{out}\n{err}");
-    assert!(out.contains("int8 tract streaming mean vs fp32"), "{out}");
+    assert!(
+        out.contains("int8 tract streaming mean vs fp32") && out.contains("q95 |diff|"),
+        "{out}"
+    );
 
     // an artifact with graphs for tract only refuses ort at load, naming both
     let only_tract = dir.join("artifact-int8-tract");
@@ -265,8 +272,14 @@ fn quantize_refuses_bad_calibration_data_and_packages_nothing_over_the_tolerance
     // an int8 graph further from float32 than the tolerance: exit 3, nothing written
     let (code, _, err) = q(&dir.join("tiny.hdf5"), &["--tolerance", "1e-9"]);
     assert_eq!(code, 3, "{err}");
-    assert!(err.contains("nothing was written"), "{err}");
+    assert!(
+        err.contains("nothing was written") && err.contains("q95 over 4 windows"),
+        "{err}"
+    );
     assert!(!int8.exists() && !dir.join("artifact-int8.check.npz").exists());
+    let (code, _, err) = q(&dir.join("tiny.hdf5"), &["--gate-quantile", "0"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--gate-quantile 0 is not in (0, 1]"), "{err}");
     let leftovers: Vec<_> = std::fs::read_dir(dir)
         .unwrap()
         .filter_map(|e| e.ok())
@@ -286,4 +299,63 @@ fn quantize_refuses_bad_calibration_data_and_packages_nothing_over_the_tolerance
     ]);
     assert_eq!(again.0, 2, "{}", again.2);
     assert!(again.2.contains("already int8"), "{}", again.2);
+}
+
+/// The gate reads a quantile of the check windows' errors: over 40 windows the 95th percentile
+/// (nearest rank, the 38th smallest) leaves the 2 largest out, so a tolerance between the
+/// largest quantile and the largest max packages the graphs at the default quantile and
+/// refuses them at `--gate-quantile 1` (the max).
+#[test]
+fn the_verify_gate_is_a_quantile_of_the_windows_errors_and_1_gates_on_the_max() {
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path();
+    let (fp32, _) = packaged(dir);
+    let many = dir.join("many.hdf5");
+    monolift_integration::monolift_train(&[
+        "synth",
+        "--config",
+        &s(&dir.join("tiny-rgb-only.toml")),
+        "--set",
+        "data.synthetic_episodes=6",
+        "--out",
+        &s(&many),
+    ]);
+    let q = |out: &str, extra: &[&str]| {
+        let mut args = vec![
+            "quantize".to_string(),
+            s(&fp32),
+            "-o".into(),
+            s(&dir.join(out)),
+            "--calibration".into(),
+            s(&many),
+            "--frames".into(),
+            "24".into(),
+            "--check-windows".into(),
+            "40".into(),
+            "--backends".into(),
+            "tract".into(),
+        ];
+        args.extend(extra.iter().map(|a| a.to_string()));
+        compile(&args.iter().map(|a| a.as_str()).collect::<Vec<_>>())
+    };
+    let (code, out, err) = q("probe", &["--tolerance", "1e6"]);
+    assert_eq!(code, 0, "{out}\n{err}");
+    let probe = Artifact::load(&dir.join("probe")).unwrap();
+    let checks = &probe.manifest.quantization.as_ref().unwrap().checks;
+    assert_eq!(checks.len(), 4, "{checks:?}");
+    let (mut worst_quantile, mut worst_max) = (0.0f32, 0.0f32);
+    for c in checks {
+        let quantile = c.quantile_abs_diff.unwrap();
+        assert!(quantile > 0.0 && quantile <= c.max_abs_diff, "{c:?}");
+        worst_quantile = worst_quantile.max(quantile);
+        worst_max = worst_max.max(c.max_abs_diff);
+    }
+    assert!(worst_quantile < worst_max, "{checks:?}");
+    let between = format!("{}", (worst_quantile + worst_max) / 2.0);
+    let (code, out, err) = q("gated", &["--tolerance", &between]);
+    assert_eq!(code, 0, "{out}\n{err}");
+    let (code, _, err) = q("strict", &["--tolerance", &between, "--gate-quantile", "1"]);
+    assert_eq!(code, 3, "{err}");
+    assert!(err.contains("max over 40 windows"), "{err}");
+    assert!(!dir.join("strict").exists());
 }

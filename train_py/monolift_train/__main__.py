@@ -555,7 +555,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="seed of the calibration windows' draw")
     s.add_argument("--threads", type=int, default=1, help="onnxruntime threads for the calibration runs")
     s.add_argument(
-        "--check-windows", type=int, default=16, help="windows the calibration does not see, for verify (default 16)"
+        "--check-windows", type=int, default=64, help="windows the calibration does not see, for verify (default 64)"
     )
     s.add_argument(
         "--ort-weight-bits",

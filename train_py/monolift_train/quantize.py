@@ -256,7 +256,7 @@ def quantize(
     backends: tuple[str, ...] = BACKENDS,
     seed: int = 0,
     threads: int = 1,
-    check_windows: int = 16,
+    check_windows: int = 64,
     ort_weight_bits: int = 7,
 ) -> dict:
     """Write the int8 graphs of ``artifact`` for ``backends``, ``quantize.json`` and the

@@ -139,3 +139,47 @@ def test_a_refused_quantisation_is_a_row_with_its_verify_figures(tmp_path):
     md = (tmp_path / "table.md").read_text()
     assert "| trikd seed 1 | int8 | ort | not packaged: verify refused it (this backend over the tolerance)" in md
     assert "(this backend within, but another backend's was not)" in md
+
+
+def test_the_quantile_gate_s_figures_are_read_from_the_manifest_and_the_refusal(tmp_path):
+    run = tmp_path / "rgb-only-seed0"
+    write_eval(run / "eval-fp32-tract", [1, 1, 0])
+    write_eval(run / "eval-int8-tract", [1, 0, 0])
+    (run / "artifact-int8").mkdir()
+    check = {"backend": "tract", "mean_abs_diff": 0.01, "tolerance": 0.05}
+    checks = [
+        check | {"output": "streaming mean", "max_abs_diff": 0.064, "quantile_abs_diff": 0.031},
+        check | {"output": "full window mean", "max_abs_diff": 0.071, "quantile_abs_diff": 0.029},
+        # the std is not the action the controller gets: not in the column
+        check | {"output": "streaming std", "max_abs_diff": 0.2, "quantile_abs_diff": 0.04},
+    ]
+    manifest = {"quantization": {"gate_quantile": 0.95, "checks": checks}}
+    (run / "artifact-int8" / "manifest.json").write_text(json.dumps(manifest))
+    refused = tmp_path / "trikd-seed0"
+    write_eval(refused / "eval-fp32-tract", [1, 0, 1])
+    (refused / "quantize-refused.txt").write_text(
+        "[quantize] int8 tract   streaming mean      max |diff| 1.250e-1  q95 6.100e-2  mean 1.3e-2  "
+        "tolerance 5e-2  FAILED\n"
+        "[quantize] int8 tract   full window mean    max |diff| 9.000e-2  q95 4.000e-2  mean 1.1e-2  "
+        "tolerance 5e-2  ok\n"
+    )
+    r = subprocess.run(
+        [str(PYTHON), str(SCRIPT), "--out", str(tmp_path), "--variants", "rgb-only,trikd"]
+        + ["--runs", "fp32:tract,int8:tract", "--table-only"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    rows = {(x["variant"], x["precision"]): x for x in json.loads((tmp_path / "table.json").read_text())}
+    g = rows[("rgb-only", "int8")]
+    assert (g["verify_max_abs_diff"], g["verify_gated"], g["gate"]) == (0.071, 0.031, "q95")
+    t = rows[("trikd", "int8")]
+    assert (t["not_packaged"], t["verify_max_abs_diff"], t["verify_gated"], t["over_tolerance"]) == (
+        True,
+        0.125,
+        0.061,
+        True,
+    )
+    md = (tmp_path / "table.md").read_text()
+    assert "| 0.0710 (q95 0.0310) |" in md and "| 0.1250 (q95 0.0610) |" in md
