@@ -8,7 +8,7 @@ against float32 on tract gives the same figures for the backends' rounding alone
 
 usage: .venv/bin/python benches/precision_closed_loop.py [--config models/reduced.toml]
        [--out out/precision] [--seed 0] [--episodes 25] [--variants trikd,rgb-only]
-       [--runs fp32:tract,fp32:ort,int8:tract,int8:ort] [--table-only]
+       [--runs fp32:tract,fp32:ort,int8:tract,int8:ort] [--table-only] [--no-build]
 
 Resumable: `monolift-compile build` skips its finished stages, an int8 artifact already there
 is kept, and `eval` keeps the finished episodes of the same artifact. A quantisation that
@@ -220,6 +220,12 @@ def main():
     p.add_argument("--variants", default="trikd,rgb-only")
     p.add_argument("--runs", default=RUNS, help="PRECISION:BACKEND pairs")
     p.add_argument("--table-only", action="store_true", help="write the table of what is there; run nothing")
+    p.add_argument(
+        "--no-build",
+        action="store_true",
+        help="use OUT/VARIANT-seedS/artifact as it is (a rebuilt compiler would repackage it, and a "
+        "copied directory without its build stamps would rebuild from the data up)",
+    )
     a = p.parse_args()
     out = (REPO / a.out) if not Path(a.out).is_absolute() else Path(a.out)
     variants = [v for v in a.variants.split(",") if v]
@@ -239,11 +245,15 @@ def main():
         compile_bin, python = REPO / "target/release/monolift-compile", REPO / ".venv/bin/python"
         for v in variants:
             d = out / f"{v}-seed{a.seed}"
-            sh(
-                [compile_bin, "build", "--config", a.config, "--out", d]
-                + ["--set", f"loss.variant={v}", "--set", f"train.seed={a.seed}"],
-                env,
-            )
+            if a.no_build:
+                if not (d / "artifact" / "manifest.json").exists():
+                    raise SystemExit(f"--no-build: {d / 'artifact'} is not an artifact")
+            else:
+                sh(
+                    [compile_bin, "build", "--config", a.config, "--out", d]
+                    + ["--set", f"loss.variant={v}", "--set", f"train.seed={a.seed}"],
+                    env,
+                )
             int8 = d / "artifact-int8"
             if any(prec == "int8" for prec, _ in runs) and not (int8 / "manifest.json").exists():
                 backends = sorted({b for prec, b in runs if prec == "int8"})
