@@ -8,7 +8,7 @@ against float32 on tract gives the same figures for the backends' rounding alone
 
 usage: .venv/bin/python benches/precision_closed_loop.py [--config models/reduced.toml]
        [--out out/precision] [--seed 0] [--episodes 25] [--variants trikd,rgb-only]
-       [--runs fp32:tract,fp32:ort,int8:tract,int8:ort] [--table-only] [--no-build]
+       [--runs fp32:tract,fp32:ort,int8:tract,int8:ort] [--table-only] [--no-build] [--tolerance T]
 
 Resumable: `monolift-compile build` skips its finished stages, an int8 artifact already there
 is kept, and `eval` keeps the finished episodes of the same artifact. A quantisation that
@@ -221,6 +221,12 @@ def main():
     p.add_argument("--runs", default=RUNS, help="PRECISION:BACKEND pairs")
     p.add_argument("--table-only", action="store_true", help="write the table of what is there; run nothing")
     p.add_argument(
+        "--tolerance",
+        type=float,
+        default=None,
+        help="quantize's --tolerance (default: its own); e.g. 1 to drive a student the gate refuses",
+    )
+    p.add_argument(
         "--no-build",
         action="store_true",
         help="use OUT/VARIANT-seedS/artifact as it is (a rebuilt compiler would repackage it, and a "
@@ -259,7 +265,8 @@ def main():
                 backends = sorted({b for prec, b in runs if prec == "int8"})
                 r = sh(
                     [compile_bin, "quantize", d / "artifact", "-o", int8, "--calibration", calibration]
-                    + ["--backends", ",".join(backends)],
+                    + ["--backends", ",".join(backends)]
+                    + (["--tolerance", a.tolerance] if a.tolerance is not None else []),
                     env,
                     refusable=True,
                 )
