@@ -64,6 +64,34 @@ fn s(p: &Path) -> String {
     p.to_str().unwrap().to_string()
 }
 
+/// `monolift-compile quantize FP32 -o OUT --calibration DATA --frames F --check-windows W
+/// --backends B EXTRA...`: (exit code, stdout, stderr).
+fn quantize_with(
+    fp32: &Path,
+    out: &Path,
+    data: &Path,
+    (frames, windows): (u32, u32),
+    backends: &str,
+    extra: &[&str],
+) -> (i32, String, String) {
+    let mut args = vec![
+        "quantize".to_string(),
+        s(fp32),
+        "-o".into(),
+        s(out),
+        "--calibration".into(),
+        s(data),
+        "--frames".into(),
+        frames.to_string(),
+        "--check-windows".into(),
+        windows.to_string(),
+        "--backends".into(),
+        backends.into(),
+    ];
+    args.extend(extra.iter().map(|a| a.to_string()));
+    compile(&args.iter().map(|a| a.as_str()).collect::<Vec<_>>())
+}
+
 /// A tiny trained RGB-only student packaged in `dir`: (its artifact, where the int8 one goes).
 fn packaged(dir: &Path) -> (PathBuf, PathBuf) {
     trained_export(dir, "rgb-only");
@@ -80,22 +108,7 @@ fn an_int8_artifact_is_calibrated_verified_and_runs_its_own_graphs_on_each_backe
     let (fp32, int8) = packaged(dir);
     let data = dir.join("tiny.hdf5");
     let have: Vec<&str> = backends().iter().map(|b| b.as_str()).collect();
-    let quantize = |out: &Path, backends: &str| {
-        compile(&[
-            "quantize",
-            &s(&fp32),
-            "-o",
-            &s(out),
-            "--calibration",
-            &s(&data),
-            "--frames",
-            "24",
-            "--check-windows",
-            "8",
-            "--backends",
-            backends,
-        ])
-    };
+    let quantize = |out: &Path, backends: &str| quantize_with(&fp32, out, &data, (24, 8), backends, &[]);
     let (code, out, err) = quantize(&int8, &have.join(","));
     assert_eq!(code, 0, "{out}\n{err}");
 
@@ -230,24 +243,7 @@ fn quantize_refuses_bad_calibration_data_and_packages_nothing_over_the_tolerance
     let d = tempfile::tempdir().unwrap();
     let dir = d.path();
     let (fp32, int8) = packaged(dir);
-    let q = |data: &Path, extra: &[&str]| {
-        let mut args = vec![
-            "quantize".to_string(),
-            s(&fp32),
-            "-o".into(),
-            s(&int8),
-            "--calibration".into(),
-            s(data),
-            "--frames".into(),
-            "12".into(),
-            "--check-windows".into(),
-            "4".into(),
-            "--backends".into(),
-            "tract".into(),
-        ];
-        args.extend(extra.iter().map(|a| a.to_string()));
-        compile(&args.iter().map(|a| a.as_str()).collect::<Vec<_>>())
-    };
+    let q = |data: &Path, extra: &[&str]| quantize_with(&fp32, &int8, data, (12, 4), "tract", extra);
     // frames of another size
     let big = dir.join("big.hdf5");
     monolift_integration::monolift_train(&[
@@ -320,24 +316,7 @@ fn the_verify_gate_is_a_quantile_of_the_windows_errors_and_1_gates_on_the_max() 
         "--out",
         &s(&many),
     ]);
-    let q = |out: &str, extra: &[&str]| {
-        let mut args = vec![
-            "quantize".to_string(),
-            s(&fp32),
-            "-o".into(),
-            s(&dir.join(out)),
-            "--calibration".into(),
-            s(&many),
-            "--frames".into(),
-            "24".into(),
-            "--check-windows".into(),
-            "40".into(),
-            "--backends".into(),
-            "tract".into(),
-        ];
-        args.extend(extra.iter().map(|a| a.to_string()));
-        compile(&args.iter().map(|a| a.as_str()).collect::<Vec<_>>())
-    };
+    let q = |out: &str, extra: &[&str]| quantize_with(&fp32, &dir.join(out), &many, (24, 40), "tract", extra);
     let (code, out, err) = q("probe", &["--tolerance", "1e6"]);
     assert_eq!(code, 0, "{out}\n{err}");
     let probe = Artifact::load(&dir.join("probe")).unwrap();

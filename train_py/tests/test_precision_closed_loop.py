@@ -9,6 +9,16 @@ from conftest import PYTHON, REPO
 SCRIPT = REPO / "benches" / "precision_closed_loop.py"
 
 
+def table_only(out, *args):
+    """The bench with --table-only on OUT: the finished process."""
+    return subprocess.run(
+        [str(PYTHON), str(SCRIPT), "--out", str(out), *args, "--table-only"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
 def write_eval(d, successes, task="door-open-v3", error_at=None):
     d.mkdir(parents=True)
     rows = []
@@ -58,12 +68,7 @@ def test_table_pairs_episodes_and_uses_the_fp32_interval(tmp_path):
         },
     ]
     (run / "artifact-int8" / "manifest.json").write_text(json.dumps({"quantization": {"checks": checks}}))
-    r = subprocess.run(
-        [str(PYTHON), str(SCRIPT), "--out", str(tmp_path), "--variants", "trikd", "--table-only"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    r = table_only(tmp_path, "--variants", "trikd")
     assert r.returncode == 0, r.stderr
     rows = {(x["precision"], x["backend"]): x for x in json.loads((tmp_path / "table.json").read_text())}
     assert (rows[("fp32", "tract")]["success"], rows[("fp32", "tract")]["episodes"]) == (7, 10)
@@ -104,12 +109,7 @@ def test_table_pairs_episodes_and_uses_the_fp32_interval(tmp_path):
 
 
 def test_runs_are_checked(tmp_path):
-    r = subprocess.run(
-        [str(PYTHON), str(SCRIPT), "--out", str(tmp_path), "--runs", "int4:tract", "--table-only"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    r = table_only(tmp_path, "--runs", "int4:tract")
     assert r.returncode != 0 and "int4:tract" in r.stderr
 
 
@@ -124,12 +124,7 @@ def test_a_refused_quantisation_is_a_row_with_its_verify_figures(tmp_path):
         "[quantize] int8 tract   full window mean    max |diff| 4.040e-2  mean 1.066e-2  tolerance 5e-2  ok\n"
         "error: verification failed: ...\n"
     )
-    r = subprocess.run(
-        [str(PYTHON), str(SCRIPT), "--out", str(tmp_path), "--variants", "trikd", "--seed", "1", "--table-only"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    r = table_only(tmp_path, "--variants", "trikd", "--seed", "1")
     assert r.returncode == 0, r.stderr
     rows = {(x["precision"], x["backend"]): x for x in json.loads((tmp_path / "table.json").read_text())}
     assert rows[("fp32", "tract")]["success"] == 2
@@ -163,13 +158,7 @@ def test_the_quantile_gate_s_figures_are_read_from_the_manifest_and_the_refusal(
         "[quantize] int8 tract   full window mean    max |diff| 9.000e-2  q95 4.000e-2  mean 1.1e-2  "
         "tolerance 5e-2  ok\n"
     )
-    r = subprocess.run(
-        [str(PYTHON), str(SCRIPT), "--out", str(tmp_path), "--variants", "rgb-only,trikd"]
-        + ["--runs", "fp32:tract,int8:tract", "--table-only"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    r = table_only(tmp_path, "--variants", "rgb-only,trikd", "--runs", "fp32:tract,int8:tract")
     assert r.returncode == 0, r.stderr
     rows = {(x["variant"], x["precision"]): x for x in json.loads((tmp_path / "table.json").read_text())}
     g = rows[("rgb-only", "int8")]
