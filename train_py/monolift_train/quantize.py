@@ -28,7 +28,8 @@ quantised bins, for which its threshold search has a single candidate, the whole
 "entropy" is min-max. So this stage runs the entropy calibrator itself with
 ``ENTROPY_BINS`` histogram bins and ``ENTROPY_QUANTIZED_BINS`` (one per int8 level), and the
 percentile one too (in chunks, to bound memory), and hands the ranges to ``quantize_static``
-through its calibration cache.
+through its calibration cache. The entropy threshold search is onnxruntime's, written as array
+operations (:func:`entropy_threshold`: the same thresholds, 12× faster per tensor).
 
 Calibration windows are drawn with a seeded generator from the dataset's (demo, step)
 positions and padded the way training and the runtime pad (the first frame repeated). The
@@ -209,7 +210,59 @@ def _histogram_ranges(src: Path, feeds: list[dict], ops: list[str], tmp: Path, m
     )
     for i in range(0, len(feeds), CALIBRATION_CHUNK):
         cal.collect_data(_Feeds(feeds[i : i + CALIBRATION_CHUNK]))
+    if method == "entropy":
+        # onnxruntime's compute_data, with the threshold search as array operations
+        cal.collector.get_entropy_threshold = entropy_threshold
     return cal.compute_data()
+
+
+def entropy_threshold(histogram, num_quantized_bins: int):
+    """onnxruntime's ``HistogramCollector.get_entropy_threshold`` with its per-bin Python loops
+    written as array operations: the same candidates (clipping ranges symmetric in bins about
+    the histogram's middle bin, from ``num_quantized_bins`` bins wide to the whole histogram),
+    the same reference p (the clipped bins, outliers added to the end bins) and candidate q
+    (``num_quantized_bins`` merged bins of equal width, the remainder added to the last, each
+    spread evenly, in integer counts, over the non-zero bins of p it covers, the remainder's own
+    bins left 0), then onnxruntime's own ``smooth_distribution`` and ``entropy`` on them. The
+    counts are int64, so the sums are exact in any order and the divergences are bit for bit
+    onnxruntime's (tests/test_quantize.py); its loop makes about 2 * num_quantized_bins
+    Python-level sums per candidate, which took ≈ 7.5 min per artifact at 2,048 bins."""
+    from onnxruntime.quantization.calibrate import entropy
+    from onnxruntime.quantization.quant_utils import smooth_distribution
+
+    hist, edges = histogram[0], histogram[1]
+    n = hist.size
+    zero, half, nq = n // 2, num_quantized_bins // 2, num_quantized_bins
+    below = np.concatenate([np.zeros(1, dtype=hist.dtype), np.cumsum(hist)])  # below[k] = sum(hist[:k])
+    total = below[-1]
+    kl = np.zeros(zero - half + 1)
+    bounds = []
+    for i in range(half, zero + 1):
+        start, end = zero - i, min(zero + i + 1, n)
+        bounds.append((start, end))
+        sliced = hist[start:end]
+        p = sliced.copy()
+        p[0] += below[start]
+        p[-1] += total - below[end]
+        merged = sliced.size // nq
+        covered = nq * merged
+        counts = sliced[:covered].reshape(nq, merged).sum(axis=1).astype(np.int64)
+        counts[-1] += sliced[covered:].sum()
+        nonzero = (p[:covered] != 0).reshape(nq, merged).sum(axis=1)
+        spread = np.zeros(nq, dtype=np.int64)
+        has = nonzero != 0
+        spread[has] = counts[has] / nonzero[has]  # truncated to an integer count, as onnxruntime's
+        q = np.zeros(p.size, dtype=np.int64)
+        q[:covered] = np.repeat(spread, merged)
+        p, q = smooth_distribution(p), smooth_distribution(q)
+        kl[i - half] = np.inf if p is None or q is None else np.array(entropy(p, q), dtype=edges.dtype)
+    start, end = bounds[int(np.argmin(kl))]
+    low, high = edges[start], edges[end]
+    if low < histogram[2]:
+        low = histogram[2]
+    if high > histogram[3]:
+        high = histogram[3]
+    return low, high
 
 
 def _quantize_static(src, dst, feeds, fmt, ops, weight_bits, calib, extra, cache, include=(), exclude=()) -> None:

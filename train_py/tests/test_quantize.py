@@ -163,3 +163,43 @@ def test_percentile_calibration_is_onnxruntimes_in_one_chunk_and_close_to_it_in_
     monkeypatch.setattr(q, "CALIBRATION_CHUNK", 30)  # 7 chunks, the outlier in the first
     _quantize_one(src, tmp_path / "many.onnx", feeds, "ort", "percentile", 99.9, 7)
     assert _input_scale(tmp_path / "many.onnx") == pytest.approx(theirs, rel=0.03)
+
+
+def _collected(arrays, num_bins, num_quantized_bins):
+    """onnxruntime's own entropy histogram of ARRAYS, one collect call each (so a later, wider
+    array grows the histogram the way the chunked calibration does)."""
+    from onnxruntime.quantization.calibrate import HistogramCollector
+
+    c = HistogramCollector("entropy", False, num_bins, num_quantized_bins, 99.99, "same")
+    for a in arrays:
+        c.collect({"t": [a.astype(np.float32)]})
+    return c, c.histogram_dict["t"]
+
+
+@pytest.mark.parametrize(
+    "case,num_bins,num_quantized_bins",
+    [("normal", 512, 128), ("outliers", 512, 128), ("relu", 512, 128), ("grown", 512, 128), ("normal", 2048, 256)],
+)
+def test_the_entropy_threshold_search_is_onnxruntimes_bit_for_bit(case, num_bins, num_quantized_bins):
+    from monolift_train.quantize import entropy_threshold
+
+    rng = np.random.default_rng(7)
+    x = rng.standard_normal(20000)
+    arrays = {
+        "normal": [x],
+        # a few values far out: the search has to trade the bulk's resolution against them
+        "outliers": [np.concatenate([x, [40.0, -25.0, 60.0]])],
+        # post-ReLU: half the mass in the zero bin, none below it, empty bins in between
+        "relu": [np.maximum(x, 0.0) ** 3],
+        # a second, wider batch grows the histogram by whole bins at each end (odd sizes)
+        "grown": [x, 3.7 * rng.standard_normal(5000)],
+    }[case]
+    collector, h = _collected(arrays, num_bins, num_quantized_bins)
+    if case == "grown":
+        assert h[0].size > num_bins
+    want = collector.get_entropy_threshold(h, num_quantized_bins)
+    got = entropy_threshold(h, num_quantized_bins)
+    assert (float(got[0]), float(got[1])) == (float(want[0]), float(want[1]))
+    # a real search: not the whole range (min-max) for the heavy tails
+    if case == "outliers":
+        assert float(got[1]) < 0.5 * float(h[3])
