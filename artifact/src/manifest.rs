@@ -258,6 +258,22 @@ impl Quantization {
             .filter_map(|(name, g)| g.as_ref().map(|g| (name, g)))
             .collect()
     }
+
+    /// The gate's statistic as it is printed: `q95` for 0.95, `max` for 1 or a manifest of
+    /// the max gate (no `gate_quantile`).
+    pub fn gate_label(&self) -> String {
+        quantile_label(self.gate_quantile.unwrap_or(1.0))
+    }
+}
+
+/// `q95` for 0.95, `q99.5` for 0.995, `max` for 1.
+pub fn quantile_label(q: f32) -> String {
+    if q >= 1.0 {
+        "max".into()
+    } else {
+        let p = format!("{:.3}", q * 100.0);
+        format!("q{}", p.trim_end_matches('0').trim_end_matches('.'))
+    }
 }
 
 /// Element type of a model input or output.
@@ -783,6 +799,12 @@ mod tests {
         );
         assert_eq!(serde_json::from_str::<Manifest>(&text).unwrap(), gated);
         assert_eq!((check(Some(0.03)).gated(), check(None).gated()), (0.03, 0.08));
+        assert_eq!(gated.quantization.as_ref().unwrap().gate_label(), "q95");
+        assert_eq!(q.quantization.as_ref().unwrap().gate_label(), "max");
+        assert_eq!(
+            (quantile_label(0.995), quantile_label(0.5)),
+            ("q99.5".into(), "q50".into())
+        );
     }
 
     #[test]

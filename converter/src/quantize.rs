@@ -53,15 +53,7 @@ pub const GATE_QUANTILE: f32 = 0.95;
 /// 64 it leaves the 3 largest out.
 pub const CHECK_WINDOWS: u32 = 64;
 
-/// `q95` for 0.95, `max` for 1, `q99.5` for 0.995.
-pub fn quantile_label(q: f32) -> String {
-    if q >= 1.0 {
-        "max".into()
-    } else {
-        let p = format!("{:.3}", q * 100.0);
-        format!("q{}", p.trim_end_matches('0').trim_end_matches('.'))
-    }
-}
+pub use monolift_artifact::manifest::quantile_label;
 
 /// What `OUT.check.npz` is called for an artifact directory `out`.
 pub fn check_windows_path(out: &Path) -> PathBuf {

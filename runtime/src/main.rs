@@ -281,6 +281,47 @@ fn run(a: RunArgs) -> ExitCode {
     }
 }
 
+/// `info`'s precision lines: for an int8 artifact, each backend's graph form and weight bits,
+/// the calibration, and what `quantize` measured against the float32 graphs.
+fn print_precision(m: &monolift_artifact::Manifest) {
+    let Some(q) = &m.quantization else {
+        println!("precision: {}", m.precision);
+        return;
+    };
+    let graphs: Vec<String> = q
+        .backends()
+        .iter()
+        .map(|(name, g)| format!("{name} {}, {}-bit weights", g.form.as_str(), g.weight_bits))
+        .collect();
+    println!("precision: {} (graphs for {})", m.precision, graphs.join("; "));
+    let c = &q.calibration;
+    println!(
+        "calibration: {}{} on {} frames ({} windows) of {} (sha256 {}), seed {}",
+        c.method,
+        c.percentile.map(|p| format!(" {p}")).unwrap_or_default(),
+        c.frames,
+        c.windows,
+        c.file,
+        &c.sha256[..c.sha256.len().min(12)],
+        c.seed
+    );
+    let gate = q.gate_label();
+    println!(
+        "verified against fp32 (action units; the gate: {gate} of the check windows <= {}):",
+        q.tolerance
+    );
+    for k in &q.checks {
+        let gated = k
+            .quantile_abs_diff
+            .map(|d| format!("  {gate} {d:.4}"))
+            .unwrap_or_default();
+        println!(
+            "  {:<6} {:<17} max {:.4}{gated}  mean {:.4}",
+            k.backend, k.output, k.max_abs_diff, k.mean_abs_diff
+        );
+    }
+}
+
 fn main() -> ExitCode {
     match Cli::parse().cmd {
         Cmd::Run(a) => run(a),
@@ -309,6 +350,7 @@ fn main() -> ExitCode {
                         .map(|e| format!(", encoder {}", e.parameters))
                         .unwrap_or_default()
                 );
+                print_precision(m);
                 if let Some(d) = &m.dataset {
                     println!(
                         "trained on: {} dataset {} ({}, {} fps), camera {}",

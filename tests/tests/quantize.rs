@@ -201,6 +201,21 @@ fn an_int8_artifact_is_calibrated_verified_and_runs_its_own_graphs_on_each_backe
         "{out}"
     );
 
+    // `monolift-run info` says what the artifact is: precision, graphs, calibration, the gate
+    let (code, out, err) = run_release("monolift-run", &["info", "--artifact", &s(&int8)]);
+    assert_eq!(code, 0, "{err}");
+    for want in [
+        "precision: int8 (graphs for tract q-operator, 8-bit weights",
+        "calibration: minmax on 24 frames (8 windows) of tiny.hdf5",
+        "the gate: q95 of the check windows <= 0.05",
+        "tract  streaming mean    max ",
+    ] {
+        assert!(out.contains(want), "{want:?} in {out}");
+    }
+    let (code, out, err) = run_release("monolift-run", &["info", "--artifact", &s(&fp32)]);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("precision: fp32\n"), "{out}");
+
     // an artifact with graphs for tract only refuses ort at load, naming both
     let only_tract = dir.join("artifact-int8-tract");
     let (code, out, err) = quantize(&only_tract, "tract");
