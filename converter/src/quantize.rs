@@ -366,7 +366,9 @@ fn build(
     if !failed.is_empty() {
         return Err(Error::Verify(format!(
             "the {} graphs differ from the float32 ones by more than the tolerance (action units) on \
-             the check windows ({label} over {} windows): {}; nothing was written to {}",
+             the check windows ({label} over {} windows): {}; nothing was written to {} (another \
+             --method or more --frames may come closer; a larger --tolerance packages it, and \
+             benches/precision_closed_loop.py shows what the int8 graphs do in closed loop)",
             manifest.precision,
             o.check_windows,
             failed.join("; "),
