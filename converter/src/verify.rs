@@ -266,9 +266,7 @@ pub fn verify(artifact_dir: &Path, golden_path: &Path, tolerance: f32) -> Result
                         tok.shape, bd.shape
                     ))
                 })?;
-                if diff.is_nan() || diff > d {
-                    d = diff; // a NaN stays (f32::max would drop it)
-                }
+                d = max_keeping_nan(d, diff);
             }
             checks.push(Check {
                 what: "encoder per frame vs torch boundary".into(),
@@ -440,22 +438,26 @@ fn action_diff(a: &Tensor, b: &Tensor, action_std: &[f32]) -> Result<ActionDiff>
         let mut worst = 0.0f32;
         for (k, (u, v)) in p.iter().zip(q).enumerate() {
             let d = (u - v).abs() * action_std[k];
-            if d.is_nan() || d > worst {
-                worst = d; // a NaN stays
-            }
+            worst = max_keeping_nan(worst, d);
             sum += d as f64;
         }
         per_window.push(worst);
     }
-    let max = per_window
-        .iter()
-        .copied()
-        .fold(0.0f32, |m, d| if d.is_nan() || d > m { d } else { m });
+    let max = per_window.iter().copied().fold(0.0f32, max_keeping_nan);
     Ok(ActionDiff {
         max,
         mean: (sum / x.len() as f64) as f32,
         per_window,
     })
+}
+
+/// The larger of `m` and `d`, where a NaN on either side stays (`f32::max` would drop it).
+fn max_keeping_nan(m: f32, d: f32) -> f32 {
+    if m.is_nan() || d.is_nan() {
+        f32::NAN
+    } else {
+        m.max(d)
+    }
 }
 
 /// The `q` quantile of `values` by nearest rank: the ceil(q * n)-th smallest (q = 1: the
