@@ -54,6 +54,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -223,6 +224,7 @@ def machine_facts(base) -> dict:
         "bf16": bf16,
         "precision": precision,
         "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
     }
 
 
@@ -267,11 +269,20 @@ def cmd_run(args) -> None:
     S._lock_protocol(out, protocol)
     deadline = dt.datetime.fromisoformat(args.deadline) if args.deadline else None
     expect = parse_expect(args.expect)
+    if args.lanes < 1:
+        raise UnitError(f"--lanes {args.lanes}: give 1 or more")
+    if args.lanes > 1:
+        threads = lane_environment(args.lanes)
+        print(
+            f"== lanes: {args.lanes} units side by side, {threads} thread(s) each "
+            "(OMP_NUM_THREADS; HDF5 file locking off: the shared data is only read)",
+            flush=True,
+        )
     compiler = args.compiler or str(S.REPO / "target/release/monolift-compile")
     here = machine_facts(base)
     print(
         f"== machine: {here['cpu']} ({here['cores']} cores, {here['isa']}, bf16 {'yes' if here['bf16'] else 'no'}): "
-        f"trains at {here['precision']}",
+        f"trains at {here['precision']}, {here['threads']} thread(s) per unit",
         flush=True,
     )
     carried = load_carry(carry, protocol) if carry else {}
@@ -281,39 +292,120 @@ def cmd_run(args) -> None:
     ensure_same_data(args, base, common, load_records(records, protocol))
     for (v, s), meta in carried.items():
         restore_carry(meta, carry / f"{v}-seed{s}", out / f"{v}-seed{s}")
-    while True:
+    if args.lanes > 1:
         done = load_records(records, protocol)
-        todo = [u for u in units if (u[0], u[2]) not in done]
+        prewrite_heatmaps(base, [vs for v, vs, s in units if (v, s) not in done])
+    claimed: set = set()
+    lock = threading.Lock()
+
+    def next_unit():
+        """(what, unit) for a free lane, under ``lock``: ("run", u) for the first unit expected
+        to end before the deadline; else ("carry", u) for the unit to build until it (one
+        already in progress first); else (None, why it stops)."""
+        done = load_records(records, protocol)
+        todo = [u for u in units if (u[0], u[2]) not in done and (u[0], u[2]) not in claimed]
         if not todo:
-            print(f"== units: all {len(units)} recorded under {records}", flush=True)
-            return
+            busy = f"; {len(claimed)} in the other lanes" if claimed else ""
+            return None, f"== units: {len(done)}/{len(units)} recorded under {records}{busy}; none left for this lane"
         now = dt.datetime.now()
         left = {(v, s): unit_minutes(v, out / f"{v}-seed{s}", base.train.steps, done, expect) for v, _, s in todo}
         fits = [u for u in todo if deadline is None or now + dt.timedelta(minutes=left[u[0], u[2]]) <= deadline]
         if fits:
-            v, vsets, s = fits[0]
-            run_unit(
-                v, vsets, s, args, base, common, protocol, out, records, carry, compiler, here, len(done), len(units)
-            )
-            continue
-        v, vsets, s = todo[0]
+            return "run", fits[0]
+        started = [u for u in todo if (out / f"{u[0]}-seed{u[2]}/run/last.pt").exists()]
+        v, vsets, s = (started or todo)[0]
         print(
             f"== units: {len(done)}/{len(units)} recorded; none of the {len(todo)} left fits before "
             f"{deadline:%Y-%m-%dT%H:%M} (next {v} seed {s}, ~{left[v, s]:.0f} min)",
             flush=True,
         )
         if carry is None:
-            return
+            return None, None
         if (out / f"{v}-seed{s}/.stamps/package").exists():
-            print(f"== carry-over: {v} seed {s} is built; its closed loop waits for the next session", flush=True)
-            return
+            return None, f"== carry-over: {v} seed {s} is built; its closed loop waits for the next session"
         if now + dt.timedelta(minutes=CARRY_MIN_MINUTES) > deadline:
-            print(f"== carry-over: under {CARRY_MIN_MINUTES} min left; nothing more starts", flush=True)
-            return
-        if not carry_over(
-            v, vsets, s, args, base, common, protocol, out, carry, deadline, here, compiler, poll=args.poll
-        ):
-            return  # stopped at the deadline; its run directory is in the carry
+            return None, f"== carry-over: under {CARRY_MIN_MINUTES} min left; nothing more starts"
+        return "carry", (v, vsets, s)
+
+    def lane() -> None:
+        while True:
+            with lock:
+                what, u = next_unit()
+                if what is None:
+                    if u:
+                        print(u, flush=True)
+                    return
+                claimed.add((u[0], u[2]))
+            v, vsets, s = u
+            if what == "run":
+                n_done = len(load_records(records, protocol))
+                run_unit(
+                    v, vsets, s, args, base, common, protocol, out, records, carry, compiler, here, n_done, len(units)
+                )
+            elif not carry_over(
+                v, vsets, s, args, base, common, protocol, out, carry, deadline, here, compiler, poll=args.poll
+            ):
+                return  # stopped at the deadline; its run directory is in the carry (and stays claimed)
+            with lock:
+                claimed.discard((v, s))
+
+    if args.lanes == 1:
+        lane()
+        return
+    errors: list[BaseException] = []
+
+    def guarded() -> None:
+        try:
+            lane()
+        except BaseException as e:  # noqa: BLE001 - re-raised in the main thread below
+            errors.append(e)
+
+    workers = [threading.Thread(target=guarded, name=f"lane-{i}") for i in range(args.lanes)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    if errors:
+        raise errors[0]
+
+
+def lane_environment(lanes: int) -> int:
+    """The environment of ``lanes`` units side by side: each unit's processes (trainer,
+    exporter, evaluation) get an equal share of the cores through OMP_NUM_THREADS, which the
+    frozen trainer keeps (``train.threads = 0``: torch's default), so the config and its hash
+    are the protocol's; and HDF5 file locking is off, as two units open the shared data file
+    at once (each build's data stage opens it read-write and, with every heatmap written
+    before the lanes start, writes nothing: its bytes are unchanged)."""
+    import torch
+
+    threads = max((os.cpu_count() or 1) // lanes, 1)
+    for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[k] = str(threads)
+    os.environ["HDF5_USE_FILE_LOCKING"] = "FALSE"
+    torch.set_num_threads(threads)  # validate / probe run in this process
+    return threads
+
+
+def prewrite_heatmaps(base, todo_sets: list[list[str]]) -> None:
+    """Every heatmap a unit left to run needs, written now, before any lane starts: the data
+    stage of a variant with a teacher writes them into the shared data and held-out files,
+    and two of those at once would write the same file. The frozen commit's own stage
+    (``write_heatmaps``, seeded from the simulator's depth), as the first build would run it."""
+    try:
+        from monolift_train.data import write_heatmaps  # the frozen commit's layout
+    except ImportError:
+        from monolift_train.heatmaps import write_heatmaps  # this checkout's (its tests)
+
+    for vsets in todo_sets:
+        cfg = config_mod.override(base, vsets)
+        if not cfg.loss.has_teacher:
+            continue
+        for p in (cfg.data.path, cfg.data.heldout_path):
+            if p and Path(p).exists():
+                n = write_heatmaps(p, cfg.data.camera, cfg.data.depth_source)
+                if n:
+                    print(f"== lanes: heatmaps written for {n} demos of {p}", flush=True)
+        return  # one teacher variant's sets decide the heatmaps (the depth source is the config's)
 
 
 def build_command(config_path, d: Path, all_sets: list[str], compiler: str) -> list[str]:
@@ -671,6 +763,13 @@ def main(argv=None) -> int:
         "--carry",
         help="directory (committed) for the unit in progress when none fits: its build runs "
         "until the deadline and the next session resumes it",
+    )
+    r.add_argument(
+        "--lanes",
+        type=int,
+        default=1,
+        help="units trained side by side, each on cores/LANES threads (benches/parallel_training.py: "
+        "2 lanes train 1.10x the steps/s of one unit on both cores here)",
     )
     r.add_argument("--poll", type=float, default=5.0, help=argparse.SUPPRESS)
     r.add_argument("--compiler", help=argparse.SUPPRESS)  # tests: a stand-in for monolift-compile

@@ -426,3 +426,115 @@ def test_a_stopped_unit_is_carried_by_hand_as_carry_over_would(study_setup, caps
     (tmp / "records/rgbd-seed1/record.json").write_text("{}")
     assert u.main(["carry", *_args(cfg, tmp), "--unit", "rgbd-seed1", *common]) == 2
     assert "is recorded: nothing to carry" in capsys.readouterr().err
+
+
+def test_lanes_run_every_unit_once_side_by_side_and_give_the_same_table(study_setup, monkeypatch):
+    import os
+    import threading
+
+    import torch
+
+    tmp, cfg, calls = study_setup
+    u = _units()
+    monkeypatch.setattr(torch, "set_num_threads", lambda n: None)  # this process keeps its threads
+    for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "HDF5_USE_FILE_LOCKING"):
+        monkeypatch.delenv(k, raising=False)  # restored after the test: lanes set them
+    fake = S.build_and_evaluate
+    state = {"now": 0, "most": 0, "env": set()}
+    guard = threading.Lock()
+
+    def slow(*a, **kw):
+        with guard:
+            state["now"] += 1
+            state["most"] = max(state["most"], state["now"])
+            state["env"].add((os.environ.get("OMP_NUM_THREADS"), os.environ.get("HDF5_USE_FILE_LOCKING")))
+        time.sleep(0.05)
+        try:
+            return fake(*a, **kw)
+        finally:
+            with guard:
+                state["now"] -= 1
+
+    monkeypatch.setattr(S, "build_and_evaluate", slow)
+    prewritten = []
+    monkeypatch.setattr(u, "prewrite_heatmaps", lambda base, todo: prewritten.append(len(todo)))
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "seq"), "--records", str(tmp / "r1"))]) == 0
+    seq = sorted((v, s, tuple(a)) for v, s, a, *_ in calls)
+    assert state["most"] == 1
+    calls.clear()
+    assert (
+        u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "par"), "--records", str(tmp / "r2"), "--lanes", "2")]) == 0
+    )
+    assert sorted((v, s, tuple(a)) for v, s, a, *_ in calls) == seq  # each unit once, with its arguments
+    assert state["most"] == 2  # two at a time
+    assert prewritten == [12]  # before the lanes start, for every unit left (none in one lane)
+    threads = str(max((os.cpu_count() or 1) // 2, 1))
+    assert (threads, "FALSE") in state["env"]
+    rec = json.loads((tmp / "r2/joint-seed2/record.json").read_text())
+    assert rec["machine"]["threads"] == torch.get_num_threads()  # what this process reported
+    tables = []
+    for r in ("r1", "r2"):
+        t = tmp / f"table-{r}"
+        assert (
+            u.main(["table", *_args(cfg, tmp, "--records", str(tmp / r), "--out", str(t), "--log", str(tmp / "l"))])
+            == 0
+        )
+        tables.append(json.loads((t / "study.json").read_text()))
+    for k in ("summary", "paired", "decision"):
+        assert tables[0][k] == tables[1][k], k
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "par"), "--lanes", "0")]) == 2
+
+
+def test_carry_over_takes_a_unit_in_progress_first_then_one_per_lane(study_setup, monkeypatch, capsys):
+    from monolift_train import checkpoint as ckpt_io
+
+    tmp, cfg, calls = study_setup
+    u = _units()
+    monkeypatch.setattr(u, "lane_environment", lambda lanes: 1)
+    monkeypatch.setattr(u, "prewrite_heatmaps", lambda base, todo: None)
+    run = tmp / "out/joint-seed1/run"
+    run.mkdir(parents=True)
+    keys = ("model", "optimizer", "scheduler", "config", "rng_torch")
+    ckpt_io.save_atomic({"format": ckpt_io.CHECKPOINT_FORMAT, "step": 6, **dict.fromkeys(keys, {})}, run / "last.pt")
+    carried = []
+
+    def fake_carry(v, vsets, s, *a, **kw):
+        carried.append((v, s))
+        return False  # stopped at the deadline
+
+    monkeypatch.setattr(u, "carry_over", fake_carry)
+    soon = (dt.datetime.now() + dt.timedelta(minutes=40)).isoformat(timespec="minutes")
+    common = ["--out", str(tmp / "out"), "--carry", str(tmp / "carry"), "--deadline", soon]
+    assert u.main(["run", *_args(cfg, tmp, *common)]) == 0
+    assert carried == [("joint", 1)] and calls == []  # not rgb-only seed 0, the first of the order
+    carried.clear()
+    assert u.main(["run", *_args(cfg, tmp, *common, "--lanes", "2")]) == 0
+    assert sorted(carried) == [("joint", 1), ("rgb-only", 0)]
+
+
+def test_heatmaps_are_written_once_before_the_lanes_and_a_second_pass_leaves_the_bytes(tmp_path):
+    from monolift_train import config as config_mod
+    from monolift_train.synth import make_dataset
+
+    u = _units()
+    data, held = tmp_path / "d.hdf5", tmp_path / "h.hdf5"
+    make_dataset(data, 16, 1, 4, 0, "corner2")
+    make_dataset(held, 16, 1, 4, 1, "corner2")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'name = "t"\n[data]\npath = "{data}"\nheldout_path = "{held}"\ncamera = "corner2"\n')
+    base = config_mod.load(cfg)
+
+    def heat(p):
+        with h5py.File(p, "r") as f:
+            return sorted(n for n in f["data"] if "corner2_heatmap" in f["data"][n]["obs"])
+
+    sets = dict(S.STUDIES["hard"])
+    u.prewrite_heatmaps(base, [sets["rgb-only"]])  # no teacher left: nothing written
+    assert heat(data) == [] and heat(held) == []
+    u.prewrite_heatmaps(base, [sets["rgb-only"], sets["trikd"]])
+    for p in (data, held):  # every demo of both files
+        with h5py.File(p, "r") as f:
+            assert heat(p) == sorted(f["data"]) and len(f["data"]) == 2
+    before = [u.sha256_file(p) for p in (data, held)]
+    u.prewrite_heatmaps(base, [sets["rgbd"]])  # what each build's data stage then does: no write
+    assert [u.sha256_file(p) for p in (data, held)] == before
