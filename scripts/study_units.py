@@ -26,6 +26,13 @@ machine was paused or slower), is stopped by hand just after a checkpoint and ca
 the machine it trained on and the precision the frozen trainer chose there; a host that would
 train at another precision than the recorded units (bf16 where they ran fp32) is refused.
 
+With ``--lanes K`` K units train side by side (threads of one process), each unit's processes
+on cores/K threads through OMP_NUM_THREADS (the frozen trainer's ``train.threads = 0`` keeps
+torch's default, so the config is the protocol's): a free lane takes the first unclaimed unit
+that fits, else carries one over (a unit in progress first). The heatmaps every unit left
+needs are written before the lanes start and HDF5 file locking is off for them, so the
+builds' data stages, which open the shared data file read-write, find nothing to write.
+
 It is one file (~700 lines) and imports only the frozen commit's ``monolift_train``: it runs
 under that package, so nothing of this checkout's Python may leak in. Run it from the frozen
 checkout, so that ``monolift_train`` is the pre-registered code:
