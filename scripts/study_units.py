@@ -744,10 +744,52 @@ def cmd_carry(args) -> None:
     print(f"== carry: {v} seed {seed} at step {meta['step']}/{meta['steps']} kept in {Path(args.carry) / args.unit}")
 
 
+def cmd_status(args) -> None:
+    """Where the study stands, unit by unit, and the unit-hours left: which units are recorded
+    (when, over how many sessions, how long), which are carried and at which step, which are
+    still to do. No outcome is read or printed: nothing of the study's result is seen before
+    every unit is recorded."""
+    table, seeds, base, _common, protocol = setup(args)
+    done = load_records(Path(args.records), protocol)
+    carried = load_carry(Path(args.carry), protocol) if args.carry else {}
+    expect = parse_expect(args.expect)
+    steps = base.train.steps
+    rows, left_min = [], 0.0
+    for s in seeds:
+        for v, _ in table:
+            full = expected_minutes(v, done, expect)
+            if (v, s) in done:
+                r = done[v, s]
+                n = len(r.get("sessions") or []) or 1
+                state, left = f"recorded {r['finished'][:16]}: {r['seconds'] / 60:.0f} min over {n} session(s)", 0.0
+            elif args.out and (Path(args.out) / f"{v}-seed{s}/run/last.pt").exists():
+                step = checkpoint_step(Path(args.out) / f"{v}-seed{s}/run/last.pt")
+                state = f"in progress here at step {step}/{steps}"
+                left = unit_minutes(v, Path(args.out) / f"{v}-seed{s}", steps, done, expect)
+            elif (v, s) in carried:
+                m = carried[v, s]
+                state = f"carried at step {m['step']}/{m['steps']} ({len(m['sessions'])} session(s))"
+                left = EVAL_MINUTES + max(full - EVAL_MINUTES, 0.0) * (1 - min(m["step"] / steps, 1.0))
+            else:
+                state, left = "to do", full
+            left_min += left
+            rows.append(f"| {v} | {s} | {state} | {left:.0f} |")
+    print(f"# {args.study} study: {len(done)}/{len(seeds) * len(table)} units recorded, {len(carried)} carried")
+    print()
+    print("| variant | seed | state | minutes left (estimate) |")
+    print("| --- | --- | --- | --- |")
+    print("\n".join(rows))
+    print()
+    print(
+        f"≈ {left_min / 60:.1f} unit-hours left: each variant's slowest recorded unit + 10% (its sessions' wall "
+        "time, pauses included), else --expect or a built-in guess; several lanes share these hours"
+    )
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name in ("run", "table", "machine", "carry"):
+    for name in ("run", "table", "machine", "carry", "status"):
         s = sub.add_parser(name)
         s.add_argument("--study", default="hard")
         s.add_argument("--config", required=True)
@@ -788,13 +830,19 @@ def main(argv=None) -> int:
     c.add_argument("--out", required=True, help="the study's working directory")
     c.add_argument("--carry", required=True)
     c.add_argument("--seconds", type=int, required=True, help="how long this session built the unit")
+    st = sub.choices["status"]
+    st.add_argument("--carry", help="the carry directory (units in progress)")
+    st.add_argument("--out", help="the study's working directory: units in progress on this machine")
+    st.add_argument("--expect", action="append", default=[], metavar="VARIANT=MINUTES")
     t = sub.choices["table"]
     t.add_argument("--out", required=True)
     t.add_argument("--log", required=True, help="results/log.jsonl to append the study's row to")
     t.add_argument("--allow-mixed", action="store_true")
     args = ap.parse_args(argv)
     try:
-        {"run": cmd_run, "table": cmd_table, "machine": cmd_machine, "carry": cmd_carry}[args.cmd](args)
+        {"run": cmd_run, "table": cmd_table, "machine": cmd_machine, "carry": cmd_carry, "status": cmd_status}[
+            args.cmd
+        ](args)
     except (UnitError, S.StudyError) as e:
         print(f"study_units: {e}", file=sys.stderr)
         return 2

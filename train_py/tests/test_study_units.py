@@ -538,3 +538,37 @@ def test_heatmaps_are_written_once_before_the_lanes_and_a_second_pass_leaves_the
     before = [u.sha256_file(p) for p in (data, held)]
     u.prewrite_heatmaps(base, [sets["rgbd"]])  # what each build's data stage then does: no write
     assert [u.sha256_file(p) for p in (data, held)] == before
+
+
+def test_status_names_each_units_state_and_the_hours_left_and_no_outcome(study_setup, capsys):
+    from monolift_train import checkpoint as ckpt_io
+
+    tmp, cfg, calls = study_setup
+    u = _units()
+    soon = (dt.datetime.now() + dt.timedelta(minutes=71)).isoformat(timespec="minutes")
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"), "--deadline", soon)]) == 0  # rgb-only only
+    keys = ("model", "optimizer", "scheduler", "config", "rng_torch")
+    for unit, step in (("rgbd-seed1", 5), ("trikd-seed2", 2)):
+        run = tmp / "work" / unit / "run"
+        run.mkdir(parents=True)
+        ckpt_io.save_atomic(
+            {"format": ckpt_io.CHECKPOINT_FORMAT, "step": step, **dict.fromkeys(keys, {})}, run / "last.pt"
+        )
+    hand = ["--unit", "rgbd-seed1", "--carry", str(tmp / "carry"), "--seconds", "60", "--out", str(tmp / "work")]
+    assert u.main(["carry", *_args(cfg, tmp), *hand]) == 0
+    (tmp / "work/rgbd-seed1/run/last.pt").unlink()  # a fresh checkout: only the carry has it
+    capsys.readouterr()
+    st = ["status", *_args(cfg, tmp), "--carry", str(tmp / "carry"), "--out", str(tmp / "work")]
+    assert u.main([*st, "--expect", "rgbd=100", "--expect", "trikd=50", "--expect", "joint=50"]) == 0
+    out = capsys.readouterr().out
+    rows = {tuple(c.strip() for c in ln.split("|")[1:3]): ln for ln in out.splitlines() if ln.startswith("| ")}
+    assert "recorded" in rows["rgb-only", "0"] and rows["rgb-only", "0"].endswith("| 0 |")
+    assert "carried at step 5/10" in rows["rgbd", "1"] and rows["rgbd", "1"].endswith("| 55 |")  # 10 + 90 x 0.5
+    assert "in progress here at step 2/10" in rows["trikd", "2"] and rows["trikd", "2"].endswith(
+        "| 42 |"
+    )  # 10 + 40 x 0.8
+    assert rows["joint", "0"].endswith("| to do | 50 |")
+    # 3 rgb-only recorded; rgbd 55 + 2 x 100; trikd 42 + 2 x 50; joint 3 x 50
+    assert "≈ 9.1 unit-hours left" in out
+    rec = json.loads((tmp / "records/rgb-only-seed0/record.json").read_text())
+    assert "average" in rec and "rate" not in out and "success" not in out  # no outcome is shown
