@@ -164,9 +164,12 @@ def load_records(records: Path, protocol: dict) -> dict:
 
 
 def _load_units(top: Path, name: str, how: str, protocol: dict) -> dict:
-    """(variant, seed) -> the JSON of every ``top/*/name``, each checked to carry ``protocol``."""
+    """(variant, seed) -> the JSON of every ``top/*/name``, each checked to carry ``protocol``;
+    not the ``.<unit>.tmp`` directories one is written in (another lane may be writing it)."""
     got = {}
     for p in sorted(top.glob(f"*/{name}")):
+        if p.parent.name.startswith("."):
+            continue
         r = json.loads(p.read_text())
         if r.get("protocol") != protocol:
             diff = "; ".join(

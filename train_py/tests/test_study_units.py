@@ -483,6 +483,11 @@ def test_lanes_run_every_unit_once_side_by_side_and_give_the_same_table(study_se
     for k in ("summary", "paired", "decision"):
         assert tables[0][k] == tables[1][k], k
     assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "par"), "--lanes", "0")]) == 2
+    # a record another lane is writing (its .tmp directory, half written) is not read
+    (tmp / "r2/.rgbd-seed0.tmp").mkdir()
+    (tmp / "r2/.rgbd-seed0.tmp/record.json").write_text('{"variant": "rgbd", "se')
+    ns = argparse.Namespace(study="hard", config=str(cfg), seeds="0,1,2", episodes=5, set=[])
+    assert len(u.load_records(tmp / "r2", u.setup(ns)[4])) == 12
 
 
 def test_carry_over_takes_a_unit_in_progress_first_then_one_per_lane(study_setup, monkeypatch, capsys):
