@@ -84,9 +84,7 @@ def main() -> None:
                     f"{r['steps_per_s']:.3f} steps/s in all",
                     flush=True,
                 )
-    med = {
-        k: statistics.median(r["steps_per_s"] for r in rows if r["jobs"] == k) for k in (1, args.jobs)
-    }
+    med = {k: statistics.median(r["steps_per_s"] for r in rows if r["jobs"] == k) for k in (1, args.jobs)}
     ratio = med[args.jobs] / med[1]
     lines = [
         f"# Parallel training: {args.jobs} runs side by side vs one ({args.cores} cores)",
