@@ -14,7 +14,7 @@ both modes, so the ratio is what a queue of units would gain.
 
 usage: .venv/bin/python benches/parallel_training.py --config models/hard.toml
        [--set loss.distill_start=0 ...] [--steps 150] [--jobs 2] [--cores 2] [--repeats 1]
-       [--python .venv/bin/python] [--cwd DIR] [--out results/parallel-training]
+       [--first 0|1] [--python .venv/bin/python] [--cwd DIR] [--keep-logs DIR] [--out results/parallel-training]
 """
 
 import argparse
