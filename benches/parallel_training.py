@@ -14,12 +14,13 @@ both modes, so the ratio is what a queue of units would gain.
 
 usage: .venv/bin/python benches/parallel_training.py --config models/hard.toml
        [--set loss.distill_start=0 ...] [--steps 150] [--jobs 2] [--cores 2] [--repeats 1]
-       [--first 0|1] [--python .venv/bin/python] [--cwd DIR] [--keep-logs DIR] [--out results/parallel-training]
+       [--with-env KEY=VALUE ...] [--first K] [--python .venv/bin/python] [--cwd DIR] [--keep-logs DIR] [--out results/parallel-training]
 """
 
 import argparse
 import json
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -27,29 +28,48 @@ import tempfile
 import time
 from pathlib import Path
 
+TQDM_RATE = re.compile(r"(\d+)/\d+ \[[^\]]*?([\d.]+)(it/s|s/it)")
 
-def run_mode(args, jobs: int, work: Path, rep: int) -> dict:
+
+def steady_rate(log: Path) -> float | None:
+    """Steps/s in a training log after its start: the median of tqdm's smoothed rates over the
+    second half of its updates (its closing line, an average since the start, left out)."""
+    hits = TQDM_RATE.findall(log.read_text(errors="replace").replace("\r", "\n"))[:-1]
+    rates = [float(x) if unit == "it/s" else 1.0 / float(x) for _, x, unit in hits[len(hits) // 2 :]]
+    return statistics.median(rates) if rates else None
+
+
+def run_mode(args, mode: dict, work: Path, rep: int) -> dict:
+    jobs = mode["jobs"]
     threads = max(args.cores // jobs, 1)
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads), PYTHONUNBUFFERED="1")
+    env.update(mode["env"])
     procs = []
     t0 = time.perf_counter()
     for j in range(jobs):
-        d = work / f"r{rep}-k{jobs}-j{j}"
+        name = f"r{rep}-{mode['name']}-j{j}"
         cmd = [args.python, "-m", "monolift_train", "train", "--config", args.config, "--fresh"]
-        cmd += ["--steps", str(args.steps), "--out-dir", str(d), "--set", f"train.seed={1000 + j}"]
+        cmd += ["--steps", str(args.steps), "--out-dir", str(work / name), "--set", f"train.seed={1000 + j}"]
         for s in args.set:
             cmd += ["--set", s]
-        log = open(work / f"r{rep}-k{jobs}-j{j}.log", "w")
-        procs.append((subprocess.Popen(cmd, cwd=args.cwd, env=env, stdout=log, stderr=subprocess.STDOUT), log, d))
-    walls = []
-    for p, log, d in procs:
+        log = open(work / f"{name}.log", "w")
+        procs.append((subprocess.Popen(cmd, cwd=args.cwd, env=env, stdout=log, stderr=subprocess.STDOUT), log))
+    for p, log in procs:
         rc = p.wait()
-        walls.append(time.perf_counter() - t0)
         log.close()
         if rc != 0:
             sys.exit(f"parallel_training: a training process exited {rc}; see {log.name}")
-    wall = max(walls)
-    return {"jobs": jobs, "threads": threads, "wall_s": wall, "steps_per_s": jobs * args.steps / wall}
+    wall = time.perf_counter() - t0
+    steady = [steady_rate(Path(log.name)) for _, log in procs]
+    return {
+        "mode": mode["name"],
+        "jobs": jobs,
+        "threads": threads,
+        "env": mode["env"],
+        "wall_s": wall,
+        "steps_per_s": jobs * args.steps / wall,
+        "steady_steps_per_s": sum(steady) if all(x is not None for x in steady) else None,
+    }
 
 
 def main() -> None:
@@ -60,7 +80,14 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--cores", type=int, default=os.cpu_count())
     ap.add_argument("--repeats", type=int, default=1)
-    ap.add_argument("--first", type=int, choices=(0, 1), default=0, help="1: the side-by-side mode runs first")
+    ap.add_argument(
+        "--with-env",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="also both modes with this in the environment (e.g. LD_PRELOAD=libtcmalloc_minimal.so.4)",
+    )
+    ap.add_argument("--first", type=int, default=0, help="the mode the first repeat starts with (they rotate)")
     ap.add_argument("--python", default=sys.executable)
     ap.add_argument("--cwd", default=".")
     ap.add_argument("--keep-logs", default=None, help="run in this directory (kept) instead of a temporary one")
@@ -68,41 +95,53 @@ def main() -> None:
     args = ap.parse_args()
     if args.jobs < 2 or args.cores < args.jobs:
         sys.exit("parallel_training: --jobs must be >= 2 and <= --cores")
+    extra = dict(x.split("=", 1) for x in args.with_env)
+    modes = [{"name": "1run", "jobs": 1, "env": {}}, {"name": f"{args.jobs}runs", "jobs": args.jobs, "env": {}}]
+    if extra:
+        modes += [{**m, "name": m["name"] + "-env", "env": extra} for m in modes]
     rows = []
     with tempfile.TemporaryDirectory(prefix="parallel-training-") as tmp:
         if args.keep_logs:
             tmp = args.keep_logs
             Path(tmp).mkdir(parents=True, exist_ok=True)
         for rep in range(args.repeats):
-            order = (1, args.jobs) if (rep + args.first) % 2 == 0 else (args.jobs, 1)
-            for jobs in order:
-                r = run_mode(args, jobs, Path(tmp), rep)
+            k = (rep + args.first) % len(modes)
+            for mode in modes[k:] + modes[:k]:  # rotated: each mode goes first in turn
+                r = run_mode(args, mode, Path(tmp), rep)
                 r["repeat"] = rep
                 rows.append(r)
                 print(
-                    f"repeat {rep}: {jobs} job(s) x {r['threads']} thread(s): {r['wall_s']:.1f} s, "
-                    f"{r['steps_per_s']:.3f} steps/s in all",
+                    f"repeat {rep}: {mode['name']} ({mode['jobs']} x {r['threads']} thread(s)): {r['wall_s']:.1f} s, "
+                    f"{r['steps_per_s']:.3f} steps/s in all, steady {r['steady_steps_per_s']}",
                     flush=True,
                 )
-    med = {k: statistics.median(r["steps_per_s"] for r in rows if r["jobs"] == k) for k in (1, args.jobs)}
-    ratio = med[args.jobs] / med[1]
+
+    def med(name, key):
+        xs = [r[key] for r in rows if r["mode"] == name and r[key] is not None]
+        return statistics.median(xs) if xs else float("nan")
+
+    base, base_steady = med("1run", "steps_per_s"), med("1run", "steady_steps_per_s")
     lines = [
         f"# Parallel training: {args.jobs} runs side by side vs one ({args.cores} cores)",
         "",
         f"`{args.config}` {' '.join('--set ' + s for s in args.set)}, {args.steps} steps per process from "
-        f"scratch, {args.repeats} repeat(s) alternated; wall time of whole processes.",
+        f"scratch, {args.repeats} repeat(s), modes rotated; whole processes' wall time, and tqdm's steady rate "
+        "(the start left out) summed over a mode's processes.",
         "",
-        "| mode | threads per run | median steps/s in all |",
-        "| --- | --- | --- |",
-        f"| 1 run | {args.cores} | {med[1]:.3f} |",
-        f"| {args.jobs} runs | {max(args.cores // args.jobs, 1)} | {med[args.jobs]:.3f} |",
-        "",
-        f"**{args.jobs} runs / 1 run: {ratio:.2f}×** total training throughput.",
+        "| mode | runs x threads | environment | steps/s in all (median) | ratio | steady steps/s | ratio |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
+    for m in modes:
+        w, st = med(m["name"], "steps_per_s"), med(m["name"], "steady_steps_per_s")
+        env = " ".join(f"{k}={v}" for k, v in m["env"].items()) or "-"
+        lines.append(
+            f"| {m['name']} | {m['jobs']} x {max(args.cores // m['jobs'], 1)} | {env} | {w:.3f} | {w / base:.2f} | "
+            f"{st:.3f} | {st / base_steady:.2f} |"
+        )
     print("\n".join(lines))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out + ".json").write_text(json.dumps({"rows": rows, "ratio": ratio, "args": vars(args)}, indent=1))
+        Path(args.out + ".json").write_text(json.dumps({"rows": rows, "args": vars(args)}, indent=1))
         Path(args.out + ".md").write_text("\n".join(lines) + "\n")
 
 

@@ -288,8 +288,13 @@ def cmd_run(args) -> None:
             "(OMP_NUM_THREADS; HDF5 file locking off: the shared data is only read)",
             flush=True,
         )
+    if args.preload:
+        if not Path(args.preload).is_file():
+            raise UnitError(f"--preload {args.preload}: no such library (Debian: libtcmalloc-minimal4)")
+        os.environ["LD_PRELOAD"] = " ".join(x for x in (args.preload, os.environ.get("LD_PRELOAD")) if x)
+        print(f"== preload: {args.preload} in every unit's processes (LD_PRELOAD)", flush=True)
     compiler = args.compiler or str(S.REPO / "target/release/monolift-compile")
-    here = machine_facts(base)
+    here = {**machine_facts(base), "preload": args.preload}
     print(
         f"== machine: {here['cpu']} ({here['cores']} cores, {here['isa']}, bf16 {'yes' if here['bf16'] else 'no'}): "
         f"trains at {here['precision']}, {here['threads']} thread(s) per unit",
@@ -822,6 +827,11 @@ def main(argv=None) -> int:
         default=1,
         help="units trained side by side, each on cores/LANES threads (benches/parallel_training.py: "
         "2 lanes train 1.10x the steps/s of one unit on both cores here)",
+    )
+    r.add_argument(
+        "--preload",
+        help="a malloc library for every unit's processes (LD_PRELOAD), e.g. "
+        "/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4 (results/parallel-training.md: +4-7%% here)",
     )
     r.add_argument("--poll", type=float, default=5.0, help=argparse.SUPPRESS)
     r.add_argument("--compiler", help=argparse.SUPPRESS)  # tests: a stand-in for monolift-compile

@@ -483,6 +483,18 @@ def test_lanes_run_every_unit_once_side_by_side_and_give_the_same_table(study_se
     for k in ("summary", "paired", "decision"):
         assert tables[0][k] == tables[1][k], k
     assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "par"), "--lanes", "0")]) == 2
+    lib = tmp / "libfake-malloc.so"
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "par"), "--preload", str(lib))]) == 2  # missing
+    lib.write_bytes(b"")
+    monkeypatch.delenv("LD_PRELOAD", raising=False)
+    calls.clear()
+    state["env"] = set()
+    monkeypatch.setattr(S, "build_and_evaluate", lambda *a: state["env"].add(os.environ.get("LD_PRELOAD")) or fake(*a))
+    args = _args(cfg, tmp, "--out", str(tmp / "pre"), "--records", str(tmp / "r3"), "--preload", str(lib))
+    assert u.main(["run", *args]) == 0
+    assert state["env"] == {str(lib)} and len(calls) == 12
+    assert json.loads((tmp / "r3/rgbd-seed1/record.json").read_text())["machine"]["preload"] == str(lib)
+    monkeypatch.delenv("LD_PRELOAD")  # (an empty file is no library: not for the rest of this process)
     # a record another lane is writing (its .tmp directory, half written) is not read
     (tmp / "r2/.rgbd-seed0.tmp").mkdir()
     (tmp / "r2/.rgbd-seed0.tmp/record.json").write_text('{"variant": "rgbd", "se')
@@ -577,3 +589,45 @@ def test_status_names_each_units_state_and_the_hours_left_and_no_outcome(study_s
     assert "≈ 9.1 unit-hours left" in out
     rec = json.loads((tmp / "records/rgb-only-seed0/record.json").read_text())
     assert "average" in rec and "rate" not in out and "success" not in out  # no outcome is shown
+
+
+def test_study_paused_stops_every_group_under_the_session_and_resumes_them(tmp_path):
+    """scripts/study-paused.sh: the session's own process group and a carry-over build's (a
+    new session, as carry_over starts it) are stopped while the command runs, and continue
+    after it, also when it fails."""
+    import os
+    import subprocess
+
+    fake = tmp_path / "fake-study-session.sh"
+    fake.write_text("sleep 6071 &\nsetsid sleep 6072 &\nwait\n")
+    top = subprocess.Popen(["bash", str(fake)], start_new_session=True)
+    sleeps = []
+    try:
+        time.sleep(0.5)
+        kids = subprocess.run(["pgrep", "-P", str(top.pid)], capture_output=True, text=True).stdout.split()
+        for _ in range(20):  # setsid forks once more: find the sleeps by their arguments
+            sleeps = subprocess.run(["pgrep", "-f", "^sleep 607[12]$"], capture_output=True, text=True).stdout.split()
+            if len(sleeps) == 2:
+                break
+            time.sleep(0.1)
+        assert len(sleeps) == 2 and kids
+        groups = {os.getpgid(int(p)) for p in sleeps}
+        assert len(groups) == 2  # two process groups
+        probe = "ps -o stat= -p " + ",".join(sleeps)
+        env = {**os.environ, "STUDY_PAUSED_MATCH": str(fake), "STUDY_PAUSED_LOG": str(tmp_path / "pause.log")}
+        script = str(REPO / "scripts/study-paused.sh")
+        r = subprocess.run(["bash", script, "test", "--", "sh", "-c", probe], capture_output=True, text=True, env=env)
+        assert r.returncode == 0 and [x[0] for x in r.stdout.split()] == ["T", "T"], r
+        after = subprocess.run(["sh", "-c", probe], capture_output=True, text=True).stdout.split()
+        assert [x[0] for x in after] == ["S", "S"]  # sleeping again, not stopped
+        r = subprocess.run(["bash", script, "test", "--", "false"], capture_output=True, text=True, env=env)
+        assert r.returncode == 1
+        after = subprocess.run(["sh", "-c", probe], capture_output=True, text=True).stdout.split()
+        assert [x[0] for x in after] == ["S", "S"]
+        assert subprocess.run(["bash", script, "no-command"], capture_output=True).returncode == 2
+        log = (tmp_path / "pause.log").read_text().splitlines()
+        assert len(log) == 4 and log[0].startswith("paused ") and "for test (groups " in log[0]
+    finally:
+        for p in sleeps:
+            subprocess.run(["kill", p])
+        top.kill()
