@@ -192,10 +192,15 @@ def unit_minutes(variant: str, d: Path, steps: int, done: dict, expect: dict | N
     it is built, else the untrained fraction of its training on top of that."""
     if (d / ".stamps/package").exists():
         return EVAL_MINUTES
-    full = expected_minutes(variant, done, expect)
     ck = d / "run/last.pt"
-    trained = min(checkpoint_step(ck) / steps, 1.0) if ck.exists() and steps else 0.0
-    return EVAL_MINUTES + max(full - EVAL_MINUTES, 0.0) * (1.0 - trained)
+    return minutes_left(variant, checkpoint_step(ck) if ck.exists() else 0, steps, done, expect)
+
+
+def minutes_left(variant: str, step: int, steps: int, done: dict, expect: dict | None = None) -> float:
+    """A unit trained to ``step`` of ``steps``: the closed loop, and the untrained fraction of
+    the rest of its expected minutes."""
+    trained = min(step / steps, 1.0) if steps else 0.0
+    return EVAL_MINUTES + max(expected_minutes(variant, done, expect) - EVAL_MINUTES, 0.0) * (1.0 - trained)
 
 
 def checkpoint_step(path: Path) -> int:
@@ -235,6 +240,7 @@ def machine_facts(base) -> dict:
         "precision": precision,
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
+        "preload": os.environ.get("LD_PRELOAD") or None,
     }
 
 
@@ -294,7 +300,7 @@ def cmd_run(args) -> None:
         os.environ["LD_PRELOAD"] = " ".join(x for x in (args.preload, os.environ.get("LD_PRELOAD")) if x)
         print(f"== preload: {args.preload} in every unit's processes (LD_PRELOAD)", flush=True)
     compiler = args.compiler or str(S.REPO / "target/release/monolift-compile")
-    here = {**machine_facts(base), "preload": args.preload}
+    here = machine_facts(base)
     print(
         f"== machine: {here['cpu']} ({here['cores']} cores, {here['isa']}, bf16 {'yes' if here['bf16'] else 'no'}): "
         f"trains at {here['precision']}, {here['threads']} thread(s) per unit",
@@ -765,7 +771,6 @@ def cmd_status(args) -> None:
     rows, left_min = [], 0.0
     for s in seeds:
         for v, _ in table:
-            full = expected_minutes(v, done, expect)
             if (v, s) in done:
                 r = done[v, s]
                 n = len(r.get("sessions") or []) or 1
@@ -777,9 +782,9 @@ def cmd_status(args) -> None:
             elif (v, s) in carried:
                 m = carried[v, s]
                 state = f"carried at step {m['step']}/{m['steps']} ({len(m['sessions'])} session(s))"
-                left = EVAL_MINUTES + max(full - EVAL_MINUTES, 0.0) * (1 - min(m["step"] / steps, 1.0))
+                left = minutes_left(v, m["step"], steps, done, expect)
             else:
-                state, left = "to do", full
+                state, left = "to do", expected_minutes(v, done, expect)
             left_min += left
             rows.append(f"| {v} | {s} | {state} | {left:.0f} |")
     print(f"# {args.study} study: {len(done)}/{len(seeds) * len(table)} units recorded, {len(carried)} carried")
