@@ -6,6 +6,7 @@ import argparse
 import datetime as dt
 import importlib.util
 import json
+import os
 import sys
 import time
 
@@ -16,6 +17,18 @@ import pytest
 from monolift_train import study as S
 
 from conftest import REPO
+
+
+@pytest.fixture(autouse=True)
+def _environment_restored():
+    """study_units sets OMP_NUM_THREADS, MKL_NUM_THREADS, HDF5_USE_FILE_LOCKING and
+    LD_PRELOAD in os.environ for its unit processes. The whole environment is put back
+    after each test: an OMP_NUM_THREADS=1 left behind made a later test's subprocess train
+    on other threads than its in-process reference (and differ in the last bits)."""
+    saved = dict(os.environ)
+    yield
+    os.environ.clear()
+    os.environ.update(saved)
 
 
 def _units():
@@ -429,7 +442,6 @@ def test_a_stopped_unit_is_carried_by_hand_as_carry_over_would(study_setup, caps
 
 
 def test_lanes_run_every_unit_once_side_by_side_and_give_the_same_table(study_setup, monkeypatch):
-    import os
     import threading
 
     import torch
@@ -438,7 +450,7 @@ def test_lanes_run_every_unit_once_side_by_side_and_give_the_same_table(study_se
     u = _units()
     monkeypatch.setattr(torch, "set_num_threads", lambda n: None)  # this process keeps its threads
     for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "HDF5_USE_FILE_LOCKING"):
-        monkeypatch.delenv(k, raising=False)  # restored after the test: lanes set them
+        monkeypatch.delenv(k, raising=False)  # lanes set them (the environment is put back after the test)
     fake = S.build_and_evaluate
     state = {"now": 0, "most": 0, "env": set()}
     guard = threading.Lock()
@@ -595,7 +607,6 @@ def test_study_paused_stops_every_group_under_the_session_and_resumes_them(tmp_p
     """scripts/study-paused.sh: the session's own process group and a carry-over build's (a
     new session, as carry_over starts it) are stopped while the command runs, and continue
     after it, also when it fails."""
-    import os
     import subprocess
 
     fake = tmp_path / "fake-study-session.sh"
