@@ -19,10 +19,12 @@ tail is not idle: when no unit fits, the next one's build (the frozen commit's o
 lands before it; its run directory (checkpoint, metrics, provenance) is kept under
 ``DIR/<variant>-seed<k>/`` (committed), and the next session — on this machine or on a fresh
 checkout — restores it and resumes, which the frozen trainer makes bit-identical to a run that
-was never stopped (its test: kill and resume matches an uninterrupted run). A unit started
-because it was expected to fit, that will not end before the session does after all (the
-machine was paused or slower), is stopped by hand just after a checkpoint and carried with
-``carry --unit VARIANT-seedK --seconds N``, as carry-over would have carried it. Every record names
+was never stopped (its test: kill and resume matches an uninterrupted run). With ``--carry``
+a unit started because it was expected to fit is held to the deadline the same way: its build
+runs under that watch, so one that would end after it after all (the machine was paused or
+slower) is stopped after a checkpoint and carried, and its closed loop starts only if it is
+expected to end before the deadline. (``carry --unit VARIANT-seedK --seconds N`` carries a unit
+stopped by hand, as carry-over would have carried it.) Every record names
 the machine it trained on and the precision the frozen trainer chose there; a host that would
 train at another precision than the recorded units (bf16 where they ran fp32) is refused.
 
@@ -348,6 +350,11 @@ def cmd_run(args) -> None:
             return None, f"== carry-over: under {CARRY_MIN_MINUTES} min left; nothing more starts"
         return "carry", (v, vsets, s)
 
+    def build(v, vsets, s, fits: bool) -> bool:
+        return carry_over(
+            v, vsets, s, args, base, common, protocol, out, carry, deadline, here, compiler, poll=args.poll, fits=fits
+        )
+
     def lane() -> None:
         while True:
             with lock:
@@ -358,15 +365,39 @@ def cmd_run(args) -> None:
                     return
                 claimed.add((u[0], u[2]))
             v, vsets, s = u
-            if what == "run":
+            if what == "carry":
+                if not build(v, vsets, s, fits=False):
+                    return  # stopped at the deadline; its run directory is in the carry (and stays claimed)
+            else:
+                held = carry is not None and deadline is not None
+                if held:  # a unit that fits is held to the deadline too: an estimate can run short
+                    if not build(v, vsets, s, fits=True):
+                        return  # stopped at the deadline and carried (it stays claimed)
+                    if dt.datetime.now() + dt.timedelta(minutes=EVAL_MINUTES) > deadline:
+                        print(
+                            f"== unit {v} seed {s}: built (carried); its closed loop (~{EVAL_MINUTES} min) "
+                            "would end after the deadline and waits for the next session",
+                            flush=True,
+                        )
+                        return
                 n_done = len(load_records(records, protocol))
                 run_unit(
-                    v, vsets, s, args, base, common, protocol, out, records, carry, compiler, here, n_done, len(units)
+                    v,
+                    vsets,
+                    s,
+                    args,
+                    base,
+                    common,
+                    protocol,
+                    out,
+                    records,
+                    carry,
+                    compiler,
+                    here,
+                    n_done,
+                    len(units),
+                    built_here=held,
                 )
-            elif not carry_over(
-                v, vsets, s, args, base, common, protocol, out, carry, deadline, here, compiler, poll=args.poll
-            ):
-                return  # stopped at the deadline; its run directory is in the carry (and stays claimed)
             with lock:
                 claimed.discard((v, s))
 
@@ -446,20 +477,36 @@ def stop_due(now: float, end: float, saves: list[float], fresh: bool) -> bool:
 
 
 def carry_over(
-    v, vsets, s, args, base, common, protocol, out, carry, deadline, here, compiler, poll: float = 5.0, stop=None
+    v,
+    vsets,
+    s,
+    args,
+    base,
+    common,
+    protocol,
+    out,
+    carry,
+    deadline,
+    here,
+    compiler,
+    poll: float = 5.0,
+    fits: bool = False,
+    stop=None,
 ) -> bool:
     """Build the unit (train, export, package: no closed loop) until ``deadline``; training is
     stopped just after the last checkpoint expected to land before it (SIGKILL: the frozen
     trainer resumes a killed run to the bytes of an uninterrupted one), never inside the data
     stage (which writes the shared data file) or after training. The run directory goes to the
-    carry. True if the build ended by itself."""
+    carry. True if the build ended by itself. ``fits``: a unit expected to end before the
+    deadline, whose build is only watched (what it prints says so)."""
     d = out / f"{v}-seed{s}"
     ck, stamps = d / "run/last.pt", d / ".stamps"
     cmd = build_command(args.config, d, common + vsets + [f"train.seed={s}"], compiler)
     end = deadline.timestamp()
     print(
-        f"== carry-over: {args.study} {v} seed {s} -> {d} until {deadline:%H:%M} "
-        f"(stopped after the last checkpoint that lands before it)",
+        f"== {'build' if fits else 'carry-over'}: {args.study} {v} seed {s} -> {d}, "
+        f"{'held to' if fits else 'until'} {deadline:%H:%M} (stopped after the last checkpoint that lands "
+        f"before it{', if it runs late' if fits else ''})",
         flush=True,
     )
     t0 = time.time()
@@ -558,7 +605,12 @@ def restore_carry(meta: dict, src: Path, d: Path) -> None:
     print(f"== carry: {name} restored at step {meta['step']}/{meta['steps']} from {src}", flush=True)
 
 
-def run_unit(v, vsets, s, args, base, common, protocol, out, records, carry, compiler, here, n_done, n_all) -> None:
+def run_unit(
+    v, vsets, s, args, base, common, protocol, out, records, carry, compiler, here, n_done, n_all, built_here=False
+) -> None:
+    """Build (what is not built yet), closed loop, held-out validate / probe, and the record.
+    ``built_here``: carry_over built it just now in this session, and its carry's last entry
+    is this session's build, which this session's entry then includes."""
     d = out / f"{v}-seed{s}"
     carried = carry / f"{v}-seed{s}" if carry else None
     before = (
@@ -566,7 +618,8 @@ def run_unit(v, vsets, s, args, base, common, protocol, out, records, carry, com
         if carried and (carried / "carry.json").exists()
         else []
     )
-    t0 = time.time()
+    built = before.pop()["seconds"] if built_here and before else 0
+    t0 = time.time() - built
     print(f"== unit {n_done + 1}/{n_all}: {args.study} {v} seed {s} -> {d} ({dt.datetime.now():%H:%M})", flush=True)
     all_sets = common + vsets + [f"train.seed={s}"]  # run_study's arguments for this unit
     rec = S.build_and_evaluate(args.config, d, all_sets, base, args.episodes, compiler, None, None)

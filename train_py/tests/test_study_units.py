@@ -296,7 +296,7 @@ for s in ("train", "export", "package"):
 """
 
 
-def test_a_carried_unit_resumes_on_a_fresh_checkout_to_the_weights_of_an_unstopped_one(tmp_path, monkeypatch):
+def test_a_carried_unit_resumes_on_a_fresh_checkout_to_the_weights_of_an_unstopped_one(tmp_path, monkeypatch, capsys):
     """Carry-over with the real trainer: stopped after a checkpoint, the working directory
     lost (a fresh checkout), restored from the carry and finished, the unit's checkpoint holds
     the weights, optimiser state and RNG of a run that was never stopped."""
@@ -334,6 +334,7 @@ def test_a_carried_unit_resumes_on_a_fresh_checkout_to_the_weights_of_an_unstopp
             return True
         return False
 
+    stop_due = u.stop_due
     monkeypatch.setattr(u, "stop_due", after_two)
     carry, work = tmp_path / "carry", tmp_path / "work"
     soon = (dt.datetime.now() + dt.timedelta(minutes=30)).isoformat(timespec="minutes")
@@ -364,12 +365,24 @@ def test_a_carried_unit_resumes_on_a_fresh_checkout_to_the_weights_of_an_unstopp
     shutil.rmtree(work)  # a fresh checkout: only the committed carry is left
     monkeypatch.setattr(S, "build_and_evaluate", _building_fake(u))
     later = (dt.datetime.now() + dt.timedelta(minutes=12)).isoformat(timespec="minutes")
+    # expected to fit now, yet held to the deadline: its build, running late (stop_due says
+    # so after two more checkpoints), is stopped and carried, and its closed loop not started
+    capsys.readouterr()
+    assert u.main(["run", *common, "--deadline", later, "--expect", "rgb-only=1"]) == 0
+    assert "== build: hard rgb-only seed 0" in capsys.readouterr().out
+    second = json.loads((carry / "rgb-only-seed0/carry.json").read_text())
+    assert meta["step"] < second["step"] < 200 and len(saves_at_stop) == 2
+    assert [x["step"] for x in second["sessions"]] == [meta["step"], second["step"]]
+    assert not (tmp_path / "records").exists() or not list((tmp_path / "records").glob("*/record.json"))
+    monkeypatch.setattr(u, "stop_due", stop_due)  # on time: built to the end, then its closed loop
     assert u.main(["run", *common, "--deadline", later, "--expect", "rgb-only=1"]) == 0
     rec = json.loads((tmp_path / "records/rgb-only-seed0/record.json").read_text())
     assert not (carry / "rgb-only-seed0").exists()  # recorded: nothing left in progress
-    assert [x["step"] for x in rec["sessions"]] == [meta["step"], 200]
+    # one entry per session: this one's build and closed loop are one
+    assert [x["step"] for x in rec["sessions"]] == [meta["step"], second["step"], 200]
     assert rec["seconds"] == sum(x["seconds"] for x in rec["sessions"])
-    assert f"steps {meta['step']}->200 " in (work / "rgb-only-seed0/train.log").read_text()  # resumed, not redone
+    log = (work / "rgb-only-seed0/train.log").read_text()
+    assert f"steps {second['step']}->200 " in log  # resumed, not redone
     a, b = ckpt_io.load(ref / "run/last.pt"), ckpt_io.load(work / "rgb-only-seed0/run/last.pt")
     assert a["step"] == b["step"] == 200
     assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
@@ -539,6 +552,46 @@ def test_carry_over_takes_a_unit_in_progress_first_then_one_per_lane(study_setup
     carried.clear()
     assert u.main(["run", *_args(cfg, tmp, *common, "--lanes", "2")]) == 0
     assert sorted(carried) == [("joint", 1), ("rgb-only", 0)]
+
+
+def test_a_unit_that_fits_is_built_under_the_deadline_and_its_closed_loop_starts_only_if_it_fits(
+    study_setup, monkeypatch, capsys
+):
+    import types
+
+    tmp, cfg, calls = study_setup
+    u = _units()
+    monkeypatch.setattr(u, "prewrite_heatmaps", lambda base, todo: None)
+
+    class Clock(dt.datetime):  # the session's clock, moved on by each (fake) build
+        shift = dt.timedelta(0)
+
+        @classmethod
+        def now(cls, tz=None):
+            return dt.datetime.now(tz) + cls.shift
+
+    monkeypatch.setattr(u, "dt", types.SimpleNamespace(datetime=Clock, timedelta=dt.timedelta))
+    builds = []
+
+    def fake_build(v, vsets, s, *a, fits=False, **kw):
+        builds.append((v, s, fits))
+        Clock.shift += dt.timedelta(minutes=took)
+        return fits  # a unit that fits is built; a carry-over is stopped at the deadline
+
+    monkeypatch.setattr(u, "carry_over", fake_build)
+    soon = (dt.datetime.now() + dt.timedelta(minutes=71)).isoformat(timespec="minutes")
+    common = ["--out", str(tmp / "out"), "--carry", str(tmp / "carry"), "--deadline", soon, "--expect", "rgb-only=30"]
+    took = 25  # as expected: built, evaluated, and the next one fits as well
+    assert u.main(["run", *_args(cfg, tmp, *common)]) == 0
+    assert builds == [("rgb-only", 0, True), ("rgb-only", 1, True), ("rgbd", 0, False)]
+    assert [(v, s) for v, s, *_ in calls] == [("rgb-only", 0), ("rgb-only", 1)]  # closed loops: after the builds
+    builds.clear()
+    calls.clear()
+    Clock.shift = dt.timedelta(0)
+    took = 65  # far slower than expected: 10 min of closed loop would end after the deadline
+    assert u.main(["run", *_args(cfg, tmp, *common)]) == 0
+    assert builds == [("rgb-only", 2, True)] and calls == []
+    assert "its closed loop (~10 min) would end after the deadline" in capsys.readouterr().out
 
 
 def test_heatmaps_are_written_once_before_the_lanes_and_a_second_pass_leaves_the_bytes(tmp_path):
