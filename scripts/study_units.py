@@ -355,6 +355,26 @@ def cmd_run(args) -> None:
             v, vsets, s, args, base, common, protocol, out, carry, deadline, here, compiler, poll=args.poll, fits=fits
         )
 
+    def record(v, vsets, s, built_here: bool) -> None:
+        n_done = len(load_records(records, protocol))
+        run_unit(
+            v,
+            vsets,
+            s,
+            args,
+            base,
+            common,
+            protocol,
+            out,
+            records,
+            carry,
+            compiler,
+            here,
+            n_done,
+            len(units),
+            built_here,
+        )
+
     def lane() -> None:
         while True:
             with lock:
@@ -380,24 +400,7 @@ def cmd_run(args) -> None:
                             flush=True,
                         )
                         return
-                n_done = len(load_records(records, protocol))
-                run_unit(
-                    v,
-                    vsets,
-                    s,
-                    args,
-                    base,
-                    common,
-                    protocol,
-                    out,
-                    records,
-                    carry,
-                    compiler,
-                    here,
-                    n_done,
-                    len(units),
-                    built_here=held,
-                )
+                record(v, vsets, s, built_here=held)
             with lock:
                 claimed.discard((v, s))
 
@@ -477,21 +480,7 @@ def stop_due(now: float, end: float, saves: list[float], fresh: bool) -> bool:
 
 
 def carry_over(
-    v,
-    vsets,
-    s,
-    args,
-    base,
-    common,
-    protocol,
-    out,
-    carry,
-    deadline,
-    here,
-    compiler,
-    poll: float = 5.0,
-    fits: bool = False,
-    stop=None,
+    v, vsets, s, args, base, common, protocol, out, carry, deadline, here, compiler, poll: float = 5.0, fits=False
 ) -> bool:
     """Build the unit (train, export, package: no closed loop) until ``deadline``; training is
     stopped just after the last checkpoint expected to land before it (SIGKILL: the frozen
@@ -522,7 +511,7 @@ def carry_over(
             saves.append(now)
         if not (stamps / "data").exists() or (stamps / "train").exists():
             continue  # the data stage, or training is over: let the stage end
-        if (stop or stop_due)(now, end, saves, fresh):
+        if stop_due(now, end, saves, fresh):
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
             stopped = True
