@@ -364,18 +364,21 @@ def test_a_carried_unit_resumes_on_a_fresh_checkout_to_the_weights_of_an_unstopp
 
     shutil.rmtree(work)  # a fresh checkout: only the committed carry is left
     monkeypatch.setattr(S, "build_and_evaluate", _building_fake(u))
-    later = (dt.datetime.now() + dt.timedelta(minutes=12)).isoformat(timespec="minutes")
+
+    def later():  # the closed loop (EVAL_MINUTES) fits, a carry-over (CARRY_MIN_MINUTES) does not
+        return (dt.datetime.now() + dt.timedelta(minutes=14)).isoformat(timespec="minutes")
+
     # expected to fit now, yet held to the deadline: its build, running late (stop_due says
     # so after two more checkpoints), is stopped and carried, and its closed loop not started
     capsys.readouterr()
-    assert u.main(["run", *common, "--deadline", later, "--expect", "rgb-only=1"]) == 0
+    assert u.main(["run", *common, "--deadline", later(), "--expect", "rgb-only=1"]) == 0
     assert "== build: hard rgb-only seed 0" in capsys.readouterr().out
     second = json.loads((carry / "rgb-only-seed0/carry.json").read_text())
     assert meta["step"] < second["step"] < 200 and len(saves_at_stop) == 2
     assert [x["step"] for x in second["sessions"]] == [meta["step"], second["step"]]
     assert not (tmp_path / "records").exists() or not list((tmp_path / "records").glob("*/record.json"))
     monkeypatch.setattr(u, "stop_due", stop_due)  # on time: built to the end, then its closed loop
-    assert u.main(["run", *common, "--deadline", later, "--expect", "rgb-only=1"]) == 0
+    assert u.main(["run", *common, "--deadline", later(), "--expect", "rgb-only=1"]) == 0
     rec = json.loads((tmp_path / "records/rgb-only-seed0/record.json").read_text())
     assert not (carry / "rgb-only-seed0").exists()  # recorded: nothing left in progress
     # one entry per session: this one's build and closed loop are one
