@@ -35,7 +35,7 @@ that fits, else carries one over (a unit in progress first). The heatmaps every 
 needs are written before the lanes start and HDF5 file locking is off for them, so the
 builds' data stages, which open the shared data file read-write, find nothing to write.
 
-It is one file (~700 lines) and imports only the frozen commit's ``monolift_train``: it runs
+It is one file (~900 lines) and imports only the frozen commit's ``monolift_train``: it runs
 under that package, so nothing of this checkout's Python may leak in. Run it from the frozen
 checkout, so that ``monolift_train`` is the pre-registered code:
 
