@@ -211,6 +211,10 @@ def checkpoint_step(path: Path) -> int:
     return int(ckpt_io.load(path)["step"])
 
 
+# Environment variables that limit the CPU kernels torch uses (oneDNN's ISA, ATen's dispatch).
+ISA_LIMITS = ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA", "ATEN_CPU_CAPABILITY")
+
+
 def machine_facts(base) -> dict:
     """The machine a unit trains on, and the precision the frozen trainer resolves there
     (``train.precision`` falls back to fp32 where the device has no bf16)."""
@@ -243,6 +247,8 @@ def machine_facts(base) -> dict:
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
         "preload": os.environ.get("LD_PRELOAD") or None,
+        # what narrows the kernels torch picks here (ONEDNN_MAX_CPU_ISA=AVX2 takes bf16 away)
+        "isa_limits": {k: os.environ[k] for k in ISA_LIMITS if os.environ.get(k)} or None,
     }
 
 
@@ -264,6 +270,12 @@ def check_machine(here: dict, done: dict, carried: dict) -> None:
             f"this host would train at {here['precision']} ({here['cpu']}; bf16 "
             f"{'yes' if here['bf16'] else 'no'}) but these units trained at another precision: "
             f"{other}; a unit trained here would not be the protocol they ran"
+            + (
+                " (ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2 in the environment limit torch to "
+                "the AVX2 kernels, where the frozen trainer trains fp32)"
+                if here["precision"] == "bf16"
+                else ""
+            )
         )
 
 
@@ -305,7 +317,8 @@ def cmd_run(args) -> None:
     here = machine_facts(base)
     print(
         f"== machine: {here['cpu']} ({here['cores']} cores, {here['isa']}, bf16 {'yes' if here['bf16'] else 'no'}): "
-        f"trains at {here['precision']}, {here['threads']} thread(s) per unit",
+        f"trains at {here['precision']}, {here['threads']} thread(s) per unit"
+        + (f" (limited by {here['isa_limits']})" if here["isa_limits"] else ""),
         flush=True,
     )
     carried = load_carry(carry, protocol) if carry else {}

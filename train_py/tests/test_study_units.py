@@ -249,6 +249,27 @@ def test_a_record_names_its_machine_and_another_precision_is_refused(study_setup
     assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"))]) == 0 and len(calls) == n
 
 
+def test_the_isa_limits_make_a_bf16_host_train_at_fp32_and_are_recorded(study_setup):
+    """On a host with AVX-512-BF16 the frozen trainer would train bf16; with torch limited to
+    its AVX2 kernels (oneDNN's ISA and ATen's dispatch, read when torch starts: a fresh
+    process) it resolves fp32, as the units trained on AVX2 hosts did, and the record says why."""
+    import subprocess
+
+    tmp, cfg, _calls = study_setup
+    code = (
+        "import importlib.util, json, sys\n"
+        f"spec = importlib.util.spec_from_file_location('u', {str(REPO / 'scripts/study_units.py')!r})\n"
+        "u = importlib.util.module_from_spec(spec); spec.loader.exec_module(u)\n"
+        f"print(json.dumps(u.machine_facts(u.config_mod.load({str(cfg)!r}))))\n"
+    )
+    env = {**os.environ, "ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    facts = json.loads(out.stdout.strip().splitlines()[-1])
+    assert (facts["bf16"], facts["precision"], facts["isa"]) == (False, "fp32", "AVX2")
+    assert facts["isa_limits"] == {"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"}
+    assert _units().machine_facts(_units().config_mod.load(str(cfg)))["isa_limits"] is None
+
+
 def test_stop_due_at_the_deadline_or_after_the_last_checkpoint_before_it():
     u = _units()
     assert not u.stop_due(50, 100, [], False)
