@@ -30,9 +30,10 @@ def stdin_frames(h, w, steps, seed=0):
     )
 
 
-def monolift_run(artifact, frames, instruction, backend, mode, threads):
+def monolift_run(artifact, frames, instruction, backend, mode, threads, env=None, actions=None):
     """One unpaced monolift-run over `frames`: its summary (p50_ms, p99_ms, ...), or None and
-    the error's tail."""
+    the error's tail. `env`: the environment (default this process's); `actions`: a list that
+    gets the run's actions (its stdout's JSON lines)."""
     with tempfile.NamedTemporaryFile(suffix=".json") as s:
         r = subprocess.run(
             [
@@ -57,10 +58,12 @@ def monolift_run(artifact, frames, instruction, backend, mode, threads):
             ],
             input=frames,
             capture_output=True,
-            env=os.environ,
+            env=os.environ if env is None else env,
         )
         if r.returncode:
             return None, r.stderr.decode()[-300:]
+        if actions is not None:
+            actions.extend(json.loads(x) for x in r.stdout.decode().splitlines() if x.startswith("{"))
         return json.loads(Path(s.name).read_text()), None
 
 

@@ -60,8 +60,13 @@ impl TractBackend {
         // sleeps between ops and its wake-ups cost more than the second core gave).
         let cpu = crate::ops::enabled();
         let packed = cpu.is_some();
+        let bf16 = crate::ops::bf16_requested().map_err(|detail| BackendError::Load {
+            backend: "tract",
+            path: path.display().to_string(),
+            detail,
+        })?;
         if let Some(cpu) = cpu {
-            crate::ops::replace_all(&mut typed, opts.threads, cpu).map_err(err)?;
+            crate::ops::replace_all(&mut typed, opts.threads, cpu, bf16).map_err(err)?;
         }
         typed.optimize().map_err(err)?;
         let mut run_opts = RunOptions::default();

@@ -8,7 +8,7 @@ use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::cnn::{Conv, KernelFormat};
 use tract_onnx::tract_core::ops::nn::DataFormat;
 
-use super::kernels::{Avx512, ConvGeometry, PackedConv};
+use super::kernels::{Avx512, Avx512Bf16, ConvGeometry, PackedConv};
 use super::{replace_each, Buffers, OutPtr, Pool, Scratch};
 
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -28,7 +28,7 @@ impl Op for PackedConvOp {
     fn info(&self) -> TractResult<Vec<String>> {
         let g = &self.conv.geo;
         Ok(vec![format!(
-            "{}→{} {}×{} stride {:?} pad {:?} on {}×{} → {}×{} (m {} k {} n {})",
+            "{}→{} {}×{} stride {:?} pad {:?} on {}×{} → {}×{} (m {} k {} n {}){}",
             g.c_in,
             g.c_out,
             g.kh,
@@ -41,7 +41,8 @@ impl Op for PackedConvOp {
             g.w_out,
             g.c_out,
             g.k(),
-            g.n()
+            g.n(),
+            if self.conv.is_bf16() { ", bf16 products" } else { "" }
         )])
     }
 
@@ -104,7 +105,12 @@ impl TypedOp for PackedConvOp {
 }
 
 /// The op for one node, or `None` where the convolution is outside what it runs exactly.
-fn packed_for(model: &TypedModel, node: &TypedNode, threads: usize) -> TractResult<Option<PackedConvOp>> {
+fn packed_for(
+    model: &TypedModel,
+    node: &TypedNode,
+    threads: usize,
+    bf16: Option<Avx512Bf16>,
+) -> TractResult<Option<PackedConvOp>> {
     let Some(op) = node.op_as::<Conv>() else {
         return Ok(None);
     };
@@ -159,6 +165,10 @@ fn packed_for(model: &TypedModel, node: &TypedNode, threads: usize) -> TractResu
         Ok(c) => c,
         Err(_) => return Ok(None),
     };
+    let conv = match bf16 {
+        Some(cpu) => conv.with_bf16(cpu),
+        None => conv,
+    };
     Ok(Some(PackedConvOp {
         conv: Arc::new(conv),
         batch: shape[0],
@@ -168,9 +178,14 @@ fn packed_for(model: &TypedModel, node: &TypedNode, threads: usize) -> TractResu
 }
 
 /// Replaces every convolution [`packed_for`] accepts, to run on `threads` threads of the
-/// process's [`shared_pool`]; returns how many it replaced.
-pub fn replace_convolutions(model: &mut TypedModel, threads: usize, _cpu: Avx512) -> TractResult<usize> {
-    replace_each(model, |m, node| packed_for(m, node, threads))
+/// process's [`shared_pool`] (with bf16 products if `bf16`); returns how many it replaced.
+pub fn replace_convolutions(
+    model: &mut TypedModel,
+    threads: usize,
+    _cpu: Avx512,
+    bf16: Option<Avx512Bf16>,
+) -> TractResult<usize> {
+    replace_each(model, |m, node| packed_for(m, node, threads, bf16))
 }
 
 #[cfg(test)]
@@ -262,6 +277,29 @@ mod tests {
     }
 
     #[test]
+    fn bf16_convolutions_stay_within_bf16_rounding_of_tracts_f32() {
+        let Some(bf16) = crate::ops::kernels::Avx512Bf16::detect() else {
+            eprintln!("skipped: no AVX-512-BF16 on this CPU");
+            return;
+        };
+        let (shape, c_out) = ([2, 16, 12, 12], 24);
+        let pad = PaddingSpec::Explicit(tvec![1, 1], tvec![1, 1]);
+        let input = TTensor::from_shape(&shape, &values(shape.iter().product(), 9)).unwrap();
+        for threads in [1, 2] {
+            let m = conv_model(shape, c_out, [3, 3], [1, 1], pad.clone());
+            let (n, diff) = crate::ops::testing::ours_vs_tract_with(m, input.clone(), threads, Some(bf16));
+            assert_eq!(n, 1);
+            // k = 144 products of values in [-1, 1], each rounded to 8 significant bits: off
+            // by more than f32 sums are, by less than the rounding's bound
+            let bound = 4.0 * 144f32.sqrt() / 512.0;
+            assert!(
+                diff > 1e-4 && diff < bound,
+                "{threads} thread(s): max |diff| {diff} (bound {bound})"
+            );
+        }
+    }
+
+    #[test]
     fn a_grouped_convolution_stays_tracts() {
         let Some(cpu) = Avx512::detect() else { return };
         let mut m = TypedModel::default();
@@ -286,6 +324,6 @@ mod tests {
             .unwrap();
         m.select_output_outlets(&y).unwrap();
         let mut m = m.into_decluttered().unwrap();
-        assert_eq!(replace_convolutions(&mut m, 1, cpu).unwrap(), 0);
+        assert_eq!(replace_convolutions(&mut m, 1, cpu, None).unwrap(), 0);
     }
 }

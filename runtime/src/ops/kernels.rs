@@ -20,7 +20,10 @@
 //! scratch. The arithmetic order per output (sum over `k` in order, then `+ bias`) does
 //! not depend on the thread count, so 1 and 2 threads give identical bits.
 //!
-//! One file of ~700 lines because the packing, the column gather and the kernels share one
+//! With bf16 products (`with_bf16`, on AVX-512-BF16) the same layouts hold bf16 pairs along `k`
+//! (`VDPBF16PS`'s operand: two products per f32 lane), twice the multiply-adds per instruction.
+//!
+//! One file of ~900 lines because the packing, the column gather and the kernels share one
 //! layout (`a[panel][k][MR]`, `b[k][NR]`): a change to one is a change to all of them.
 
 /// Output channels per kernel tile.
@@ -109,6 +112,9 @@ pub struct PackedConv {
     segments: Vec<Segment>,
     /// Panel `q`'s segments are `segments[seg_start[q]..seg_start[q + 1]]`.
     seg_start: Vec<u32>,
+    /// With bf16 products ([`PackedConv::with_bf16`]): the weights as bf16 pairs along `k`,
+    /// `m_panels × k.div_ceil(2) × MR`; empty for f32.
+    a16: Vec<u32>,
 }
 
 /// Proof that this CPU has AVX-512F: [`Avx512::detect`] is the only way to make one, and
@@ -208,7 +214,38 @@ impl PackedConv {
             deltas,
             segments,
             seg_start,
+            a16: Vec::new(),
         })
+    }
+
+    /// The same convolution with bf16 products: weights and input rounded to bfloat16
+    /// (nearest, ties to even), each pair of products added in f32 (`VDPBF16PS`), the sums
+    /// and the bias in f32.
+    pub fn with_bf16(mut self, _cpu: Avx512Bf16) -> PackedConv {
+        let (k, k2) = (self.geo.k(), self.geo.k().div_ceil(2));
+        let panels = self.geo.c_out.div_ceil(MR);
+        let w = |p: usize, kk: usize, r: usize| -> f32 {
+            if kk < k {
+                f32::from_bits(self.a[(p * k + kk) * MR + r])
+            } else {
+                0.0
+            }
+        };
+        let mut a16 = vec![0u32; panels * k2 * MR];
+        for p in 0..panels {
+            for q in 0..k2 {
+                for r in 0..MR {
+                    a16[(p * k2 + q) * MR + r] = pair(w(p, 2 * q, r), w(p, 2 * q + 1, r));
+                }
+            }
+        }
+        self.a16 = a16;
+        self
+    }
+
+    /// Whether it runs bf16 products.
+    pub fn is_bf16(&self) -> bool {
+        !self.a16.is_empty()
     }
 
     /// Panels of [`NR`] output positions.
@@ -222,9 +259,10 @@ impl PackedConv {
         self.geo.c_in * hp * wp
     }
 
-    /// Floats of column scratch one thread needs.
+    /// Floats of column scratch one thread needs (with bf16, the f32 columns and their pairs).
     pub fn scratch_len(&self) -> usize {
-        self.geo.k() * NR
+        let k = self.geo.k();
+        (k + if self.is_bf16() { k.div_ceil(2) } else { 0 }) * NR
     }
 
     /// Copies the input (`c_in × h × w`) into `padded` with the zero border.
@@ -260,8 +298,11 @@ impl PackedConv {
         out: *mut f32,
     ) {
         let g = &self.geo;
-        let (k, n) = (g.k(), g.n());
-        let scratch = &mut scratch[..k * NR];
+        let (k, n, k2) = (g.k(), g.n(), g.k().div_ceil(2));
+        let (scratch, pairs) = scratch[..self.scratch_len()].split_at_mut(k * NR);
+        // The pairs as u32 lanes: the same 4-byte cells, reinterpreted (f32 and u32 share size
+        // and alignment).
+        let pairs = std::slice::from_raw_parts_mut(pairs.as_mut_ptr() as *mut u32, pairs.len());
         for q in panels {
             let segs = &self.segments[self.seg_start[q] as usize..self.seg_start[q + 1] as usize];
             let cols = (n - q * NR).min(NR);
@@ -269,22 +310,22 @@ impl PackedConv {
                 scratch.fill(0.0);
             }
             pack_panel(&self.deltas, segs, g.stride.1, padded, scratch);
+            if self.is_bf16() {
+                pairs_from_columns(scratch, k, pairs);
+            }
             for p in 0..g.c_out.div_ceil(MR) {
                 let rows = (g.c_out - p * MR).min(MR);
-                let a = self.a.as_ptr().add(p * k * MR) as *const f32;
                 let bias = self.bias.as_ptr().add(p * MR) as *const f32;
                 let c = out.add(p * MR * n + q * NR);
-                kernel::<MR>(
-                    k,
-                    a,
-                    (1, MR),
-                    scratch.as_ptr(),
-                    (bias, std::ptr::null()),
-                    c,
-                    n,
-                    rows,
-                    cols,
-                );
+                if self.is_bf16() {
+                    let a = self.a16.as_ptr().add(p * k2 * MR);
+                    let z = (bias, std::ptr::null());
+                    kernel_bf16::<MR>(k2, a, (1, MR), pairs.as_ptr(), z, c, n, rows, cols);
+                } else {
+                    let a = self.a.as_ptr().add(p * k * MR) as *const f32;
+                    let z = (bias, std::ptr::null());
+                    kernel::<MR>(k, a, (1, MR), scratch.as_ptr(), z, c, n, rows, cols);
+                }
             }
         }
     }
@@ -316,6 +357,9 @@ pub struct PackedLinear {
     b: Vec<u32>,
     /// Per-column bias (`n_panels × NR` as bits), added after the product.
     bias: Option<Vec<u32>>,
+    /// With bf16 products ([`PackedLinear::with_bf16`]): the weights as bf16 pairs along
+    /// `k`, `n_panels × k.div_ceil(2) × NR`; empty for f32.
+    b16: Vec<u32>,
 }
 
 impl PackedLinear {
@@ -341,7 +385,77 @@ impl PackedLinear {
             tile,
             b,
             bias: None,
+            b16: Vec::new(),
         })
+    }
+
+    /// The same product with bf16 products (as [`PackedConv::with_bf16`]): `x` is rounded to
+    /// bf16 pairs once per run ([`PackedLinear::pairs_of`]), the weights here.
+    pub fn with_bf16(mut self, _cpu: Avx512Bf16) -> PackedLinear {
+        let (k, k2, np) = (self.k, self.k.div_ceil(2), self.n_panels());
+        let w = |q: usize, kk: usize, j: usize| -> f32 {
+            if kk < k {
+                f32::from_bits(self.b[(q * k + kk) * NR + j])
+            } else {
+                0.0
+            }
+        };
+        let mut b16 = vec![0u32; np * k2 * NR];
+        for q in 0..np {
+            for t in 0..k2 {
+                for j in 0..NR {
+                    b16[(q * k2 + t) * NR + j] = pair(w(q, 2 * t, j), w(q, 2 * t + 1, j));
+                }
+            }
+        }
+        self.b16 = b16;
+        self
+    }
+
+    /// Whether it runs bf16 products.
+    pub fn is_bf16(&self) -> bool {
+        !self.b16.is_empty()
+    }
+
+    /// Values of the bf16 pairs of `x` ([`PackedLinear::pairs_of`]).
+    pub fn pairs_len(&self) -> usize {
+        self.m * self.k.div_ceil(2)
+    }
+
+    /// `x` (`m × k`) as the bf16 pairs [`PackedLinear::run_tiles_bf16`] reads.
+    pub fn pairs_of(&self, _cpu: Avx512Bf16, x: &[f32], out: &mut [u32]) {
+        assert!(x.len() == self.m * self.k && out.len() == self.pairs_len());
+        // SAFETY: sizes checked; the token proves AVX-512F/BW/BF16.
+        unsafe { pairs_from_rows(x, self.m, self.k, out) }
+    }
+
+    /// [`PackedLinear::run_tiles`] with bf16 products, from `x`'s pairs.
+    ///
+    /// # Safety
+    /// As [`PackedLinear::run_tiles`], with `x16` of [`PackedLinear::pairs_len`] values and a
+    /// [`PackedLinear::with_bf16`] product.
+    pub unsafe fn run_tiles_bf16(&self, x16: &[u32], tiles: std::ops::Range<usize>, out: *mut f32) {
+        debug_assert!(self.is_bf16() && x16.len() == self.pairs_len());
+        static ZERO_BIAS: [f32; MR_FEW] = [0.0; MR_FEW];
+        let (t, np, k2) = (self.tile, self.n_panels(), self.k.div_ceil(2));
+        for u in tiles {
+            let (p, q) = (u / np, u % np);
+            let rows = (self.m - p * t).min(t);
+            let a = x16.as_ptr().add(p * t * k2);
+            let cols = (self.n - q * NR).min(NR);
+            let b = self.b16.as_ptr().add(q * k2 * NR);
+            let c = out.add(p * t * self.n + q * NR);
+            let col_bias = match &self.bias {
+                Some(b) => b.as_ptr().add(q * NR) as *const f32,
+                None => std::ptr::null(),
+            };
+            let z = (ZERO_BIAS.as_ptr(), col_bias);
+            if t == MR_FEW {
+                kernel_bf16::<MR_FEW>(k2, a, (k2, 1), b, z, c, self.n, rows, cols);
+            } else {
+                kernel_bf16::<MR>(k2, a, (k2, 1), b, z, c, self.n, rows, cols);
+            }
+        }
     }
 
     /// Adds `bias[j]` to every row's column `j` (`bias.len() == n`).
@@ -405,8 +519,16 @@ impl PackedLinear {
         assert!(supported(), "PackedLinear::run needs AVX-512F");
         assert_eq!(x.len(), self.m * self.k);
         assert_eq!(out.len(), self.m * self.n);
+        let tiles = 0..self.m_panels() * self.n_panels();
+        if self.is_bf16() {
+            let cpu = Avx512Bf16::detect().expect("a bf16 product was built with the token");
+            let mut x16 = vec![0u32; self.pairs_len()];
+            self.pairs_of(cpu, x, &mut x16);
+            // SAFETY: sizes checked, `out` exclusively borrowed, AVX-512-BF16 checked.
+            return unsafe { self.run_tiles_bf16(&x16, tiles, out.as_mut_ptr()) };
+        }
         // SAFETY: sizes checked, `out` exclusively borrowed, AVX-512F checked.
-        unsafe { self.run_tiles(x, 0..self.m_panels() * self.n_panels(), out.as_mut_ptr()) }
+        unsafe { self.run_tiles(x, tiles, out.as_mut_ptr()) }
     }
 }
 
@@ -519,6 +641,22 @@ unsafe fn kernel<const R: usize>(
             acc[r][1] = _mm512_fmadd_ps(av, b1, acc[r][1]);
         }
     }
+    store_tile(&acc, (bias, col_bias), c, ldc, rows, cols);
+}
+
+/// Stores an `R × 32` tile of accumulators (plus the row bias and, if not null, the column
+/// bias) into `c`: [`kernel`]'s and [`kernel_bf16`]'s end, under their contracts.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn store_tile<const R: usize>(
+    acc: &[[std::arch::x86_64::__m512; 2]; R],
+    (bias, col_bias): (*const f32, *const f32),
+    c: *mut f32,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+) {
+    use std::arch::x86_64::*;
     let m0: __mmask16 = if cols >= 16 {
         0xffff
     } else {
@@ -567,6 +705,177 @@ unsafe fn kernel<const R: usize>(
     _: usize,
 ) {
     unreachable!("PackedConv is only built where supported() is true")
+}
+
+/// Proof that this CPU has AVX-512-BF16 (and the AVX-512F/BW around it):
+/// [`Avx512Bf16::detect`] is the only way to make one, and only with one can a
+/// [`PackedConv`] or [`PackedLinear`] be switched to bf16 products.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Avx512Bf16 {
+    _private: (),
+}
+
+impl Avx512Bf16 {
+    pub fn detect() -> Option<Avx512Bf16> {
+        bf16_supported().then_some(Avx512Bf16 { _private: () })
+    }
+}
+
+/// Whether this CPU runs the bf16 kernels (`VDPBF16PS`: pairs of bf16 products added into
+/// f32 lanes; AVX-512BW for the pair interleave).
+pub fn bf16_supported() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512f")
+            && std::is_x86_feature_detected!("avx512bw")
+            && std::is_x86_feature_detected!("avx512bf16")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// `x` rounded to bfloat16 (round to nearest, ties to even; what `VCVTNEPS2BF16` does with
+/// normal numbers), as its 16 bits.
+pub fn bf16_bits(x: f32) -> u16 {
+    let b = x.to_bits();
+    if x.is_nan() {
+        return ((b >> 16) | 0x40) as u16;
+    }
+    ((b + 0x7fff + ((b >> 16) & 1)) >> 16) as u16
+}
+
+/// The f32 a bfloat16 stands for.
+pub fn bf16_value(bits: u16) -> f32 {
+    f32::from_bits((bits as u32) << 16)
+}
+
+/// Two bf16 in one u32 lane, `VDPBF16PS`'s operand layout: `lo` (an even `k`) in the low half.
+fn pair(lo: f32, hi: f32) -> u32 {
+    bf16_bits(lo) as u32 | (bf16_bits(hi) as u32) << 16
+}
+
+/// Converts an f32 column panel `cols[k][NR]` into bf16 pairs `pairs[k.div_ceil(2)][NR]`
+/// (lane `n` of pair row `p`: rows `2p` and `2p + 1` at position `n`; a missing last row is 0).
+///
+/// # Safety
+/// The CPU has AVX-512F/BW/BF16; `cols` holds `k * NR` values and `pairs` `k.div_ceil(2) * NR`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+unsafe fn pairs_from_columns(cols: &[f32], k: usize, pairs: &mut [u32]) {
+    use std::arch::x86_64::*;
+    // [lo0..lo15, hi0..hi15] -> [lo0, hi0, lo1, hi1, ...]
+    let interleave = _mm512_set_epi16(
+        31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4, 19, 3, 18, 2, 17, 1,
+        16, 0,
+    );
+    debug_assert!(cols.len() >= k * NR && pairs.len() >= k.div_ceil(2) * NR);
+    for p in 0..k.div_ceil(2) {
+        let lo = cols.as_ptr().add(2 * p * NR);
+        for h in 0..NR / 16 {
+            let l = _mm512_loadu_ps(lo.add(16 * h));
+            let u = if 2 * p + 1 < k {
+                _mm512_loadu_ps(lo.add(NR + 16 * h))
+            } else {
+                _mm512_setzero_ps()
+            };
+            let both: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(u, l));
+            let v = _mm512_permutexvar_epi16(interleave, both);
+            _mm512_storeu_si512(pairs.as_mut_ptr().add(p * NR + 16 * h) as *mut _, v);
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn pairs_from_columns(_: &[f32], _: usize, _: &mut [u32]) {
+    unreachable!("bf16 kernels are only switched on where bf16_supported() is true")
+}
+
+/// The rows of `x` (`m × k`, row-major) as bf16 pairs, `m × k.div_ceil(2)` (an odd `k`
+/// ends each row with a 0).
+///
+/// # Safety
+/// The CPU has AVX-512F/BW/BF16; `x` holds `m * k` values and `out` `m * k.div_ceil(2)`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512bf16")]
+unsafe fn pairs_from_rows(x: &[f32], m: usize, k: usize, out: &mut [u32]) {
+    use std::arch::x86_64::*;
+    let k2 = k.div_ceil(2);
+    debug_assert!(x.len() >= m * k && out.len() >= m * k2);
+    for i in 0..m {
+        let row = &x[i * k..(i + 1) * k];
+        let dst = out.as_mut_ptr().add(i * k2) as *mut u16;
+        let mut j = 0;
+        while j + 16 <= k {
+            let v: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(_mm512_loadu_ps(row.as_ptr().add(j))));
+            _mm256_storeu_si256(dst.add(j) as *mut __m256i, v);
+            j += 16;
+        }
+        for (t, &v) in row.iter().enumerate().skip(j) {
+            *dst.add(t) = bf16_bits(v);
+        }
+        if k % 2 == 1 {
+            *dst.add(k) = 0;
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn pairs_from_rows(_: &[f32], _: usize, _: usize, _: &mut [u32]) {
+    unreachable!("bf16 kernels are only switched on where bf16_supported() is true")
+}
+
+/// [`kernel`] with bf16 products: one `R × 32` tile of `C = A·B + bias (+ col_bias)` where A
+/// and B hold bf16 pairs along `k` (`k2` pairs), accumulated in f32 by `VDPBF16PS`.
+///
+/// # Safety
+/// As [`kernel`], with `k2` pairs in place of `k` values (u32 each) and AVX-512-BF16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel_bf16<const R: usize>(
+    k2: usize,
+    a: *const u32,
+    (rs_a, cs_a): (usize, usize),
+    b: *const u32,
+    bias: (*const f32, *const f32),
+    c: *mut f32,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+) {
+    use std::arch::x86_64::*;
+    let ar: [*const u32; R] = std::array::from_fn(|r| a.add(r.min(rows - 1) * rs_a));
+    let mut acc = [[_mm512_setzero_ps(); 2]; R];
+    for kk in 0..k2 {
+        _mm_prefetch::<_MM_HINT_T0>(b.wrapping_add(kk * NR + 16 * NR) as *const i8);
+        _mm_prefetch::<_MM_HINT_T0>(b.wrapping_add(kk * NR + 16 * NR + 16) as *const i8);
+        let b0: __m512bh = std::mem::transmute(_mm512_loadu_si512(b.add(kk * NR) as *const _));
+        let b1: __m512bh = std::mem::transmute(_mm512_loadu_si512(b.add(kk * NR + 16) as *const _));
+        for r in 0..R {
+            let av: __m512bh = std::mem::transmute(_mm512_set1_epi32(*ar[r].add(kk * cs_a) as i32));
+            acc[r][0] = _mm512_dpbf16_ps(acc[r][0], av, b0);
+            acc[r][1] = _mm512_dpbf16_ps(acc[r][1], av, b1);
+        }
+    }
+    store_tile(&acc, bias, c, ldc, rows, cols);
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel_bf16<const R: usize>(
+    _: usize,
+    _: *const u32,
+    _: (usize, usize),
+    _: *const u32,
+    _: (*const f32, *const f32),
+    _: *mut f32,
+    _: usize,
+    _: usize,
+    _: usize,
+) {
+    unreachable!("bf16 kernels are only switched on where bf16_supported() is true")
 }
 
 #[cfg(test)]
@@ -672,6 +981,111 @@ pub(crate) mod tests {
                     let want: f64 = bias[j] as f64
                         + (0..k)
                             .map(|kk| x[i * k + kk] as f64 * w[kk * n + j] as f64)
+                            .sum::<f64>();
+                    let d = (want as f32 - got[i * n + j]).abs();
+                    assert!(
+                        d <= 1e-5 * (k as f32).sqrt(),
+                        "({m},{k},{n}) at ({i},{j}): {want} vs {}",
+                        got[i * n + j]
+                    );
+                }
+            }
+        }
+    }
+
+    /// `v` rounded to bf16 and back: what the bf16 kernels multiply.
+    fn rounded(v: &[f32]) -> Vec<f32> {
+        v.iter().map(|&x| bf16_value(bf16_bits(x))).collect()
+    }
+
+    #[test]
+    fn bf16_rounds_to_nearest_even() {
+        assert_eq!(bf16_bits(1.0), 0x3f80);
+        // 1 + 2^-8 is halfway between 1 and 1 + 2^-7: ties go to the even mantissa (1.0)
+        assert_eq!(bf16_bits(1.0 + 1.0 / 256.0), 0x3f80);
+        assert_eq!(bf16_bits(1.0 + 3.0 / 256.0), 0x3f82);
+        assert_eq!(bf16_value(bf16_bits(-2.5)), -2.5);
+        assert!(bf16_value(bf16_bits(f32::NAN)).is_nan());
+    }
+
+    /// The bf16 convolution is the convolution of the bf16-rounded input and weights with
+    /// f32 sums: against that reference it is as close as the f32 kernel is to its own, and
+    /// it stays within bf16's rounding of the f32 convolution.
+    fn check_bf16(g: ConvGeometry) {
+        let cpu = Avx512Bf16::detect().unwrap();
+        let x = values(g.c_in * g.h * g.w, 1);
+        let w = values(g.c_out * g.k(), 2);
+        let bias = values(g.c_out, 3);
+        let want = reference(&g, &rounded(&x), &rounded(&w), &bias);
+        let conv = PackedConv::new(g.clone(), &w, &bias).unwrap().with_bf16(cpu);
+        assert!(conv.is_bf16());
+        let mut got = vec![f32::NAN; want.len()];
+        conv.run(&x, &mut got, &mut Vec::new(), &mut Vec::new());
+        let worst = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        let tol = 1e-5 * (g.k() as f32).sqrt();
+        assert!(
+            worst <= tol,
+            "{g:?}: max |diff| {worst} > {tol} against the bf16-rounded reference"
+        );
+        let exact = reference(&g, &x, &w, &bias);
+        let off = exact.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        // each product off by at most ~2 · 2^-9 relative; random signs: ~sqrt(k) of them add up
+        let loose = 4.0 * (g.k() as f32).sqrt() / 512.0;
+        assert!(
+            off > 0.0 && off <= loose,
+            "{g:?}: {off} from the f32 convolution (bound {loose})"
+        );
+    }
+
+    #[test]
+    fn bf16_convolution_is_the_rounded_convolution_on_the_students_shapes_and_edges() {
+        if !bf16_supported() {
+            eprintln!("skipped: no AVX-512-BF16 on this CPU");
+            return;
+        }
+        check_bf16(ConvGeometry::square(3, 32, 16, 7, 2, 3)); // k = 147: odd, the last pair half empty
+        check_bf16(ConvGeometry::square(16, 16, 16, 3, 1, 1));
+        check_bf16(ConvGeometry::square(16, 8, 24, 3, 1, 1));
+        check_bf16(ConvGeometry::square(8, 9, 13, 3, 2, 1)); // partial m and n panels
+        check_bf16(ConvGeometry::square(8, 8, 8, 1, 2, 0)); // k = 8
+        check_bf16(ConvGeometry::square(5, 7, 3, 3, 1, 0)); // k = 45
+    }
+
+    #[test]
+    fn bf16_linear_is_the_rounded_product_and_splits_over_threads_to_the_same_bits() {
+        if !bf16_supported() {
+            eprintln!("skipped: no AVX-512-BF16 on this CPU");
+            return;
+        }
+        let cpu = Avx512Bf16::detect().unwrap();
+        for (m, k, n) in [(257, 256, 256), (9, 33, 70), (1, 5, 1), (8, 64, 32), (13, 17, 40)] {
+            let x = values(m * k, 5);
+            let w = values(k * n, 6);
+            let bias = values(n, 7);
+            let lin = PackedLinear::new(m, k, n, &w)
+                .unwrap()
+                .with_bias(&bias)
+                .unwrap()
+                .with_bf16(cpu);
+            let mut got = vec![f32::NAN; m * n];
+            lin.run(&x, &mut got);
+            let mut x16 = vec![0u32; lin.pairs_len()];
+            lin.pairs_of(cpu, &x, &mut x16);
+            let tiles = lin.m_panels() * lin.n_panels();
+            for threads in 2..4 {
+                let mut split = vec![f32::NAN; m * n];
+                for t in 0..threads {
+                    // SAFETY: sizes as run() checks; the tiles of different t are disjoint.
+                    unsafe { lin.run_tiles_bf16(&x16, share(tiles, t, threads), split.as_mut_ptr()) };
+                }
+                assert_eq!(split, got, "({m},{k},{n}) split over {threads}");
+            }
+            let (xr, wr) = (rounded(&x), rounded(&w));
+            for i in 0..m {
+                for j in 0..n {
+                    let want: f64 = bias[j] as f64
+                        + (0..k)
+                            .map(|kk| xr[i * k + kk] as f64 * wr[kk * n + j] as f64)
                             .sum::<f64>();
                     let d = (want as f32 - got[i * n + j]).abs();
                     assert!(

@@ -3,13 +3,13 @@
 //! constant-weight `EinSum`s, and the folding of the bias `Add` after it.
 
 use std::sync::atomic::Ordering;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use tract_onnx::prelude::{Tensor as TTensor, *};
 use tract_onnx::tract_core::internal::*;
 use tract_onnx::tract_core::ops::einsum::EinSum;
 
-use super::kernels::{Avx512, PackedLinear};
+use super::kernels::{Avx512, Avx512Bf16, PackedLinear};
 use super::{OutPtr, Pool, REPLACED};
 
 /// A product with a constant right-hand side, `x (m × k) · w (k × n)`, on the pool.
@@ -18,7 +18,20 @@ pub struct PackedLinearOp {
     lin: Arc<PackedLinear>,
     out_shape: TVec<usize>,
     pool: Pool,
+    /// With bf16 products: the token, and the input's bf16 pairs (kept between steps).
+    bf16: Option<(Avx512Bf16, Pairs)>,
 }
+
+/// The input's bf16 pairs, shared by the op's clones; not part of what makes two ops equal.
+#[derive(Debug, Default, Clone)]
+struct Pairs(Arc<Mutex<Vec<u32>>>);
+
+impl PartialEq for Pairs {
+    fn eq(&self, _: &Pairs) -> bool {
+        true
+    }
+}
+impl Eq for Pairs {}
 
 impl Op for PackedLinearOp {
     fn name(&self) -> StaticName {
@@ -27,8 +40,12 @@ impl Op for PackedLinearOp {
 
     fn info(&self) -> TractResult<Vec<String>> {
         Ok(vec![format!(
-            "m {} k {} n {} → {:?}",
-            self.lin.m, self.lin.k, self.lin.n, self.out_shape
+            "m {} k {} n {} → {:?}{}",
+            self.lin.m,
+            self.lin.k,
+            self.lin.n,
+            self.out_shape,
+            if self.bf16.is_some() { ", bf16 products" } else { "" }
         )])
     }
 
@@ -50,6 +67,17 @@ impl EvalOp for PackedLinearOp {
         let mut out = unsafe { TTensor::uninitialized::<f32>(&self.out_shape)? };
         let ptr = OutPtr(out.try_as_plain_ram_mut()?.as_slice_mut::<f32>()?.as_mut_ptr());
         let ptr = &ptr;
+        if let Some((cpu, pairs)) = &self.bf16 {
+            let mut x16 = pairs.0.lock().unwrap_or_else(|p| p.into_inner());
+            x16.resize(lin.pairs_len(), 0);
+            lin.pairs_of(*cpu, x, &mut x16);
+            let x16 = &*x16;
+            self.pool.each(lin.m_panels() * lin.n_panels(), &|_, tiles| {
+                // SAFETY: the threads' tiles are disjoint; the token proves AVX-512-BF16.
+                unsafe { lin.run_tiles_bf16(x16, tiles, ptr.0) };
+            });
+            return Ok(tvec!(out.into_tvalue()));
+        }
         self.pool.each(lin.m_panels() * lin.n_panels(), &|_, tiles| {
             // SAFETY: the threads' tiles are disjoint; the pass checked AVX-512F.
             unsafe { lin.run_tiles(x, tiles, ptr.0) };
@@ -82,7 +110,12 @@ const MIN_LINEAR_MACS: usize = 256 << 10;
 
 /// The op for an `EinSum` that is a plain `x · w` with `w` constant: every axis but m, k
 /// and n of size 1, `x`'s non-unit axes (m, k) and the output's (m, n), in that order.
-fn linear_for(model: &TypedModel, node: &TypedNode, threads: usize) -> TractResult<Option<PackedLinearOp>> {
+fn linear_for(
+    model: &TypedModel,
+    node: &TypedNode,
+    threads: usize,
+    bf16: Option<Avx512Bf16>,
+) -> TractResult<Option<PackedLinearOp>> {
     let Some(op) = node.op_as::<EinSum>() else {
         return Ok(None);
     };
@@ -165,19 +198,30 @@ fn linear_for(model: &TypedModel, node: &TypedNode, threads: usize) -> TractResu
         Ok(l) => l,
         Err(_) => return Ok(None),
     };
+    let lin = match bf16 {
+        Some(cpu) => lin.with_bf16(cpu),
+        None => lin,
+    };
     Ok(Some(PackedLinearOp {
         lin: Arc::new(lin),
         out_shape: os.into(),
         pool: Pool::new(threads),
+        bf16: bf16.map(|cpu| (cpu, Pairs::default())),
     }))
 }
 
-/// Replaces every large constant-weight product [`linear_for`] accepts; returns how many.
-pub fn replace_linears(model: &mut TypedModel, threads: usize, _cpu: Avx512) -> TractResult<usize> {
+/// Replaces every large constant-weight product [`linear_for`] accepts (with bf16 products if
+/// `bf16`); returns how many.
+pub fn replace_linears(
+    model: &mut TypedModel,
+    threads: usize,
+    _cpu: Avx512,
+    bf16: Option<Avx512Bf16>,
+) -> TractResult<usize> {
     let mut replaced = 0;
     for id in model.eval_order()? {
         let node = &model.nodes[id];
-        let Some(mut op) = linear_for(model, node, threads)? else {
+        let Some(mut op) = linear_for(model, node, threads, bf16)? else {
             continue;
         };
         // The bias Add that follows a projection: folded into the product's store.
@@ -267,6 +311,23 @@ mod tests {
                 assert!(diff < 1e-4, "{expr} with {threads} thread(s): max |diff| {diff}");
             }
         }
+        // With bf16 products (the input's pairs made in the op): off by bf16's rounding only.
+        if let Some(bf16) = crate::ops::kernels::Avx512Bf16::detect() {
+            for (xs, expr, ws) in cases {
+                let input = TTensor::from_shape(xs, &values(xs.iter().product(), 4)).unwrap();
+                let k = ws[..ws.len() - 1].iter().product::<usize>() as f32;
+                for threads in [1, 2] {
+                    let m = linear_model(xs, expr, ws);
+                    let (n, diff) = crate::ops::testing::ours_vs_tract_with(m, input.clone(), threads, Some(bf16));
+                    assert_eq!(n, 1, "{expr}: not replaced");
+                    let bound = 4.0 * k.sqrt() / 512.0;
+                    assert!(
+                        diff > 1e-4 && diff < bound,
+                        "{expr} bf16, {threads} thread(s): {diff} (bound {bound})"
+                    );
+                }
+            }
+        }
         // A projection with its bias: the Add is folded into the product.
         let mut m = linear_model(&[1, 9, 256], "amk,kn->mn", &[256, 1024]);
         let y = m.outputs[0];
@@ -284,7 +345,7 @@ mod tests {
             assert!(diff < 1e-4, "with bias, {threads} thread(s): max |diff| {diff}");
         }
         let mut fused = m.into_decluttered().unwrap();
-        replace_linears(&mut fused, 1, cpu).unwrap();
+        replace_linears(&mut fused, 1, cpu, None).unwrap();
         let fused = fused.into_compact().unwrap();
         assert!(
             fused.nodes.iter().all(|n| n.op.name() != "Add"),
@@ -294,16 +355,16 @@ mod tests {
         let mut m = linear_model(&[1, 4, 64], "amk,kn->mn", &[64, 64])
             .into_decluttered()
             .unwrap();
-        assert_eq!(replace_linears(&mut m, 1, cpu).unwrap(), 0);
+        assert_eq!(replace_linears(&mut m, 1, cpu, None).unwrap(), 0);
         // The contracted axes of x in another order than w's: not a plain x · w.
         let mut m = linear_model(&[9, 8, 32], "mbk,kbn->mn", &[32, 8, 1024])
             .into_decluttered()
             .unwrap();
-        assert_eq!(replace_linears(&mut m, 1, cpu).unwrap(), 0);
+        assert_eq!(replace_linears(&mut m, 1, cpu, None).unwrap(), 0);
         // A transposed weight (`nk`) is not `x · w`: left to tract.
         let mut m = linear_model(&[257, 256], "mk,nk->mn", &[256, 256])
             .into_decluttered()
             .unwrap();
-        assert_eq!(replace_linears(&mut m, 1, cpu).unwrap(), 0);
+        assert_eq!(replace_linears(&mut m, 1, cpu, None).unwrap(), 0);
     }
 }

@@ -36,7 +36,7 @@ pub mod mean_var;
 pub mod softmax;
 
 use crate::pool::{share, shared_pool, SpinPool};
-pub use kernels::Avx512;
+pub use kernels::{Avx512, Avx512Bf16};
 
 /// Per-model scratch: the padded input and one column buffer per thread.
 #[derive(Debug, Default)]
@@ -113,6 +113,21 @@ pub fn enabled() -> Option<Avx512> {
     })
 }
 
+/// `MONOLIFT_TRACT_KERNELS=bf16`: our kernels with bf16 products in the convolutions and the
+/// large products (f32 sums; everything else f32), on any float32 artifact — for measuring
+/// what bf16 gives before an artifact records that precision. An error where the CPU has no
+/// AVX-512-BF16 (or no AVX-512F: the kernels it would change are not running): never a
+/// silent f32 run.
+pub fn bf16_requested() -> Result<Option<Avx512Bf16>, String> {
+    if std::env::var("MONOLIFT_TRACT_KERNELS").as_deref() != Ok("bf16") {
+        return Ok(None);
+    }
+    match (Avx512::detect(), Avx512Bf16::detect()) {
+        (Some(_), Some(t)) => Ok(Some(t)),
+        _ => Err("MONOLIFT_TRACT_KERNELS=bf16 needs AVX-512F and AVX-512-BF16, which this CPU lacks".into()),
+    }
+}
+
 /// Puts `op_for`'s op, fed by the node's first input, in place of every node it gives one
 /// for; returns how many.
 pub(crate) fn replace_each<O: TypedOp>(
@@ -160,11 +175,17 @@ impl fmt::Display for Report {
 }
 
 /// Every pass, in the order the tract backend runs them, on `threads` threads of the
-/// process's [`shared_pool`].
-pub fn replace_all(model: &mut TypedModel, threads: usize, cpu: Avx512) -> TractResult<Report> {
+/// process's [`shared_pool`]; with `bf16`, the convolutions and products run bf16 products
+/// (f32 sums), everything else stays f32.
+pub fn replace_all(
+    model: &mut TypedModel,
+    threads: usize,
+    cpu: Avx512,
+    bf16: Option<Avx512Bf16>,
+) -> TractResult<Report> {
     Ok(Report {
-        convolutions: conv::replace_convolutions(model, threads, cpu)?,
-        linears: linear::replace_linears(model, threads, cpu)?,
+        convolutions: conv::replace_convolutions(model, threads, cpu, bf16)?,
+        linears: linear::replace_linears(model, threads, cpu, bf16)?,
         mean_vars: mean_var::replace_mean_var(model, threads, cpu)?,
         max_pools: max_pool::replace_max_pools(model, threads, cpu)?,
         softmaxes: softmax::replace_softmaxes(model, threads, cpu)?,
@@ -179,6 +200,16 @@ pub(crate) mod testing {
     /// Runs `model` once lowered by tract alone and once with our passes (`threads`), on
     /// the same input; returns (how many ops ours replaced, max |difference|).
     pub(crate) fn ours_vs_tract(model: TypedModel, input: TTensor, threads: usize) -> (usize, f32) {
+        ours_vs_tract_with(model, input, threads, None)
+    }
+
+    /// [`ours_vs_tract`] with our convolutions and products running bf16 products if `bf16`.
+    pub(crate) fn ours_vs_tract_with(
+        model: TypedModel,
+        input: TTensor,
+        threads: usize,
+        bf16: Option<Avx512Bf16>,
+    ) -> (usize, f32) {
         let cpu = Avx512::detect().expect("callers skip on a CPU without AVX-512F");
         let run = |m: TypedModel| -> Vec<f32> {
             let out = m
@@ -192,7 +223,7 @@ pub(crate) mod testing {
         };
         let want = run(model.clone().into_optimized().unwrap());
         let mut ours = model.into_decluttered().unwrap();
-        let n = replace_all(&mut ours, threads, cpu).unwrap().total();
+        let n = replace_all(&mut ours, threads, cpu, bf16).unwrap().total();
         ours.optimize().unwrap();
         let got = run(ours);
         assert_eq!(want.len(), got.len());
