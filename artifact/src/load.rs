@@ -394,6 +394,24 @@ fn check_precision(m: &Manifest) -> Result<(), String> {
     }
     let mut files: std::collections::BTreeSet<&str> = m.models.all().iter().map(|(_, s)| s.file.as_str()).collect();
     for (backend, g) in q.backends() {
+        // a bf16 artifact's graphs are its float32 graphs, run with bf16 products by tract
+        let bf16 = g.form == crate::manifest::GraphForm::Bf16Products;
+        if bf16 != (m.precision == crate::manifest::Precision::Bf16) || (bf16 && backend != "tract") {
+            return Err(format!(
+                "{backend} graphs of form {} in a {} artifact (bf16 products are tract's, and a bf16 \
+                 artifact's only form)",
+                g.form.as_str(),
+                m.precision
+            ));
+        }
+        if bf16 {
+            if g.models != m.models {
+                return Err(format!(
+                    "the {backend} bf16 graphs are not the artifact's float32 graphs (a bf16 artifact runs those)"
+                ));
+            }
+            continue;
+        }
         let fp32 = m.models.all();
         let low = g.models.all();
         fn roles(v: &[(&'static str, &ModelSpec)]) -> Vec<&'static str> {

@@ -91,6 +91,10 @@ pub enum Precision {
     /// demonstration frames), int32 accumulation; normalisation, softmax and the head's
     /// output stay float32.
     Int8,
+    /// The float32 graphs with every convolution and large product run as bf16 products
+    /// (weights and inputs rounded to bfloat16, pairs of products summed in float32) by the
+    /// runtime's tract kernels on a CPU with AVX-512-BF16; everything else float32.
+    Bf16,
 }
 
 impl Precision {
@@ -98,6 +102,7 @@ impl Precision {
         match self {
             Precision::Fp32 => "fp32",
             Precision::Int8 => "int8",
+            Precision::Bf16 => "bf16",
         }
     }
 
@@ -123,6 +128,9 @@ pub enum GraphForm {
     /// QLinearConv / QLinearMatMul: tract runs these in integer kernels (it lowers a QDQ
     /// convolution to a float one between the quantise and dequantise steps).
     QOperator,
+    /// The float32 graphs themselves (the same files): the runtime's tract kernels run their
+    /// convolutions and large products with bf16 products (a bf16 artifact).
+    Bf16Products,
 }
 
 impl GraphForm {
@@ -130,6 +138,7 @@ impl GraphForm {
         match self {
             GraphForm::Qdq => "qdq",
             GraphForm::QOperator => "q-operator",
+            GraphForm::Bf16Products => "bf16-products",
         }
     }
 }
@@ -187,7 +196,7 @@ pub struct Calibration {
 pub struct LowPrecisionGraphs {
     pub form: GraphForm,
     /// Bits of the quantised weights: 8, or 7 where onnxruntime on an x86 CPU without VNNI
-    /// would saturate its int16 pair sums (`quantize --ort-weight-bits`). Written only when
+    /// would saturate its int16 pair sums (`quantize --ort-weight-bits`); 16 for bf16 products. Written only when
     /// not 8, so the manifests of 8-bit graphs are those of builds without the field.
     #[serde(default = "eight_bits", skip_serializing_if = "is_eight_bits")]
     pub weight_bits: u8,
@@ -233,7 +242,9 @@ impl QuantizationCheck {
 /// The low-precision graphs of a quantised artifact (`monolift-compile quantize`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Quantization {
-    pub calibration: Calibration,
+    /// The frames the int8 activation ranges came from; none for bf16 (nothing is calibrated).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<Calibration>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tract: Option<LowPrecisionGraphs>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -546,6 +557,13 @@ impl Manifest {
             .find(|(name, _)| *name == backend)
             .map(|(_, g)| &g.models)
             .ok_or_else(|| {
+                if self.precision == Precision::Bf16 {
+                    return format!(
+                        "this artifact is bf16: only tract runs it (bf16 products in its kernels, on a CPU \
+                         with AVX-512-BF16); '{backend}' has no bf16 kernels here; run it with --backend tract, \
+                         or the float32 artifact it was made from on {backend}"
+                    );
+                }
                 let have: Vec<&str> = q.backends().into_iter().map(|(n, _)| n).collect();
                 format!(
                     "this artifact is {} and has no {} graphs for backend '{backend}' (it has them for: {}); \
@@ -715,7 +733,7 @@ mod tests {
         q.precision = Precision::Int8;
         q.format_version = FORMAT_VERSION_QUANTIZED;
         q.quantization = Some(Quantization {
-            calibration: Calibration {
+            calibration: Some(Calibration {
                 file: "demos.hdf5".into(),
                 sha256: "d".into(),
                 frames: 256,
@@ -723,7 +741,7 @@ mod tests {
                 method: CalibrationMethod::Percentile,
                 percentile: Some(99.99),
                 seed: 0,
-            },
+            }),
             tract: Some(LowPrecisionGraphs {
                 form: GraphForm::QOperator,
                 weight_bits: 8,
@@ -821,6 +839,34 @@ mod tests {
         let mut none = q.clone();
         none.quantization = None;
         assert!(none.models_for("tract").unwrap_err().contains("without"));
+    }
+
+    #[test]
+    fn a_bf16_manifest_runs_the_float32_graphs_on_tract_and_refuses_ort() {
+        let m = manifest();
+        let mut b = quantized(&m);
+        b.precision = Precision::Bf16;
+        let q = b.quantization.as_mut().unwrap();
+        q.calibration = None;
+        q.tract = Some(LowPrecisionGraphs {
+            form: GraphForm::Bf16Products,
+            weight_bits: 16,
+            models: m.models.clone(),
+        });
+        let text = serde_json::to_string(&b).unwrap();
+        for name in [
+            "\"precision\":\"bf16\"",
+            "\"form\":\"bf16-products\"",
+            "\"weight_bits\":16",
+        ] {
+            assert!(text.contains(name), "{name} in {text}");
+        }
+        assert!(!text.contains("calibration"), "{text}");
+        assert_eq!(serde_json::from_str::<Manifest>(&text).unwrap(), b);
+        assert_eq!(b.required_format_version(), FORMAT_VERSION_QUANTIZED);
+        assert_eq!(b.models_for("tract").unwrap(), &m.models);
+        let e = b.models_for("ort").unwrap_err();
+        assert!(e.contains("bf16") && e.contains("only tract runs it"), "{e}");
     }
 
     #[test]

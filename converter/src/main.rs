@@ -122,7 +122,9 @@ enum Cmd {
     /// runs in integer kernels (ort: QDQ; tract: QLinearConv/QLinearMatMul). Each int8 graph
     /// is verified against the float32 one on windows the calibration did not see before
     /// anything is written; over --tolerance on the --gate-quantile share of them, nothing
-    /// is (exit 3).
+    /// is (exit 3). `--precision bf16`: the float32 graphs, run by tract with bf16 products
+    /// (AVX-512-BF16; onnxruntime has no bf16 CPU kernels), verified the same way on windows
+    /// of --calibration (nothing is calibrated).
     Quantize {
         /// The float32 artifact directory (`package` wrote it).
         artifact: PathBuf,
@@ -152,9 +154,10 @@ enum Cmd {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Largest |diff| of the action mean and std against float32 (controller units, any
-        /// action dimension) allowed on the --gate-quantile share of the check windows.
-        #[arg(long, default_value_t = quantize::INT8_TOLERANCE)]
-        tolerance: f32,
+        /// action dimension) allowed on the --gate-quantile share of the check windows
+        /// (default 0.05 for int8, 0.01 for bf16).
+        #[arg(long)]
+        tolerance: Option<f32>,
         /// Which quantile of the check windows' errors (nearest rank) must be within
         /// --tolerance: 0.95 lets the 5% largest through (a max over windows grows with their
         /// number); 1 gates on the largest. The max and mean are measured either way.
@@ -388,7 +391,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 backends,
                 seed,
                 check_windows,
-                tolerance,
+                tolerance: tolerance.unwrap_or(match precision {
+                    monolift_artifact::Precision::Bf16 => quantize::BF16_TOLERANCE,
+                    _ => quantize::INT8_TOLERANCE,
+                }),
                 gate_quantile,
                 ort_weight_bits,
                 max_bytes: cli.max_bytes,

@@ -42,6 +42,11 @@ use crate::{package, pipeline, proto, verify};
 /// range; the figures `verify` measured are in the manifest beside it.
 pub const INT8_TOLERANCE: f32 = 0.05;
 
+/// Default tolerance of a bf16 artifact against its float32 graphs (the same measure): bf16
+/// keeps 8 significant bits of each weight and input, and the mt15-architecture student's
+/// actions moved by at most 0.0004 on random frames (results/precision-zen5.md).
+pub const BF16_TOLERANCE: f32 = 0.01;
+
 /// Default gate quantile: the 95th percentile (nearest rank) of the check windows' errors,
 /// each window's error its largest over the action dimensions. On trained students the
 /// int8 error is heavy-tailed, so the max over W windows grows with W (the same graphs: 0.040
@@ -89,16 +94,16 @@ pub struct QuantizeOptions {
 pub struct QuantizeReport {
     pub artifact: PathBuf,
     pub precision: Precision,
-    pub calibration: Calibration,
+    pub calibration: Option<Calibration>,
     pub checks: Vec<QuantizationCheck>,
     pub files: BTreeMap<String, FileEntry>,
     pub check_windows: PathBuf,
 }
 
-/// `quantize.json` as the Python stage writes it.
+/// `quantize.json` as the Python stage writes it (bf16: no calibration, no graphs).
 #[derive(Deserialize)]
 struct StageReport {
-    calibration: Calibration,
+    calibration: Option<Calibration>,
     /// role -> backend -> graph
     graphs: BTreeMap<String, BTreeMap<String, StageGraph>>,
     /// backend -> weight bits
@@ -116,18 +121,19 @@ struct StageCheck {
     file: String,
 }
 
-fn form(kind: BackendKind) -> GraphForm {
-    match kind {
-        BackendKind::Ort => GraphForm::Qdq,
-        BackendKind::Tract => GraphForm::QOperator,
+fn form(kind: BackendKind, precision: Precision) -> GraphForm {
+    match (precision, kind) {
+        (Precision::Bf16, _) => GraphForm::Bf16Products,
+        (_, BackendKind::Ort) => GraphForm::Qdq,
+        (_, BackendKind::Tract) => GraphForm::QOperator,
     }
 }
 
 /// Quantise the float32 artifact `artifact_dir` into the artifact directory `out`.
 pub fn quantize(artifact_dir: &Path, out: &Path, o: &QuantizeOptions) -> Result<QuantizeReport> {
-    if o.precision != Precision::Int8 {
+    if o.precision.is_fp32() {
         return Err(Error::Invalid(format!(
-            "--precision {}: quantize makes int8 artifacts (a float32 artifact is what `package` writes)",
+            "--precision {}: quantize makes int8 and bf16 artifacts (a float32 artifact is what `package` writes)",
             o.precision
         )));
     }
@@ -171,6 +177,23 @@ pub fn quantize(artifact_dir: &Path, out: &Path, o: &QuantizeOptions) -> Result<
         if !backends.contains(&b) {
             backends.push(b);
         }
+    }
+    if o.precision == Precision::Bf16 {
+        // bf16 products are tract's (our kernels); onnxruntime has no bf16 CPU kernels
+        if backends.contains(&BackendKind::Ort) {
+            eprintln!("[quantize] bf16: graphs for tract only (onnxruntime runs no bf16 on the CPU)");
+        }
+        backends.retain(|&b| b == BackendKind::Tract);
+        if backends.is_empty() {
+            return Err(Error::Invalid(
+                "--precision bf16 --backends names no tract: bf16 products are the tract backend's".into(),
+            ));
+        }
+        backend::bf16_products().map_err(|e| {
+            Error::Invalid(format!(
+                "--precision bf16: this machine cannot run, so cannot verify, a bf16 artifact: {e}"
+            ))
+        })?;
     }
     if backends.is_empty() {
         return Err(Error::Invalid("--backends names no backend".into()));
@@ -243,6 +266,8 @@ fn build(
         o.check_windows.to_string(),
         "--ort-weight-bits".into(),
         o.ort_weight_bits.to_string(),
+        "--precision".into(),
+        o.precision.as_str().into(),
     ];
     // the stage's exit 2 is bad input (wrong image size, no frames): ours too
     pipeline::python_stage_input(&o.python, &o.root, "quantize", &args)?;
@@ -264,6 +289,15 @@ fn build(
         checks: Vec::new(),
     };
     for &kind in backends {
+        if o.precision == Precision::Bf16 {
+            // the float32 graphs themselves, run with bf16 products
+            q.tract = Some(LowPrecisionGraphs {
+                form: form(kind, o.precision),
+                weight_bits: 16,
+                models: m.models.clone(),
+            });
+            continue;
+        }
         let mut spec_of = |role: &str, fp32: &ModelSpec| -> Result<ModelSpec> {
             let file = &stage
                 .graphs
@@ -307,7 +341,7 @@ fn build(
             detail: format!("quantize.json gives no weight bits for {}", kind.as_str()),
         })?;
         let g = Some(LowPrecisionGraphs {
-            form: form(kind),
+            form: form(kind, o.precision),
             weight_bits,
             models,
         });
@@ -385,11 +419,7 @@ fn build(
         source,
     })?;
     package::replace_dir(staging, out)?;
-    let calibration = manifest
-        .quantization
-        .as_ref()
-        .map(|q| q.calibration.clone())
-        .expect("set above");
+    let calibration = manifest.quantization.as_ref().and_then(|q| q.calibration.clone());
     Ok(QuantizeReport {
         artifact: out.into(),
         precision: manifest.precision,

@@ -499,6 +499,11 @@ pub fn verify_quantized(art: &Artifact, windows: &Path, backends: &[BackendKind]
         frames: sm.frames.clone(),
     };
     let mut checks = Vec::new();
+    // a bf16 artifact's graphs are the float32 ones, run with bf16 products
+    let low_opts = BackendOptions {
+        bf16_products: m.precision == monolift_artifact::Precision::Bf16,
+        ..Default::default()
+    };
     for &kind in backends {
         let low = m.models_for(kind.as_str()).map_err(Error::Verify)?;
         // The streaming pair through the policy, as the robot runs it; the full-window graph
@@ -512,8 +517,8 @@ pub fn verify_quantized(art: &Artifact, windows: &Path, backends: &[BackendKind]
             ),
             (
                 "full window",
-                full_window(art, &m.models.full, kind, rgb, instr)?,
-                full_window(art, &low.full, kind, rgb, instr)?,
+                full_window(art, &m.models.full, kind, rgb, instr, &BackendOptions::default())?,
+                full_window(art, &low.full, kind, rgb, instr, &low_opts)?,
             ),
         ];
         for (label, (fm, fs), (qm, qs)) in pairs {
@@ -541,10 +546,11 @@ fn full_window(
     kind: BackendKind,
     rgb: &Tensor,
     instr: &Tensor,
+    opts: &BackendOptions,
 ) -> Result<(Tensor, Tensor)> {
     let m = &art.manifest;
     let syms: HashMap<String, usize> = [("batch".to_string(), 1), ("frames".to_string(), m.history)].into();
-    let mut model = backend::load(kind, &art.path_of(spec), spec, &syms, &BackendOptions::default())?;
+    let mut model = backend::load(kind, &art.path_of(spec), spec, &syms, opts)?;
     let [mean_at, std_at] = backend::output_slots(spec, &[&m.tensors.action_mean, &m.tensors.action_std])?[..] else {
         unreachable!("two names give two slots")
     };

@@ -34,7 +34,16 @@ fn side(spec: &str, mode: Mode, threads: usize) -> anyhow::Result<(String, Polic
         .next()
         .cloned()
         .ok_or_else(|| anyhow::anyhow!("{path}: no instruction table"))?;
-    let policy = Policy::new(&art, &instr, kind, mode, &BackendOptions { threads })?;
+    let policy = Policy::new(
+        &art,
+        &instr,
+        kind,
+        mode,
+        &BackendOptions {
+            threads,
+            ..Default::default()
+        },
+    )?;
     Ok((format!("{path} [{kind:?}]"), policy))
 }
 

@@ -35,7 +35,15 @@ fn main() -> anyhow::Result<()> {
     let symbols: HashMap<String, usize> = [("batch".to_string(), 1), ("frames".to_string(), art.manifest.history)]
         .into_iter()
         .collect();
-    let mut be = TractBackend::load(&art.path_of(spec), spec, &symbols, &BackendOptions { threads })?;
+    let mut be = TractBackend::load(
+        &art.path_of(spec),
+        spec,
+        &symbols,
+        &BackendOptions {
+            threads,
+            ..Default::default()
+        },
+    )?;
     let mut seed = 0x9e3779b97f4a7c15u64;
     let mut next = move || {
         seed ^= seed << 13;

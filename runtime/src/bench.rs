@@ -128,6 +128,7 @@ fn time_one(
         o.mode,
         &BackendOptions {
             threads: o.threads.max(1),
+            ..Default::default()
         },
     )
     .map_err(perr)?;

@@ -224,6 +224,7 @@ fn run(a: RunArgs) -> ExitCode {
     }
     let opts = BackendOptions {
         threads: a.engine.threads.max(1),
+        ..Default::default()
     };
     let mut policy = match Policy::new(&art, &a.instruction, a.engine.backend, a.engine.mode, &opts) {
         Ok(p) => p,
@@ -281,9 +282,11 @@ fn run(a: RunArgs) -> ExitCode {
     }
 }
 
-/// `info`'s precision lines: for an int8 artifact, each backend's graph form and weight bits,
-/// the calibration, and what `quantize` measured against the float32 graphs.
+/// `info`'s precision lines: for an int8 or bf16 artifact, each backend's graph form (and an
+/// int8 one's weight bits and calibration), and what `quantize` measured against the float32
+/// graphs.
 fn print_precision(m: &monolift_artifact::Manifest) {
+    use monolift_artifact::GraphForm;
     let Some(q) = &m.quantization else {
         println!("precision: {}", m.precision);
         return;
@@ -291,20 +294,24 @@ fn print_precision(m: &monolift_artifact::Manifest) {
     let graphs: Vec<String> = q
         .backends()
         .iter()
-        .map(|(name, g)| format!("{name} {}, {}-bit weights", g.form.as_str(), g.weight_bits))
+        .map(|(name, g)| match g.form {
+            GraphForm::Bf16Products => format!("{name} {} (the float32 graphs)", g.form.as_str()),
+            _ => format!("{name} {}, {}-bit weights", g.form.as_str(), g.weight_bits),
+        })
         .collect();
     println!("precision: {} (graphs for {})", m.precision, graphs.join("; "));
-    let c = &q.calibration;
-    println!(
-        "calibration: {}{} on {} frames ({} windows) of {} (sha256 {}), seed {}",
-        c.method,
-        c.percentile.map(|p| format!(" {p}")).unwrap_or_default(),
-        c.frames,
-        c.windows,
-        c.file,
-        &c.sha256[..c.sha256.len().min(12)],
-        c.seed
-    );
+    if let Some(c) = &q.calibration {
+        println!(
+            "calibration: {}{} on {} frames ({} windows) of {} (sha256 {}), seed {}",
+            c.method,
+            c.percentile.map(|p| format!(" {p}")).unwrap_or_default(),
+            c.frames,
+            c.windows,
+            c.file,
+            &c.sha256[..c.sha256.len().min(12)],
+            c.seed
+        );
+    }
     let gate = q.gate_label();
     println!(
         "verified against fp32 (action units; the gate: {gate} of the check windows <= {}):",

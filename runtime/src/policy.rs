@@ -130,6 +130,13 @@ impl Policy {
         let sensor = m.tensors.depth.clone();
         // a low-precision artifact runs the graphs quantised for this backend, or nothing
         let models = m.models_for(kind.as_str()).map_err(PolicyError::Precision)?.clone();
+        // a bf16 artifact: its float32 graphs with bf16 products in tract's kernels, or nothing
+        let mut opts = opts.clone();
+        if m.precision == monolift_artifact::Precision::Bf16 {
+            backend::bf16_products().map_err(PolicyError::Precision)?;
+            opts.bf16_products = true;
+        }
+        let opts = &opts;
         if let Some(w) = backend::precision_warning(kind, m.precision) {
             eprintln!("{w}");
         }

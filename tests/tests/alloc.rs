@@ -81,7 +81,17 @@ fn the_step_reaches_a_steady_state_heap() {
     let _g = ONE_AT_A_TIME.lock().unwrap();
     for kind in backends() {
         for (mode, threads) in [(Mode::Streaming, 1), (Mode::Full, 1), (Mode::Streaming, 2)] {
-            let mut p = Policy::new(&art, "reach the red block", kind, mode, &BackendOptions { threads }).unwrap();
+            let mut p = Policy::new(
+                &art,
+                "reach the red block",
+                kind,
+                mode,
+                &BackendOptions {
+                    threads,
+                    ..Default::default()
+                },
+            )
+            .unwrap();
             monolift_runtime::recycle::start(); // as monolift-run does once the policy is loaded
                                                 // One loop, the same body for warm-up and measurement: 20 steps fill the window
                                                 // and size every buffer, the next 100 are measured.

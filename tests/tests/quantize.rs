@@ -119,14 +119,12 @@ fn an_int8_artifact_is_calibrated_verified_and_runs_its_own_graphs_on_each_backe
         (Precision::Int8, FORMAT_VERSION_QUANTIZED)
     );
     let q = m.quantization.as_ref().unwrap();
+    let cal = q.calibration.as_ref().unwrap();
     // the calibration is recorded: the data's hash, ceil(24 / H) windows of H = 3 frames
-    assert_eq!(q.calibration.sha256, sha256_file(&data).unwrap());
-    assert_eq!((q.calibration.windows, q.calibration.frames), (8, 24));
+    assert_eq!(cal.sha256, sha256_file(&data).unwrap());
+    assert_eq!((cal.windows, cal.frames), (8, 24));
     // the default method (results/calibration-methods.md), with no percentile beside it
-    assert_eq!(
-        (q.calibration.method, q.calibration.percentile),
-        (CalibrationMethod::Minmax, None)
-    );
+    assert_eq!((cal.method, cal.percentile), (CalibrationMethod::Minmax, None));
     // every backend's graphs were compared with the float32 ones, in both modes, within the tolerance
     assert_eq!(q.checks.len(), 4 * have.len(), "{:?}", q.checks);
     // gated on the 95th percentile of the windows' errors, which over 8 windows (nearest
@@ -168,6 +166,7 @@ fn an_int8_artifact_is_calibrated_verified_and_runs_its_own_graphs_on_each_backe
                     "weights and inputs: {enc:?}"
                 );
             }
+            GraphForm::Bf16Products => panic!("{name}: bf16 graphs in an int8 artifact"),
         }
     }
 
@@ -352,4 +351,92 @@ fn the_verify_gate_is_a_quantile_of_the_windows_errors_and_1_gates_on_the_max() 
     assert_eq!(code, 3, "{err}");
     assert!(err.contains("max over 40 windows"), "{err}");
     assert!(!dir.join("strict").exists());
+}
+
+#[test]
+fn a_bf16_artifact_runs_its_float32_graphs_with_bf16_products_on_tract_only() {
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path();
+    let (fp32, _) = packaged(dir);
+    let (data, bf16) = (dir.join("tiny.hdf5"), dir.join("artifact-bf16"));
+    let have: Vec<&str> = backends().iter().map(|b| b.as_str()).collect();
+    let run = || quantize_with(&fp32, &bf16, &data, (24, 8), &have.join(","), &["--precision", "bf16"]);
+    if monolift_runtime::backend::bf16_products().is_err() {
+        // a machine that cannot run bf16 products cannot verify them: refused, nothing written
+        let (code, _, err) = run();
+        assert_eq!(code, 2, "{err}");
+        assert!(err.contains("cannot run, so cannot verify, a bf16 artifact"), "{err}");
+        assert!(!bf16.exists());
+        eprintln!("skipped the rest: no AVX-512-BF16 on this CPU");
+        return;
+    }
+    let (code, out, err) = run();
+    assert_eq!(code, 0, "{out}\n{err}");
+    if have.contains(&"ort") {
+        assert!(err.contains("graphs for tract only"), "{err}");
+    }
+    let a = Artifact::load(&bf16).unwrap();
+    let m = &a.manifest;
+    assert_eq!(
+        (m.precision, m.format_version),
+        (Precision::Bf16, FORMAT_VERSION_QUANTIZED)
+    );
+    let q = m.quantization.as_ref().unwrap();
+    // nothing calibrated, no new file: tract's graphs are the float32 ones
+    assert!(q.calibration.is_none() && q.ort.is_none());
+    let g = q.tract.as_ref().unwrap();
+    assert_eq!((g.form, g.weight_bits), (GraphForm::Bf16Products, 16));
+    assert_eq!(g.models, m.models);
+    assert_eq!(m.files, Artifact::load(&fp32).unwrap().manifest.files);
+    // verified against float32 on tract, within bf16's tolerance but not equal to it
+    assert_eq!(q.checks.len(), 4, "{:?}", q.checks);
+    assert_eq!(q.tolerance, 0.01);
+    for c in &q.checks {
+        assert!(verify::within(c) && c.max_abs_diff > 0.0, "{c:?}");
+    }
+    // the runtime runs it with bf16 products: the actions move off float32's, by little
+    let frames: Vec<Frame> = (0..6u8)
+        .map(|i| Frame::new(16, 16, vec![i.wrapping_mul(37); 16 * 16 * 3]))
+        .collect();
+    let low = actions(&a, BackendKind::Tract, &frames).unwrap();
+    let reference = actions(&Artifact::load(&fp32).unwrap(), BackendKind::Tract, &frames).unwrap();
+    let d = low
+        .iter()
+        .zip(&reference)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    assert!(d > 0.0 && d < 0.01, "bf16 vs fp32 actions: max |diff| {d}");
+    // onnxruntime has no bf16 kernels: refused at load, with the way out
+    if have.contains(&"ort") {
+        let Err(e) = actions(&a, BackendKind::Ort, &frames) else {
+            panic!("ort ran a bf16 artifact")
+        };
+        assert!(
+            matches!(e, PolicyError::Precision(_)) && e.to_string().contains("only tract runs it"),
+            "{e}"
+        );
+    }
+    // and `monolift-run` says so with exit 2, whether or not it was built with ort
+    let (code, _, err) = run_release(
+        "monolift-run",
+        &[
+            "run",
+            "--artifact",
+            &s(&bf16),
+            "--backend",
+            "ort",
+            "--source",
+            "stdin",
+            "--instruction",
+            "reach the red block",
+        ],
+    );
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("this artifact is bf16: only tract runs it"), "{err}");
+    let (code, out, err) = run_release("monolift-run", &["info", "--artifact", &s(&bf16)]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        out.contains("precision: bf16 (graphs for tract bf16-products (the float32 graphs))"),
+        "{out}"
+    );
 }

@@ -107,7 +107,17 @@ fn actions_equal_onnxruntime_python_on_the_golden_samples() {
                 a.manifest
                     .instructions
                     .insert("golden".into(), instr[s * 384..(s + 1) * 384].to_vec());
-                let mut p = Policy::new(&a, "golden", kind, mode, &BackendOptions { threads }).unwrap();
+                let mut p = Policy::new(
+                    &a,
+                    "golden",
+                    kind,
+                    mode,
+                    &BackendOptions {
+                        threads,
+                        ..Default::default()
+                    },
+                )
+                .unwrap();
                 let mut out = None;
                 for fr in frames_of_sample(&f.golden, s) {
                     out = Some(p.step(&fr).unwrap());
@@ -158,7 +168,10 @@ fn streaming_equals_full_window_over_an_episode() {
             &f.instruction,
             kind,
             Mode::Streaming,
-            &BackendOptions { threads: 2 },
+            &BackendOptions {
+                threads: 2,
+                ..Default::default()
+            },
         )
         .unwrap();
         for (i, fr) in frames.iter().enumerate() {

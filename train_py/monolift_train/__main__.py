@@ -342,6 +342,7 @@ def cmd_quantize(args) -> None:
         threads=args.threads,
         check_windows=args.check_windows,
         ort_weight_bits=args.ort_weight_bits,
+        precision=args.precision,
     )
     print(json.dumps(r, indent=2))
 
@@ -563,6 +564,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=7,
         help="weight bits of the ort graphs: 7 (default) cannot saturate onnxruntime's int16 pair sums on "
         "x86 CPUs without VNNI; 8 for VNNI or ARM targets",
+    )
+    s.add_argument(
+        "--precision",
+        default="int8",
+        help="int8 (default) | bf16: no calibration and no graphs, only the check windows",
     )
     s.set_defaults(fn=cmd_quantize)
 

@@ -311,11 +311,16 @@ def quantize(
     threads: int = 1,
     check_windows: int = 64,
     ort_weight_bits: int = 7,
+    precision: str = "int8",
 ) -> dict:
     """Write the int8 graphs of ``artifact`` for ``backends``, ``quantize.json`` and the
     check windows (``check.npz``: windows the calibration did not see) into ``out_dir``;
-    return the report."""
+    return the report. ``precision="bf16"``: nothing is calibrated and no graph is written
+    (a bf16 artifact runs its float32 graphs with bf16 products); only the check windows,
+    drawn as for int8, and a report without calibration or graphs."""
     artifact, data, out_dir = Path(artifact), Path(data), Path(out_dir)
+    if precision not in ("int8", "bf16"):
+        raise QuantizeError(f"precision must be int8 or bf16, got {precision!r}")
     if method not in METHODS:
         raise QuantizeError(f"calibration method must be one of {METHODS}, got {method!r}")
     bad = [b for b in backends if b not in BACKENDS]
@@ -336,8 +341,15 @@ def quantize(
     if not data.is_file():
         raise QuantizeError(f"{data}: calibration data not found")
     rgb, instr, c_rgb, c_instr = calibration_windows(manifest, data, frames, seed, check_windows)
-    feeds = _feeds(manifest, artifact, rgb, instr, threads)
     out_dir.mkdir(parents=True, exist_ok=True)
+    t = manifest["tensors"]
+    if precision == "bf16":
+        np.savez(out_dir / CHECK, **{t["rgb"]: c_rgb, t["instruction"]: c_instr})
+        report = {"calibration": None, "graphs": {}, "weight_bits": {}}
+        report["check"] = {"file": CHECK, "windows": int(len(c_rgb))}
+        (out_dir / REPORT).write_text(json.dumps(report, indent=2))
+        return report
+    feeds = _feeds(manifest, artifact, rgb, instr, threads)
     graphs: dict[str, dict] = {}
     weight_bits = {b: ort_weight_bits if b == "ort" else 8 for b in backends}
     for role, role_feeds in feeds.items():
@@ -362,7 +374,6 @@ def quantize(
         "graphs": graphs,
         "weight_bits": weight_bits,
     }
-    t = manifest["tensors"]
     np.savez(out_dir / CHECK, **{t["rgb"]: c_rgb, t["instruction"]: c_instr})
     report["check"] = {"file": CHECK, "windows": int(len(c_rgb))}
     (out_dir / REPORT).write_text(json.dumps(report, indent=2))

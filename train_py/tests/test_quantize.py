@@ -87,6 +87,27 @@ def test_quantize_refuses_what_it_cannot_make_before_reading_any_graph(tmp_path)
         quantize(art, data, tmp_path / "out", ort_weight_bits=6)
 
 
+def test_bf16_calibrates_nothing_and_writes_only_the_check_windows(tmp_path):
+    import json
+
+    data = make_dataset(tmp_path / "d.hdf5", 16, 1, 6, seed=3, camera="corner2")
+    m = _manifest(data, 16) | {"target": "student", "tensors": {"rgb": "rgb", "instruction": "instr"}}
+    art = tmp_path / "art"
+    art.mkdir()
+    (art / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(QuantizeError, match="precision must be int8 or bf16"):
+        quantize(art, data, tmp_path / "x", precision="fp16")
+    out = tmp_path / "out"
+    r = quantize(art, data, out, frames=10, backends=("tract",), check_windows=5, precision="bf16")
+    assert r["calibration"] is None and r["graphs"] == {} and r["check"] == {"file": "check.npz", "windows": 5}
+    assert sorted(x.name for x in out.iterdir()) == ["check.npz", "quantize.json"]
+    assert json.loads((out / "quantize.json").read_text()) == r
+    # the same check windows an int8 quantisation of the same budget and seed is verified on
+    _, _, c_rgb, c_instr = calibration_windows(m, data, frames=10, seed=0, check=5)
+    got = np.load(out / "check.npz")
+    assert np.array_equal(got["rgb"], c_rgb) and np.array_equal(got["instr"], c_instr)
+
+
 def _input_scale(path) -> float:
     import onnx
     from onnx import numpy_helper

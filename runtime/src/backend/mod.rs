@@ -77,7 +77,8 @@ pub fn int8_dot_product() -> bool {
 /// A warning for a low-precision artifact on a backend and CPU where it was measured slower
 /// than float32, or `None`.
 pub fn precision_warning(kind: BackendKind, precision: monolift_artifact::Precision) -> Option<String> {
-    (kind == BackendKind::Tract && !precision.is_fp32() && !int8_dot_product()).then(|| {
+    let int8 = precision == monolift_artifact::Precision::Int8;
+    (kind == BackendKind::Tract && int8 && !int8_dot_product()).then(|| {
         format!(
             "warning: tract runs {precision} without int8 dot-product instructions on this CPU (no AVX-512-VNNI, \
              AVX-VNNI, AMX-INT8 or aarch64 dot product): on an AVX2 CPU (Zen 3) its int8 step measured 27-45x slower \
@@ -86,15 +87,48 @@ pub fn precision_warning(kind: BackendKind, precision: monolift_artifact::Precis
     })
 }
 
+/// Whether the tract backend can run a bf16 artifact here (bf16 products in our kernels: a
+/// build with tract, the kernels on, AVX-512F and AVX-512-BF16), or why not.
+pub fn bf16_products() -> Result<(), String> {
+    #[cfg(feature = "tract")]
+    {
+        if crate::ops::enabled().is_none() {
+            return Err(
+                "a bf16 artifact runs on our tract kernels, which are off here (no AVX-512F, or \
+                 MONOLIFT_TRACT_KERNELS=tract)"
+                    .into(),
+            );
+        }
+        if crate::ops::Avx512Bf16::detect().is_none() {
+            return Err(
+                "a bf16 artifact needs AVX-512-BF16 (VDPBF16PS), which this CPU lacks; run the \
+                 float32 artifact it was made from"
+                    .into(),
+            );
+        }
+        Ok(())
+    }
+    #[cfg(not(feature = "tract"))]
+    {
+        Err("a bf16 artifact runs on the tract backend, which this build leaves out".into())
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct BackendOptions {
     /// Intra-op threads; 1 = single-threaded.
     pub threads: usize,
+    /// tract: run the convolutions and large products with bf16 products (a bf16 artifact;
+    /// the load fails where [`bf16_products`] does).
+    pub bf16_products: bool,
 }
 
 impl Default for BackendOptions {
     fn default() -> Self {
-        BackendOptions { threads: 1 }
+        BackendOptions {
+            threads: 1,
+            bf16_products: false,
+        }
     }
 }
 

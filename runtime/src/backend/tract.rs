@@ -60,11 +60,17 @@ impl TractBackend {
         // sleeps between ops and its wake-ups cost more than the second core gave).
         let cpu = crate::ops::enabled();
         let packed = cpu.is_some();
-        let bf16 = crate::ops::bf16_requested().map_err(|detail| BackendError::Load {
+        let refused = |detail: String| BackendError::Load {
             backend: "tract",
             path: path.display().to_string(),
             detail,
-        })?;
+        };
+        let bf16 = if opts.bf16_products {
+            super::bf16_products().map_err(refused)?;
+            crate::ops::Avx512Bf16::detect()
+        } else {
+            crate::ops::bf16_requested().map_err(refused)?
+        };
         if let Some(cpu) = cpu {
             crate::ops::replace_all(&mut typed, opts.threads, cpu, bf16).map_err(err)?;
         }
