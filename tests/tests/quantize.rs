@@ -367,7 +367,7 @@ fn a_bf16_artifact_runs_its_float32_graphs_with_bf16_products_on_tract_only() {
         assert_eq!(code, 2, "{err}");
         assert!(err.contains("cannot run, so cannot verify, a bf16 artifact"), "{err}");
         assert!(!bf16.exists());
-        eprintln!("skipped the rest: no AVX-512-BF16 on this CPU");
+        eprintln!("skipped the rest: bf16 products cannot run here (no AVX-512-BF16, or our kernels off)");
         return;
     }
     let (code, out, err) = run();

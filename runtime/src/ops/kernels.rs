@@ -23,7 +23,7 @@
 //! With bf16 products (`with_bf16`, on AVX-512-BF16) the same layouts hold bf16 pairs along `k`
 //! (`VDPBF16PS`'s operand: two products per f32 lane), twice the multiply-adds per instruction.
 //!
-//! One file of ~900 lines because the packing, the column gather and the kernels share one
+//! One file of ~1,100 lines because the packing, the column gather and the kernels share one
 //! layout (`a[panel][k][MR]`, `b[k][NR]`): a change to one is a change to all of them.
 
 /// Output channels per kernel tile.

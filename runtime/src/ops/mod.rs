@@ -14,7 +14,9 @@
 //! [`MaxPoolOp`], softmax a [`SoftmaxOp`] with a vectorised exponential, and the bias Add
 //! after a projection folds into its product. Anything else stays tract's.
 //! `MONOLIFT_TRACT_KERNELS=tract` keeps every op tract's own (for A/B runs), as does a CPU
-//! without AVX-512F.
+//! without AVX-512F. With bf16 products (a bf16 artifact, or `MONOLIFT_TRACT_KERNELS=bf16`;
+//! AVX-512-BF16 only) the convolutions and products round their operands to bfloat16 and sum
+//! in f32; the other ops are unchanged.
 
 //!
 //! One file per op, each with the pass that puts it in and its tests: [`conv`], [`linear`],
