@@ -25,7 +25,8 @@ pub mod signature;
 
 pub use load::{limits, Artifact, ArtifactError};
 pub use manifest::{
-    ActionSpec, Calibration, CalibrationMethod, DType, DatasetSource, DepthEstimator, Dim, FileEntry, GraphForm,
-    HistoryPadding, ImageSpec, LowPrecisionGraphs, Manifest, ModelSpec, Models, Precision, Provenance, Quantization,
-    QuantizationCheck, Target, TensorNames, TensorSpec, FORMAT_VERSION, FORMAT_VERSION_QUANTIZED, MANIFEST_FILE,
+    ActionSpec, Activations, Calibration, CalibrationMethod, DType, DatasetSource, DepthEstimator, Dim, FileEntry,
+    GraphForm, HistoryPadding, ImageSpec, LowPrecisionGraphs, Manifest, ModelSpec, Models, Precision, Provenance,
+    Quantization, QuantizationCheck, Target, TensorNames, TensorSpec, FORMAT_VERSION, FORMAT_VERSION_QUANTIZED,
+    MANIFEST_FILE,
 };

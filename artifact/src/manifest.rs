@@ -143,6 +143,30 @@ impl GraphForm {
     }
 }
 
+/// The integer type of a graph's quantised activations.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Activations {
+    /// int8, the zero point where the calibrated range puts it (S8S8 with int8 weights).
+    #[default]
+    S8,
+    /// uint8 (U8S8): what onnxruntime's x86 integer kernels (VPMADDUBSW, VPDPBUSD) multiply.
+    U8,
+}
+
+impl Activations {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Activations::S8 => "s8",
+            Activations::U8 => "u8",
+        }
+    }
+
+    pub fn is_s8(&self) -> bool {
+        *self == Activations::S8
+    }
+}
+
 /// How activation ranges were chosen from the calibration frames.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -200,6 +224,10 @@ pub struct LowPrecisionGraphs {
     /// not 8, so the manifests of 8-bit graphs are those of builds without the field.
     #[serde(default = "eight_bits", skip_serializing_if = "is_eight_bits")]
     pub weight_bits: u8,
+    /// The activations' integer type (`quantize --ort-activations`); written only when u8, so
+    /// the manifests of int8 activations are those of builds without the field.
+    #[serde(default, skip_serializing_if = "Activations::is_s8")]
+    pub activations: Activations,
     /// The same roles as the manifest's float32 `models`, each with the same interface.
     pub models: Models,
 }
@@ -745,6 +773,7 @@ mod tests {
             tract: Some(LowPrecisionGraphs {
                 form: GraphForm::QOperator,
                 weight_bits: 8,
+                activations: Activations::S8,
                 models: Models {
                     full: low("rgbd.int8.tract.onnx"),
                     encoder: None,
@@ -790,6 +819,23 @@ mod tests {
         assert!(text7.contains("\"weight_bits\":7"), "{text7}");
         assert_eq!(graphs(&serde_json::from_str(&text7).unwrap()).weight_bits, 7);
         assert_ne!(seven.content_hash(), q.content_hash());
+        // int8 activations are not written either; uint8 ones are
+        assert!(!text.contains("activations"), "{text}");
+        let mut unsigned = q.clone();
+        unsigned
+            .quantization
+            .as_mut()
+            .unwrap()
+            .tract
+            .as_mut()
+            .unwrap()
+            .activations = Activations::U8;
+        let text_u8 = serde_json::to_string(&unsigned).unwrap();
+        assert!(text_u8.contains("\"activations\":\"u8\""), "{text_u8}");
+        assert_eq!(
+            graphs(&serde_json::from_str(&text_u8).unwrap()).activations,
+            Activations::U8
+        );
         let roles: Vec<String> = q.all_models().into_iter().map(|(r, _)| r).collect();
         assert_eq!(roles, ["full", "depth", "teacher", "tract:full"]);
         // a manifest of the max gate (before the quantile) reads and writes as it was; the
@@ -851,6 +897,7 @@ mod tests {
         q.tract = Some(LowPrecisionGraphs {
             form: GraphForm::Bf16Products,
             weight_bits: 16,
+            activations: Activations::S8,
             models: m.models.clone(),
         });
         let text = serde_json::to_string(&b).unwrap();

@@ -169,6 +169,11 @@ enum Cmd {
         /// (its integer kernels accumulate in int32).
         #[arg(long, default_value_t = 7, value_parser = clap::value_parser!(u8).range(7..=8))]
         ort_weight_bits: u8,
+        /// Activations of the onnxruntime graphs: s8 (S8S8) or u8 (U8S8, what onnxruntime's
+        /// x86 integer kernels multiply: its int8 encoder ran 0.82x float32 against S8S8's 1.31x
+        /// on a VNNI CPU, results/precision-zen5.md). tract's are int8.
+        #[arg(long, value_enum, default_value_t = monolift_artifact::Activations::S8)]
+        ort_activations: monolift_artifact::Activations,
     },
     /// Meta-World scripted-expert demonstrations with simulator depth (runs
     /// `python -m monolift_train collect` in the project's environment).
@@ -378,6 +383,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             tolerance,
             gate_quantile,
             ort_weight_bits,
+            ort_activations,
         } => {
             let root = pipeline::find_root().context("cannot find the repository root (set MONOLIFT_ROOT)")?;
             let opts = quantize::QuantizeOptions {
@@ -397,6 +403,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 }),
                 gate_quantile,
                 ort_weight_bits,
+                ort_activations,
                 max_bytes: cli.max_bytes,
             };
             let rep = quantize::quantize(&artifact, &out, &opts)?;

@@ -27,8 +27,8 @@ use std::path::{Path, PathBuf};
 use monolift_artifact::hash::sha256_bytes;
 use monolift_artifact::manifest::MANIFEST_FILE;
 use monolift_artifact::{
-    Artifact, Calibration, CalibrationMethod, FileEntry, GraphForm, LowPrecisionGraphs, ModelSpec, Models, Precision,
-    Quantization, QuantizationCheck, Target, FORMAT_VERSION_QUANTIZED,
+    Activations, Artifact, Calibration, CalibrationMethod, FileEntry, GraphForm, LowPrecisionGraphs, ModelSpec, Models,
+    Precision, Quantization, QuantizationCheck, Target, FORMAT_VERSION_QUANTIZED,
 };
 use monolift_runtime::backend::{self, BackendKind};
 use serde::{Deserialize, Serialize};
@@ -87,6 +87,8 @@ pub struct QuantizeOptions {
     pub gate_quantile: f32,
     /// Weight bits of the onnxruntime graphs (7 or 8; tract's are 8).
     pub ort_weight_bits: u8,
+    /// Activations of the onnxruntime graphs (tract's are int8).
+    pub ort_activations: Activations,
     pub max_bytes: u64,
 }
 
@@ -108,6 +110,9 @@ struct StageReport {
     graphs: BTreeMap<String, BTreeMap<String, StageGraph>>,
     /// backend -> weight bits
     weight_bits: BTreeMap<String, u8>,
+    /// backend -> activations (`s8`, `u8`); absent: s8
+    #[serde(default)]
+    activations: BTreeMap<String, String>,
     check: StageCheck,
 }
 
@@ -266,6 +271,8 @@ fn build(
         o.check_windows.to_string(),
         "--ort-weight-bits".into(),
         o.ort_weight_bits.to_string(),
+        "--ort-activations".into(),
+        o.ort_activations.as_str().into(),
         "--precision".into(),
         o.precision.as_str().into(),
     ];
@@ -294,6 +301,7 @@ fn build(
             q.tract = Some(LowPrecisionGraphs {
                 form: form(kind, o.precision),
                 weight_bits: 16,
+                activations: Activations::S8,
                 models: m.models.clone(),
             });
             continue;
@@ -340,9 +348,20 @@ fn build(
             stage: "quantize".into(),
             detail: format!("quantize.json gives no weight bits for {}", kind.as_str()),
         })?;
+        let activations = match stage.activations.get(kind.as_str()).map(String::as_str) {
+            None | Some("s8") => Activations::S8,
+            Some("u8") => Activations::U8,
+            Some(other) => {
+                return Err(Error::Stage {
+                    stage: "quantize".into(),
+                    detail: format!("quantize.json gives activations {other:?} for {}", kind.as_str()),
+                })
+            }
+        };
         let g = Some(LowPrecisionGraphs {
             form: form(kind, o.precision),
             weight_bits,
+            activations,
             models,
         });
         match kind {

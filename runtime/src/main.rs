@@ -296,7 +296,12 @@ fn print_precision(m: &monolift_artifact::Manifest) {
         .iter()
         .map(|(name, g)| match g.form {
             GraphForm::Bf16Products => format!("{name} {} (the float32 graphs)", g.form.as_str()),
-            _ => format!("{name} {}, {}-bit weights", g.form.as_str(), g.weight_bits),
+            _ => format!(
+                "{name} {}, {}-bit weights, {} activations",
+                g.form.as_str(),
+                g.weight_bits,
+                g.activations.as_str()
+            ),
         })
         .collect();
     println!("precision: {} (graphs for {})", m.precision, graphs.join("; "));

@@ -440,3 +440,49 @@ fn a_bf16_artifact_runs_its_float32_graphs_with_bf16_products_on_tract_only() {
         "{out}"
     );
 }
+
+#[test]
+fn ort_graphs_with_uint8_activations_are_recorded_and_verified() {
+    if !backends().contains(&BackendKind::Ort) {
+        eprintln!("skipped: this build or environment has no onnxruntime");
+        return;
+    }
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path();
+    let (fp32, int8) = packaged(dir);
+    let data = dir.join("tiny.hdf5");
+    let (code, out, err) = quantize_with(&fp32, &int8, &data, (24, 8), "ort", &["--ort-activations", "u8"]);
+    assert_eq!(code, 0, "{out}\n{err}");
+    let a = Artifact::load(&int8).unwrap();
+    let q = a.manifest.quantization.as_ref().unwrap();
+    let g = q.ort.as_ref().unwrap();
+    assert_eq!(
+        (g.form, g.activations),
+        (GraphForm::Qdq, monolift_artifact::Activations::U8)
+    );
+    // every activation zero point of the encoder's QDQ graph is uint8; the weights stay int8
+    let m = proto::read_model(
+        &int8.join(&g.models.encoder.as_ref().unwrap().file),
+        proto::DEFAULT_MAX_BYTES,
+    )
+    .unwrap();
+    let scalar = |ty: i32| {
+        m.graph
+            .initializer
+            .iter()
+            .filter(|t| t.dims.is_empty() && t.data_type == ty)
+            .count()
+    };
+    let (uint8, int8_type) = (2, 3); // TensorProto.UINT8, INT8
+    assert!(scalar(uint8) > 0, "no uint8 zero points");
+    assert!(largest_int8_weight(&int8.join(&g.models.encoder.as_ref().unwrap().file)) > 0);
+    assert_eq!(scalar(int8_type), 0, "int8 activation zero points left");
+    for c in &q.checks {
+        assert!(verify::within(c), "{c:?}");
+    }
+    let text = std::fs::read_to_string(int8.join("manifest.json")).unwrap();
+    assert!(text.contains("\"activations\": \"u8\""), "{text}");
+    let (code, out, err) = run_release("monolift-run", &["info", "--artifact", &s(&int8)]);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("ort qdq, 7-bit weights, u8 activations"), "{out}");
+}

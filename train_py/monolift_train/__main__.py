@@ -343,6 +343,7 @@ def cmd_quantize(args) -> None:
         check_windows=args.check_windows,
         ort_weight_bits=args.ort_weight_bits,
         precision=args.precision,
+        ort_activations=args.ort_activations,
     )
     print(json.dumps(r, indent=2))
 
@@ -564,6 +565,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=7,
         help="weight bits of the ort graphs: 7 (default) cannot saturate onnxruntime's int16 pair sums on "
         "x86 CPUs without VNNI; 8 for VNNI or ARM targets",
+    )
+    s.add_argument(
+        "--ort-activations",
+        default="s8",
+        help="activations of the ort graphs: s8 (default, S8S8) | u8 (U8S8: onnxruntime's x86 integer kernels)",
     )
     s.add_argument(
         "--precision",

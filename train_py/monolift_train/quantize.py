@@ -162,7 +162,14 @@ def _feeds(manifest: dict, artifact: Path, rgb: np.ndarray, instr: np.ndarray, t
 
 
 def _quantize_one(
-    src: Path, dst: Path, feeds: list[dict], backend: str, method: str, percentile: float, weight_bits: int = 8
+    src: Path,
+    dst: Path,
+    feeds: list[dict],
+    backend: str,
+    method: str,
+    percentile: float,
+    weight_bits: int = 8,
+    activations: str = "s8",
 ) -> None:
     from onnxruntime.quantization import CalibrationMethod, QuantFormat
     from onnxruntime.quantization.calibrate import save_tensors_data
@@ -185,7 +192,7 @@ def _quantize_one(
         if method != "minmax":
             cache = Path(tmp) / "ranges.json"
             save_tensors_data(_histogram_ranges(src, feeds, ops, Path(tmp), method, percentile), cache)
-        _quantize_static(src, dst, feeds, fmt, ops, weight_bits, calib, extra, cache)
+        _quantize_static(src, dst, feeds, fmt, ops, weight_bits, calib, extra, cache, activations=activations)
 
 
 def _histogram_ranges(src: Path, feeds: list[dict], ops: list[str], tmp: Path, method: str, percentile: float):
@@ -265,9 +272,12 @@ def entropy_threshold(histogram, num_quantized_bins: int):
     return low, high
 
 
-def _quantize_static(src, dst, feeds, fmt, ops, weight_bits, calib, extra, cache, include=(), exclude=()) -> None:
+def _quantize_static(
+    src, dst, feeds, fmt, ops, weight_bits, calib, extra, cache, include=(), exclude=(), activations="s8"
+) -> None:
     """onnxruntime's quantize_static with this stage's settings; ``include`` / ``exclude``
-    name nodes to quantise alone / leave float32 (benches/quant_sensitivity.py)."""
+    name nodes to quantise alone / leave float32 (benches/quant_sensitivity.py);
+    ``activations``: ``s8`` (int8, symmetric range about its zero point) or ``u8`` (uint8)."""
     from onnxruntime.quantization import QuantType, quantize_static
 
     quantize_static(
@@ -278,7 +288,7 @@ def _quantize_static(src, dst, feeds, fmt, ops, weight_bits, calib, extra, cache
         op_types_to_quantize=ops,
         per_channel=True,
         reduce_range=weight_bits == 7,  # onnxruntime's name for 7-bit weights
-        activation_type=QuantType.QInt8,
+        activation_type=QuantType.QUInt8 if activations == "u8" else QuantType.QInt8,
         weight_type=QuantType.QInt8,
         calibrate_method=calib,
         extra_options=extra,
@@ -312,6 +322,7 @@ def quantize(
     check_windows: int = 64,
     ort_weight_bits: int = 7,
     precision: str = "int8",
+    ort_activations: str = "s8",
 ) -> dict:
     """Write the int8 graphs of ``artifact`` for ``backends``, ``quantize.json`` and the
     check windows (``check.npz``: windows the calibration did not see) into ``out_dir``;
@@ -326,6 +337,8 @@ def quantize(
     bad = [b for b in backends if b not in BACKENDS]
     if bad or not backends:
         raise QuantizeError(f"backends must be among {BACKENDS}, got {list(backends)}")
+    if ort_activations not in ("s8", "u8"):
+        raise QuantizeError(f"ort activations must be s8 or u8, got {ort_activations!r}")
     if ort_weight_bits not in WEIGHT_BITS:
         raise QuantizeError(f"ort weight bits must be one of {WEIGHT_BITS}, got {ort_weight_bits}")
     if not 50.0 < percentile <= 100.0:
@@ -358,7 +371,8 @@ def quantize(
         graphs[role] = {}
         for b in backends:
             dst = out_dir / f"{stem}.int8.{b}.onnx"
-            _quantize_one(src, dst, role_feeds, b, method, percentile, weight_bits[b])
+            acts = ort_activations if b == "ort" else "s8"
+            _quantize_one(src, dst, role_feeds, b, method, percentile, weight_bits[b], acts)
             graphs[role][b] = {"file": dst.name, "ops": op_counts(dst)}
             print(f"[quantize] {src.name} -> {dst.name} ({b}, {len(role_feeds)} calibration inputs)", flush=True)
     report = {
@@ -373,6 +387,7 @@ def quantize(
         },
         "graphs": graphs,
         "weight_bits": weight_bits,
+        "activations": {b: ort_activations if b == "ort" else "s8" for b in backends},
     }
     np.savez(out_dir / CHECK, **{t["rgb"]: c_rgb, t["instruction"]: c_instr})
     report["check"] = {"file": CHECK, "windows": int(len(c_rgb))}

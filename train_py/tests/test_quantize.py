@@ -85,6 +85,8 @@ def test_quantize_refuses_what_it_cannot_make_before_reading_any_graph(tmp_path)
         quantize(art, data, tmp_path / "out", backends=("tensorrt",))
     with pytest.raises(QuantizeError, match="ort weight bits must be one of"):
         quantize(art, data, tmp_path / "out", ort_weight_bits=6)
+    with pytest.raises(QuantizeError, match="ort activations must be s8 or u8"):
+        quantize(art, data, tmp_path / "out", ort_activations="u16")
 
 
 def test_bf16_calibrates_nothing_and_writes_only_the_check_windows(tmp_path):
