@@ -34,16 +34,7 @@ fn side(spec: &str, mode: Mode, threads: usize) -> anyhow::Result<(String, Polic
         .next()
         .cloned()
         .ok_or_else(|| anyhow::anyhow!("{path}: no instruction table"))?;
-    let policy = Policy::new(
-        &art,
-        &instr,
-        kind,
-        mode,
-        &BackendOptions {
-            threads,
-            ..Default::default()
-        },
-    )?;
+    let policy = Policy::new(&art, &instr, kind, mode, &BackendOptions::with_threads(threads))?;
     Ok((format!("{path} [{kind:?}]"), policy))
 }
 

@@ -39,10 +39,7 @@ fn main() -> anyhow::Result<()> {
         &art.path_of(spec),
         spec,
         &symbols,
-        &BackendOptions {
-            threads,
-            ..Default::default()
-        },
+        &BackendOptions::with_threads(threads),
     )?;
     let mut seed = 0x9e3779b97f4a7c15u64;
     let mut next = move || {

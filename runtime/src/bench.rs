@@ -126,10 +126,7 @@ fn time_one(
         &instruction,
         o.backend,
         o.mode,
-        &BackendOptions {
-            threads: o.threads.max(1),
-            ..Default::default()
-        },
+        &BackendOptions::with_threads(o.threads.max(1)),
     )
     .map_err(perr)?;
     crate::recycle::start();

@@ -222,10 +222,7 @@ fn run(a: RunArgs) -> ExitCode {
         }
         Err(e) => return fail(exit::BAD_INPUT, format!("--trusted-key: {e}")),
     }
-    let opts = BackendOptions {
-        threads: a.engine.threads.max(1),
-        ..Default::default()
-    };
+    let opts = BackendOptions::with_threads(a.engine.threads.max(1));
     let mut policy = match Policy::new(&art, &a.instruction, a.engine.backend, a.engine.mode, &opts) {
         Ok(p) => p,
         Err(e @ PolicyError::Backend(_)) => return fail(exit::INFERENCE, e),

@@ -86,10 +86,7 @@ fn the_step_reaches_a_steady_state_heap() {
                 "reach the red block",
                 kind,
                 mode,
-                &BackendOptions {
-                    threads,
-                    ..Default::default()
-                },
+                &BackendOptions::with_threads(threads),
             )
             .unwrap();
             monolift_runtime::recycle::start(); // as monolift-run does once the policy is loaded

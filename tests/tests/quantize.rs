@@ -60,6 +60,25 @@ fn actions(art: &Artifact, kind: BackendKind, frames: &[Frame]) -> Result<Vec<f3
     Ok(out)
 }
 
+/// `monolift-run run` of `art` on onnxruntime, frames from an empty stdin: (exit code, stderr).
+fn run_on_ort(art: &Path) -> (i32, String) {
+    let (code, _, err) = run_release(
+        "monolift-run",
+        &[
+            "run",
+            "--artifact",
+            &s(art),
+            "--backend",
+            "ort",
+            "--source",
+            "stdin",
+            "--instruction",
+            "reach the red block",
+        ],
+    );
+    (code, err)
+}
+
 fn s(p: &Path) -> String {
     p.to_str().unwrap().to_string()
 }
@@ -234,20 +253,7 @@ fn an_int8_artifact_is_calibrated_verified_and_runs_its_own_graphs_on_each_backe
         e.to_string().contains("'ort'") && e.to_string().contains("for: tract"),
         "{e}"
     );
-    let (code, _, err) = run_release(
-        "monolift-run",
-        &[
-            "run",
-            "--artifact",
-            &s(&only_tract),
-            "--backend",
-            "ort",
-            "--source",
-            "stdin",
-            "--instruction",
-            "reach the red block",
-        ],
-    );
+    let (code, err) = run_on_ort(&only_tract);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("no int8 graphs for backend 'ort'"), "{err}");
 }
@@ -417,20 +423,7 @@ fn a_bf16_artifact_runs_its_float32_graphs_with_bf16_products_on_tract_only() {
         );
     }
     // and `monolift-run` says so with exit 2, whether or not it was built with ort
-    let (code, _, err) = run_release(
-        "monolift-run",
-        &[
-            "run",
-            "--artifact",
-            &s(&bf16),
-            "--backend",
-            "ort",
-            "--source",
-            "stdin",
-            "--instruction",
-            "reach the red block",
-        ],
-    );
+    let (code, err) = run_on_ort(&bf16);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("this artifact is bf16: only tract runs it"), "{err}");
     let (code, out, err) = run_release("monolift-run", &["info", "--artifact", &s(&bf16)]);

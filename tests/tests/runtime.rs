@@ -107,17 +107,7 @@ fn actions_equal_onnxruntime_python_on_the_golden_samples() {
                 a.manifest
                     .instructions
                     .insert("golden".into(), instr[s * 384..(s + 1) * 384].to_vec());
-                let mut p = Policy::new(
-                    &a,
-                    "golden",
-                    kind,
-                    mode,
-                    &BackendOptions {
-                        threads,
-                        ..Default::default()
-                    },
-                )
-                .unwrap();
+                let mut p = Policy::new(&a, "golden", kind, mode, &BackendOptions::with_threads(threads)).unwrap();
                 let mut out = None;
                 for fr in frames_of_sample(&f.golden, s) {
                     out = Some(p.step(&fr).unwrap());
@@ -168,10 +158,7 @@ fn streaming_equals_full_window_over_an_episode() {
             &f.instruction,
             kind,
             Mode::Streaming,
-            &BackendOptions {
-                threads: 2,
-                ..Default::default()
-            },
+            &BackendOptions::with_threads(2),
         )
         .unwrap();
         for (i, fr) in frames.iter().enumerate() {
@@ -1057,7 +1044,7 @@ fn rss_kb(pid: u32) -> u64 {
 }
 
 /// 100,000 steps of stdin frames through tract: every action finite and within bounds, and
-/// the resident set flat after warm-up (sampled every 10,000 steps; printed for README).
+/// the resident set flat after warm-up (sampled every 10,000 steps from step 5,000; printed for README).
 #[test]
 fn soak_100k_steps_flat_memory_and_bounded_actions() {
     use std::io::BufRead;
@@ -1114,7 +1101,10 @@ fn soak_100k_steps_flat_memory_and_bounded_actions() {
             );
         }
         n += 1;
-        if n.is_multiple_of(10_000) {
+        // mid-way between multiples of 10,000: a sample taken as the last action is read would
+        // race the process's own shutdown (under load it read +544 kB there, every earlier
+        // sample equal)
+        if n % 10_000 == 5_000 {
             rss.push(rss_kb(pid));
         }
     }
@@ -1122,8 +1112,8 @@ fn soak_100k_steps_flat_memory_and_bounded_actions() {
     let status = child.wait().unwrap();
     assert!(status.success());
     assert_eq!(n, STEPS);
-    eprintln!("soak: RSS (kB) every 10,000 steps: {rss:?}");
-    // after the first 10,000 steps (warm-up), the resident set moves by less than 256 kB
+    eprintln!("soak: RSS (kB) every 10,000 steps from step 5,000: {rss:?}");
+    // after the first sample (warm-up), the resident set moves by less than 256 kB
     let after = &rss[1..];
     let (lo, hi) = (after.iter().min().unwrap(), after.iter().max().unwrap());
     assert!(hi - lo < 256, "RSS not flat after warm-up: {rss:?}");

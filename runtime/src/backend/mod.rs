@@ -123,6 +123,16 @@ pub struct BackendOptions {
     pub bf16_products: bool,
 }
 
+impl BackendOptions {
+    /// The defaults on `threads` intra-op threads.
+    pub fn with_threads(threads: usize) -> BackendOptions {
+        BackendOptions {
+            threads,
+            ..Default::default()
+        }
+    }
+}
+
 impl Default for BackendOptions {
     fn default() -> Self {
         BackendOptions {

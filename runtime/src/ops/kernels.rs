@@ -222,24 +222,7 @@ impl PackedConv {
     /// (nearest, ties to even), each pair of products added in f32 (`VDPBF16PS`), the sums
     /// and the bias in f32.
     pub fn with_bf16(mut self, _cpu: Avx512Bf16) -> PackedConv {
-        let (k, k2) = (self.geo.k(), self.geo.k().div_ceil(2));
-        let panels = self.geo.c_out.div_ceil(MR);
-        let w = |p: usize, kk: usize, r: usize| -> f32 {
-            if kk < k {
-                f32::from_bits(self.a[(p * k + kk) * MR + r])
-            } else {
-                0.0
-            }
-        };
-        let mut a16 = vec![0u32; panels * k2 * MR];
-        for p in 0..panels {
-            for q in 0..k2 {
-                for r in 0..MR {
-                    a16[(p * k2 + q) * MR + r] = pair(w(p, 2 * q, r), w(p, 2 * q + 1, r));
-                }
-            }
-        }
-        self.a16 = a16;
+        self.a16 = pairs_along_k(&self.a, self.geo.k(), MR);
         self
     }
 
@@ -392,23 +375,7 @@ impl PackedLinear {
     /// The same product with bf16 products (as [`PackedConv::with_bf16`]): `x` is rounded to
     /// bf16 pairs once per run ([`PackedLinear::pairs_of`]), the weights here.
     pub fn with_bf16(mut self, _cpu: Avx512Bf16) -> PackedLinear {
-        let (k, k2, np) = (self.k, self.k.div_ceil(2), self.n_panels());
-        let w = |q: usize, kk: usize, j: usize| -> f32 {
-            if kk < k {
-                f32::from_bits(self.b[(q * k + kk) * NR + j])
-            } else {
-                0.0
-            }
-        };
-        let mut b16 = vec![0u32; np * k2 * NR];
-        for q in 0..np {
-            for t in 0..k2 {
-                for j in 0..NR {
-                    b16[(q * k2 + t) * NR + j] = pair(w(q, 2 * t, j), w(q, 2 * t + 1, j));
-                }
-            }
-        }
-        self.b16 = b16;
+        self.b16 = pairs_along_k(&self.b, self.k, NR);
         self
     }
 
@@ -754,6 +721,29 @@ pub fn bf16_value(bits: u16) -> f32 {
 /// Two bf16 in one u32 lane, `VDPBF16PS`'s operand layout: `lo` (an even `k`) in the low half.
 fn pair(lo: f32, hi: f32) -> u32 {
     bf16_bits(lo) as u32 | (bf16_bits(hi) as u32) << 16
+}
+
+/// Packed f32 panels `v[panel][k][width]` (as bits) as bf16 pairs along `k`,
+/// `[panel][k.div_ceil(2)][width]` (a missing last row is 0): the weights' layout of
+/// [`PackedConv`] (`width` [`MR`]) and of [`PackedLinear`] (`width` [`NR`]) for [`kernel_bf16`].
+fn pairs_along_k(v: &[u32], k: usize, width: usize) -> Vec<u32> {
+    let (k2, panels) = (k.div_ceil(2), v.len() / (k * width));
+    let at = |p: usize, kk: usize, j: usize| {
+        if kk < k {
+            f32::from_bits(v[(p * k + kk) * width + j])
+        } else {
+            0.0
+        }
+    };
+    let mut out = vec![0u32; panels * k2 * width];
+    for p in 0..panels {
+        for q in 0..k2 {
+            for j in 0..width {
+                out[(p * k2 + q) * width + j] = pair(at(p, 2 * q, j), at(p, 2 * q + 1, j));
+            }
+        }
+    }
+    out
 }
 
 /// Converts an f32 column panel `cols[k][NR]` into bf16 pairs `pairs[k.div_ceil(2)][NR]`
