@@ -10,11 +10,12 @@ environment, as torch's default, so the config (and its hash) is the one a study
 Repeats alternate (a) and (b) (this host drifts between hours); the table gives each mode's
 median wall time and total steps/s over all its processes, and the ratio (b) / (a). Wall time
 is the whole process (imports, data load, the steps, the final checkpoint), the same for
-both modes, so the ratio is what a queue of units would gain.
+both modes, so the ratio is what a queue of units would gain. `--side-by-side-only` keeps only
+(b), with and without `--with-env`: what an environment (an allocator, an ISA limit) does to lanes.
 
 usage: .venv/bin/python benches/parallel_training.py --config models/hard.toml
        [--set loss.distill_start=0 ...] [--steps 150] [--jobs 2] [--cores 2] [--repeats 1]
-       [--with-env KEY=VALUE ...] [--first K] [--python .venv/bin/python] [--cwd DIR] [--keep-logs DIR] [--out results/parallel-training]
+       [--with-env KEY=VALUE ...] [--side-by-side-only] [--first K] [--python .venv/bin/python] [--cwd DIR] [--keep-logs DIR] [--out results/parallel-training]
 """
 
 import argparse
@@ -88,6 +89,11 @@ def main() -> None:
         help="also both modes with this in the environment (e.g. LD_PRELOAD=libtcmalloc_minimal.so.4)",
     )
     ap.add_argument("--first", type=int, default=0, help="the mode the first repeat starts with (they rotate)")
+    ap.add_argument(
+        "--side-by-side-only",
+        action="store_true",
+        help="only the --jobs K modes (with and without --with-env): the ratio of an environment for lanes",
+    )
     ap.add_argument("--python", default=sys.executable)
     ap.add_argument("--cwd", default=".")
     ap.add_argument("--keep-logs", default=None, help="run in this directory (kept) instead of a temporary one")
@@ -99,6 +105,10 @@ def main() -> None:
     modes = [{"name": "1run", "jobs": 1, "env": {}}, {"name": f"{args.jobs}runs", "jobs": args.jobs, "env": {}}]
     if extra:
         modes += [{**m, "name": m["name"] + "-env", "env": extra} for m in modes]
+    if args.side_by_side_only:
+        if not extra:
+            sys.exit("parallel_training: --side-by-side-only compares --with-env against none; give --with-env")
+        modes = [m for m in modes if m["jobs"] > 1]
     rows = []
     with tempfile.TemporaryDirectory(prefix="parallel-training-") as tmp:
         if args.keep_logs:
@@ -120,7 +130,8 @@ def main() -> None:
         xs = [r[key] for r in rows if r["mode"] == name and r[key] is not None]
         return statistics.median(xs) if xs else float("nan")
 
-    base, base_steady = med("1run", "steps_per_s"), med("1run", "steady_steps_per_s")
+    # ratios against the first mode: one run, or the side-by-side runs without --with-env
+    base, base_steady = med(modes[0]["name"], "steps_per_s"), med(modes[0]["name"], "steady_steps_per_s")
     lines = [
         f"# Parallel training: {args.jobs} runs side by side vs one ({args.cores} cores)",
         "",
