@@ -304,6 +304,12 @@ class TrainConfig:
     """Train the encoder stem's GroupNorm + ReLU + max-pool as one op (``fused.py``): the
     same values and gradients to float rounding, ~1.5x less time on the largest feature
     map. Export and inference use the plain modules either way."""
+    fused_norm: bool = True
+    """Train the encoder stages' GroupNorms with their ReLU and residual add as C++ kernels
+    (``norm_kernel.py``, built on first use in ~1 min, then cached; without a compiler: one
+    warning line, then the plain modules): the same values and gradients to float rounding,
+    a TriKD step at 96x96 ~1.17x faster with bf16 (level in fp32). CPU only; export and
+    inference use the plain modules either way."""
     channels_last: bool = False
     """Encoder weights and activations in channels-last memory format. Off: measured level
     with the default layout here (the float frames come out of the uint8 HWC permute

@@ -24,6 +24,7 @@ from torch import nn
 
 from .config import Config, ModelConfig
 from .fused import group_norm_relu_max_pool
+from .norm_kernel import group_norm_act
 
 # --------------------------------------------------------------------------------------
 # Encoder: ResNet-18-style, GroupNorm, trained from scratch
@@ -75,11 +76,32 @@ class BasicBlock(nn.Module):
         if stride != 1 or c_in != c_out:
             self.shortcut = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), GroupNorm(groups, c_out))
 
+    fused_norm = False
+    """Training only (``train.fused_norm``): the GroupNorms (+ ReLU, + the residual) through the
+    C++ kernels of ``norm_kernel.py``."""
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.fused_norm and self.training and not torch.onnx.is_in_onnx_export():
+            return self._forward_fused(x)
         y = F.relu(self.norm1(self.conv1(x)))
         y = self.norm2(self.conv2(y))
         skip = x if self.shortcut is None else self.shortcut(x)
         return F.relu(y + skip)
+
+    def _forward_fused(self, x: torch.Tensor) -> torch.Tensor:
+        """The same maths as :meth:`forward`. relu(norm1(.)) feeds only conv2, so it keeps the
+        convolution's dtype (bf16 under autocast: what autocast's cast before conv2 makes of
+        the fp32 value); the residual stream stays fp32, as autocast's fp32 GroupNorm gives it."""
+        n1, n2 = self.norm1, self.norm2
+        h = self.conv1(x)
+        y = group_norm_act(h, n1.num_groups, n1.weight, n1.bias, n1.eps, relu=True, out_dtype=h.dtype)
+        h = self.conv2(y)
+        if self.shortcut is None:
+            skip = x
+        else:
+            conv, ns = self.shortcut[0], self.shortcut[1]
+            skip = group_norm_act(conv(x), ns.num_groups, ns.weight, ns.bias, ns.eps, relu=False)
+        return group_norm_act(h, n2.num_groups, n2.weight, n2.bias, n2.eps, relu=True, skip=skip)
 
 
 class SpatialEncoder(nn.Module):

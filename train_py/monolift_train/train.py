@@ -25,11 +25,11 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from . import checkpoint as ckpt_io
-from . import language
+from . import language, norm_kernel
 from .config import Config, changed_keys, from_dict
 from .dataset import DatasetError, read_dataset
 from .losses import monolift_loss, term_weights
-from .model import MonoLift, format_breakdown, parameter_breakdown
+from .model import BasicBlock, MonoLift, format_breakdown, parameter_breakdown
 from .paths import resolve
 from .provenance import git_state
 from .windows import Windows
@@ -121,6 +121,15 @@ def apply_threads(cfg: Config) -> None:
 def speed_options(cfg: Config, model: MonoLift) -> MonoLift:
     """Set the training-only layout and fusion switches of ``cfg.train`` on ``model``."""
     model.encoder.fused_stem = cfg.train.fused_stem
+    fused_norm = cfg.train.fused_norm
+    if fused_norm and cfg.train.channels_last:
+        print("warning: train.fused_norm takes NCHW maps; off with train.channels_last", file=sys.stderr)
+        fused_norm = False
+    on_cpu = all(p.device.type == "cpu" for p in model.parameters())
+    fused_norm = fused_norm and on_cpu and norm_kernel.available()  # a CPU kernel
+    for block in model.modules():
+        if isinstance(block, BasicBlock):
+            block.fused_norm = fused_norm
     model.encoder.channels_last = cfg.train.channels_last
     model.one_encoder_call = cfg.train.one_encoder_call
     if cfg.train.channels_last:

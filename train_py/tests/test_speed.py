@@ -6,10 +6,11 @@ import torch
 import torch.nn.functional as F
 
 from monolift_train import checkpoint as ckpt_io
+from monolift_train import norm_kernel
 from monolift_train import train as train_mod
 from monolift_train.config import ConfigError, from_dict
 from monolift_train.fused import group_norm_relu_max_pool
-from monolift_train.model import MonoLift
+from monolift_train.model import BasicBlock, MonoLift
 from monolift_train.train import TrainingError, resolve_precision, speed_options, train
 
 from conftest import tiny_dict
@@ -67,7 +68,7 @@ def _inputs(cfg, b=3):
 
 @pytest.mark.parametrize("option", ["fused_stem", "channels_last", "one_encoder_call"])
 def test_each_layout_option_gives_the_plain_paths_outputs_and_gradients(tmp_path, option):
-    plain = {"fused_stem": False, "channels_last": False, "one_encoder_call": False}
+    plain = {"fused_stem": False, "channels_last": False, "one_encoder_call": False, "fused_norm": False}
     cfg, ref = _model(tmp_path, **plain)
     _, opt = _model(tmp_path, **{**plain, option: True})
     assert getattr(opt.encoder, option, getattr(opt, option, None)) is True
@@ -191,3 +192,143 @@ def test_compiled_training_matches_eager_training(tiny, capsys):
             # so its gradient is rounding noise, and AdamW turns any noise into lr-sized steps.
             continue
         torch.testing.assert_close(runs[True][k], runs[False][k], rtol=1e-4, atol=1e-5, msg=k)
+
+
+# --- train.fused_norm: the C++ GroupNorm kernels (norm_kernel.py) ---
+
+
+def _gn_reference(x, groups, w, b, eps, relu, skip):
+    y = F.group_norm(x, groups, w, b, eps)
+    if skip is not None:
+        y = y + skip
+    return F.relu(y) if relu else y
+
+
+@pytest.mark.parametrize("relu,with_skip", [(False, False), (True, False), (True, True)])
+@pytest.mark.parametrize("shape", [(3, 8, 5, 7), (2, 16, 6, 6)])
+def test_group_norm_kernel_matches_torch_in_float64(relu, with_skip, shape):
+    assert norm_kernel.available(), norm_kernel._why
+    g = torch.Generator().manual_seed(4)
+    x = (torch.randn(*shape, generator=g, dtype=torch.float64) * 2 + 0.5).requires_grad_()
+    w = torch.randn(shape[1], generator=g, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(shape[1], generator=g, dtype=torch.float64, requires_grad=True)
+    skip = torch.randn(*shape, generator=g, dtype=torch.float64, requires_grad=True) if with_skip else None
+    y = norm_kernel.group_norm_act(x, 4, w, b, 1e-5, relu=relu, skip=skip)
+    y_ref = _gn_reference(x, 4, w, b, 1e-5, relu, skip)
+    assert y.dtype == torch.float64
+    if relu:  # the ReLU really cuts: both signs occur
+        assert 0.2 < (y_ref > 0).double().mean() < 0.8
+    torch.testing.assert_close(y, y_ref, rtol=0, atol=1e-12)
+    inputs = (x, w, b) + ((skip,) if with_skip else ())
+    dy = torch.randn(y.shape, generator=g, dtype=torch.float64)
+    for name, a, e in zip(
+        ("x", "weight", "bias", "skip"), torch.autograd.grad(y, inputs, dy), torch.autograd.grad(y_ref, inputs, dy)
+    ):
+        torch.testing.assert_close(a, e, rtol=0, atol=1e-11, msg=name)
+    assert torch.autograd.gradcheck(
+        lambda *t: norm_kernel.group_norm_act(t[0], 4, t[1], t[2], 1e-5, relu=relu, skip=t[3] if with_skip else None),
+        inputs,
+    )
+
+
+def test_group_norm_kernel_on_bf16_maps_is_the_autocast_path():
+    # Under autocast the plain path casts the bf16 convolution output to fp32 for torch's
+    # GroupNorm and the relu output back to bf16 for the next convolution; the kernel reads and
+    # writes bf16 and computes in fp32: the same values up to the fp32 sums' order.
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(4, 32, 12, 12, generator=g).bfloat16().requires_grad_()
+    w, b = (torch.rand(32, generator=g) + 0.5).requires_grad_(), torch.randn(32, generator=g).requires_grad_()
+    y = norm_kernel.group_norm_act(x, 8, w, b, 1e-5, relu=True, out_dtype=torch.bfloat16)
+    xf = x.detach().float().requires_grad_()
+    y_ref = F.relu(F.group_norm(xf, 8, w, b, 1e-5))
+    assert y.dtype == torch.bfloat16
+    # one bf16 ulp at most (the fp32 value rounds the same way unless it sits on a tie)
+    torch.testing.assert_close(y.float(), y_ref.bfloat16().float(), rtol=2**-7, atol=1e-6)
+    assert (y.float() == y_ref.bfloat16().float()).float().mean() > 0.99
+    dy = torch.randn(y.shape, generator=g).bfloat16()
+    got = torch.autograd.grad(y, (x, w, b), dy)
+    want = torch.autograd.grad(y_ref, (xf, w, b), dy.float())
+    assert got[0].dtype == torch.bfloat16
+    torch.testing.assert_close(got[0].float(), want[0].bfloat16().float(), rtol=2**-7, atol=1e-3)
+    for a, e in zip(got[1:], want[1:]):
+        torch.testing.assert_close(a, e, rtol=1e-5, atol=1e-5)
+    # with a residual the output is fp32 (the residual stream), as autocast's fp32 GroupNorm gives it
+    skip = torch.randn(4, 32, 12, 12, generator=g)
+    out = norm_kernel.group_norm_act(x, 8, w, b, 1e-5, relu=True, skip=skip)
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out, F.relu(F.group_norm(xf, 8, w, b, 1e-5) + skip), rtol=1e-5, atol=1e-5)
+
+
+def test_group_norm_kernel_is_the_same_on_one_and_two_threads():
+    # one task per (sample, group), each summed in a fixed order: the thread count changes nothing
+    g = torch.Generator().manual_seed(6)
+    x = torch.randn(8, 16, 9, 9, generator=g, requires_grad=True)
+    w, b = torch.randn(16, generator=g, requires_grad=True), torch.randn(16, generator=g, requires_grad=True)
+    dy = torch.randn(8, 16, 9, 9, generator=g)
+    before = torch.get_num_threads()
+    outs = []
+    try:
+        for t in (1, 2):
+            torch.set_num_threads(t)
+            y = norm_kernel.group_norm_act(x, 4, w, b, 1e-5, relu=True)
+            outs.append((y, *torch.autograd.grad(y, (x, w, b), dy)))
+    finally:
+        torch.set_num_threads(before)
+    for a, e in zip(*outs):
+        assert torch.equal(a, e)
+
+
+def test_group_norm_kernel_refuses_bad_input():
+    x = torch.randn(2, 6, 4, 4)
+    with pytest.raises(RuntimeError, match="must divide into 4 groups"):
+        norm_kernel.group_norm_act(x, 4, torch.ones(6), torch.zeros(6), 1e-5, relu=True)
+    with pytest.raises(RuntimeError, match=r"must be \[N, C, H, W\]"):
+        norm_kernel.group_norm_act(torch.randn(2, 8, 4), 4, torch.ones(8), torch.zeros(8), 1e-5, relu=True)
+    with pytest.raises(RuntimeError, match="is not built"):
+        norm_kernel.group_norm_act(
+            torch.randn(2, 8, 4, 4), 4, torch.ones(8), torch.zeros(8), 1e-5, relu=True, out_dtype=torch.bfloat16
+        )
+
+
+def test_fused_norm_gives_the_plain_paths_outputs_and_gradients(tmp_path):
+    plain = {"fused_stem": False, "channels_last": False, "one_encoder_call": False, "fused_norm": False}
+    cfg, ref = _model(tmp_path, **plain)
+    _, opt = _model(tmp_path, **{**plain, "fused_norm": True})
+    blocks = [m for m in opt.modules() if isinstance(m, BasicBlock)]
+    assert blocks and all(b.fused_norm for b in blocks)
+    # the tiny model has a block with a projected shortcut (8 -> 16 channels, stride 2)
+    assert any(b.shortcut is not None for b in blocks)
+    x = _inputs(cfg)
+    out_ref, out = ref(*x), opt(*x)
+    for path in ("student", "teacher"):
+        for key in ("spa", "tem", "mean", "std"):
+            torch.testing.assert_close(out[path][key], out_ref[path][key], rtol=1e-4, atol=1e-5)
+
+    def loss(o):
+        return sum(o[p][k].pow(2).mean() for p in o for k in ("spa", "mean", "std"))
+
+    loss(out_ref).backward()
+    loss(out).backward()
+    for (name, p_ref), p in zip(ref.named_parameters(), opt.parameters()):
+        torch.testing.assert_close(p.grad, p_ref.grad, rtol=1e-3, atol=1e-5, msg=name)
+    # evaluation and export run the plain modules
+    opt.eval()
+    ref.eval()
+    torch.testing.assert_close(opt(*x)["student"]["mean"], ref(*x)["student"]["mean"], rtol=0, atol=0)
+
+
+def test_fused_norm_without_the_kernel_warns_once_and_trains_plain(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(norm_kernel, "_ext", None)
+    monkeypatch.setattr(norm_kernel, "_why", "RuntimeError: no C++ compiler (test)")
+    monkeypatch.setattr(norm_kernel.available, "_warned", False, raising=False)
+    _, m1 = _model(tmp_path, fused_norm=True)
+    _, m2 = _model(tmp_path, fused_norm=True)
+    assert not any(getattr(b, "fused_norm", False) for m in (m1, m2) for b in m.modules() if isinstance(b, BasicBlock))
+    err = capsys.readouterr().err
+    assert err.count("the C++ GroupNorm kernel is unavailable (RuntimeError: no C++ compiler (test))") == 1
+
+
+def test_fused_norm_is_off_with_channels_last_and_says_so(tmp_path, capsys):
+    _, m = _model(tmp_path, fused_norm=True, channels_last=True)
+    assert not any(b.fused_norm for b in m.modules() if isinstance(b, BasicBlock))
+    assert "train.fused_norm takes NCHW maps; off with train.channels_last" in capsys.readouterr().err

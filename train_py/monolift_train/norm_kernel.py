@@ -1,0 +1,138 @@
+"""Training-only GroupNorm kernels in C++ (``csrc/group_norm.cpp``): the encoder stages'
+``relu(GroupNorm(x))``, ``relu(GroupNorm(x) + skip)`` and ``GroupNorm(x)`` as one autograd
+op each, forward and backward, on the CPU.
+
+Why: in a TriKD step at 96x96 torch's GroupNorm forward and backward were ~25% of the time
+and the casts around it under bf16 autocast another 6-9% (README, "Training speed"). Torch
+reads and writes the whole map for the GroupNorm, again for the ReLU (and the add), and
+under autocast casts the bf16 convolution output to fp32 first. Here one task per
+(sample, group) owns a contiguous run of c/G*h*w values, small enough to stay in L1/L2, so
+forward reads x once from memory and writes y once; backward reads x and dy and writes dx
+(and the residual's gradient). bf16 inputs are read as bf16; sums are in fp32 (fp64 for
+fp64 maps). What it must not do: change a parameter, a state_dict key or the exported
+graph. Export, inference and evaluation use the plain modules (``model.BasicBlock`` takes
+this path only while training with ``train.fused_norm``).
+
+The extension is compiled on first use with torch's C++ extension loader (needs a C++
+compiler and the ``ninja`` package; ~1 min once, cached under ``TORCH_EXTENSIONS_DIR``,
+default ``~/.cache/torch_extensions``, by a name that carries the CPU's flags, since it is
+built with ``-march=native``). If it cannot be built, :func:`available` says why, once, and
+training uses the plain modules.
+
+Output dtypes, as the plain path under autocast would give them: ``relu(GroupNorm(x))``
+feeds only the next convolution, so a bf16 x gives a bf16 y (what autocast's cast before
+that convolution makes of the fp32 value); a GroupNorm whose output joins the residual
+stream returns fp32 (fp64 for fp64 x), as autocast's fp32 GroupNorm does.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import sys
+from pathlib import Path
+
+import torch
+
+SOURCE = Path(__file__).with_name("csrc") / "group_norm.cpp"
+_ext = None
+_why: str | None = None
+
+
+def _cpu_tag() -> str:
+    """A short hash of this CPU's model and flags: a -march=native build is only for it."""
+    text = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("model name", "flags")):
+                text += line
+                if line.startswith("flags"):
+                    break
+    except OSError:
+        text = os.uname().machine
+    return hashlib.sha256(text.encode()).hexdigest()[:10]
+
+
+def _load():
+    global _ext, _why
+    if _ext is not None or _why is not None:
+        return _ext
+    try:
+        from torch.utils import cpp_extension
+
+        if shutil.which("ninja") is None:  # the PyPI package's binary, when its bin/ is not on PATH
+            import ninja
+
+            os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
+        src_hash = hashlib.sha256(SOURCE.read_bytes()).hexdigest()[:10]
+        _ext = cpp_extension.load(
+            name=f"monolift_group_norm_{src_hash}_{_cpu_tag()}",
+            sources=[str(SOURCE)],
+            # -fopenmp: at::parallel_for is OpenMP in torch's CPU builds, inlined from its
+            # headers; without it the kernel runs on one thread.
+            extra_cflags=["-O3", "-march=native", "-fopenmp", "-ffp-contract=off"],
+            extra_ldflags=["-fopenmp"],
+            verbose=False,
+        )
+    except Exception as e:  # no compiler, no ninja, a build error
+        _why = f"{type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}"
+        _ext = None
+    return _ext
+
+
+def available(warn: bool = True) -> bool:
+    """Whether the kernels are built (building them on the first call); with ``warn``, says
+    once on stderr why not."""
+    ok = _load() is not None
+    if not ok and warn and not getattr(available, "_warned", False):
+        print(
+            f"warning: train.fused_norm: the C++ GroupNorm kernel is unavailable ({_why}); plain GroupNorm",
+            file=sys.stderr,
+        )
+        available._warned = True
+    return ok
+
+
+def _acc_dtype(dtype: torch.dtype) -> torch.dtype:
+    return torch.float64 if dtype == torch.float64 else torch.float32
+
+
+class _GroupNormAct(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, weight, bias, skip, groups: int, eps: float, relu: bool, out_dtype: torch.dtype):
+        ext = _load()
+        y, mean, rstd = ext.forward(x, weight, bias, skip, groups, eps, relu, out_dtype)
+        keep_out = relu and skip is not None
+        ctx.save_for_backward(x, weight, bias, mean, rstd, y if keep_out else None)
+        ctx.groups, ctx.relu, ctx.has_skip = groups, relu, skip is not None
+        return y
+
+    @staticmethod
+    def backward(ctx, dy):
+        x, weight, bias, mean, rstd, out = ctx.saved_tensors
+        dx, dw, db, dskip = _load().backward(
+            dy, x, weight, bias, mean, rstd, out, ctx.groups, ctx.relu, ctx.has_skip and ctx.needs_input_grad[3]
+        )
+        return dx, dw.to(weight.dtype), db.to(bias.dtype), (dskip if ctx.has_skip else None), None, None, None, None
+
+
+def group_norm_act(
+    x: torch.Tensor,
+    groups: int,
+    weight: torch.Tensor,
+    bias: torch.Tensor,
+    eps: float,
+    *,
+    relu: bool,
+    skip: torch.Tensor | None = None,
+    out_dtype: torch.dtype | None = None,
+) -> torch.Tensor:
+    """``relu?(group_norm(x) (+ skip))`` through the C++ kernel; x [n, c, h, w] contiguous
+    (fp32, fp64 or bf16), weight and bias [c]. ``out_dtype`` defaults to fp32 (fp64 for
+    fp64 x); bf16 only for bf16 x without a skip. A skip is cast to the output dtype."""
+    out = out_dtype or _acc_dtype(x.dtype)
+    x = x.contiguous()
+    if skip is not None:
+        skip = skip.to(out).contiguous()
+    return _GroupNormAct.apply(x, weight, bias, skip, groups, eps, relu, out)
