@@ -6,8 +6,8 @@ configurations (this host drifts 1.3-1.9x between hours), and the table gives th
 over repeats and each configuration's ratio to `today` (the fp32 path with every option off)
 of the same variant and size.
 
-Configurations: `today` (train.precision fp32, fused_stem/channels_last/one_encoder_call/
-compile off), `defaults` (TrainConfig's defaults), and for the `--ablate` variant and size
+Configurations: `today` (train.precision fp32, fused_stem/fused_norm/channels_last/
+one_encoder_call/compile off), `defaults` (TrainConfig's defaults), and for the `--ablate` variant and size
 each option switched on alone from `today` and switched over alone from `defaults`.
 
 Then `--profile`: where one TriKD step's time goes at the `--profile-size`, with the
@@ -35,10 +35,18 @@ from monolift_train.model import MonoLift
 from monolift_train.train import Step, draw_batch, resolve_precision, speed_options
 from monolift_train.windows import Windows
 
-TODAY = {"precision": "fp32", "fused_stem": False, "channels_last": False, "one_encoder_call": False, "compile": False}
+TODAY = {
+    "precision": "fp32",
+    "fused_stem": False,
+    "fused_norm": False,
+    "channels_last": False,
+    "one_encoder_call": False,
+    "compile": False,
+}
 OPTIONS = {
     "precision": ("fp32", "bf16"),
     "fused_stem": (False, True),
+    "fused_norm": (False, True),
     "channels_last": (False, True),
     "one_encoder_call": (False, True),
     "compile": (False, True),
