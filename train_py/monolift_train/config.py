@@ -305,11 +305,11 @@ class TrainConfig:
     same values and gradients to float rounding, ~1.5x less time on the largest feature
     map. Export and inference use the plain modules either way."""
     fused_norm: bool = True
-    """Train the encoder stages' GroupNorms with their ReLU and residual add as C++ kernels
-    (``norm_kernel.py``, built on first use in ~1 min, then cached; without a compiler: one
-    warning line, then the plain modules): the same values and gradients to float rounding,
-    a TriKD step at 96x96 ~1.17x faster with bf16 (level in fp32). CPU only; export and
-    inference use the plain modules either way."""
+    """Train the encoder stages' GroupNorms with their ReLU and residual add, and with
+    ``fused_stem`` the stem's op, as C++ kernels (``norm_kernel.py``, built on first use in
+    ~1 min, then cached; without a compiler: one warning line, then the plain modules and
+    ``fused.py``'s stem): the same values and gradients to float rounding. CPU only; export
+    and inference use the plain modules either way."""
     channels_last: bool = False
     """Encoder weights and activations in channels-last memory format. Off: measured level
     with the default layout here (the float frames come out of the uint8 HWC permute

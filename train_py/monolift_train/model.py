@@ -24,7 +24,7 @@ from torch import nn
 
 from .config import Config, ModelConfig
 from .fused import group_norm_relu_max_pool
-from .norm_kernel import group_norm_act
+from .norm_kernel import group_norm_act, stem_group_norm_relu_max_pool
 
 # --------------------------------------------------------------------------------------
 # Encoder: ResNet-18-style, GroupNorm, trained from scratch
@@ -138,6 +138,9 @@ class SpatialEncoder(nn.Module):
 
     fused_stem = False
     """Training only (``train.fused_stem``): the stem's GroupNorm + ReLU + max-pool as one op."""
+    stem_kernel = False
+    """With ``fused_stem``: that op through the C++ kernel (``train.fused_norm``), else
+    ``fused.py``'s torch-ops version."""
     channels_last = False
     """Training only (``train.channels_last``): the float frames in channels-last layout."""
 
@@ -149,9 +152,12 @@ class SpatialEncoder(nn.Module):
             x = x.contiguous(memory_format=torch.channels_last)
         if self.fused_stem and self.training and not torch.onnx.is_in_onnx_export():
             conv, norm = self.stem[0], self.stem[1]
-            # The fused op reads its input twice, and fp32 reads are faster there than bf16
-            # ones: under bf16 autocast the convolution runs in bf16, then one cast.
-            x = group_norm_relu_max_pool(conv(x).float(), norm.num_groups, norm.weight, norm.bias, norm.eps)
+            if self.stem_kernel:  # reads the bf16 convolution output as it is
+                x = stem_group_norm_relu_max_pool(conv(x), norm.num_groups, norm.weight, norm.bias, norm.eps)
+            else:
+                # The torch-ops op reads its input twice, and fp32 reads are faster there than
+                # bf16 ones: under bf16 autocast the convolution runs in bf16, then one cast.
+                x = group_norm_relu_max_pool(conv(x).float(), norm.num_groups, norm.weight, norm.bias, norm.eps)
         else:
             x = self.stem(x)
         x = self.proj(self.stages(x))  # (F, D, h/s, w/s)

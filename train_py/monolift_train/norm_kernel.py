@@ -1,6 +1,7 @@
 """Training-only GroupNorm kernels in C++ (``csrc/group_norm.cpp``): the encoder stages'
-``relu(GroupNorm(x))``, ``relu(GroupNorm(x) + skip)`` and ``GroupNorm(x)`` as one autograd
-op each, forward and backward, on the CPU.
+``relu(GroupNorm(x))``, ``relu(GroupNorm(x) + skip)`` and ``GroupNorm(x)``, and the stem's
+``max_pool2d(relu(GroupNorm(x)), 3, 2, 1)``, as one autograd op each, forward and backward,
+on the CPU.
 
 Why: in a TriKD step at 96x96 torch's GroupNorm forward and backward were ~25% of the time
 and the casts around it under bf16 autocast another 6-9% (README, "Training speed"). Torch
@@ -18,6 +19,12 @@ compiler and the ``ninja`` package; ~1 min once, cached under ``TORCH_EXTENSIONS
 default ``~/.cache/torch_extensions``, by a name that carries the CPU's flags, since it is
 built with ``-march=native``). If it cannot be built, :func:`available` says why, once, and
 training uses the plain modules.
+
+The stem (with ``train.fused_stem``): the pool is separable (a first maximum along the rows,
+then down the columns: torch's choice among ties, the first in row-major window order), taken
+over z = a*x + b per channel, so negative gammas need no special case (``fused.py``'s
+torch-ops version, the fallback, pools the minimum for those); backward puts dz at the kept
+positions of the maxima and reads x once more. Its output is fp32, as autocast's GroupNorm.
 
 Output dtypes, as the plain path under autocast would give them: ``relu(GroupNorm(x))``
 feeds only the next convolution, so a bf16 x gives a bf16 y (what autocast's cast before
@@ -136,3 +143,27 @@ def group_norm_act(
     if skip is not None:
         skip = skip.to(out).contiguous()
     return _GroupNormAct.apply(x, weight, bias, skip, groups, eps, relu, out)
+
+
+class _StemGroupNormReluMaxPool(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, weight, bias, groups: int, eps: float):
+        y, pos, mean, rstd = _load().stem_forward(x, weight, bias, groups, eps)
+        ctx.save_for_backward(x, pos, weight, bias, mean, rstd)
+        ctx.groups = groups
+        return y
+
+    @staticmethod
+    def backward(ctx, dy):
+        x, pos, weight, bias, mean, rstd = ctx.saved_tensors
+        dx, dw, db = _load().stem_backward(dy, x, pos, weight, bias, mean, rstd, ctx.groups)
+        return dx, dw.to(weight.dtype), db.to(bias.dtype), None, None
+
+
+def stem_group_norm_relu_max_pool(
+    x: torch.Tensor, groups: int, weight: torch.Tensor, bias: torch.Tensor, eps: float
+) -> torch.Tensor:
+    """``max_pool2d(relu(group_norm(x)), 3, 2, 1)`` through the C++ kernel; x [n, c, h, w]
+    (fp32, fp64 or bf16, made contiguous), weight and bias [c]. Returns fp32 (fp64 for fp64
+    x), as autocast's fp32 GroupNorm would (``fused.group_norm_relu_max_pool``'s contract)."""
+    return _StemGroupNormReluMaxPool.apply(x.contiguous(), weight, bias, groups, eps)

@@ -130,6 +130,7 @@ def speed_options(cfg: Config, model: MonoLift) -> MonoLift:
     for block in model.modules():
         if isinstance(block, BasicBlock):
             block.fused_norm = fused_norm
+    model.encoder.stem_kernel = fused_norm  # with fused_stem: the stem's op in C++ too
     model.encoder.channels_last = cfg.train.channels_last
     model.one_encoder_call = cfg.train.one_encoder_call
     if cfg.train.channels_last:

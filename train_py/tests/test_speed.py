@@ -290,12 +290,14 @@ def test_group_norm_kernel_refuses_bad_input():
         )
 
 
-def test_fused_norm_gives_the_plain_paths_outputs_and_gradients(tmp_path):
+@pytest.mark.parametrize("fused_stem", [False, True])
+def test_fused_norm_gives_the_plain_paths_outputs_and_gradients(tmp_path, fused_stem):
     plain = {"fused_stem": False, "channels_last": False, "one_encoder_call": False, "fused_norm": False}
     cfg, ref = _model(tmp_path, **plain)
-    _, opt = _model(tmp_path, **{**plain, "fused_norm": True})
+    _, opt = _model(tmp_path, **{**plain, "fused_norm": True, "fused_stem": fused_stem})
     blocks = [m for m in opt.modules() if isinstance(m, BasicBlock)]
     assert blocks and all(b.fused_norm for b in blocks)
+    assert opt.encoder.stem_kernel and opt.encoder.fused_stem == fused_stem
     # the tiny model has a block with a projected shortcut (8 -> 16 channels, stride 2)
     assert any(b.shortcut is not None for b in blocks)
     x = _inputs(cfg)
@@ -332,3 +334,52 @@ def test_fused_norm_is_off_with_channels_last_and_says_so(tmp_path, capsys):
     _, m = _model(tmp_path, fused_norm=True, channels_last=True)
     assert not any(b.fused_norm for b in m.modules() if isinstance(b, BasicBlock))
     assert "train.fused_norm takes NCHW maps; off with train.channels_last" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("shape", [(3, 8, 11, 10), (2, 8, 12, 12), (2, 8, 7, 9), (1, 8, 1, 1), (2, 8, 2, 3)])
+def test_stem_kernel_matches_group_norm_relu_max_pool_in_float64(shape):
+    # even and odd sizes (the even-width rows take one flattened loop), a 1x1 map, negative gammas
+    g = torch.Generator().manual_seed(7)
+    x = (torch.randn(*shape, generator=g, dtype=torch.float64) * 2 + 0.5).requires_grad_()
+    w = torch.tensor([1.0, -0.5, 2.0, -1.5, 0.3, 1.1, -0.01, 0.7], dtype=torch.float64, requires_grad=True)
+    b = torch.randn(8, generator=g, dtype=torch.float64, requires_grad=True)
+    y = norm_kernel.stem_group_norm_relu_max_pool(x, 4, w, b, 1e-5)
+    y_ref = _reference(x, 4, w, b, 1e-5)
+    assert y.shape == y_ref.shape and y.dtype == torch.float64
+    torch.testing.assert_close(y, y_ref, rtol=0, atol=1e-12)
+    dy = torch.randn(y.shape, generator=g, dtype=torch.float64)
+    got = torch.autograd.grad(y, (x, w, b), dy)
+    want = torch.autograd.grad(y_ref, (x, w, b), dy)
+    for name, a, e in zip(("x", "weight", "bias"), got, want):
+        torch.testing.assert_close(a, e, rtol=0, atol=1e-11, msg=name)
+    assert torch.autograd.gradcheck(
+        lambda *t: norm_kernel.stem_group_norm_relu_max_pool(t[0], 4, t[1], t[2], 1e-5), (x, w, b)
+    )
+
+
+def test_stem_kernel_breaks_ties_as_max_pool_does():
+    # equal values in a window: the gradient goes to the first in row-major order, as torch's
+    x = torch.zeros(1, 2, 4, 4, dtype=torch.float64)
+    x[0, :, :2, :2] = torch.tensor([[3.0, 3.0], [3.0, 1.0]])
+    x[0, :, 2:, 2:] = torch.tensor([[-2.0, 5.0], [5.0, 5.0]])
+    x.requires_grad_()
+    w = torch.ones(2, dtype=torch.float64, requires_grad=True)
+    b = torch.zeros(2, dtype=torch.float64, requires_grad=True)
+    y = norm_kernel.stem_group_norm_relu_max_pool(x, 1, w, b, 1e-5)
+    y_ref = _reference(x, 1, w, b, 1e-5)
+    dy = torch.rand(y.shape, dtype=torch.float64)
+    (gx,) = torch.autograd.grad(y, (x,), dy)
+    (gx_ref,) = torch.autograd.grad(y_ref, (x,), dy)
+    torch.testing.assert_close(gx, gx_ref, rtol=0, atol=1e-12)
+
+
+def test_stem_kernel_on_bf16_maps_stays_close_to_float32():
+    g = torch.Generator().manual_seed(8)
+    x = torch.randn(4, 16, 24, 24, generator=g)
+    w, b = torch.rand(16, generator=g) + 0.5, torch.randn(16, generator=g)
+    y = norm_kernel.stem_group_norm_relu_max_pool(x.bfloat16(), 8, w, b, 1e-5)
+    assert y.dtype == torch.float32
+    # as the torch-ops version: the bf16 input rounding alone is ~0.4% of each value
+    torch.testing.assert_close(y, _reference(x, 8, w, b, 1e-5), rtol=0.02, atol=0.02)
+    # and exactly the plain ops on the same bf16 values in fp32, but for the sums' order
+    torch.testing.assert_close(y, _reference(x.bfloat16().float(), 8, w, b, 1e-5), rtol=1e-5, atol=1e-5)

@@ -1,5 +1,6 @@
-// Training-only CPU kernels: GroupNorm, optionally + a residual and + ReLU, forward and
-// backward, on NCHW-contiguous maps (see monolift_train/norm_kernel.py for why and how).
+// Training-only CPU kernels: GroupNorm, optionally + a residual and + ReLU, and the stem's
+// max_pool2d(relu(GroupNorm(x)), 3, 2, 1), forward and backward, on NCHW-contiguous maps (see
+// monolift_train/norm_kernel.py for why and how).
 //
 // One task per (sample, group): its c/G channels are one contiguous run of c/G*h*w values
 // (a few KB at our sizes), so every pass after the first reads it from L1/L2. Forward: the
@@ -15,6 +16,9 @@
 
 #include <cmath>
 #include <cstdint>
+#include <limits>
+#include <type_traits>
+#include <vector>
 
 namespace {
 
@@ -185,6 +189,221 @@ void backward_kernel(const O* dout, const T* x, const O* out, const typename Acc
   });
 }
 
+// ---- the stem: max_pool2d(relu(GroupNorm(x)), 3, 2, 1) ----
+// Forward per (sample, group): the statistics, then per channel z = fma(a, x, b) into a
+// scratch map, a separable first-max 3x3/2 pool over z (along rows, then down columns: the
+// first maximum in row-major window order, as torch's max_pool2d picks it), y = max(m, 0),
+// and the position of the maximum in the channel's map (int32) kept for backward. Backward:
+// dz is dout at those positions where y > 0; its sums give the GroupNorm coefficients;
+// dx = B*x + C everywhere, plus A*dz added at the positions (overlapping windows may pick
+// one position twice, so that scatter is sequential).
+
+// Row maxima: for k < count, the first maximum of z[c - 1], z[c], z[c + 1] with
+// c = centre + 2k, and its position c - 1, c or c + 1.
+template <typename A>
+inline void row_max(const A* z, int32_t centre, A* hm, int32_t* hp, int64_t count) {
+  const A* zl = z + centre - 1;  // window k is zl[2k], zl[2k + 1], zl[2k + 2]: strided loads, no gathers
+#pragma omp simd
+  for (int64_t k = 0; k < count; ++k) {
+    const A z0 = zl[2 * k], z1 = zl[2 * k + 1], z2 = zl[2 * k + 2];
+    A m = z0;
+    int32_t off = 0;
+    if (z1 > m) {
+      m = z1;
+      off = 1;
+    }
+    if (z2 > m) {
+      m = z2;
+      off = 2;
+    }
+    hm[k] = m;
+    hp[k] = centre - 1 + 2 * static_cast<int32_t>(k) + off;
+  }
+}
+
+// A window cut by the left or right edge: columns first .. last of row start (>= 1 of them).
+template <typename A>
+inline void edge_max(const A* z, int32_t first, int32_t last, A* hm, int32_t* hp) {
+  A m = z[first];
+  int32_t at = first;
+  for (int32_t c = first + 1; c <= last; ++c) {
+    if (z[c] > m) {
+      m = z[c];
+      at = c;
+    }
+  }
+  *hm = m;
+  *hp = at;
+}
+
+// One output row: the first maximum down `rows` (1-3) consecutive rows of the row maxima.
+template <typename A>
+inline void col_max(const A* hm, const int32_t* hp, int64_t rows, int64_t Wo, A* y, int32_t* pos) {
+  const A *h0 = hm, *h1 = hm + Wo, *h2 = hm + 2 * Wo;
+  const int32_t *p0 = hp, *p1 = hp + Wo, *p2 = hp + 2 * Wo;
+  if (rows == 3) {
+#pragma omp simd
+    for (int64_t ox = 0; ox < Wo; ++ox) {
+      A m = h0[ox];
+      int32_t at = p0[ox];
+      if (h1[ox] > m) {
+        m = h1[ox];
+        at = p1[ox];
+      }
+      if (h2[ox] > m) {
+        m = h2[ox];
+        at = p2[ox];
+      }
+      y[ox] = m < 0 ? A(0) : m;
+      pos[ox] = at;
+    }
+  } else if (rows == 2) {
+#pragma omp simd
+    for (int64_t ox = 0; ox < Wo; ++ox) {
+      A m = h0[ox];
+      int32_t at = p0[ox];
+      if (h1[ox] > m) {
+        m = h1[ox];
+        at = p1[ox];
+      }
+      y[ox] = m < 0 ? A(0) : m;
+      pos[ox] = at;
+    }
+  } else {
+#pragma omp simd
+    for (int64_t ox = 0; ox < Wo; ++ox) {
+      y[ox] = h0[ox] < 0 ? A(0) : h0[ox];
+      pos[ox] = p0[ox];
+    }
+  }
+}
+
+template <typename T, typename A = typename Acc<T>::type>
+void stem_forward_kernel(const T* x, A* y, int32_t* pos, const A* w, const A* b, A* mean_out, A* rstd_out, int64_t N,
+                         int64_t C, int64_t H, int64_t W, int64_t G, double eps) {
+  const int64_t Ho = (H - 1) / 2 + 1, Wo = (W - 1) / 2 + 1;  // kernel 3, stride 2, padding 1
+  const int64_t cg = C / G, HW = H * W, len = cg * HW;
+  at::parallel_for(0, N * G, grain_for(len), [&](int64_t begin, int64_t end) {
+    std::vector<A> z(static_cast<size_t>(HW)), hm(static_cast<size_t>(H * Wo));
+    std::vector<int32_t> hp(static_cast<size_t>(H * Wo));
+    for (int64_t task = begin; task < end; ++task) {
+      const int64_t n = task / G, g = task % G;
+      const T* xp = x + (n * C + g * cg) * HW;
+      A s = 0;
+#pragma omp simd reduction(+ : s)
+      for (int64_t i = 0; i < len; ++i) s += widen<A>(xp[i]);
+      const A mean = s / static_cast<A>(len);
+      A q = 0;
+#pragma omp simd reduction(+ : q)
+      for (int64_t i = 0; i < len; ++i) {
+        const A d = widen<A>(xp[i]) - mean;
+        q += d * d;
+      }
+      const A rstd = A(1) / std::sqrt(q / static_cast<A>(len) + static_cast<A>(eps));
+      mean_out[task] = mean;
+      rstd_out[task] = rstd;
+      for (int64_t j = 0; j < cg; ++j) {
+        const int64_t c = g * cg + j;
+        const A a = rstd * w[c], sh = b[c] - mean * a;
+        const T* xc = xp + j * HW;
+        A* zp = z.data();
+#pragma omp simd
+        for (int64_t i = 0; i < HW; ++i) zp[i] = std::fma(a, widen<A>(xc[i]), sh);
+        // along the rows: window ox of row iy is columns 2ox-1 .. 2ox+1, column -1 padding
+        const int32_t w32 = static_cast<int32_t>(W);
+        if (W % 2 == 0 && W >= 2) {
+          // even W: window t = iy*Wo + ox has its centre at flat index 2t, so one loop runs
+          // over every row (window 0 of a row would read the row above: redone at the edge)
+          row_max<A>(zp, 2, hm.data() + 1, hp.data() + 1, H * Wo - 1);
+          for (int64_t iy = 0; iy < H; ++iy) {
+            const int32_t r = static_cast<int32_t>(iy) * w32;
+            edge_max<A>(zp, r, r + 1, hm.data() + iy * Wo, hp.data() + iy * Wo);
+          }
+        } else {
+          for (int64_t iy = 0; iy < H; ++iy) {
+            const int32_t r = static_cast<int32_t>(iy) * w32;
+            A* hmr = hm.data() + iy * Wo;
+            int32_t* hpr = hp.data() + iy * Wo;
+            edge_max<A>(zp, r, r + std::min<int32_t>(1, w32 - 1), hmr, hpr);
+            const int64_t inner = (W - 2) / 2 + 1;  // windows with 2ox + 1 <= W - 1
+            if (inner > 1) row_max<A>(zp, r + 2, hmr + 1, hpr + 1, inner - 1);
+            for (int64_t ox = std::max<int64_t>(inner, 1); ox < Wo; ++ox) {  // cut by the right edge
+              const int32_t c0 = r + 2 * static_cast<int32_t>(ox) - 1;
+              edge_max<A>(zp, c0, std::min<int32_t>(c0 + 2, r + w32 - 1), hmr + ox, hpr + ox);
+            }
+          }
+        }
+        // down the columns: output row oy takes rows 2oy-1 .. 2oy+1 (row -1 and row H padding)
+        A* yc = y + (n * C + c) * Ho * Wo;
+        int32_t* pc = pos + (n * C + c) * Ho * Wo;
+        for (int64_t oy = 0; oy < Ho; ++oy) {
+          const int64_t top = std::max<int64_t>(2 * oy - 1, 0), bottom = std::min<int64_t>(2 * oy + 1, H - 1);
+          col_max<A>(hm.data() + top * Wo, hp.data() + top * Wo, bottom - top + 1, Wo, yc + oy * Wo, pc + oy * Wo);
+        }
+      }
+    }
+  });
+}
+
+template <typename T, typename A = typename Acc<T>::type>
+void stem_backward_kernel(const A* dout, const T* x, const int32_t* pos, const A* w, const A* b, const A* mean_in,
+                          const A* rstd_in, T* dx, A* dw_part, A* db_part, int64_t N, int64_t C, int64_t H, int64_t W,
+                          int64_t G) {
+  const int64_t Ho = (H - 1) / 2 + 1, Wo = (W - 1) / 2 + 1;
+  const int64_t cg = C / G, HW = H * W, len = cg * HW, P = Ho * Wo;
+  at::parallel_for(0, N * G, grain_for(len), [&](int64_t begin, int64_t end) {
+    std::vector<A> dz(static_cast<size_t>(cg * P)), full(static_cast<size_t>(HW)), xs(static_cast<size_t>(P));
+    for (int64_t task = begin; task < end; ++task) {
+      const int64_t n = task / G, g = task % G;
+      const A mean = mean_in[task], rstd = rstd_in[task];
+      A gs = 0, gsx = 0;
+      for (int64_t j = 0; j < cg; ++j) {
+        const int64_t c = g * cg + j;
+        const A a = rstd * w[c], sh = b[c] - mean * a;
+        const T* xc = x + (n * C + c) * HW;
+        const A* dc = dout + (n * C + c) * P;
+        const int32_t* pc = pos + (n * C + c) * P;
+        A* zc = dz.data() + j * P;
+        A* xg = xs.data();
+        for (int64_t o = 0; o < P; ++o) xg[o] = widen<A>(xc[pc[o]]);  // x at the maxima
+        A sdy = 0, sdyx = 0;
+#pragma omp simd reduction(+ : sdy, sdyx)
+        for (int64_t o = 0; o < P; ++o) {
+          const A d = std::fma(a, xg[o], sh) > 0 ? dc[o] : A(0);  // the ReLU: y > 0 at the maximum
+          zc[o] = d;
+          sdy += d;
+          sdyx += d * xg[o];
+        }
+        const A sdyxh = (sdyx - mean * sdy) * rstd;
+        dw_part[n * C + c] = sdyxh;
+        db_part[n * C + c] = sdy;
+        gs += sdy * w[c];
+        gsx += sdyxh * w[c];
+      }
+      const A m = static_cast<A>(len);
+      const A cb = -rstd * rstd * gsx / m;
+      const A cc = -rstd * gs / m - cb * mean;
+      for (int64_t j = 0; j < cg; ++j) {
+        const int64_t c = g * cg + j;
+        const A ca = rstd * w[c];
+        const T* xc = x + (n * C + c) * HW;
+        T* dxc = dx + (n * C + c) * HW;
+        const int32_t* pc = pos + (n * C + c) * P;
+        const A* zc = dz.data() + j * P;
+        // dx in A, then once into T (a no-op copy avoided for float maps)
+        A* fp = std::is_same_v<T, A> ? reinterpret_cast<A*>(dxc) : full.data();
+#pragma omp simd
+        for (int64_t i = 0; i < HW; ++i) fp[i] = cb * widen<A>(xc[i]) + cc;
+        for (int64_t o = 0; o < P; ++o) fp[pc[o]] += ca * zc[o];
+        if constexpr (!std::is_same_v<T, A>) {
+#pragma omp simd
+          for (int64_t i = 0; i < HW; ++i) dxc[i] = narrow<T>(fp[i]);
+        }
+      }
+    }
+  });
+}
+
 void check_map(const at::Tensor& t, const char* what) {
   TORCH_CHECK(t.device().is_cpu(), what, " must be on the CPU");
   TORCH_CHECK(t.dim() == 4, what, " must be [N, C, H, W], got ", t.sizes());
@@ -270,9 +489,70 @@ std::vector<at::Tensor> backward(const at::Tensor& dout_in, const at::Tensor& x,
   return {dx, dw.sum(0), db.sum(0), dskip};
 }
 
+
+// Returns (y [N, C, Ho, Wo] in float (double for double x), the maxima's positions in each
+// channel's map [N, C, Ho, Wo] int32, mean, rstd).
+std::vector<at::Tensor> stem_forward(const at::Tensor& x, const at::Tensor& weight, const at::Tensor& bias,
+                                     int64_t groups, double eps) {
+  check_map(x, "x");
+  const int64_t N = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3);
+  TORCH_CHECK(groups > 0 && C % groups == 0, "channels (", C, ") must divide into ", groups, " groups");
+  TORCH_CHECK(H >= 1 && W >= 1, "an empty map");
+  const int64_t Ho = (H - 1) / 2 + 1, Wo = (W - 1) / 2 + 1;
+  const auto acc = acc_of(x.scalar_type());
+  at::Tensor w = weight.to(acc).contiguous(), b = bias.to(acc).contiguous();
+  TORCH_CHECK(w.numel() == C && b.numel() == C, "weight and bias must have ", C, " values");
+  at::Tensor y = at::empty({N, C, Ho, Wo}, x.options().dtype(acc));
+  at::Tensor arg = at::empty({N, C, Ho, Wo}, x.options().dtype(at::kInt));
+  at::Tensor mean = at::empty({N, groups}, x.options().dtype(acc));
+  at::Tensor rstd = at::empty({N, groups}, x.options().dtype(acc));
+  auto run = [&](auto tag) {
+    using T = decltype(tag);
+    using A = typename Acc<T>::type;
+    stem_forward_kernel<T>(x.data_ptr<T>(), y.data_ptr<A>(), arg.data_ptr<int32_t>(), w.data_ptr<A>(), b.data_ptr<A>(),
+                           mean.data_ptr<A>(), rstd.data_ptr<A>(), N, C, H, W, groups, eps);
+  };
+  if (x.scalar_type() == at::kFloat) run(float{});
+  else if (x.scalar_type() == at::kDouble) run(double{});
+  else if (x.scalar_type() == at::kBFloat16) run(c10::BFloat16{});
+  else TORCH_CHECK(false, "stem kernel: x must be float, double or bfloat16, got ", x.scalar_type());
+  return {y, arg, mean, rstd};
+}
+
+// Returns (dx, dweight [C], dbias [C]).
+std::vector<at::Tensor> stem_backward(const at::Tensor& dout_in, const at::Tensor& x, const at::Tensor& arg,
+                                      const at::Tensor& weight, const at::Tensor& bias, const at::Tensor& mean_in,
+                                      const at::Tensor& rstd_in, int64_t groups) {
+  check_map(x, "x");
+  const int64_t N = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3);
+  const auto acc = acc_of(x.scalar_type());
+  at::Tensor dout = dout_in.to(acc).contiguous();
+  at::Tensor w = weight.to(acc).contiguous(), b = bias.to(acc).contiguous();
+  at::Tensor mean = mean_in.contiguous(), rstd = rstd_in.contiguous();
+  TORCH_CHECK(dout.sizes() == arg.sizes() && arg.is_contiguous() && arg.scalar_type() == at::kInt,
+              "the gradient and the positions must have the pooled shape");
+  at::Tensor dx = at::empty(x.sizes(), x.options());
+  at::Tensor dw = at::empty({N, C}, x.options().dtype(acc));
+  at::Tensor db = at::empty({N, C}, x.options().dtype(acc));
+  auto run = [&](auto tag) {
+    using T = decltype(tag);
+    using A = typename Acc<T>::type;
+    stem_backward_kernel<T>(dout.data_ptr<A>(), x.data_ptr<T>(), arg.data_ptr<int32_t>(), w.data_ptr<A>(),
+                            b.data_ptr<A>(), mean.data_ptr<A>(), rstd.data_ptr<A>(), dx.data_ptr<T>(), dw.data_ptr<A>(),
+                            db.data_ptr<A>(), N, C, H, W, groups);
+  };
+  if (x.scalar_type() == at::kFloat) run(float{});
+  else if (x.scalar_type() == at::kDouble) run(double{});
+  else if (x.scalar_type() == at::kBFloat16) run(c10::BFloat16{});
+  else TORCH_CHECK(false, "stem kernel: x must be float, double or bfloat16, got ", x.scalar_type());
+  return {dx, dw.sum(0), db.sum(0)};
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "GroupNorm (+ skip) (+ ReLU) forward: (y, mean, rstd)");
   m.def("backward", &backward, "GroupNorm (+ skip) (+ ReLU) backward: (dx, dweight, dbias, dskip)");
+  m.def("stem_forward", &stem_forward, "max_pool2d(relu(GroupNorm(x)), 3, 2, 1) forward: (y, arg, mean, rstd)");
+  m.def("stem_backward", &stem_backward, "the stem's backward: (dx, dweight, dbias)");
 }
