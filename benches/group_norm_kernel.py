@@ -4,7 +4,9 @@ as training runs them, at the shapes of a TriKD encoder call at 96x96 (batch 32 
 frames; stages 32 x 24², 64 x 12², 128 x 6²), for float32 and bfloat16 maps.
 
 Three ops per shape: `relu(GN(x))` (norm1 of a block), `relu(GN(x) + skip)` (norm2 and the
-residual) and `GN(x)` (the projected shortcut). Plain is what `BasicBlock.forward` runs under
+residual) and `GN(x)` (the projected shortcut); and the stem's `max_pool2d(relu(GN(x)), 3, 2, 1)`
+on 32 x 48², where "plain" is `fused.py`'s torch-ops op (`train.fused_stem` without the kernel,
+on a bf16 map after autocast's cast to fp32, as the encoder runs it). Plain is what `BasicBlock.forward` runs under
 autocast: a bf16 map is cast to fp32 for torch's GroupNorm (autocast's fp32 list) and the
 norm1 output cast back to bf16 for the next convolution. Repeats alternate plain and
 kernel in one process; the table gives medians and kernel / plain.
@@ -23,12 +25,16 @@ import torch
 import torch.nn.functional as F
 
 from monolift_train import norm_kernel
+from monolift_train.fused import group_norm_relu_max_pool
 
 SHAPES = [(96, 32, 24, 24), (96, 64, 12, 12), (96, 128, 6, 6)]
+STEM = (96, 32, 48, 48)
 GROUPS, EPS = 8, 1e-5
 
 
 def plain(op, x, w, b, skip):
+    if op == "stem":
+        return group_norm_relu_max_pool(x.float(), GROUPS, w, b, EPS)
     y = F.group_norm(x.float(), GROUPS, w, b, EPS)  # autocast: fp32 GroupNorm on a cast copy
     if op == "relu":
         return F.relu(y).to(x.dtype)  # the cast before the next (bf16) convolution
@@ -38,6 +44,8 @@ def plain(op, x, w, b, skip):
 
 
 def kernel(op, x, w, b, skip):
+    if op == "stem":
+        return norm_kernel.stem_group_norm_relu_max_pool(x, GROUPS, w, b, EPS)
     if op == "relu":
         return norm_kernel.group_norm_act(x, GROUPS, w, b, EPS, relu=True, out_dtype=x.dtype)
     if op == "relu+skip":
@@ -66,41 +74,44 @@ def main() -> None:
     for threads in [int(t) for t in args.threads.split(",")]:
         torch.set_num_threads(threads)
         for dtype in (torch.float32, torch.bfloat16):
-            for shape in SHAPES:
-                for op in ("relu", "relu+skip", "gn"):
-                    torch.manual_seed(0)
-                    x = torch.randn(shape).to(dtype).requires_grad_()
-                    w = torch.randn(shape[1]).requires_grad_()
-                    b = torch.randn(shape[1]).requires_grad_()
-                    skip = torch.randn(shape).requires_grad_() if op == "relu+skip" else None
-                    out_dtype = dtype if op == "relu" else torch.float32
-                    g = torch.randn(shape).to(out_dtype)
-                    times = {"plain": [], "kernel": []}
-                    for rep in range(args.repeats):
-                        order = ("plain", "kernel") if rep % 2 == 0 else ("kernel", "plain")
-                        for name in order:
-                            fn = plain if name == "plain" else kernel
-                            times[name].append(timed(fn, op, x, w, b, skip, g, args.iters))
-                    p, k = statistics.median(times["plain"]), statistics.median(times["kernel"])
-                    rows.append(
-                        {
-                            "threads": threads,
-                            "dtype": str(dtype).removeprefix("torch."),
-                            "shape": list(shape),
-                            "op": op,
-                            "plain_ms": p,
-                            "kernel_ms": k,
-                        }
-                    )
-                    print(
-                        f"{threads}t {dtype} {shape} {op}: plain {p:.2f} ms, kernel {k:.2f} ms, {k / p:.2f}x",
-                        flush=True,
-                    )
+            for shape, op in [(s, op) for s in SHAPES for op in ("relu", "relu+skip", "gn")] + [(STEM, "stem")]:
+                torch.manual_seed(0)
+                x = torch.randn(shape).to(dtype).requires_grad_()
+                # the stem's gammas as training has them (init 1, positive): fused.py's torch-ops op
+                # takes a slower path for negative ones
+                w = (torch.rand(shape[1]) + 0.5 if op == "stem" else torch.randn(shape[1])).requires_grad_()
+                b = torch.randn(shape[1]).requires_grad_()
+                skip = torch.randn(shape).requires_grad_() if op == "relu+skip" else None
+                out_dtype = dtype if op == "relu" else torch.float32
+                out_shape = (shape[0], shape[1], shape[2] // 2, shape[3] // 2) if op == "stem" else shape
+                g = torch.randn(out_shape).to(out_dtype)
+                times = {"plain": [], "kernel": []}
+                for rep in range(args.repeats):
+                    order = ("plain", "kernel") if rep % 2 == 0 else ("kernel", "plain")
+                    for name in order:
+                        fn = plain if name == "plain" else kernel
+                        times[name].append(timed(fn, op, x, w, b, skip, g, args.iters))
+                p, k = statistics.median(times["plain"]), statistics.median(times["kernel"])
+                rows.append(
+                    {
+                        "threads": threads,
+                        "dtype": str(dtype).removeprefix("torch."),
+                        "shape": list(shape),
+                        "op": op,
+                        "plain_ms": p,
+                        "kernel_ms": k,
+                    }
+                )
+                print(
+                    f"{threads}t {dtype} {shape} {op}: plain {p:.2f} ms, kernel {k:.2f} ms, {k / p:.2f}x",
+                    flush=True,
+                )
     lines = [
         "# GroupNorm: torch's modules against the C++ kernels (`train.fused_norm`)",
         "",
         f"Forward + backward through autograd, medians of {args.repeats} alternated repeats x {args.iters}; "
-        "plain as under autocast (bf16 maps cast to fp32 and the relu output back).",
+        "plain as under autocast (bf16 maps cast to fp32 and the relu output back); for the stem, plain is "
+        "`fused.py`'s torch-ops op.",
         "",
         "| threads | map dtype | shape | op | plain ms | kernel ms | kernel / plain |",
         "| --- | --- | --- | --- | --- | --- | --- |",
