@@ -486,10 +486,21 @@ def build_command(config_path, d: Path, all_sets: list[str], compiler: str) -> l
 
 def stop_due(now: float, end: float, saves: list[float], fresh: bool) -> bool:
     """Stop training now? At the deadline; or just after a checkpoint (``fresh``) if the next
-    one, as far apart as the last two, would land after it."""
+    one, as far apart as the last two, would land after it. ``saves`` are the checkpoints'
+    times on the training clock (:func:`trained_seconds`): only their differences count."""
     if now >= end:
         return True
     return fresh and len(saves) >= 2 and now + (saves[-1] - saves[-2]) > end
+
+
+def trained_seconds(gap: float, poll: float) -> float:
+    """The part of one poll interval of :func:`carry_over` its unit trained in. A gap of more
+    than 3 polls means the driver was stopped together with its unit (``study-paused.sh``
+    stops the session's process group and the builds'), so only one poll counts: the interval
+    between two checkpoints then leaves the pause out, and a long pause no longer makes the
+    next checkpoint look too late (on 2026-12-20 a 45-minute pause stopped both lanes an hour
+    before their deadline)."""
+    return gap if gap <= 3 * poll else poll
 
 
 def carry_over(
@@ -514,14 +525,17 @@ def carry_over(
     t0 = time.time()
     proc = subprocess.Popen(cmd, cwd=S.REPO, start_new_session=True)
     seen, saves, stopped = _mtime(ck), [], False
+    trained, last = 0.0, time.time()  # the training clock: wall time less the pauses
     while proc.poll() is None:
         time.sleep(poll)
         now = time.time()
+        trained += trained_seconds(now - last, poll)
+        last = now
         m = _mtime(ck)
         fresh = m is not None and m != seen
         if fresh:
             seen = m
-            saves.append(now)
+            saves.append(trained)
         if not (stamps / "data").exists() or (stamps / "train").exists():
             continue  # the data stage, or training is over: let the stage end
         if stop_due(now, end, saves, fresh):

@@ -280,6 +280,26 @@ def test_stop_due_at_the_deadline_or_after_the_last_checkpoint_before_it():
     assert not u.stop_due(90, 100, [90], True)  # one checkpoint: no interval known yet
 
 
+def test_a_pause_does_not_count_toward_the_interval_between_checkpoints():
+    u = _units()
+    assert u.trained_seconds(5.0, 5.0) == 5.0
+    assert u.trained_seconds(14.0, 5.0) == 14.0  # a slow poll under load still counts
+    assert u.trained_seconds(2700.0, 5.0) == 5.0  # the driver was stopped: a pause
+    # checkpoints 20 min of training apart, a 45-min pause between them, 50 min to the deadline:
+    # on the wall clock the next one would land after it; on the training clock it lands before
+    wall = [0.0, 20 * 60 + 45 * 60]
+    trained = [0.0, 0.0]
+    t, now = 0.0, 0.0
+    for gap in [5.0] * 120 + [2705.0] + [5.0] * 119:
+        now += gap
+        t += u.trained_seconds(gap, 5.0)
+    trained[1] = t
+    assert now == wall[1] and abs(t - 20 * 60) < 1e-6
+    end = now + 50 * 60
+    assert u.stop_due(now, end, wall, True)  # what the wall clock said
+    assert not u.stop_due(now, end, trained, True)
+
+
 def test_carry_over_builds_what_build_and_evaluate_builds(monkeypatch, tmp_path):
     u = _units()
     seen = []
@@ -707,11 +727,12 @@ def test_study_paused_stops_every_group_under_the_session_and_resumes_them(tmp_p
         r = subprocess.run(["bash", script, "test", "--", "sh", "-c", probe], capture_output=True, text=True, env=env)
         assert r.returncode == 0 and [x[0] for x in r.stdout.split()] == ["T", "T"], r
         after = subprocess.run(["sh", "-c", probe], capture_output=True, text=True).stdout.split()
-        assert [x[0] for x in after] == ["S", "S"]  # sleeping again, not stopped
+        # continued: sleeping again, or still runnable on a busy host (R), not stopped (T)
+        assert len(after) == 2 and all(x[0] in "SR" for x in after), after
         r = subprocess.run(["bash", script, "test", "--", "false"], capture_output=True, text=True, env=env)
         assert r.returncode == 1
         after = subprocess.run(["sh", "-c", probe], capture_output=True, text=True).stdout.split()
-        assert [x[0] for x in after] == ["S", "S"]
+        assert len(after) == 2 and all(x[0] in "SR" for x in after), after
         assert subprocess.run(["bash", script, "no-command"], capture_output=True).returncode == 2
         log = (tmp_path / "pause.log").read_text().splitlines()
         assert len(log) == 4 and log[0].startswith("paused ") and "for test (groups " in log[0]
