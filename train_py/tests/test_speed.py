@@ -66,13 +66,8 @@ def _inputs(cfg, b=3):
     return rgb, heat, torch.randn(b, 384, generator=g)
 
 
-@pytest.mark.parametrize("option", ["fused_stem", "channels_last", "one_encoder_call"])
-def test_each_layout_option_gives_the_plain_paths_outputs_and_gradients(tmp_path, option):
-    plain = {"fused_stem": False, "channels_last": False, "one_encoder_call": False, "fused_norm": False}
-    cfg, ref = _model(tmp_path, **plain)
-    _, opt = _model(tmp_path, **{**plain, option: True})
-    assert getattr(opt.encoder, option, getattr(opt, option, None)) is True
-    x = _inputs(cfg)
+def _assert_same_outputs_and_gradients(ref, opt, x):
+    """Both paths' outputs, and every parameter's gradient of one loss over them, agree."""
     out_ref, out = ref(*x), opt(*x)
     for path in ("student", "teacher"):
         for key in ("spa", "tem", "mean", "std"):
@@ -85,6 +80,16 @@ def test_each_layout_option_gives_the_plain_paths_outputs_and_gradients(tmp_path
     loss(out).backward()
     for (name, p_ref), p in zip(ref.named_parameters(), opt.parameters()):
         torch.testing.assert_close(p.grad, p_ref.grad, rtol=1e-3, atol=1e-5, msg=name)
+
+
+@pytest.mark.parametrize("option", ["fused_stem", "channels_last", "one_encoder_call"])
+def test_each_layout_option_gives_the_plain_paths_outputs_and_gradients(tmp_path, option):
+    plain = {"fused_stem": False, "channels_last": False, "one_encoder_call": False, "fused_norm": False}
+    cfg, ref = _model(tmp_path, **plain)
+    _, opt = _model(tmp_path, **{**plain, option: True})
+    assert getattr(opt.encoder, option, getattr(opt, option, None)) is True
+    x = _inputs(cfg)
+    _assert_same_outputs_and_gradients(ref, opt, x)
 
 
 def test_training_options_do_not_change_the_export(tmp_path):
@@ -301,18 +306,7 @@ def test_fused_norm_gives_the_plain_paths_outputs_and_gradients(tmp_path, fused_
     # the tiny model has a block with a projected shortcut (8 -> 16 channels, stride 2)
     assert any(b.shortcut is not None for b in blocks)
     x = _inputs(cfg)
-    out_ref, out = ref(*x), opt(*x)
-    for path in ("student", "teacher"):
-        for key in ("spa", "tem", "mean", "std"):
-            torch.testing.assert_close(out[path][key], out_ref[path][key], rtol=1e-4, atol=1e-5)
-
-    def loss(o):
-        return sum(o[p][k].pow(2).mean() for p in o for k in ("spa", "mean", "std"))
-
-    loss(out_ref).backward()
-    loss(out).backward()
-    for (name, p_ref), p in zip(ref.named_parameters(), opt.parameters()):
-        torch.testing.assert_close(p.grad, p_ref.grad, rtol=1e-3, atol=1e-5, msg=name)
+    _assert_same_outputs_and_gradients(ref, opt, x)
     # evaluation and export run the plain modules
     opt.eval()
     ref.eval()

@@ -95,6 +95,27 @@ void forward_kernel(const T* x, const O* skip, O* y, const typename Acc<T>::type
   });
 }
 
+// The GroupNorm gradient from dz's sums over one channel (sum dz, sum dz*x): its dgamma
+// (sum dz*x_hat) and dbeta (sum dz) parts, and the group's running sums of gamma*dz (gs) and
+// gamma*dz*x_hat (gsx).
+template <typename A>
+inline void channel_grads(A sdy, A sdyx, A mean, A rstd, A gamma, A* dw, A* db, A& gs, A& gsx) {
+  const A sdyxh = (sdyx - mean * sdy) * rstd;
+  *dw = sdyxh;
+  *db = sdy;
+  gs += sdy * gamma;
+  gsx += sdyxh * gamma;
+}
+
+// dx = rstd*gamma*dz - rstd*gs/M - (x - mean)*rstd^2*gsx/M = A*dz + B*x + C over a group of
+// M values: its B (cb) and C (cc); A is rstd*gamma per channel.
+template <typename A>
+inline void group_coefs(A gs, A gsx, A mean, A rstd, int64_t len, A& cb, A& cc) {
+  const A m = static_cast<A>(len);
+  cb = -rstd * rstd * gsx / m;
+  cc = -rstd * gs / m - cb * mean;
+}
+
 // One channel's dx = A*dz + B*x + C (and dskip = dz). MASK 0: dz = dout; 1: where the saved
 // output is > 0; 2: where fma(a, x, b) > 0 (the forward's own pre-ReLU value).
 template <int MASK, bool DSKIP, typename T, typename O, typename A>
@@ -156,15 +177,10 @@ void backward_kernel(const O* dout, const T* x, const O* out, const typename Acc
             sdyx += dz * xv;
           }
         }
-        const A sdyxh = (sdyx - mean * sdy) * rstd;  // sum of dz * x_hat over the channel
-        dw_part[n * C + c] = sdyxh;
-        db_part[n * C + c] = sdy;
-        gs += sdy * w[c];
-        gsx += sdyxh * w[c];
+        channel_grads(sdy, sdyx, mean, rstd, w[c], dw_part + n * C + c, db_part + n * C + c, gs, gsx);
       }
-      const A m = static_cast<A>(len);
-      const A cb = -rstd * rstd * gsx / m;
-      const A cc = -rstd * gs / m - cb * mean;
+      A cb, cc;
+      group_coefs(gs, gsx, mean, rstd, len, cb, cc);
       for (int64_t j = 0; j < cg; ++j) {
         const int64_t c = g * cg + j;
         const A ca = rstd * w[c];
@@ -374,15 +390,10 @@ void stem_backward_kernel(const A* dout, const T* x, const int32_t* pos, const A
           sdy += d;
           sdyx += d * xg[o];
         }
-        const A sdyxh = (sdyx - mean * sdy) * rstd;
-        dw_part[n * C + c] = sdyxh;
-        db_part[n * C + c] = sdy;
-        gs += sdy * w[c];
-        gsx += sdyxh * w[c];
+        channel_grads(sdy, sdyx, mean, rstd, w[c], dw_part + n * C + c, db_part + n * C + c, gs, gsx);
       }
-      const A m = static_cast<A>(len);
-      const A cb = -rstd * rstd * gsx / m;
-      const A cc = -rstd * gs / m - cb * mean;
+      A cb, cc;
+      group_coefs(gs, gsx, mean, rstd, len, cb, cc);
       for (int64_t j = 0; j < cg; ++j) {
         const int64_t c = g * cg + j;
         const A ca = rstd * w[c];
