@@ -20,28 +20,6 @@ def _reference(x, groups, w, b, eps):
     return F.max_pool2d(F.relu(F.group_norm(x, groups, w, b, eps)), 3, 2, 1)
 
 
-@pytest.mark.parametrize("channels_last", [False, True])
-@pytest.mark.parametrize("shape", [(3, 8, 11, 10), (2, 8, 12, 12)])
-def test_fused_stem_matches_group_norm_relu_max_pool_in_float64(channels_last, shape):
-    g = torch.Generator().manual_seed(1)
-    x = torch.randn(*shape, generator=g, dtype=torch.float64) * 2 + 0.5
-    if channels_last:
-        x = x.contiguous(memory_format=torch.channels_last)
-    x.requires_grad_()
-    # negative gammas on some channels: those pool the minimum of x (see fused.py)
-    w = torch.tensor([1.0, -0.5, 2.0, -1.5, 0.3, 1.1, -0.01, 0.7], dtype=torch.float64, requires_grad=True)
-    b = torch.randn(8, generator=g, dtype=torch.float64, requires_grad=True)
-    y = group_norm_relu_max_pool(x, 4, w, b, 1e-5)
-    y_ref = _reference(x, 4, w, b, 1e-5)
-    assert y.shape == y_ref.shape
-    torch.testing.assert_close(y, y_ref, rtol=0, atol=1e-12)
-    dy = torch.randn(y.shape, generator=g, dtype=torch.float64)
-    got = torch.autograd.grad(y, (x, w, b), dy)
-    want = torch.autograd.grad(y_ref, (x, w, b), dy)
-    for name, a, e in zip(("x", "weight", "bias"), got, want):
-        torch.testing.assert_close(a, e, rtol=0, atol=1e-11, msg=name)
-
-
 def test_fused_stem_in_bf16_stays_close_to_float32():
     g = torch.Generator().manual_seed(2)
     x = torch.randn(4, 16, 24, 24, generator=g)
@@ -330,14 +308,22 @@ def test_fused_norm_is_off_with_channels_last_and_says_so(tmp_path, capsys):
     assert "train.fused_norm takes NCHW maps; off with train.channels_last" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("op", ["torch-ops", "kernel"])
+@pytest.mark.parametrize("channels_last", [False, True])
 @pytest.mark.parametrize("shape", [(3, 8, 11, 10), (2, 8, 12, 12), (2, 8, 7, 9), (1, 8, 1, 1), (2, 8, 2, 3)])
-def test_stem_kernel_matches_group_norm_relu_max_pool_in_float64(shape):
-    # even and odd sizes (the even-width rows take one flattened loop), a 1x1 map, negative gammas
-    g = torch.Generator().manual_seed(7)
-    x = (torch.randn(*shape, generator=g, dtype=torch.float64) * 2 + 0.5).requires_grad_()
+def test_fused_stem_matches_group_norm_relu_max_pool_in_float64(op, channels_last, shape):
+    # fused.py's torch-ops op and the C++ kernel (train.fused_norm); even and odd sizes (the
+    # kernel's even-width rows take one flattened loop), a 1x1 map, negative gammas (the
+    # torch-ops op pools the minimum of x for those, see fused.py)
+    fn = group_norm_relu_max_pool if op == "torch-ops" else norm_kernel.stem_group_norm_relu_max_pool
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(*shape, generator=g, dtype=torch.float64) * 2 + 0.5
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    x.requires_grad_()
     w = torch.tensor([1.0, -0.5, 2.0, -1.5, 0.3, 1.1, -0.01, 0.7], dtype=torch.float64, requires_grad=True)
     b = torch.randn(8, generator=g, dtype=torch.float64, requires_grad=True)
-    y = norm_kernel.stem_group_norm_relu_max_pool(x, 4, w, b, 1e-5)
+    y = fn(x, 4, w, b, 1e-5)
     y_ref = _reference(x, 4, w, b, 1e-5)
     assert y.shape == y_ref.shape and y.dtype == torch.float64
     torch.testing.assert_close(y, y_ref, rtol=0, atol=1e-12)
@@ -346,9 +332,7 @@ def test_stem_kernel_matches_group_norm_relu_max_pool_in_float64(shape):
     want = torch.autograd.grad(y_ref, (x, w, b), dy)
     for name, a, e in zip(("x", "weight", "bias"), got, want):
         torch.testing.assert_close(a, e, rtol=0, atol=1e-11, msg=name)
-    assert torch.autograd.gradcheck(
-        lambda *t: norm_kernel.stem_group_norm_relu_max_pool(t[0], 4, t[1], t[2], 1e-5), (x, w, b)
-    )
+    assert torch.autograd.gradcheck(lambda *t: fn(t[0], 4, t[1], t[2], 1e-5), (x, w, b))
 
 
 def test_stem_kernel_breaks_ties_as_max_pool_does():

@@ -44,6 +44,24 @@ inline O narrow(A v) {
 // Every task's chunk is len = (C/G)*HW values; aim for ~64K values per parallel_for grain.
 inline int64_t grain_for(int64_t len) { return std::max<int64_t>(1, (int64_t{1} << 16) / std::max<int64_t>(len, 1)); }
 
+// One group's mean and 1/sqrt(var + eps) (biased variance), over its len values: the mean,
+// then the variance about it (two passes over a run that sits in L1/L2).
+template <typename T, typename A>
+inline void group_stats(const T* xp, int64_t len, double eps, A& mean, A& rstd) {
+  A s = 0;
+#pragma omp simd reduction(+ : s)
+  for (int64_t i = 0; i < len; ++i) s += widen<A>(xp[i]);
+  mean = s / static_cast<A>(len);
+  A q = 0;
+  const A mu = mean;
+#pragma omp simd reduction(+ : q)
+  for (int64_t i = 0; i < len; ++i) {
+    const A d = widen<A>(xp[i]) - mu;
+    q += d * d;
+  }
+  rstd = A(1) / std::sqrt(q / static_cast<A>(len) + static_cast<A>(eps));
+}
+
 template <typename T, typename O>
 void forward_kernel(const T* x, const O* skip, O* y, const typename Acc<T>::type* w, const typename Acc<T>::type* b,
                     typename Acc<T>::type* mean_out, typename Acc<T>::type* rstd_out, int64_t N, int64_t C, int64_t HW,
@@ -55,17 +73,8 @@ void forward_kernel(const T* x, const O* skip, O* y, const typename Acc<T>::type
       const int64_t n = task / G, g = task % G;
       const int64_t off = (n * C + g * cg) * HW;
       const T* xp = x + off;
-      A s = 0;
-#pragma omp simd reduction(+ : s)
-      for (int64_t i = 0; i < len; ++i) s += widen<A>(xp[i]);
-      const A mean = s / static_cast<A>(len);
-      A q = 0;
-#pragma omp simd reduction(+ : q)
-      for (int64_t i = 0; i < len; ++i) {
-        const A d = widen<A>(xp[i]) - mean;
-        q += d * d;
-      }
-      const A rstd = static_cast<A>(1) / std::sqrt(q / static_cast<A>(len) + static_cast<A>(eps));
+      A mean, rstd;
+      group_stats(xp, len, eps, mean, rstd);
       mean_out[task] = mean;
       rstd_out[task] = rstd;
       for (int64_t j = 0; j < cg; ++j) {
@@ -305,17 +314,8 @@ void stem_forward_kernel(const T* x, A* y, int32_t* pos, const A* w, const A* b,
     for (int64_t task = begin; task < end; ++task) {
       const int64_t n = task / G, g = task % G;
       const T* xp = x + (n * C + g * cg) * HW;
-      A s = 0;
-#pragma omp simd reduction(+ : s)
-      for (int64_t i = 0; i < len; ++i) s += widen<A>(xp[i]);
-      const A mean = s / static_cast<A>(len);
-      A q = 0;
-#pragma omp simd reduction(+ : q)
-      for (int64_t i = 0; i < len; ++i) {
-        const A d = widen<A>(xp[i]) - mean;
-        q += d * d;
-      }
-      const A rstd = A(1) / std::sqrt(q / static_cast<A>(len) + static_cast<A>(eps));
+      A mean, rstd;
+      group_stats(xp, len, eps, mean, rstd);
       mean_out[task] = mean;
       rstd_out[task] = rstd;
       for (int64_t j = 0; j < cg; ++j) {
