@@ -308,8 +308,9 @@ class TrainConfig:
     """Train the encoder stages' GroupNorms with their ReLU and residual add, and with
     ``fused_stem`` the stem's op, as C++ kernels (``norm_kernel.py``, built on first use in
     ~1 min, then cached; without a compiler: one warning line, then the plain modules and
-    ``fused.py``'s stem): the same values and gradients to float rounding. CPU only; export
-    and inference use the plain modules either way."""
+    ``fused.py``'s stem): the same values and gradients to float rounding. They keep the
+    maps' layout, so the encoder runs channels-last (the frames arrive so) with or without
+    ``channels_last``. CPU only; export and inference use the plain modules either way."""
     channels_last: bool = False
     """Encoder weights and activations in channels-last memory format. Off: measured level
     with the default layout here (the float frames come out of the uint8 HWC permute

@@ -10,7 +10,14 @@ under autocast casts the bf16 convolution output to fp32 first. Here one task pe
 (sample, group) owns a contiguous run of c/G*h*w values, small enough to stay in L1/L2, so
 forward reads x once from memory and writes y once; backward reads x and dy and writes dx
 (and the residual's gradient). bf16 inputs are read as bf16; sums are in fp32 (fp64 for
-fp64 maps). What it must not do: change a parameter, a state_dict key or the exported
+fp64 maps).
+
+Layout: the uint8 HWC frames become channels-last-strided float maps, so the stem
+convolution writes channels-last (NHWC) maps, and so does every convolution fed one. The
+kernels keep the layout they are given (NHWC maps: one task per sample, every inner loop
+over one pixel's contiguous channels), so the whole encoder runs channels-last without a
+transposing copy; an NCHW-only kernel cost two copies of the stem's map per encoder call and
+put the stages' convolutions on oneDNN's slower NCHW path (README, "Training speed"). What it must not do: change a parameter, a state_dict key or the exported
 graph. Export, inference and evaluation use the plain modules (``model.BasicBlock`` takes
 this path only while training with ``train.fused_norm``).
 
@@ -105,6 +112,14 @@ def _acc_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.float64 if dtype == torch.float64 else torch.float32
 
 
+def _layout(x: torch.Tensor) -> torch.memory_format:
+    """The layout the kernels keep for x: channels-last (NHWC) if x is laid out so (and not
+    also NCHW-contiguous, as a 1-channel or 1x1 map is), else NCHW."""
+    if not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last):
+        return torch.channels_last
+    return torch.contiguous_format
+
+
 class _GroupNormAct(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, weight, bias, skip, groups: int, eps: float, relu: bool, out_dtype: torch.dtype):
@@ -135,13 +150,15 @@ def group_norm_act(
     skip: torch.Tensor | None = None,
     out_dtype: torch.dtype | None = None,
 ) -> torch.Tensor:
-    """``relu?(group_norm(x) (+ skip))`` through the C++ kernel; x [n, c, h, w] contiguous
-    (fp32, fp64 or bf16), weight and bias [c]. ``out_dtype`` defaults to fp32 (fp64 for
-    fp64 x); bf16 only for bf16 x without a skip. A skip is cast to the output dtype."""
+    """``relu?(group_norm(x) (+ skip))`` through the C++ kernel; x [n, c, h, w] (fp32, fp64
+    or bf16), NCHW or channels-last, weight and bias [c]; y in x's layout (made contiguous
+    in it). ``out_dtype`` defaults to fp32 (fp64 for fp64 x); bf16 only for bf16 x without
+    a skip. A skip is cast to the output dtype and x's layout."""
     out = out_dtype or _acc_dtype(x.dtype)
-    x = x.contiguous()
+    layout = _layout(x)
+    x = x.contiguous(memory_format=layout)
     if skip is not None:
-        skip = skip.to(out).contiguous()
+        skip = skip.to(out).contiguous(memory_format=layout)
     return _GroupNormAct.apply(x, weight, bias, skip, groups, eps, relu, out)
 
 
@@ -164,6 +181,7 @@ def stem_group_norm_relu_max_pool(
     x: torch.Tensor, groups: int, weight: torch.Tensor, bias: torch.Tensor, eps: float
 ) -> torch.Tensor:
     """``max_pool2d(relu(group_norm(x)), 3, 2, 1)`` through the C++ kernel; x [n, c, h, w]
-    (fp32, fp64 or bf16, made contiguous), weight and bias [c]. Returns fp32 (fp64 for fp64
-    x), as autocast's fp32 GroupNorm would (``fused.group_norm_relu_max_pool``'s contract)."""
-    return _StemGroupNormReluMaxPool.apply(x.contiguous(), weight, bias, groups, eps)
+    (fp32, fp64 or bf16), NCHW or channels-last, weight and bias [c]. Returns fp32 (fp64 for
+    fp64 x), as autocast's fp32 GroupNorm would (``fused.group_norm_relu_max_pool``'s
+    contract), in x's layout."""
+    return _StemGroupNormReluMaxPool.apply(x.contiguous(memory_format=_layout(x)), weight, bias, groups, eps)

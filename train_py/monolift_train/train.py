@@ -122,9 +122,6 @@ def speed_options(cfg: Config, model: MonoLift) -> MonoLift:
     """Set the training-only layout and fusion switches of ``cfg.train`` on ``model``."""
     model.encoder.fused_stem = cfg.train.fused_stem
     fused_norm = cfg.train.fused_norm
-    if fused_norm and cfg.train.channels_last:
-        print("warning: train.fused_norm takes NCHW maps; off with train.channels_last", file=sys.stderr)
-        fused_norm = False
     on_cpu = all(p.device.type == "cpu" for p in model.parameters())
     fused_norm = fused_norm and on_cpu and norm_kernel.available()  # a CPU kernel
     for block in model.modules():

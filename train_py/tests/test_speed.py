@@ -187,18 +187,29 @@ def _gn_reference(x, groups, w, b, eps, relu, skip):
     return F.relu(y) if relu else y
 
 
+def _laid_out(x, layout):
+    return x.contiguous(memory_format=torch.channels_last if layout == "nhwc" else torch.contiguous_format)
+
+
+def _is_laid_out(y, layout):
+    return y.is_contiguous(memory_format=torch.channels_last) if layout == "nhwc" else y.is_contiguous()
+
+
+@pytest.mark.parametrize("layout", ["nchw", "nhwc"])
 @pytest.mark.parametrize("relu,with_skip", [(False, False), (True, False), (True, True)])
 @pytest.mark.parametrize("shape", [(3, 8, 5, 7), (2, 16, 6, 6)])
-def test_group_norm_kernel_matches_torch_in_float64(relu, with_skip, shape):
+def test_group_norm_kernel_matches_torch_in_float64(relu, with_skip, shape, layout):
+    # NCHW maps take one task per (sample, group), channels-last ones one per sample; a
+    # channels-last x keeps its layout (the skip, given NCHW here, is laid out as x)
     assert norm_kernel.available(), norm_kernel._why
     g = torch.Generator().manual_seed(4)
-    x = (torch.randn(*shape, generator=g, dtype=torch.float64) * 2 + 0.5).requires_grad_()
+    x = _laid_out(torch.randn(*shape, generator=g, dtype=torch.float64) * 2 + 0.5, layout).requires_grad_()
     w = torch.randn(shape[1], generator=g, dtype=torch.float64, requires_grad=True)
     b = torch.randn(shape[1], generator=g, dtype=torch.float64, requires_grad=True)
     skip = torch.randn(*shape, generator=g, dtype=torch.float64, requires_grad=True) if with_skip else None
     y = norm_kernel.group_norm_act(x, 4, w, b, 1e-5, relu=relu, skip=skip)
     y_ref = _gn_reference(x, 4, w, b, 1e-5, relu, skip)
-    assert y.dtype == torch.float64
+    assert y.dtype == torch.float64 and _is_laid_out(y, layout)
     if relu:  # the ReLU really cuts: both signs occur
         assert 0.2 < (y_ref > 0).double().mean() < 0.8
     torch.testing.assert_close(y, y_ref, rtol=0, atol=1e-12)
@@ -214,38 +225,41 @@ def test_group_norm_kernel_matches_torch_in_float64(relu, with_skip, shape):
     )
 
 
-def test_group_norm_kernel_on_bf16_maps_is_the_autocast_path():
+@pytest.mark.parametrize("layout", ["nchw", "nhwc"])
+def test_group_norm_kernel_on_bf16_maps_is_the_autocast_path(layout):
     # Under autocast the plain path casts the bf16 convolution output to fp32 for torch's
     # GroupNorm and the relu output back to bf16 for the next convolution; the kernel reads and
     # writes bf16 and computes in fp32: the same values up to the fp32 sums' order.
     g = torch.Generator().manual_seed(5)
-    x = torch.randn(4, 32, 12, 12, generator=g).bfloat16().requires_grad_()
+    x = _laid_out(torch.randn(4, 32, 12, 12, generator=g).bfloat16(), layout).requires_grad_()
     w, b = (torch.rand(32, generator=g) + 0.5).requires_grad_(), torch.randn(32, generator=g).requires_grad_()
     y = norm_kernel.group_norm_act(x, 8, w, b, 1e-5, relu=True, out_dtype=torch.bfloat16)
     xf = x.detach().float().requires_grad_()
     y_ref = F.relu(F.group_norm(xf, 8, w, b, 1e-5))
-    assert y.dtype == torch.bfloat16
+    assert y.dtype == torch.bfloat16 and _is_laid_out(y, layout)
     # one bf16 ulp at most (the fp32 value rounds the same way unless it sits on a tie)
     torch.testing.assert_close(y.float(), y_ref.bfloat16().float(), rtol=2**-7, atol=1e-6)
     assert (y.float() == y_ref.bfloat16().float()).float().mean() > 0.99
     dy = torch.randn(y.shape, generator=g).bfloat16()
     got = torch.autograd.grad(y, (x, w, b), dy)
     want = torch.autograd.grad(y_ref, (xf, w, b), dy.float())
-    assert got[0].dtype == torch.bfloat16
+    assert got[0].dtype == torch.bfloat16 and _is_laid_out(got[0], layout)
     torch.testing.assert_close(got[0].float(), want[0].bfloat16().float(), rtol=2**-7, atol=1e-3)
     for a, e in zip(got[1:], want[1:]):
         torch.testing.assert_close(a, e, rtol=1e-5, atol=1e-5)
     # with a residual the output is fp32 (the residual stream), as autocast's fp32 GroupNorm gives it
     skip = torch.randn(4, 32, 12, 12, generator=g)
     out = norm_kernel.group_norm_act(x, 8, w, b, 1e-5, relu=True, skip=skip)
-    assert out.dtype == torch.float32
+    assert out.dtype == torch.float32 and _is_laid_out(out, layout)
     torch.testing.assert_close(out, F.relu(F.group_norm(xf, 8, w, b, 1e-5) + skip), rtol=1e-5, atol=1e-5)
 
 
-def test_group_norm_kernel_is_the_same_on_one_and_two_threads():
-    # one task per (sample, group), each summed in a fixed order: the thread count changes nothing
+@pytest.mark.parametrize("layout", ["nchw", "nhwc"])
+def test_group_norm_kernel_is_the_same_on_one_and_two_threads(layout):
+    # one task per (sample, group) or per sample, each summed in a fixed order: the thread
+    # count changes nothing
     g = torch.Generator().manual_seed(6)
-    x = torch.randn(8, 16, 9, 9, generator=g, requires_grad=True)
+    x = _laid_out(torch.randn(8, 16, 9, 9, generator=g), layout).requires_grad_()
     w, b = torch.randn(16, generator=g, requires_grad=True), torch.randn(16, generator=g, requires_grad=True)
     dy = torch.randn(8, 16, 9, 9, generator=g)
     before = torch.get_num_threads()
@@ -254,7 +268,10 @@ def test_group_norm_kernel_is_the_same_on_one_and_two_threads():
         for t in (1, 2):
             torch.set_num_threads(t)
             y = norm_kernel.group_norm_act(x, 4, w, b, 1e-5, relu=True)
-            outs.append((y, *torch.autograd.grad(y, (x, w, b), dy)))
+            s = norm_kernel.stem_group_norm_relu_max_pool(x, 4, w, b, 1e-5)
+            outs.append(
+                (y, *torch.autograd.grad(y, (x, w, b), dy), s, *torch.autograd.grad(s, (x, w, b), dy[..., ::2, ::2]))
+            )
     finally:
         torch.set_num_threads(before)
     for a, e in zip(*outs):
@@ -273,18 +290,35 @@ def test_group_norm_kernel_refuses_bad_input():
         )
 
 
-@pytest.mark.parametrize("fused_stem", [False, True])
-def test_fused_norm_gives_the_plain_paths_outputs_and_gradients(tmp_path, fused_stem):
+@pytest.mark.parametrize("fused_stem,channels_last", [(False, False), (True, False), (True, True)])
+def test_fused_norm_gives_the_plain_paths_outputs_and_gradients(tmp_path, fused_stem, channels_last):
     plain = {"fused_stem": False, "channels_last": False, "one_encoder_call": False, "fused_norm": False}
     cfg, ref = _model(tmp_path, **plain)
-    _, opt = _model(tmp_path, **{**plain, "fused_norm": True, "fused_stem": fused_stem})
+    _, opt = _model(tmp_path, **{**plain, "fused_norm": True, "fused_stem": fused_stem, "channels_last": channels_last})
     blocks = [m for m in opt.modules() if isinstance(m, BasicBlock)]
     assert blocks and all(b.fused_norm for b in blocks)
     assert opt.encoder.stem_kernel and opt.encoder.fused_stem == fused_stem
     # the tiny model has a block with a projected shortcut (8 -> 16 channels, stride 2)
     assert any(b.shortcut is not None for b in blocks)
     x = _inputs(cfg)
+    # The frames arrive NHWC, so the stem convolution writes channels-last maps; the kernels
+    # keep that layout, so every convolution of the encoder reads and writes channels-last
+    # (no transposing copies), with or without train.channels_last.
+    layouts = []
+    convs = [m for m in opt.encoder.modules() if isinstance(m, torch.nn.Conv2d)]
+    hooks = [
+        c.register_forward_hook(
+            lambda m, i, o: layouts.append(
+                i[0].is_contiguous(memory_format=torch.channels_last)
+                and o.is_contiguous(memory_format=torch.channels_last)
+            )
+        )
+        for c in convs
+    ]
     _assert_same_outputs_and_gradients(ref, opt, x)
+    for h in hooks:
+        h.remove()
+    assert len(layouts) >= 2 * len(convs) and all(layouts)
     # evaluation and export run the plain modules
     opt.eval()
     ref.eval()
@@ -300,12 +334,6 @@ def test_fused_norm_without_the_kernel_warns_once_and_trains_plain(tmp_path, mon
     assert not any(getattr(b, "fused_norm", False) for m in (m1, m2) for b in m.modules() if isinstance(b, BasicBlock))
     err = capsys.readouterr().err
     assert err.count("the C++ GroupNorm kernel is unavailable (RuntimeError: no C++ compiler (test))") == 1
-
-
-def test_fused_norm_is_off_with_channels_last_and_says_so(tmp_path, capsys):
-    _, m = _model(tmp_path, fused_norm=True, channels_last=True)
-    assert not any(b.fused_norm for b in m.modules() if isinstance(b, BasicBlock))
-    assert "train.fused_norm takes NCHW maps; off with train.channels_last" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("op", ["torch-ops", "kernel"])
@@ -326,6 +354,8 @@ def test_fused_stem_matches_group_norm_relu_max_pool_in_float64(op, channels_las
     y = fn(x, 4, w, b, 1e-5)
     y_ref = _reference(x, 4, w, b, 1e-5)
     assert y.shape == y_ref.shape and y.dtype == torch.float64
+    if op == "kernel":  # channels-last maps keep their layout (a 1x1 map is both)
+        assert _is_laid_out(y, "nhwc" if channels_last else "nchw")
     torch.testing.assert_close(y, y_ref, rtol=0, atol=1e-12)
     dy = torch.randn(y.shape, generator=g, dtype=torch.float64)
     got = torch.autograd.grad(y, (x, w, b), dy)
@@ -335,12 +365,13 @@ def test_fused_stem_matches_group_norm_relu_max_pool_in_float64(op, channels_las
     assert torch.autograd.gradcheck(lambda *t: fn(t[0], 4, t[1], t[2], 1e-5), (x, w, b))
 
 
-def test_stem_kernel_breaks_ties_as_max_pool_does():
+@pytest.mark.parametrize("layout", ["nchw", "nhwc"])
+def test_stem_kernel_breaks_ties_as_max_pool_does(layout):
     # equal values in a window: the gradient goes to the first in row-major order, as torch's
     x = torch.zeros(1, 2, 4, 4, dtype=torch.float64)
     x[0, :, :2, :2] = torch.tensor([[3.0, 3.0], [3.0, 1.0]])
     x[0, :, 2:, 2:] = torch.tensor([[-2.0, 5.0], [5.0, 5.0]])
-    x.requires_grad_()
+    x = _laid_out(x, layout).requires_grad_()
     w = torch.ones(2, dtype=torch.float64, requires_grad=True)
     b = torch.zeros(2, dtype=torch.float64, requires_grad=True)
     y = norm_kernel.stem_group_norm_relu_max_pool(x, 1, w, b, 1e-5)
@@ -351,12 +382,13 @@ def test_stem_kernel_breaks_ties_as_max_pool_does():
     torch.testing.assert_close(gx, gx_ref, rtol=0, atol=1e-12)
 
 
-def test_stem_kernel_on_bf16_maps_stays_close_to_float32():
+@pytest.mark.parametrize("layout", ["nchw", "nhwc"])
+def test_stem_kernel_on_bf16_maps_stays_close_to_float32(layout):
     g = torch.Generator().manual_seed(8)
-    x = torch.randn(4, 16, 24, 24, generator=g)
+    x = _laid_out(torch.randn(4, 16, 24, 24, generator=g), layout)
     w, b = torch.rand(16, generator=g) + 0.5, torch.randn(16, generator=g)
     y = norm_kernel.stem_group_norm_relu_max_pool(x.bfloat16(), 8, w, b, 1e-5)
-    assert y.dtype == torch.float32
+    assert y.dtype == torch.float32 and _is_laid_out(y, layout)
     # as the torch-ops version: the bf16 input rounding alone is ~0.4% of each value
     torch.testing.assert_close(y, _reference(x, 8, w, b, 1e-5), rtol=0.02, atol=0.02)
     # and exactly the plain ops on the same bf16 values in fp32, but for the sums' order

@@ -1,8 +1,9 @@
 // Training-only CPU kernels: GroupNorm, optionally + a residual and + ReLU, and the stem's
-// max_pool2d(relu(GroupNorm(x)), 3, 2, 1), forward and backward, on NCHW-contiguous maps (see
-// monolift_train/norm_kernel.py for why and how).
+// max_pool2d(relu(GroupNorm(x)), 3, 2, 1), forward and backward, on NCHW-contiguous or
+// channels-last (NHWC) maps, each kept in its layout (see monolift_train/norm_kernel.py for
+// why and how; the NHWC kernels are further down).
 //
-// One task per (sample, group): its c/G channels are one contiguous run of c/G*h*w values
+// NCHW: one task per (sample, group): its c/G channels are one contiguous run of c/G*h*w values
 // (a few KB at our sizes), so every pass after the first reads it from L1/L2. Forward: the
 // mean, the variance about it (two passes, no E[x^2] - mean^2 cancellation), then
 // y = max(a*x + b (+ skip), 0) with a = gamma*rstd, b = beta - mean*a per channel. Backward:
@@ -415,11 +416,336 @@ void stem_backward_kernel(const A* dout, const T* x, const int32_t* pos, const A
   });
 }
 
+// ---- channels-last (NHWC) maps ----
+// The same maths with one task per sample: its h*w*c values (tens to a few hundred KB at our
+// sizes) stay in L2 across the passes, and every inner loop runs over the c channels of one
+// pixel, which are contiguous. Per-channel sums first, then per group; a convolution fed
+// channels-last maps (the frames arrive NHWC) writes channels-last, so keeping that layout
+// saves a transposing copy of every map before and after each kernel.
+
+// Per-channel sums over the sample's hw pixels: s[c] = sum x (pass 1), then, about each
+// group's mean, q[c] = sum (x - mean)^2 (pass 2); the group's mean and 1/sqrt(var + eps).
+template <typename T, typename A>
+inline void nhwc_stats(const T* xn, int64_t HW, int64_t C, int64_t G, double eps, A* s, A* mc, A* mean, A* rstd) {
+  const int64_t cg = C / G;
+  const A len = static_cast<A>(cg * HW);
+  for (int64_t c = 0; c < C; ++c) s[c] = 0;
+  for (int64_t p = 0; p < HW; ++p) {
+    const T* xp = xn + p * C;
+#pragma omp simd
+    for (int64_t c = 0; c < C; ++c) s[c] += widen<A>(xp[c]);
+  }
+  for (int64_t g = 0; g < G; ++g) {
+    A t = 0;
+    for (int64_t j = 0; j < cg; ++j) t += s[g * cg + j];
+    mean[g] = t / len;
+    for (int64_t j = 0; j < cg; ++j) mc[g * cg + j] = mean[g];
+  }
+  for (int64_t c = 0; c < C; ++c) s[c] = 0;
+  for (int64_t p = 0; p < HW; ++p) {
+    const T* xp = xn + p * C;
+#pragma omp simd
+    for (int64_t c = 0; c < C; ++c) {
+      const A d = widen<A>(xp[c]) - mc[c];
+      s[c] += d * d;
+    }
+  }
+  for (int64_t g = 0; g < G; ++g) {
+    A t = 0;
+    for (int64_t j = 0; j < cg; ++j) t += s[g * cg + j];
+    rstd[g] = A(1) / std::sqrt(t / len + static_cast<A>(eps));
+  }
+}
+
+// Per channel: a = rstd*gamma, sh = beta - mean*a.
+template <typename A>
+inline void nhwc_affine(const A* w, const A* b, const A* mean, const A* rstd, int64_t C, int64_t G, A* a, A* sh) {
+  const int64_t cg = C / G;
+  for (int64_t c = 0; c < C; ++c) {
+    const int64_t g = c / cg;
+    a[c] = rstd[g] * w[c];
+    sh[c] = b[c] - mean[g] * a[c];
+  }
+}
+
+template <typename T, typename O>
+void forward_kernel_nhwc(const T* x, const O* skip, O* y, const typename Acc<T>::type* w,
+                         const typename Acc<T>::type* b, typename Acc<T>::type* mean_out,
+                         typename Acc<T>::type* rstd_out, int64_t N, int64_t C, int64_t HW, int64_t G, double eps,
+                         bool relu) {
+  using A = typename Acc<T>::type;
+  at::parallel_for(0, N, grain_for(C * HW), [&](int64_t begin, int64_t end) {
+    std::vector<A> buf(static_cast<size_t>(4 * C));
+    A *s = buf.data(), *mc = s + C, *a = mc + C, *sh = a + C;
+    for (int64_t n = begin; n < end; ++n) {
+      const T* xn = x + n * HW * C;
+      A* mean = mean_out + n * G;
+      A* rstd = rstd_out + n * G;
+      nhwc_stats(xn, HW, C, G, eps, s, mc, mean, rstd);
+      nhwc_affine(w, b, mean, rstd, C, G, a, sh);
+      O* yn = y + n * HW * C;
+      const O* sn = skip != nullptr ? skip + n * HW * C : nullptr;
+      for (int64_t p = 0; p < HW; ++p) {
+        const T* xp = xn + p * C;
+        O* yp = yn + p * C;
+        if (sn != nullptr) {
+          const O* sp = sn + p * C;
+#pragma omp simd
+          for (int64_t c = 0; c < C; ++c) {
+            A v = std::fma(a[c], widen<A>(xp[c]), sh[c]) + widen<A>(sp[c]);
+            if (relu) v = v < 0 ? A(0) : v;
+            yp[c] = narrow<O>(v);
+          }
+        } else {
+#pragma omp simd
+          for (int64_t c = 0; c < C; ++c) {
+            A v = std::fma(a[c], widen<A>(xp[c]), sh[c]);
+            if (relu) v = v < 0 ? A(0) : v;
+            yp[c] = narrow<O>(v);
+          }
+        }
+      }
+    }
+  });
+}
+
+// One pixel's dz (dout masked as dx_row's MASK says), its sums, and, with WRITE, dx and dskip.
+template <int MASK, bool WRITE, bool DSKIP, typename T, typename O, typename A>
+inline void nhwc_pixel(const T* xp, const O* dp, const O* op, T* dxp, O* dsp, int64_t C, const A* a, const A* sh,
+                       const A* cbc, const A* ccc, A* sdy, A* sdyx) {
+#pragma omp simd
+  for (int64_t c = 0; c < C; ++c) {
+    const A xv = widen<A>(xp[c]);
+    A dz = widen<A>(dp[c]);
+    if constexpr (MASK == 1) dz = widen<A>(op[c]) > 0 ? dz : A(0);
+    if constexpr (MASK == 2) dz = std::fma(a[c], xv, sh[c]) > 0 ? dz : A(0);
+    if constexpr (WRITE) {
+      dxp[c] = narrow<T>(a[c] * dz + cbc[c] * xv + ccc[c]);
+      if constexpr (DSKIP) dsp[c] = narrow<O>(dz);
+    } else {
+      sdy[c] += dz;
+      sdyx[c] += dz * xv;
+    }
+  }
+}
+
+template <int MASK, bool DSKIP, typename T, typename O, typename A>
+void nhwc_backward_sample(const T* xn, const O* dn, const O* on, T* dxn, O* dsn, const A* w, const A* a, const A* sh,
+                          const A* mean, const A* rstd, A* sdy, A* sdyx, A* cbc, A* ccc, A* dw, A* db, int64_t HW,
+                          int64_t C, int64_t G) {
+  const int64_t cg = C / G;
+  for (int64_t c = 0; c < C; ++c) sdy[c] = sdyx[c] = 0;
+  for (int64_t p = 0; p < HW; ++p)
+    nhwc_pixel<MASK, false, false>(xn + p * C, dn + p * C, on != nullptr ? on + p * C : nullptr, (T*)nullptr,
+                                   (O*)nullptr, C, a, sh, cbc, ccc, sdy, sdyx);
+  for (int64_t g = 0; g < G; ++g) {
+    A gs = 0, gsx = 0, cb, cc;
+    for (int64_t j = 0; j < cg; ++j) {
+      const int64_t c = g * cg + j;
+      channel_grads(sdy[c], sdyx[c], mean[g], rstd[g], w[c], dw + c, db + c, gs, gsx);
+    }
+    group_coefs(gs, gsx, mean[g], rstd[g], cg * HW, cb, cc);
+    for (int64_t j = 0; j < cg; ++j) {
+      cbc[g * cg + j] = cb;
+      ccc[g * cg + j] = cc;
+    }
+  }
+  for (int64_t p = 0; p < HW; ++p)
+    nhwc_pixel<MASK, true, DSKIP>(xn + p * C, dn + p * C, on != nullptr ? on + p * C : nullptr, dxn + p * C,
+                                  DSKIP ? dsn + p * C : nullptr, C, a, sh, cbc, ccc, sdy, sdyx);
+}
+
+template <typename T, typename O>
+void backward_kernel_nhwc(const O* dout, const T* x, const O* out, const typename Acc<T>::type* w,
+                          const typename Acc<T>::type* b, const typename Acc<T>::type* mean_in,
+                          const typename Acc<T>::type* rstd_in, T* dx, O* dskip, typename Acc<T>::type* dw_part,
+                          typename Acc<T>::type* db_part, int64_t N, int64_t C, int64_t HW, int64_t G, bool relu) {
+  using A = typename Acc<T>::type;
+  at::parallel_for(0, N, grain_for(C * HW), [&](int64_t begin, int64_t end) {
+    std::vector<A> buf(static_cast<size_t>(6 * C));
+    A *a = buf.data(), *sh = a + C, *sdy = sh + C, *sdyx = sdy + C, *cbc = sdyx + C, *ccc = cbc + C;
+    for (int64_t n = begin; n < end; ++n) {
+      const A *mean = mean_in + n * G, *rstd = rstd_in + n * G;
+      nhwc_affine(w, b, mean, rstd, C, G, a, sh);
+      const int64_t off = n * HW * C;
+      const T* xn = x + off;
+      const O* dn = dout + off;
+      const O* on = out != nullptr ? out + off : nullptr;
+      T* dxn = dx + off;
+      O* dsn = dskip != nullptr ? dskip + off : nullptr;
+      A *dw = dw_part + n * C, *db = db_part + n * C;
+#define MONOLIFT_NHWC_BWD(MASK)                                                                                  \
+  if (dsn != nullptr)                                                                                            \
+    nhwc_backward_sample<MASK, true>(xn, dn, on, dxn, dsn, w, a, sh, mean, rstd, sdy, sdyx, cbc, ccc, dw, db, HW, C, \
+                                     G);                                                                         \
+  else                                                                                                           \
+    nhwc_backward_sample<MASK, false>(xn, dn, on, dxn, dsn, w, a, sh, mean, rstd, sdy, sdyx, cbc, ccc, dw, db, HW,  \
+                                      C, G);
+      if (!relu) {
+        MONOLIFT_NHWC_BWD(0)
+      } else if (on != nullptr) {
+        MONOLIFT_NHWC_BWD(1)
+      } else {
+        MONOLIFT_NHWC_BWD(2)
+      }
+#undef MONOLIFT_NHWC_BWD
+    }
+  });
+}
+
+// The stem on NHWC maps, per sample: the statistics, z = fma(a, x, b) for every pixel into a
+// scratch map, the first maximum along each row's windows, then down the columns (the same
+// separable order as the NCHW kernel, so the same ties win), all vectorised over channels;
+// y and the maxima's positions (iy*W + ix in the channel's map) in NHWC order.
+template <typename T, typename A = typename Acc<T>::type>
+void stem_forward_kernel_nhwc(const T* x, A* y, int32_t* pos, const A* w, const A* b, A* mean_out, A* rstd_out,
+                              int64_t N, int64_t C, int64_t H, int64_t W, int64_t G, double eps) {
+  const int64_t Ho = (H - 1) / 2 + 1, Wo = (W - 1) / 2 + 1, HW = H * W;
+  at::parallel_for(0, N, grain_for(C * HW), [&](int64_t begin, int64_t end) {
+    std::vector<A> buf(static_cast<size_t>(4 * C)), z(static_cast<size_t>(HW * C)), hm(static_cast<size_t>(H * Wo * C));
+    std::vector<int32_t> hp(static_cast<size_t>(H * Wo * C));
+    A *s = buf.data(), *mc = s + C, *a = mc + C, *sh = a + C;
+    for (int64_t n = begin; n < end; ++n) {
+      const T* xn = x + n * HW * C;
+      A *mean = mean_out + n * G, *rstd = rstd_out + n * G;
+      nhwc_stats(xn, HW, C, G, eps, s, mc, mean, rstd);
+      nhwc_affine(w, b, mean, rstd, C, G, a, sh);
+      A* zp = z.data();
+      for (int64_t p = 0; p < HW; ++p) {
+#pragma omp simd
+        for (int64_t c = 0; c < C; ++c) zp[p * C + c] = std::fma(a[c], widen<A>(xn[p * C + c]), sh[c]);
+      }
+      for (int64_t iy = 0; iy < H; ++iy) {  // along the rows: window ox is columns 2ox-1 .. 2ox+1
+        for (int64_t ox = 0; ox < Wo; ++ox) {
+          const int64_t first = std::max<int64_t>(2 * ox - 1, 0), last = std::min<int64_t>(2 * ox + 1, W - 1);
+          A* m = hm.data() + (iy * Wo + ox) * C;
+          int32_t* at = hp.data() + (iy * Wo + ox) * C;
+          const A* z0 = zp + (iy * W + first) * C;
+          const int32_t p0 = static_cast<int32_t>(iy * W + first);
+#pragma omp simd
+          for (int64_t c = 0; c < C; ++c) {
+            m[c] = z0[c];
+            at[c] = p0;
+          }
+          for (int64_t ix = first + 1; ix <= last; ++ix) {
+            const A* zc = zp + (iy * W + ix) * C;
+            const int32_t pc = static_cast<int32_t>(iy * W + ix);
+#pragma omp simd
+            for (int64_t c = 0; c < C; ++c) {
+              if (zc[c] > m[c]) {
+                m[c] = zc[c];
+                at[c] = pc;
+              }
+            }
+          }
+        }
+      }
+      A* yn = y + n * Ho * Wo * C;
+      int32_t* pn = pos + n * Ho * Wo * C;
+      for (int64_t oy = 0; oy < Ho; ++oy) {  // down the columns: rows 2oy-1 .. 2oy+1
+        const int64_t top = std::max<int64_t>(2 * oy - 1, 0), bottom = std::min<int64_t>(2 * oy + 1, H - 1);
+        for (int64_t ox = 0; ox < Wo; ++ox) {
+          A* yo = yn + (oy * Wo + ox) * C;
+          int32_t* po = pn + (oy * Wo + ox) * C;
+          const A* m0 = hm.data() + (top * Wo + ox) * C;
+          const int32_t* a0 = hp.data() + (top * Wo + ox) * C;
+#pragma omp simd
+          for (int64_t c = 0; c < C; ++c) {
+            yo[c] = m0[c];
+            po[c] = a0[c];
+          }
+          for (int64_t iy = top + 1; iy <= bottom; ++iy) {
+            const A* mr = hm.data() + (iy * Wo + ox) * C;
+            const int32_t* ar = hp.data() + (iy * Wo + ox) * C;
+#pragma omp simd
+            for (int64_t c = 0; c < C; ++c) {
+              if (mr[c] > yo[c]) {
+                yo[c] = mr[c];
+                po[c] = ar[c];
+              }
+            }
+          }
+#pragma omp simd
+          for (int64_t c = 0; c < C; ++c) yo[c] = yo[c] < 0 ? A(0) : yo[c];
+        }
+      }
+    }
+  });
+}
+
+template <typename T, typename A = typename Acc<T>::type>
+void stem_backward_kernel_nhwc(const A* dout, const T* x, const int32_t* pos, const A* w, const A* b, const A* mean_in,
+                               const A* rstd_in, T* dx, A* dw_part, A* db_part, int64_t N, int64_t C, int64_t H,
+                               int64_t W, int64_t G) {
+  const int64_t Ho = (H - 1) / 2 + 1, Wo = (W - 1) / 2 + 1, HW = H * W, P = Ho * Wo, cg = C / G;
+  at::parallel_for(0, N, grain_for(C * HW), [&](int64_t begin, int64_t end) {
+    std::vector<A> buf(static_cast<size_t>(6 * C)), dz(static_cast<size_t>(P * C)), full(static_cast<size_t>(HW * C));
+    A *a = buf.data(), *sh = a + C, *sdy = sh + C, *sdyx = sdy + C, *cbc = sdyx + C, *ccc = cbc + C;
+    for (int64_t n = begin; n < end; ++n) {
+      const A *mean = mean_in + n * G, *rstd = rstd_in + n * G;
+      nhwc_affine(w, b, mean, rstd, C, G, a, sh);
+      const T* xn = x + n * HW * C;
+      const A* dn = dout + n * P * C;
+      const int32_t* pn = pos + n * P * C;
+      for (int64_t c = 0; c < C; ++c) sdy[c] = sdyx[c] = 0;
+      for (int64_t o = 0; o < P; ++o) {
+        A* zo = dz.data() + o * C;
+#pragma omp simd
+        for (int64_t c = 0; c < C; ++c) {
+          const A xv = widen<A>(xn[static_cast<int64_t>(pn[o * C + c]) * C + c]);  // x at the maximum
+          const A d = std::fma(a[c], xv, sh[c]) > 0 ? dn[o * C + c] : A(0);  // the ReLU: y > 0 there
+          zo[c] = d;
+          sdy[c] += d;
+          sdyx[c] += d * xv;
+        }
+      }
+      A* dw = dw_part + n * C;
+      A* db = db_part + n * C;
+      for (int64_t g = 0; g < G; ++g) {
+        A gs = 0, gsx = 0, cb, cc;
+        for (int64_t j = 0; j < cg; ++j) {
+          const int64_t c = g * cg + j;
+          channel_grads(sdy[c], sdyx[c], mean[g], rstd[g], w[c], dw + c, db + c, gs, gsx);
+        }
+        group_coefs(gs, gsx, mean[g], rstd[g], cg * HW, cb, cc);
+        for (int64_t j = 0; j < cg; ++j) {
+          cbc[g * cg + j] = cb;
+          ccc[g * cg + j] = cc;
+        }
+      }
+      T* dxn = dx + n * HW * C;
+      A* fp = std::is_same_v<T, A> ? reinterpret_cast<A*>(dxn) : full.data();
+      for (int64_t p = 0; p < HW; ++p) {
+#pragma omp simd
+        for (int64_t c = 0; c < C; ++c) fp[p * C + c] = cbc[c] * widen<A>(xn[p * C + c]) + ccc[c];
+      }
+      for (int64_t o = 0; o < P; ++o) {  // sequential: overlapping windows may pick one position twice
+        const A* zo = dz.data() + o * C;
+        const int32_t* po = pn + o * C;
+        for (int64_t c = 0; c < C; ++c) fp[static_cast<int64_t>(po[c]) * C + c] += a[c] * zo[c];
+      }
+      if constexpr (!std::is_same_v<T, A>) {
+        for (int64_t p = 0; p < HW; ++p) {
+#pragma omp simd
+          for (int64_t c = 0; c < C; ++c) dxn[p * C + c] = narrow<T>(fp[p * C + c]);
+        }
+      }
+    }
+  });
+}
+
 void check_map(const at::Tensor& t, const char* what) {
   TORCH_CHECK(t.device().is_cpu(), what, " must be on the CPU");
   TORCH_CHECK(t.dim() == 4, what, " must be [N, C, H, W], got ", t.sizes());
-  TORCH_CHECK(t.is_contiguous(), what, " must be contiguous (NCHW)");
+  TORCH_CHECK(t.is_contiguous() || t.is_contiguous(at::MemoryFormat::ChannelsLast),
+              what, " must be contiguous, NCHW or channels-last (NHWC)");
 }
+
+// Whether x takes the NHWC kernels: channels-last and not also NCHW-contiguous (a map with one
+// channel, or of 1x1 pixels, is both, and the same memory either way).
+bool is_nhwc(const at::Tensor& x) { return !x.is_contiguous() && x.is_contiguous(at::MemoryFormat::ChannelsLast); }
+
+at::MemoryFormat format_of(bool nhwc) { return nhwc ? at::MemoryFormat::ChannelsLast : at::MemoryFormat::Contiguous; }
 
 at::ScalarType acc_of(at::ScalarType t) { return t == at::kDouble ? at::kDouble : at::kFloat; }
 
@@ -455,7 +781,8 @@ std::vector<at::Tensor> forward(const at::Tensor& x, const at::Tensor& weight, c
   const auto acc = acc_of(x.scalar_type());
   at::Tensor w = weight.to(acc).contiguous(), b = bias.to(acc).contiguous();
   TORCH_CHECK(w.numel() == C && b.numel() == C, "weight and bias must have ", C, " values");
-  at::Tensor y = at::empty(x.sizes(), x.options().dtype(out_dtype));
+  const bool nhwc = is_nhwc(x);
+  at::Tensor y = at::empty(x.sizes(), x.options().dtype(out_dtype), format_of(nhwc));
   at::Tensor mean = at::empty({N, groups}, x.options().dtype(acc));
   at::Tensor rstd = at::empty({N, groups}, x.options().dtype(acc));
   const bool has_skip = skip.has_value() && skip->defined();
@@ -463,10 +790,11 @@ std::vector<at::Tensor> forward(const at::Tensor& x, const at::Tensor& weight, c
     check_map(*skip, "skip");
     TORCH_CHECK(skip->sizes() == x.sizes(), "skip must have x's shape");
     TORCH_CHECK(skip->scalar_type() == out_dtype, "skip must have the output's dtype");
+    TORCH_CHECK(skip->is_contiguous(format_of(nhwc)), "skip must have x's memory layout");
   }
   MONOLIFT_DISPATCH_PAIR(x.scalar_type(), out_dtype, [&] {
     using A = typename Acc<T>::type;
-    forward_kernel<T, O>(x.data_ptr<T>(), has_skip ? skip->data_ptr<O>() : nullptr, y.data_ptr<O>(),
+    (nhwc ? forward_kernel_nhwc<T, O> : forward_kernel<T, O>)(x.data_ptr<T>(), has_skip ? skip->data_ptr<O>() : nullptr, y.data_ptr<O>(),
                          w.data_ptr<A>(), b.data_ptr<A>(), mean.data_ptr<A>(), rstd.data_ptr<A>(), N, C, HW,
                          groups, eps, relu);
   });
@@ -479,20 +807,23 @@ std::vector<at::Tensor> backward(const at::Tensor& dout_in, const at::Tensor& x,
                                  const at::Tensor& bias, const at::Tensor& mean, const at::Tensor& rstd,
                                  const c10::optional<at::Tensor>& out, int64_t groups, bool relu, bool want_dskip) {
   check_map(x, "x");
-  at::Tensor dout = dout_in.contiguous();
+  const bool nhwc = is_nhwc(x);
+  at::Tensor dout = dout_in.contiguous(format_of(nhwc));
   const int64_t N = x.size(0), C = x.size(1), HW = x.size(2) * x.size(3);
   const auto acc = acc_of(x.scalar_type());
   at::Tensor w = weight.to(acc).contiguous(), b = bias.to(acc).contiguous();
   TORCH_CHECK(dout.sizes() == x.sizes(), "the gradient must have x's shape");
   const bool has_out = out.has_value() && out->defined();
-  if (has_out) TORCH_CHECK(out->scalar_type() == dout.scalar_type() && out->is_contiguous(), "out: dout's dtype, contiguous");
-  at::Tensor dx = at::empty(x.sizes(), x.options());
-  at::Tensor dskip = want_dskip ? at::empty(x.sizes(), dout.options()) : at::Tensor();
+  if (has_out)
+    TORCH_CHECK(out->scalar_type() == dout.scalar_type() && out->is_contiguous(format_of(nhwc)),
+                "out: dout's dtype, x's layout");
+  at::Tensor dx = at::empty(x.sizes(), x.options(), format_of(nhwc));
+  at::Tensor dskip = want_dskip ? at::empty(x.sizes(), dout.options(), format_of(nhwc)) : at::Tensor();
   at::Tensor dw = at::empty({N, C}, x.options().dtype(acc));
   at::Tensor db = at::empty({N, C}, x.options().dtype(acc));
   MONOLIFT_DISPATCH_PAIR(x.scalar_type(), dout.scalar_type(), [&] {
     using A = typename Acc<T>::type;
-    backward_kernel<T, O>(dout.data_ptr<O>(), x.data_ptr<T>(), has_out ? out->data_ptr<O>() : nullptr,
+    (nhwc ? backward_kernel_nhwc<T, O> : backward_kernel<T, O>)(dout.data_ptr<O>(), x.data_ptr<T>(), has_out ? out->data_ptr<O>() : nullptr,
                           w.data_ptr<A>(), b.data_ptr<A>(), mean.contiguous().data_ptr<A>(),
                           rstd.contiguous().data_ptr<A>(), dx.data_ptr<T>(), want_dskip ? dskip.data_ptr<O>() : nullptr,
                           dw.data_ptr<A>(), db.data_ptr<A>(), N, C, HW, groups, relu);
@@ -513,14 +844,15 @@ std::vector<at::Tensor> stem_forward(const at::Tensor& x, const at::Tensor& weig
   const auto acc = acc_of(x.scalar_type());
   at::Tensor w = weight.to(acc).contiguous(), b = bias.to(acc).contiguous();
   TORCH_CHECK(w.numel() == C && b.numel() == C, "weight and bias must have ", C, " values");
-  at::Tensor y = at::empty({N, C, Ho, Wo}, x.options().dtype(acc));
-  at::Tensor arg = at::empty({N, C, Ho, Wo}, x.options().dtype(at::kInt));
+  const bool nhwc = is_nhwc(x);
+  at::Tensor y = at::empty({N, C, Ho, Wo}, x.options().dtype(acc), format_of(nhwc));
+  at::Tensor arg = at::empty({N, C, Ho, Wo}, x.options().dtype(at::kInt), format_of(nhwc));
   at::Tensor mean = at::empty({N, groups}, x.options().dtype(acc));
   at::Tensor rstd = at::empty({N, groups}, x.options().dtype(acc));
   auto run = [&](auto tag) {
     using T = decltype(tag);
     using A = typename Acc<T>::type;
-    stem_forward_kernel<T>(x.data_ptr<T>(), y.data_ptr<A>(), arg.data_ptr<int32_t>(), w.data_ptr<A>(), b.data_ptr<A>(),
+    (nhwc ? stem_forward_kernel_nhwc<T, A> : stem_forward_kernel<T, A>)(x.data_ptr<T>(), y.data_ptr<A>(), arg.data_ptr<int32_t>(), w.data_ptr<A>(), b.data_ptr<A>(),
                            mean.data_ptr<A>(), rstd.data_ptr<A>(), N, C, H, W, groups, eps);
   };
   if (x.scalar_type() == at::kFloat) run(float{});
@@ -537,18 +869,19 @@ std::vector<at::Tensor> stem_backward(const at::Tensor& dout_in, const at::Tenso
   check_map(x, "x");
   const int64_t N = x.size(0), C = x.size(1), H = x.size(2), W = x.size(3);
   const auto acc = acc_of(x.scalar_type());
-  at::Tensor dout = dout_in.to(acc).contiguous();
+  const bool nhwc = is_nhwc(x);
+  at::Tensor dout = dout_in.to(acc).contiguous(format_of(nhwc));
   at::Tensor w = weight.to(acc).contiguous(), b = bias.to(acc).contiguous();
   at::Tensor mean = mean_in.contiguous(), rstd = rstd_in.contiguous();
-  TORCH_CHECK(dout.sizes() == arg.sizes() && arg.is_contiguous() && arg.scalar_type() == at::kInt,
-              "the gradient and the positions must have the pooled shape");
-  at::Tensor dx = at::empty(x.sizes(), x.options());
+  TORCH_CHECK(dout.sizes() == arg.sizes() && arg.is_contiguous(format_of(nhwc)) && arg.scalar_type() == at::kInt,
+              "the gradient and the positions must have the pooled shape, in x's layout");
+  at::Tensor dx = at::empty(x.sizes(), x.options(), format_of(nhwc));
   at::Tensor dw = at::empty({N, C}, x.options().dtype(acc));
   at::Tensor db = at::empty({N, C}, x.options().dtype(acc));
   auto run = [&](auto tag) {
     using T = decltype(tag);
     using A = typename Acc<T>::type;
-    stem_backward_kernel<T>(dout.data_ptr<A>(), x.data_ptr<T>(), arg.data_ptr<int32_t>(), w.data_ptr<A>(),
+    (nhwc ? stem_backward_kernel_nhwc<T, A> : stem_backward_kernel<T, A>)(dout.data_ptr<A>(), x.data_ptr<T>(), arg.data_ptr<int32_t>(), w.data_ptr<A>(),
                             b.data_ptr<A>(), mean.data_ptr<A>(), rstd.data_ptr<A>(), dx.data_ptr<T>(), dw.data_ptr<A>(),
                             db.data_ptr<A>(), N, C, H, W, groups);
   };
