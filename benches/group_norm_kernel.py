@@ -9,10 +9,12 @@ on 32 x 48², where "plain" is `fused.py`'s torch-ops op (`train.fused_stem` wit
 on a bf16 map after autocast's cast to fp32, as the encoder runs it). Plain is what `BasicBlock.forward` runs under
 autocast: a bf16 map is cast to fp32 for torch's GroupNorm (autocast's fp32 list) and the
 norm1 output cast back to bf16 for the next convolution. Repeats alternate plain and
-kernel in one process; the table gives medians and kernel / plain.
+kernel in one process; the table gives medians and kernel / plain. Each in both layouts: NCHW
+maps, and channels-last (NHWC) maps, the layout the encoder's convolutions write (the frames
+arrive so), where the kernels take one task per sample and keep the layout.
 
 usage: PYTHONPATH=train_py .venv/bin/python benches/group_norm_kernel.py [--threads 1,2]
-       [--repeats 7] [--iters 5] [--out results/group-norm-kernel]
+       [--layouts nchw,nhwc] [--repeats 7] [--iters 5] [--out results/group-norm-kernel]
 """
 
 import argparse
@@ -64,6 +66,7 @@ def timed(fn, op, x, w, b, skip, g, iters):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--threads", default="1,2")
+    ap.add_argument("--layouts", default="nchw,nhwc")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--out", default=None)
@@ -73,18 +76,19 @@ def main() -> None:
     rows = []
     for threads in [int(t) for t in args.threads.split(",")]:
         torch.set_num_threads(threads)
-        for dtype in (torch.float32, torch.bfloat16):
+        for layout, dtype in [(lay, d) for lay in args.layouts.split(",") for d in (torch.float32, torch.bfloat16)]:
+            fmt = {"nchw": torch.contiguous_format, "nhwc": torch.channels_last}[layout]
             for shape, op in [(s, op) for s in SHAPES for op in ("relu", "relu+skip", "gn")] + [(STEM, "stem")]:
                 torch.manual_seed(0)
-                x = torch.randn(shape).to(dtype).requires_grad_()
+                x = torch.randn(shape).to(dtype).contiguous(memory_format=fmt).requires_grad_()
                 # the stem's gammas as training has them (init 1, positive): fused.py's torch-ops op
                 # takes a slower path for negative ones
                 w = (torch.rand(shape[1]) + 0.5 if op == "stem" else torch.randn(shape[1])).requires_grad_()
                 b = torch.randn(shape[1]).requires_grad_()
-                skip = torch.randn(shape).requires_grad_() if op == "relu+skip" else None
+                skip = torch.randn(shape).contiguous(memory_format=fmt).requires_grad_() if op == "relu+skip" else None
                 out_dtype = dtype if op == "relu" else torch.float32
                 out_shape = (shape[0], shape[1], shape[2] // 2, shape[3] // 2) if op == "stem" else shape
-                g = torch.randn(out_shape).to(out_dtype)
+                g = torch.randn(out_shape).to(out_dtype).contiguous(memory_format=fmt)
                 times = {"plain": [], "kernel": []}
                 for rep in range(args.repeats):
                     order = ("plain", "kernel") if rep % 2 == 0 else ("kernel", "plain")
@@ -95,6 +99,7 @@ def main() -> None:
                 rows.append(
                     {
                         "threads": threads,
+                        "layout": layout,
                         "dtype": str(dtype).removeprefix("torch."),
                         "shape": list(shape),
                         "op": op,
@@ -103,7 +108,7 @@ def main() -> None:
                     }
                 )
                 print(
-                    f"{threads}t {dtype} {shape} {op}: plain {p:.2f} ms, kernel {k:.2f} ms, {k / p:.2f}x",
+                    f"{threads}t {layout} {dtype} {shape} {op}: plain {p:.2f} ms, kernel {k:.2f} ms, {k / p:.2f}x",
                     flush=True,
                 )
     lines = [
@@ -113,12 +118,12 @@ def main() -> None:
         "plain as under autocast (bf16 maps cast to fp32 and the relu output back); for the stem, plain is "
         "`fused.py`'s torch-ops op.",
         "",
-        "| threads | map dtype | shape | op | plain ms | kernel ms | kernel / plain |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| threads | layout | map dtype | shape | op | plain ms | kernel ms | kernel / plain |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
         lines.append(
-            f"| {r['threads']} | {r['dtype']} | {'x'.join(map(str, r['shape']))} | {r['op']} | "
+            f"| {r['threads']} | {r['layout']} | {r['dtype']} | {'x'.join(map(str, r['shape']))} | {r['op']} | "
             f"{r['plain_ms']:.2f} | {r['kernel_ms']:.2f} | {r['kernel_ms'] / r['plain_ms']:.2f} |"
         )
     print("\n".join(lines))
