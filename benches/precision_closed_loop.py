@@ -1,20 +1,26 @@
 """Issue 18's closed-loop check: does quantisation change what the policy does? The reduced
 protocol's TriKD and RGB-only artifacts of one training seed, each as packaged (float32) and
-quantised to int8 (`monolift-compile quantize`, calibrated on the training demonstrations),
-driven through `monolift-run` on each backend over the same evaluation episodes. Success of
-each int8 run is set against the 95% Wilson interval of the float32 run of its backend, and
-the episodes are paired: how many flipped from success to failure and back (float32 on ort
-against float32 on tract gives the same figures for the backends' rounding alone).
+quantised (`monolift-compile quantize`, calibrated on the training demonstrations), driven
+through `monolift-run` on each backend over the same evaluation episodes. Success of each
+low-precision run is set against the 95% Wilson interval of the float32 run of its backend
+(of tract where float32 was not run on it), and the episodes are paired: how many flipped
+from success to failure and back (float32 on ort against float32 on tract gives the same
+figures for the backends' rounding alone).
+
+Precisions: `int8` (the default quantisation: S8S8 onnxruntime graphs, tract's QLinear graphs),
+`int8u8` (onnxruntime graphs with uint8 activations, `--ort-activations u8`; tract's graphs are
+the same as int8's), `bf16` (tract only: the float32 graphs with bf16 products, `--precision
+bf16`).
 
 usage: .venv/bin/python benches/precision_closed_loop.py [--config models/reduced.toml]
        [--out out/precision] [--seed 0] [--episodes 25] [--variants trikd,rgb-only]
        [--runs fp32:tract,fp32:ort,int8:tract,int8:ort] [--table-only] [--no-build] [--tolerance T]
 
-Resumable: `monolift-compile build` skips its finished stages, an int8 artifact already there
-is kept, and `eval` keeps the finished episodes of the same artifact. A quantisation that
-verify refuses (exit 3: an int8 graph over the tolerance) is a result too: its figures go to
-OUT/VARIANT-seedS/quantize-refused.txt and into the table, and that variant's int8 runs are
-skipped. Writes OUT/table.md and
+Resumable: `monolift-compile build` skips its finished stages, a quantised artifact already
+there is kept, and `eval` keeps the finished episodes of the same artifact. A quantisation that
+verify refuses (exit 3: a graph over the tolerance) is a result too: its figures go to
+OUT/VARIANT-seedS/quantize-refused.txt (int8; quantize-refused-PRECISION.txt for the others) and
+into the table, and that variant's runs at that precision are skipped. Writes OUT/table.md and
 OUT/table.json. The ort runs need monolift-run and monolift-compile built with the `ort`
 feature; ORT_DYLIB_PATH defaults to the onnxruntime of .venv.
 """
@@ -33,6 +39,12 @@ sys.path.insert(0, str(REPO / "train_py"))
 from monolift_train.evaluate import wilson  # noqa: E402
 
 RUNS = "fp32:tract,fp32:ort,int8:tract,int8:ort"
+# precision -> (its artifact directory, quantize's options, the file a refusal is written to)
+PRECISIONS = {
+    "int8": ("artifact-int8", [], "quantize-refused.txt"),
+    "int8u8": ("artifact-int8u8", ["--ort-activations", "u8"], "quantize-refused-int8u8.txt"),
+    "bf16": ("artifact-bf16", ["--precision", "bf16"], "quantize-refused-bf16.txt"),
+}
 
 
 def environment() -> dict:
@@ -49,9 +61,10 @@ def environment() -> dict:
 
 REFUSED = "quantize-refused.txt"
 # quantize's verify lines: "[quantize] int8 tract   streaming mean      max |diff| 6.354e-2  q95 3.1e-2  ..."
-# (the gate's quantile and its figure since the quantile gate; before it, the max was gated)
+# (bf16 for a bf16 quantisation; the gate's quantile and its figure since the quantile gate;
+# before it, the max was gated)
 VERIFY_LINE = re.compile(
-    r"^\[quantize\] int8 (\w+)\s+(.+?)\s+max \|diff\| (\S+)\s+(?:(q[\d.]+|max) (\S+)\s+)?.*\s(ok|FAILED)$"
+    r"^\[quantize\] (?:int8|bf16) (\w+)\s+(.+?)\s+max \|diff\| (\S+)\s+(?:(q[\d.]+|max) (\S+)\s+)?.*\s(ok|FAILED)$"
 )
 
 
@@ -68,11 +81,11 @@ def sh(cmd: list, env: dict, refusable: bool = False) -> subprocess.CompletedPro
     return r
 
 
-def refusal(run_dir: Path) -> dict:
+def refusal(run_dir: Path, name: str = REFUSED) -> dict:
     """backend -> {"max": largest max |diff| of its checks, "gated": largest gate statistic
     (None for lines of the max gate), "gate": its label, "over": whether any check was over
     the tolerance}, from the verify lines of a refused quantisation; {} if none was refused."""
-    f = run_dir / REFUSED
+    f = run_dir / name
     if not f.exists():
         return {}
     out = {}
@@ -150,11 +163,13 @@ def table(out: Path, variants: list[str], seed: int, runs: list[tuple[str, str]]
     for v in variants:
         d = out / f"{v}-seed{seed}"
         done = {(p, b): episodes(d / f"eval-{p}-{b}") for p, b in runs}
-        refused = refusal(d) if not (d / "artifact-int8" / "manifest.json").exists() else {}
+        refused = {
+            p: refusal(d, PRECISIONS[p][2]) for p in PRECISIONS if not (d / PRECISIONS[p][0] / "manifest.json").exists()
+        }
         for p, b in runs:
             eps = done[(p, b)]
-            if p == "int8" and refused:
-                r = refused.get(b, {"max": None, "gated": None, "gate": "max", "over": False})
+            if refused.get(p):
+                r = refused[p].get(b, {"max": None, "gated": None, "gate": "max", "over": False})
                 rows.append(
                     {"variant": v, "seed": seed, "precision": p, "backend": b, "not_packaged": True}
                     | {"verify_max_abs_diff": r["max"], "verify_gated": r["gated"], "gate": r["gate"]}
@@ -174,18 +189,23 @@ def table(out: Path, variants: list[str], seed: int, runs: list[tuple[str, str]]
                 "ci95": [lo, hi],
                 "per_task": {t: sum(s for (tt, _), s in eps.items() if tt == t) for t in tasks},
             }
-            worst, gated, gate = verify_error(d / "artifact-int8", b) if p == "int8" else (None, None, "max")
+            worst, gated, gate = verify_error(d / PRECISIONS[p][0], b) if p != "fp32" else (None, None, "max")
             row |= {"verify_max_abs_diff": worst, "verify_gated": gated, "gate": gate}
-            # an int8 run against the float32 run of its backend; float32 on ort against
-            # float32 on tract (how often the backends' rounding alone flips an episode)
-            ref = done.get(("fp32", b)) if p != "fp32" else done.get(("fp32", "tract")) if b != "tract" else None
+            # a low-precision run against the float32 run of its backend (of tract if float32
+            # was not run on it); float32 on ort against float32 on tract (how often the
+            # backends' rounding alone flips an episode)
+            if p != "fp32":
+                ref_backend = b if done.get(("fp32", b)) else "tract"
+            else:
+                ref_backend = "tract" if b != "tract" else None
+            ref = done.get(("fp32", ref_backend)) if ref_backend else None
             if ref:
-                row["against"] = {"reference": f"fp32 {b if p != 'fp32' else 'tract'}"} | compare(ref, eps)
+                row["against"] = {"reference": f"fp32 {ref_backend}"} | compare(ref, eps)
             rows.append(row)
     lines = [
         "| variant | precision | backend | success | 95% Wilson | per task | verify: max abs diff of the mean "
         "(the gate's statistic) "
-        "| against its reference (int8: fp32 on its backend; fp32 ort: fp32 tract): inside the reference's "
+        "| against its reference (int8, bf16: fp32 on its backend; fp32 ort: fp32 tract): inside the reference's "
         "interval? successes lost / gained, same episodes |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
@@ -194,7 +214,7 @@ def table(out: Path, variants: list[str], seed: int, runs: list[tuple[str, str]]
             ver = verify_cell(r)
             why = "over the tolerance" if r["over_tolerance"] else "within, but another backend's was not"
             lines.append(
-                f"| {r['variant']} seed {r['seed']} | int8 | {r['backend']} | not packaged: verify refused it "
+                f"| {r['variant']} seed {r['seed']} | {r['precision']} | {r['backend']} | not packaged: verify refused it "
                 f"(this backend {why}) | | | {ver} | |"
             )
             continue
@@ -238,8 +258,10 @@ def main():
     runs = []
     for r in a.runs.split(","):
         prec, _, backend = r.partition(":")
-        if prec not in ("fp32", "int8") or backend not in ("tract", "ort"):
-            raise SystemExit(f"--runs: {r!r} is not PRECISION:BACKEND (fp32|int8 : tract|ort)")
+        if prec not in ("fp32", *PRECISIONS) or backend not in ("tract", "ort"):
+            raise SystemExit(f"--runs: {r!r} is not PRECISION:BACKEND (fp32|{'|'.join(PRECISIONS)} : tract|ort)")
+        if prec == "bf16" and backend == "ort":
+            raise SystemExit("--runs: bf16:ort: onnxruntime has no bf16 CPU kernels (bf16 artifacts are tract's)")
         runs.append((prec, backend))
     if not a.table_only:
         from monolift_train.config import load
@@ -260,26 +282,29 @@ def main():
                     + ["--set", f"loss.variant={v}", "--set", f"train.seed={a.seed}"],
                     env,
                 )
-            int8 = d / "artifact-int8"
-            if any(prec == "int8" for prec, _ in runs) and not (int8 / "manifest.json").exists():
-                backends = sorted({b for prec, b in runs if prec == "int8"})
+            for prec, (art_name, options, refused_name) in PRECISIONS.items():
+                art = d / art_name
+                if not any(p == prec for p, _ in runs) or (art / "manifest.json").exists():
+                    continue
+                backends = sorted({b for p, b in runs if p == prec})
                 r = sh(
-                    [compile_bin, "quantize", d / "artifact", "-o", int8, "--calibration", calibration]
-                    + ["--backends", ",".join(backends)]
+                    [compile_bin, "quantize", d / "artifact", "-o", art, "--calibration", calibration]
+                    + ["--backends", ",".join(backends), *options]
                     + (["--tolerance", a.tolerance] if a.tolerance is not None else []),
                     env,
                     refusable=True,
                 )
                 if r.returncode == 3:
-                    lines = [x for x in r.stderr.splitlines() if x.startswith(("[quantize] int8", "error:"))]
-                    (d / REFUSED).write_text("\n".join(lines) + "\n")
-                    print(f"{v} seed {a.seed}: int8 not packaged (verify refused it); its int8 runs are skipped")
+                    keep = ("[quantize] int8", "[quantize] bf16", "error:")
+                    lines = [x for x in r.stderr.splitlines() if x.startswith(keep)]
+                    (d / refused_name).write_text("\n".join(lines) + "\n")
+                    print(f"{v} seed {a.seed}: {prec} not packaged (verify refused it); its {prec} runs are skipped")
                 else:
-                    (d / REFUSED).unlink(missing_ok=True)
+                    (d / refused_name).unlink(missing_ok=True)
             for prec, backend in runs:
-                if prec == "int8" and not (int8 / "manifest.json").exists():
+                art = d / PRECISIONS[prec][0] if prec != "fp32" else d / "artifact"
+                if prec != "fp32" and not (art / "manifest.json").exists():
                     continue
-                art = int8 if prec == "int8" else d / "artifact"
                 sh(
                     [python, "-m", "monolift_train", "eval", "--config", a.config, "--artifact", art]
                     + ["--episodes", a.episodes, "--backend", backend, "--out", d / f"eval-{prec}-{backend}"],

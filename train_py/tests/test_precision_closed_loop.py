@@ -172,3 +172,49 @@ def test_the_quantile_gate_s_figures_are_read_from_the_manifest_and_the_refusal(
     )
     md = (tmp_path / "table.md").read_text()
     assert "| 0.0710 (q95 0.0310) |" in md and "| 0.1250 (q95 0.0610) |" in md
+
+
+def test_bf16_and_u8_runs_are_set_against_float32_and_bf16_is_refused_on_ort(tmp_path):
+    run = tmp_path / "trikd-seed0"
+    write_eval(run / "eval-fp32-tract", [1, 1, 1, 0, 0])
+    write_eval(run / "eval-bf16-tract", [1, 1, 0, 1, 0])  # one lost (episode 2), one gained (3)
+    write_eval(run / "eval-int8u8-ort", [1, 0, 0, 0, 0])  # no fp32 ort run: against fp32 tract
+    for name, backend, diff in (("artifact-bf16", "tract", 0.0004), ("artifact-int8u8", "ort", 0.03)):
+        (run / name).mkdir()
+        check = {"backend": backend, "output": "streaming mean", "max_abs_diff": diff, "mean_abs_diff": diff / 4}
+        (run / name / "manifest.json").write_text(json.dumps({"quantization": {"checks": [check]}}))
+    r = table_only(tmp_path, "--variants", "trikd", "--runs", "fp32:tract,bf16:tract,int8u8:ort")
+    assert r.returncode == 0, r.stderr
+    rows = {(x["precision"], x["backend"]): x for x in json.loads((tmp_path / "table.json").read_text())}
+    b = rows[("bf16", "tract")]
+    assert (b["success"], b["verify_max_abs_diff"]) == (3, 0.0004)
+    assert (b["against"]["reference"], b["against"]["lost"], b["against"]["gained"]) == ("fp32 tract", 1, 1)
+    u = rows[("int8u8", "ort")]
+    assert (u["success"], u["verify_max_abs_diff"], u["against"]["reference"]) == (1, 0.03, "fp32 tract")
+    assert (u["against"]["lost"], u["against"]["inside"]) == (2, False)
+    md = (tmp_path / "table.md").read_text()
+    assert "| trikd seed 0 | bf16 | tract | 3/5 = 60% | " in md
+    r = table_only(tmp_path, "--runs", "bf16:ort")
+    assert r.returncode != 0 and "onnxruntime has no bf16 CPU kernels" in r.stderr
+
+
+def test_a_refused_bf16_quantisation_is_its_own_row(tmp_path):
+    run = tmp_path / "rgb-only-seed0"
+    write_eval(run / "eval-fp32-tract", [1, 0, 1])
+    (run / "quantize-refused-bf16.txt").write_text(
+        "[quantize] bf16 tract   streaming mean      max |diff| 2.500e-2  q95 1.200e-2  mean 3.0e-3  "
+        "tolerance 1e-2  FAILED\n"
+    )
+    r = table_only(tmp_path, "--variants", "rgb-only", "--runs", "fp32:tract,bf16:tract,int8:tract")
+    assert r.returncode == 0, r.stderr
+    rows = {(x["precision"], x["backend"]): x for x in json.loads((tmp_path / "table.json").read_text())}
+    t = rows[("bf16", "tract")]
+    assert (t["not_packaged"], t["verify_max_abs_diff"], t["verify_gated"], t["over_tolerance"]) == (
+        True,
+        0.025,
+        0.012,
+        True,
+    )
+    # int8 was neither packaged nor refused here: an empty run, not a refusal
+    assert "not_packaged" not in rows[("int8", "tract")] and rows[("int8", "tract")]["episodes"] == 0
+    assert "| rgb-only seed 0 | bf16 | tract | not packaged: verify refused it" in (tmp_path / "table.md").read_text()
