@@ -362,7 +362,9 @@ def test_fused_stem_matches_group_norm_relu_max_pool_in_float64(op, channels_las
     want = torch.autograd.grad(y_ref, (x, w, b), dy)
     for name, a, e in zip(("x", "weight", "bias"), got, want):
         torch.testing.assert_close(a, e, rtol=0, atol=1e-11, msg=name)
-    assert torch.autograd.gradcheck(lambda *t: fn(t[0], 4, t[1], t[2], 1e-5), (x, w, b))
+    # the gradients are checked against autograd's above; fast mode (one random projection of
+    # the Jacobian) keeps fused.py's scatter-based op from taking ~10 s a shape
+    assert torch.autograd.gradcheck(lambda *t: fn(t[0], 4, t[1], t[2], 1e-5), (x, w, b), fast_mode=True)
 
 
 @pytest.mark.parametrize("layout", ["nchw", "nhwc"])
