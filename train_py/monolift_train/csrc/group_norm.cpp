@@ -509,6 +509,26 @@ void forward_kernel_nhwc(const T* x, const O* skip, O* y, const typename Acc<T>:
   });
 }
 
+// From one sample's per-channel sums of dz and dz*x: its dgamma and dbeta parts (dw, db) and
+// the group coefficients of dx = A*dz + B*x + C spread over the channels (cbc = B, ccc = C).
+template <typename A>
+inline void nhwc_grad_coefs(const A* sdy, const A* sdyx, const A* w, const A* mean, const A* rstd, int64_t HW,
+                            int64_t C, int64_t G, A* dw, A* db, A* cbc, A* ccc) {
+  const int64_t cg = C / G;
+  for (int64_t g = 0; g < G; ++g) {
+    A gs = 0, gsx = 0, cb, cc;
+    for (int64_t j = 0; j < cg; ++j) {
+      const int64_t c = g * cg + j;
+      channel_grads(sdy[c], sdyx[c], mean[g], rstd[g], w[c], dw + c, db + c, gs, gsx);
+    }
+    group_coefs(gs, gsx, mean[g], rstd[g], cg * HW, cb, cc);
+    for (int64_t j = 0; j < cg; ++j) {
+      cbc[g * cg + j] = cb;
+      ccc[g * cg + j] = cc;
+    }
+  }
+}
+
 // One pixel's dz (dout masked as dx_row's MASK says), its sums, and, with WRITE, dx and dskip.
 template <int MASK, bool WRITE, bool DSKIP, typename T, typename O, typename A>
 inline void nhwc_pixel(const T* xp, const O* dp, const O* op, T* dxp, O* dsp, int64_t C, const A* a, const A* sh,
@@ -533,23 +553,11 @@ template <int MASK, bool DSKIP, typename T, typename O, typename A>
 void nhwc_backward_sample(const T* xn, const O* dn, const O* on, T* dxn, O* dsn, const A* w, const A* a, const A* sh,
                           const A* mean, const A* rstd, A* sdy, A* sdyx, A* cbc, A* ccc, A* dw, A* db, int64_t HW,
                           int64_t C, int64_t G) {
-  const int64_t cg = C / G;
   for (int64_t c = 0; c < C; ++c) sdy[c] = sdyx[c] = 0;
   for (int64_t p = 0; p < HW; ++p)
     nhwc_pixel<MASK, false, false>(xn + p * C, dn + p * C, on != nullptr ? on + p * C : nullptr, (T*)nullptr,
                                    (O*)nullptr, C, a, sh, cbc, ccc, sdy, sdyx);
-  for (int64_t g = 0; g < G; ++g) {
-    A gs = 0, gsx = 0, cb, cc;
-    for (int64_t j = 0; j < cg; ++j) {
-      const int64_t c = g * cg + j;
-      channel_grads(sdy[c], sdyx[c], mean[g], rstd[g], w[c], dw + c, db + c, gs, gsx);
-    }
-    group_coefs(gs, gsx, mean[g], rstd[g], cg * HW, cb, cc);
-    for (int64_t j = 0; j < cg; ++j) {
-      cbc[g * cg + j] = cb;
-      ccc[g * cg + j] = cc;
-    }
-  }
+  nhwc_grad_coefs(sdy, sdyx, w, mean, rstd, HW, C, G, dw, db, cbc, ccc);
   for (int64_t p = 0; p < HW; ++p)
     nhwc_pixel<MASK, true, DSKIP>(xn + p * C, dn + p * C, on != nullptr ? on + p * C : nullptr, dxn + p * C,
                                   DSKIP ? dsn + p * C : nullptr, C, a, sh, cbc, ccc, sdy, sdyx);
@@ -677,7 +685,7 @@ template <typename T, typename A = typename Acc<T>::type>
 void stem_backward_kernel_nhwc(const A* dout, const T* x, const int32_t* pos, const A* w, const A* b, const A* mean_in,
                                const A* rstd_in, T* dx, A* dw_part, A* db_part, int64_t N, int64_t C, int64_t H,
                                int64_t W, int64_t G) {
-  const int64_t Ho = (H - 1) / 2 + 1, Wo = (W - 1) / 2 + 1, HW = H * W, P = Ho * Wo, cg = C / G;
+  const int64_t Ho = (H - 1) / 2 + 1, Wo = (W - 1) / 2 + 1, HW = H * W, P = Ho * Wo;
   at::parallel_for(0, N, grain_for(C * HW), [&](int64_t begin, int64_t end) {
     std::vector<A> buf(static_cast<size_t>(6 * C)), dz(static_cast<size_t>(P * C)), full(static_cast<size_t>(HW * C));
     A *a = buf.data(), *sh = a + C, *sdy = sh + C, *sdyx = sdy + C, *cbc = sdyx + C, *ccc = cbc + C;
@@ -701,18 +709,7 @@ void stem_backward_kernel_nhwc(const A* dout, const T* x, const int32_t* pos, co
       }
       A* dw = dw_part + n * C;
       A* db = db_part + n * C;
-      for (int64_t g = 0; g < G; ++g) {
-        A gs = 0, gsx = 0, cb, cc;
-        for (int64_t j = 0; j < cg; ++j) {
-          const int64_t c = g * cg + j;
-          channel_grads(sdy[c], sdyx[c], mean[g], rstd[g], w[c], dw + c, db + c, gs, gsx);
-        }
-        group_coefs(gs, gsx, mean[g], rstd[g], cg * HW, cb, cc);
-        for (int64_t j = 0; j < cg; ++j) {
-          cbc[g * cg + j] = cb;
-          ccc[g * cg + j] = cc;
-        }
-      }
+      nhwc_grad_coefs(sdy, sdyx, w, mean, rstd, HW, C, G, dw, db, cbc, ccc);
       T* dxn = dx + n * HW * C;
       A* fp = std::is_same_v<T, A> ? reinterpret_cast<A*>(dxn) : full.data();
       for (int64_t p = 0; p < HW; ++p) {
