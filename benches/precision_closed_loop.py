@@ -1,6 +1,7 @@
 """Issue 18's closed-loop check: does quantisation change what the policy does? The reduced
 protocol's TriKD and RGB-only artifacts of one training seed, each as packaged (float32) and
-quantised (`monolift-compile quantize`, calibrated on the training demonstrations), driven
+quantised (`monolift-compile quantize`, calibrated on the training demonstrations: the config's,
+the same for every training seed), driven
 through `monolift-run` on each backend over the same evaluation episodes. Success of each
 low-precision run is set against the 95% Wilson interval of the float32 run of its backend
 (of tract where float32 was not run on it), and the episodes are paired: how many flipped
@@ -231,6 +232,26 @@ def table(out: Path, variants: list[str], seed: int, runs: list[tuple[str, str]]
     return "\n".join(lines) + "\n", rows
 
 
+def data_command(python, config, data_seed: int) -> list:
+    """`monolift_train data` of CONFIG's demonstrations at DATA_SEED: kept when the file holds them."""
+    return [python, "-m", "monolift_train", "data", "--config", config, "--set", f"data.seed={data_seed}"]
+
+
+def build_command(compile_bin, config, d, variant: str, seed: int, data_seed: int) -> list:
+    """`monolift-compile build` of VARIANT at training seed SEED into D, the demonstrations pinned
+    to DATA_SEED. Without the pin a config with no `data.seed` takes `train.seed`, and seed 1's
+    build would collect other demonstrations into the same file: the seeds would train on
+    different demonstrations and every later quantisation would calibrate on the last written."""
+    return [compile_bin, "build", "--config", config, "--out", d] + [
+        "--set",
+        f"loss.variant={variant}",
+        "--set",
+        f"train.seed={seed}",
+        "--set",
+        f"data.seed={data_seed}",
+    ]
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default="models/reduced.toml")
@@ -271,17 +292,17 @@ def main():
         calibration = resolve(cfg.data.path)
         env = environment()
         compile_bin, python = REPO / "target/release/monolift-compile", REPO / ".venv/bin/python"
+        # Every training seed trains on the config's demonstrations (as `study ablation` does),
+        # and quantize calibrates on that file: collect it (again, if another collection has
+        # been written over it) before anything reads it.
+        sh(data_command(python, a.config, cfg.data_seed), env)
         for v in variants:
             d = out / f"{v}-seed{a.seed}"
             if a.no_build:
                 if not (d / "artifact" / "manifest.json").exists():
                     raise SystemExit(f"--no-build: {d / 'artifact'} is not an artifact")
             else:
-                sh(
-                    [compile_bin, "build", "--config", a.config, "--out", d]
-                    + ["--set", f"loss.variant={v}", "--set", f"train.seed={a.seed}"],
-                    env,
-                )
+                sh(build_command(compile_bin, a.config, d, v, a.seed, cfg.data_seed), env)
             for prec, (art_name, options, refused_name) in PRECISIONS.items():
                 art = d / art_name
                 if not any(p == prec for p, _ in runs) or (art / "manifest.json").exists():

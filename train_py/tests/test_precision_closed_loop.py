@@ -218,3 +218,23 @@ def test_a_refused_bf16_quantisation_is_its_own_row(tmp_path):
     # int8 was neither packaged nor refused here: an empty run, not a refusal
     assert "not_packaged" not in rows[("int8", "tract")] and rows[("int8", "tract")]["episodes"] == 0
     assert "| rgb-only seed 0 | bf16 | tract | not packaged: verify refused it" in (tmp_path / "table.md").read_text()
+
+
+def test_every_training_seed_builds_and_calibrates_on_the_configs_demonstrations(tmp_path):
+    """The build pins `data.seed` (else seed 1 would collect other demonstrations into the same
+    file), and the data stage that runs first asks for the same collection."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("precision_closed_loop", SCRIPT)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    build = bench.build_command("mc", "models/reduced.toml", tmp_path, "rgb-only", 1, 0)
+    sets = [build[i + 1] for i, x in enumerate(build) if x == "--set"]
+    assert sets == ["loss.variant=rgb-only", "train.seed=1", "data.seed=0"]
+    data = bench.data_command("py", "models/reduced.toml", 0)
+    assert data[data.index("--set") + 1] == "data.seed=0" and data[:4] == ["py", "-m", "monolift_train", "data"]
+    # the config's data seed is what main() pins: train.seed's when data.seed is not set
+    from monolift_train.config import load
+
+    cfg = load(REPO / "models" / "reduced.toml")
+    assert cfg.data.seed is None and cfg.data_seed == cfg.train.seed == 0
