@@ -2,6 +2,7 @@
 //! int8 graphs packaged and verified, then run by the runtime on each backend this build has.
 
 use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
 use monolift_artifact::hash::sha256_file;
 use monolift_artifact::{Artifact, CalibrationMethod, GraphForm, Precision, FORMAT_VERSION_QUANTIZED};
@@ -111,21 +112,40 @@ fn quantize_with(
     compile(&args.iter().map(|a| a.as_str()).collect::<Vec<_>>())
 }
 
-/// A tiny trained RGB-only student packaged in `dir`: (its artifact, where the int8 one goes).
-fn packaged(dir: &Path) -> (PathBuf, PathBuf) {
-    trained_export(dir, "rgb-only");
-    let (fp32, int8) = (dir.join("artifact"), dir.join("artifact-int8"));
-    let (code, out, err) = compile(&["package", &s(&dir.join("joint.onnx")), "-o", &s(&fp32)]);
-    assert_eq!(code, 0, "{out}\n{err}");
-    (fp32, int8)
+/// One tiny trained RGB-only student, packaged, for every test here: they read it (the config,
+/// the data, the float32 artifact) and write what they make into their own directories.
+struct Trained {
+    _dir: tempfile::TempDir,
+    fp32: PathBuf,
+    data: PathBuf,
+    toml: PathBuf,
+}
+
+fn trained() -> &'static Trained {
+    static F: OnceLock<Trained> = OnceLock::new();
+    F.get_or_init(|| {
+        let d = tempfile::tempdir().unwrap();
+        let dir = d.path().to_path_buf();
+        let toml = trained_export(&dir, "rgb-only");
+        let fp32 = dir.join("artifact");
+        let (code, out, err) = compile(&["package", &s(&dir.join("joint.onnx")), "-o", &s(&fp32)]);
+        assert_eq!(code, 0, "{out}\n{err}");
+        Trained {
+            fp32,
+            data: dir.join("tiny.hdf5"),
+            toml,
+            _dir: d,
+        }
+    })
 }
 
 #[test]
 fn an_int8_artifact_is_calibrated_verified_and_runs_its_own_graphs_on_each_backend() {
     let d = tempfile::tempdir().unwrap();
     let dir = d.path();
-    let (fp32, int8) = packaged(dir);
-    let data = dir.join("tiny.hdf5");
+    let t = trained();
+    let (fp32, int8) = (t.fp32.clone(), dir.join("artifact-int8"));
+    let data = trained().data.clone();
     let have: Vec<&str> = backends().iter().map(|b| b.as_str()).collect();
     let quantize = |out: &Path, backends: &str| quantize_with(&fp32, out, &data, (24, 8), backends, &[]);
     let (code, out, err) = quantize(&int8, &have.join(","));
@@ -212,7 +232,8 @@ fn an_int8_artifact_is_calibrated_verified_and_runs_its_own_graphs_on_each_backe
     }
 
     // `verify` re-checks the float32 graphs against torch and the int8 ones against them
-    let (code, out, err) = compile(&["verify", &s(&int8)]);
+    let golden = t.fp32.with_file_name("golden.npz"); // the export's, beside the float32 artifact
+    let (code, out, err) = compile(&["verify", &s(&int8), "--golden", &s(&golden)]);
     assert_eq!(code, 0, "{out}\n{err}");
     assert!(
         out.contains("int8 tract streaming mean vs fp32") && out.contains("q95 |diff|"),
@@ -262,14 +283,15 @@ fn an_int8_artifact_is_calibrated_verified_and_runs_its_own_graphs_on_each_backe
 fn quantize_refuses_bad_calibration_data_and_packages_nothing_over_the_tolerance() {
     let d = tempfile::tempdir().unwrap();
     let dir = d.path();
-    let (fp32, int8) = packaged(dir);
+    let t = trained();
+    let (fp32, int8) = (t.fp32.clone(), dir.join("artifact-int8"));
     let q = |data: &Path, extra: &[&str]| quantize_with(&fp32, &int8, data, (12, 4), "tract", extra);
     // frames of another size
     let big = dir.join("big.hdf5");
     monolift_integration::monolift_train(&[
         "synth",
         "--config",
-        &s(&dir.join("tiny-rgb-only.toml")),
+        &s(&trained().toml),
         "--set",
         "model.image_size=24",
         "--out",
@@ -286,14 +308,14 @@ fn quantize_refuses_bad_calibration_data_and_packages_nothing_over_the_tolerance
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("calibration data not found"), "{err}");
     // an int8 graph further from float32 than the tolerance: exit 3, nothing written
-    let (code, _, err) = q(&dir.join("tiny.hdf5"), &["--tolerance", "1e-9"]);
+    let (code, _, err) = q(&trained().data, &["--tolerance", "1e-9"]);
     assert_eq!(code, 3, "{err}");
     assert!(
         err.contains("nothing was written") && err.contains("q95 over 4 windows"),
         "{err}"
     );
     assert!(!int8.exists() && !dir.join("artifact-int8.check.npz").exists());
-    let (code, _, err) = q(&dir.join("tiny.hdf5"), &["--gate-quantile", "0"]);
+    let (code, _, err) = q(&trained().data, &["--gate-quantile", "0"]);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--gate-quantile 0 is not in (0, 1]"), "{err}");
     let leftovers: Vec<_> = std::fs::read_dir(dir)
@@ -303,7 +325,7 @@ fn quantize_refuses_bad_calibration_data_and_packages_nothing_over_the_tolerance
         .collect();
     assert!(leftovers.is_empty(), "staging left behind: {leftovers:?}");
     // an int8 artifact is not quantised again
-    let (code, out, err) = q(&dir.join("tiny.hdf5"), &[]);
+    let (code, out, err) = q(&trained().data, &[]);
     assert_eq!(code, 0, "{out}\n{err}");
     let again = compile(&[
         "quantize",
@@ -311,7 +333,7 @@ fn quantize_refuses_bad_calibration_data_and_packages_nothing_over_the_tolerance
         "-o",
         &s(&dir.join("twice")),
         "--calibration",
-        &s(&dir.join("tiny.hdf5")),
+        &s(&trained().data),
     ]);
     assert_eq!(again.0, 2, "{}", again.2);
     assert!(again.2.contains("already int8"), "{}", again.2);
@@ -325,12 +347,12 @@ fn quantize_refuses_bad_calibration_data_and_packages_nothing_over_the_tolerance
 fn the_verify_gate_is_a_quantile_of_the_windows_errors_and_1_gates_on_the_max() {
     let d = tempfile::tempdir().unwrap();
     let dir = d.path();
-    let (fp32, _) = packaged(dir);
+    let fp32 = trained().fp32.clone();
     let many = dir.join("many.hdf5");
     monolift_integration::monolift_train(&[
         "synth",
         "--config",
-        &s(&dir.join("tiny-rgb-only.toml")),
+        &s(&trained().toml),
         "--set",
         "data.synthetic_episodes=6",
         "--out",
@@ -363,8 +385,8 @@ fn the_verify_gate_is_a_quantile_of_the_windows_errors_and_1_gates_on_the_max() 
 fn a_bf16_artifact_runs_its_float32_graphs_with_bf16_products_on_tract_only() {
     let d = tempfile::tempdir().unwrap();
     let dir = d.path();
-    let (fp32, _) = packaged(dir);
-    let (data, bf16) = (dir.join("tiny.hdf5"), dir.join("artifact-bf16"));
+    let fp32 = trained().fp32.clone();
+    let (data, bf16) = (trained().data.clone(), dir.join("artifact-bf16"));
     let have: Vec<&str> = backends().iter().map(|b| b.as_str()).collect();
     let run = || quantize_with(&fp32, &bf16, &data, (24, 8), &have.join(","), &["--precision", "bf16"]);
     if monolift_runtime::backend::bf16_products().is_err() {
@@ -442,8 +464,9 @@ fn ort_graphs_with_uint8_activations_are_recorded_and_verified() {
     }
     let d = tempfile::tempdir().unwrap();
     let dir = d.path();
-    let (fp32, int8) = packaged(dir);
-    let data = dir.join("tiny.hdf5");
+    let t = trained();
+    let (fp32, int8) = (t.fp32.clone(), dir.join("artifact-int8"));
+    let data = trained().data.clone();
     let (code, out, err) = quantize_with(&fp32, &int8, &data, (24, 8), "ort", &["--ort-activations", "u8"]);
     assert_eq!(code, 0, "{out}\n{err}");
     let a = Artifact::load(&int8).unwrap();
