@@ -11,17 +11,27 @@ independent they run in parallel processes in any order, and the file is the sam
 seed however they were scheduled. The expert's own success rate (successes / attempts
 tried up to the last kept one) is stored with the dataset.
 
-Interruption: every finished attempt is appended to ``OUT.parts/<task>.hdf5`` at once;
+Interruption: every finished attempt is appended to ``OUT.parts/<12 hex of the collection's
+arguments>/<task>.hdf5`` at once (another collection's attempts are never read as this one's);
 a rerun reads those shards and only runs the attempts that are missing. The final file is
 written atomically and the shards removed.
+
+Nothing collected is lost to another collection: a file at ``OUT`` that holds a finished
+collection with other arguments (another seed, say: a config without ``data.seed`` takes
+``train.seed``'s) is moved aside to ``OUT.stem.collect-<12 hex of its arguments>.hdf5``,
+and one with these arguments found there is moved back instead of collected again; any other
+file at ``OUT`` (not a collection of ours, or unreadable) is moved aside to
+``OUT.stem.replaced-<UTC time>.hdf5``. Each move is printed.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import multiprocessing as mp
 import os
 import sys
+import time
 from pathlib import Path
 
 import h5py
@@ -85,7 +95,7 @@ def _work(args):
 
 
 class Shard:
-    """``OUT.parts/<task>.hdf5``: finished attempts of one task, appended as they come."""
+    """``OUT.parts/<key>/<task>.hdf5``: finished attempts of one task, appended as they come."""
 
     def __init__(self, path: Path, camera: str):
         self.path, self.camera = path, camera
@@ -140,6 +150,44 @@ class Shard:
         return out
 
 
+def _finished_collection(path: Path) -> tuple[str, dict] | None:
+    """(its arguments, its expert stats) if PATH holds a finished collection, else None."""
+    try:
+        with h5py.File(path, "r") as f:
+            a = f[names.DS_DATA].attrs
+            if "collect_key" in a and "expert_stats" in a:
+                return str(a["collect_key"]), json.loads(a["expert_stats"])
+    except (OSError, KeyError, ValueError):
+        pass
+    return None
+
+
+def _key_hash(key: str) -> str:
+    """12 hex digits naming a collection's arguments (its ``collect_key``)."""
+    return hashlib.sha256(key.encode()).hexdigest()[:12]
+
+
+def _aside(out: Path, key: str) -> Path:
+    """Where the collection with arguments KEY waits while another one is at OUT."""
+    return out.with_name(f"{out.stem}.collect-{_key_hash(key)}{out.suffix}")
+
+
+def _replaced(out: Path) -> Path:
+    """Where a file at OUT that is not a finished collection goes (never over another)."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    p, n = out.with_name(f"{out.stem}.replaced-{stamp}{out.suffix}"), 1
+    while p.exists():
+        p, n = out.with_name(f"{out.stem}.replaced-{stamp}-{n}{out.suffix}"), n + 1
+    return p
+
+
+def _difference(held: str, want: str) -> str:
+    """The arguments that differ between two collections, e.g. ``seed 1, not 0``."""
+    a, b = json.loads(held), json.loads(want)
+    diff = [f"{k} {a.get(k)}, not {b.get(k)}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+    return "; ".join(diff) or "the same arguments"
+
+
 def collect(
     tasks: list[str],
     demos: int,
@@ -155,7 +203,8 @@ def collect(
 
     An ``out`` that a finished collection with the same arguments wrote (its ``collect_key``
     attribute) is kept as it is: a build whose overrides touch only training does not
-    recollect (and rewrite) the data every other run shares.
+    recollect (and rewrite) the data every other run shares. Another file there is moved aside,
+    and a collection with these arguments moved aside earlier comes back (the module's text).
     """
     check_tasks(tasks)
     out = Path(out)
@@ -164,15 +213,22 @@ def collect(
         sort_keys=True,
     )
     if out.exists():
-        try:
-            with h5py.File(out, "r") as f:
-                a = f[names.DS_DATA].attrs
-                if a.get("collect_key") == key and "expert_stats" in a:
-                    print(f"collect: {out} already holds this collection, kept", file=sys.stderr)
-                    return json.loads(a["expert_stats"])
-        except (OSError, KeyError):
-            pass  # unreadable or foreign: collected afresh below
-    parts = out.with_name(out.name + ".parts")
+        held = _finished_collection(out)
+        if held is not None and held[0] == key:
+            print(f"collect: {out} already holds this collection, kept", file=sys.stderr)
+            return held[1]
+        aside = _aside(out, held[0]) if held is not None else _replaced(out)
+        out.replace(aside)
+        what = f"another collection ({_difference(held[0], key)})" if held is not None else "a file that is not one"
+        print(f"collect: {out} held {what}: kept as {aside.name}", file=sys.stderr)
+    back = _aside(out, key)
+    if back.exists():
+        held = _finished_collection(back)
+        if held is not None and held[0] == key:
+            back.replace(out)
+            print(f"collect: {back.name} holds this collection: moved back to {out}", file=sys.stderr)
+            return held[1]
+    parts = out.with_name(out.name + ".parts") / _key_hash(key)
     shards = {t: Shard(parts / f"{t}.hdf5", camera) for t in tasks}
     workers = workers or min(len(tasks) * demos, os.cpu_count() or 1)
     ctx = mp.get_context("spawn")  # fresh interpreters: no inherited GL contexts
@@ -229,10 +285,11 @@ def collect(
         f[names.DS_DATA].attrs["collect_key"] = key
     for s in shards.values():
         s.path.unlink(missing_ok=True)
-    try:
-        parts.rmdir()
-    except OSError:
-        pass
+    for d in (parts, parts.parent):
+        try:
+            d.rmdir()
+        except OSError:
+            pass  # another collection's unfinished shards are still there
     return stats
 
 

@@ -67,12 +67,41 @@ def test_collection_is_deterministic_and_complete(tmp_path):
         assert "expert_stats" in f["data"].attrs
     assert not (tmp_path / "a.hdf5.parts").exists()
     # The same collection again keeps the file (no recollection, same bytes, same stats);
-    # other arguments collect afresh.
+    # other arguments collect afresh, and the collection that was there is kept beside it
+    # and comes back, untouched, when its arguments are asked for again.
     before = a.stat().st_mtime_ns
     stats = collect(["reach-v3"], 2, 5, a, "corner2", 32, 500, workers=1)
     assert a.stat().st_mtime_ns == before and stats["reach-v3"]["demos"] == 2
     collect(["reach-v3"], 1, 5, a, "corner2", 32, 500, workers=1)
     assert len(read_dataset(a, "corner2").tasks) == 1
+    (aside,) = tmp_path.glob("a.collect-*.hdf5")
+    assert_same_file(aside, b)
+    stats = collect(["reach-v3"], 2, 5, a, "corner2", 32, 500, workers=1)
+    assert a.stat().st_mtime_ns == before and stats["reach-v3"]["demos"] == 2
+    assert_same_file(a, b)
+    assert len(list(tmp_path.glob("a.collect-*.hdf5"))) == 1  # the 1-demo one waits there now
+
+
+def test_a_file_that_is_not_this_collection_is_moved_aside_never_overwritten(tmp_path, capsys):
+    out = tmp_path / "data.hdf5"
+    with h5py.File(out, "w") as f:  # a user's own file at the config's data.path
+        f["mine"] = np.arange(5)
+    mine = out.read_bytes()
+    collect(["reach-v3"], 1, 3, out, "corner2", 32, 500, workers=1)
+    (replaced,) = tmp_path.glob("data.replaced-*.hdf5")
+    assert replaced.read_bytes() == mine and len(read_dataset(out, "corner2").tasks) == 1
+    assert f"held a file that is not one: kept as {replaced.name}" in capsys.readouterr().err
+    # another seed: the seed 3 collection waits beside it, named in the message
+    collect(["reach-v3"], 1, 4, out, "corner2", 32, 500, workers=1)
+    (aside,) = tmp_path.glob("data.collect-*.hdf5")
+    assert f"held another collection (seed 3, not 4): kept as {aside.name}" in capsys.readouterr().err
+    with h5py.File(aside) as f:
+        assert f["data"].attrs["collect_seed"] == 3
+    collect(["reach-v3"], 1, 3, out, "corner2", 32, 500, workers=1)
+    assert f"{aside.name} holds this collection: moved back to {out}" in capsys.readouterr().err
+    with h5py.File(out) as f:
+        assert f["data"].attrs["collect_seed"] == 3
+    assert replaced.read_bytes() == mine  # still there, still the user's
 
 
 def test_interrupted_collection_resumes_to_the_same_file(tmp_path, monkeypatch):
@@ -91,7 +120,7 @@ def test_interrupted_collection_resumes_to_the_same_file(tmp_path, monkeypatch):
     monkeypatch.setattr(collect_mod.Shard, "add", flaky)
     with pytest.raises(KeyboardInterrupt):
         collect(["reach-v3"], 3, 1, out, "corner2", 32, 500, workers=1)
-    shard = tmp_path / "out.hdf5.parts" / "reach-v3.hdf5"
+    (shard,) = (tmp_path / "out.hdf5.parts").glob("*/reach-v3.hdf5")  # this collection's own shards
     with h5py.File(shard) as f:  # the finished demos are readable
         assert len([k for k in f.keys() if k.startswith("attempt_")]) == 2
     monkeypatch.setattr(collect_mod.Shard, "add", real_add)
