@@ -4,6 +4,8 @@
 # their own sessions) gets SIGSTOP first and SIGCONT when the command ends, whatever way it
 # ends. Each pause is logged to logs/pause.log (the study's records count pauses in their wall
 # time, so the log says where they went). With no study running it just runs the command.
+# Pauses may overlap: each holds a file in logs/study-pauses.d/ (beside the log) while its
+# command runs, and the study continues only when the last live one ends.
 #
 #   bash scripts/study-paused.sh "why" -- COMMAND [ARGS...]
 set -uo pipefail
@@ -29,8 +31,21 @@ if [ -n "$top" ]; then
   done
   mapfile -t groups < <(for p in "${pids[@]}"; do ps -o pgid= -p "$p" 2>/dev/null; done | tr -d ' ' | sort -u)
 fi
+holds="$(dirname "$log")/study-pauses.d"
 if [ ${#groups[@]} -gt 0 ]; then
+  mkdir -p "$holds"
+  echo "$why" > "$holds/$$"
   resume() {
+    rm -f "$holds/$$"
+    local other others=()
+    for other in "$holds"/*; do
+      [ -e "$other" ] || continue
+      if kill -0 "${other##*/}" 2>/dev/null; then others+=("${other##*/}"); else rm -f "$other"; fi
+    done
+    if [ ${#others[@]} -gt 0 ]; then
+      echo "ended $(date -u +%H:%M:%S); still paused for pid ${others[*]} ($(cat "$holds/${others[0]}" 2>/dev/null))" >> "$log"
+      return
+    fi
     for g in "${groups[@]}"; do kill -CONT -- "-$g" 2>/dev/null; done
     echo "resumed $(date -u +%H:%M:%S) (groups ${groups[*]})" >> "$log"
   }

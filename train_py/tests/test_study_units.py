@@ -736,6 +736,29 @@ def test_study_paused_stops_every_group_under_the_session_and_resumes_them(tmp_p
         assert subprocess.run(["bash", script, "no-command"], capture_output=True).returncode == 2
         log = (tmp_path / "pause.log").read_text().splitlines()
         assert len(log) == 4 and log[0].startswith("paused ") and "for test (groups " in log[0]
+        # overlapping pauses: one that ends while an earlier one still runs leaves the study
+        # stopped; it continues when the last one ends
+        gate = tmp_path / "gate"
+        first = subprocess.Popen(
+            ["bash", script, "first", "--", "sh", "-c", f"while [ ! -e {gate} ]; do sleep 0.1; done"], env=env
+        )
+        for _ in range(50):
+            if [x[0] for x in subprocess.run(["sh", "-c", probe], capture_output=True, text=True).stdout.split()] == [
+                "T",
+                "T",
+            ]:
+                break
+            time.sleep(0.1)
+        r = subprocess.run(["bash", script, "second", "--", "true"], capture_output=True, text=True, env=env)
+        assert r.returncode == 0
+        still = subprocess.run(["sh", "-c", probe], capture_output=True, text=True).stdout.split()
+        assert [x[0] for x in still] == ["T", "T"], still
+        assert f"still paused for pid {first.pid} (first)" in (tmp_path / "pause.log").read_text()
+        gate.touch()
+        assert first.wait(timeout=30) == 0
+        after = subprocess.run(["sh", "-c", probe], capture_output=True, text=True).stdout.split()
+        assert len(after) == 2 and all(x[0] in "SR" for x in after), after
+        assert not list((tmp_path / "study-pauses.d").iterdir())
     finally:
         for p in sleeps:
             subprocess.run(["kill", p])
