@@ -10,7 +10,6 @@ import argparse
 import json
 import sys
 
-from . import checkpoint as ckpt_io
 from . import config as config_mod
 from . import names
 
@@ -587,34 +586,43 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# The errors that mean bad input (exit 2), by module: a command imports only what it needs
+# (torch, onnx, MuJoCo, onnxruntime take seconds), and an error can only come from a module
+# that was imported.
+BAD_INPUT_ERRORS = (
+    ("config", "ConfigError"),
+    ("dataset", "DatasetError"),
+    ("checkpoint", "CheckpointError"),
+    ("export", "ExportError"),
+    ("render", "RenderError"),
+    ("evaluate", "EvalError"),
+    ("study", "StudyError"),
+    ("train", "TrainingError"),
+    ("quantize", "QuantizeError"),
+)
+
+
+def is_bad_input(e: BaseException) -> bool:
+    """Whether E is one of BAD_INPUT_ERRORS (of the modules imported so far)."""
+    for module, name in BAD_INPUT_ERRORS:
+        m = sys.modules.get(f"{__package__}.{module}")
+        if m is not None and isinstance(e, getattr(m, name)):
+            return True
+    return False
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from .dataset import DatasetError
-    from .evaluate import EvalError
-    from .export import ExportError
-    from .quantize import QuantizeError
-    from .render import RenderError
-    from .study import StudyError
-    from .train import TrainingError
-
     try:
         args.fn(args)
-    except (
-        config_mod.ConfigError,
-        DatasetError,
-        ckpt_io.CheckpointError,
-        ExportError,
-        RenderError,
-        EvalError,
-        StudyError,
-        TrainingError,
-        QuantizeError,
-    ) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except Exception as e:
+        if not is_bad_input(e):
+            raise
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     return 0
 
 

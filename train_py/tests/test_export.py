@@ -124,6 +124,25 @@ def test_names_cli_lists_the_contract():
     assert d["RGB"] == "rgb" and d["ENCODER_BOUNDARY"] == names.ENCODER_BOUNDARY
 
 
+def test_the_cli_imports_only_what_a_command_needs_and_still_maps_bad_input_to_exit_2(tmp_path):
+    """`names` and `synth` need neither torch nor onnx (seconds of start-up each); an error of a
+    module a command imported is still bad input (exit 2), and others are not swallowed."""
+    code = (
+        "import sys\n"
+        "from monolift_train.__main__ import main, is_bad_input\n"
+        "assert main(['names']) == 0\n"
+        "heavy = sorted(m for m in ('torch', 'onnx', 'onnxruntime', 'mujoco') if m in sys.modules)\n"
+        "assert not heavy, heavy\n"
+        "from monolift_train.config import ConfigError\n"
+        "assert is_bad_input(ConfigError('x')) and not is_bad_input(RuntimeError('x'))\n"
+        f"assert main(['synth', '--config', {str(tmp_path / 'missing.toml')!r}, '--out', 'x.hdf5']) == 2\n"
+        "print('ok')\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(REPO / "train_py")}
+    r = subprocess.run([PYTHON, "-c", code], env=env, capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr
+
+
 def test_discrete_head_exports_and_matches_torch(tmp_path):
     # The RT-1-style head (transferability study): trains on the binned cross-entropy and
     # deploys under the same contract (mean = the most likely bin's centre), in onnxruntime
