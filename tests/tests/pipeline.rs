@@ -3,10 +3,34 @@
 
 use std::path::Path;
 use std::process::Command;
+use std::sync::OnceLock;
 
 use monolift_artifact::Artifact;
 use monolift_converter::{contract, inspect, package, proto, validate};
 use monolift_integration::{compile, export, monolift_train, ort_compare, root, tiny_toml};
+
+/// The tiny TriKD config's export with fresh weights (joint.onnx, golden.npz, ...), made once
+/// for every test here and copied into DST beside DST's own tiny config: the tests write into
+/// their own directories, so none sees another's files.
+fn fresh_trikd_export(dst: &Path) {
+    static F: OnceLock<tempfile::TempDir> = OnceLock::new();
+    let f = F.get_or_init(|| {
+        let d = tempfile::tempdir().unwrap();
+        let out = d.path().join("export");
+        export(&tiny_toml(d.path(), "trikd"), &out, None);
+        d
+    });
+    for e in std::fs::read_dir(f.path().join("export")).unwrap() {
+        let e = e.unwrap();
+        assert!(
+            e.file_type().unwrap().is_file(),
+            "{:?}: the export wrote a directory",
+            e.path()
+        );
+        std::fs::copy(e.path(), dst.join(e.file_name())).unwrap();
+    }
+    tiny_toml(dst, "trikd");
+}
 
 #[test]
 fn contract_matches_python() {
@@ -24,7 +48,7 @@ fn contract_matches_python() {
 #[test]
 fn joint_export_round_trips_losslessly() {
     let d = tempfile::tempdir().unwrap();
-    export(&tiny_toml(d.path(), "trikd"), d.path(), None);
+    fresh_trikd_export(d.path());
     let p = d.path().join("joint.onnx");
     let bytes = std::fs::read(&p).unwrap();
     let m = proto::decode(&bytes, &p).unwrap();
@@ -44,7 +68,7 @@ fn joint_export_round_trips_losslessly() {
 #[test]
 fn student_strip_split_package_verify() {
     let d = tempfile::tempdir().unwrap();
-    export(&tiny_toml(d.path(), "trikd"), d.path(), None);
+    fresh_trikd_export(d.path());
     let joint = d.path().join("joint.onnx");
     let art = d.path().join("artifact");
     let (code, out, err) = compile(&["package", joint.to_str().unwrap(), "-o", art.to_str().unwrap()]);
@@ -88,7 +112,7 @@ fn student_strip_split_package_verify() {
 #[test]
 fn stripping_with_every_output_changes_nothing_observable() {
     let d = tempfile::tempdir().unwrap();
-    export(&tiny_toml(d.path(), "trikd"), d.path(), None);
+    fresh_trikd_export(d.path());
     let joint = d.path().join("joint.onnx");
     let all = [
         contract::STUDENT_ACTION_MEAN,
@@ -181,7 +205,7 @@ fn mt15_student_is_8_5m_parameters() {
 #[test]
 fn verify_fails_on_a_wrong_golden_and_refuses_a_tampered_artifact() {
     let d = tempfile::tempdir().unwrap();
-    export(&tiny_toml(d.path(), "trikd"), d.path(), None);
+    fresh_trikd_export(d.path());
     let art = d.path().join("artifact");
     let (code, _, err) = compile(&[
         "package",
@@ -221,7 +245,7 @@ fn verify_fails_on_a_wrong_golden_and_refuses_a_tampered_artifact() {
 #[test]
 fn rgbd_target_composes_depth_estimator_heatmap_and_teacher() {
     let d = tempfile::tempdir().unwrap();
-    export(&tiny_toml(d.path(), "trikd"), d.path(), None);
+    fresh_trikd_export(d.path());
     let (joint, golden) = (d.path().join("joint.onnx"), d.path().join("golden.npz"));
     let refdir = d.path().join("ref");
     let out = Command::new(monolift_integration::python())
