@@ -11,11 +11,20 @@ py="${MONOLIFT_PYTHON:-$(command -v python3.11 || command -v python3)}"
 
 # train.fused_norm's C++ GroupNorm kernel (monolift_train/norm_kernel.py): built here once
 # (~1 min; torch caches it), so that no training run or test pays for it; a failure is only a
-# warning (training then uses torch's GroupNorm).
+# warning (training then uses torch's GroupNorm). Once built, a stamp of its sources and the
+# requirements skips the check (it imports torch: seconds, at every build stage); should
+# torch's cache be cleared, the first training run builds it again.
 kernels() {
-  PYTHONPATH="$root/train_py" "$venv/bin/python" -c \
-    'import sys; from monolift_train import norm_kernel as k; sys.exit(0 if k.available(warn=True) else 1)' ||
+  local kstamp="$venv/.monolift-kernel.sha256" have
+  have="$(cat "$root"/train_py/monolift_train/csrc/* "$root/train_py/monolift_train/norm_kernel.py" "$req" |
+    sha256sum | cut -d' ' -f1)"
+  [ -f "$kstamp" ] && [ "$(cat "$kstamp")" = "$have" ] && return 0
+  if PYTHONPATH="$root/train_py" "$venv/bin/python" -c \
+    'import sys; from monolift_train import norm_kernel as k; sys.exit(0 if k.available(warn=True) else 1)'; then
+    echo "$have" > "$kstamp"
+  else
     echo "setup: warning: the training GroupNorm kernel did not build; training uses torch's GroupNorm" >&2
+  fi
 }
 
 want="$(cat "$req" | sha256sum | cut -d' ' -f1)"
