@@ -18,10 +18,10 @@ written atomically and the shards removed.
 
 Nothing collected is lost to another collection: a file at ``OUT`` that holds a finished
 collection with other arguments (another seed, say: a config without ``data.seed`` takes
-``train.seed``'s) is moved aside to ``OUT.stem.collect-<12 hex of its arguments>.hdf5``,
+``train.seed``'s) is moved aside, beside it, to ``<OUT's stem>.collect-<12 hex of its arguments>.hdf5``,
 and one with these arguments found there is moved back instead of collected again; any other
 file at ``OUT`` (not a collection of ours, or unreadable) is moved aside to
-``OUT.stem.replaced-<UTC time>.hdf5``. Each move is printed.
+``<OUT's stem>.replaced-<UTC time>.hdf5``. Each move is printed.
 """
 
 from __future__ import annotations
