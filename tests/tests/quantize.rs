@@ -145,7 +145,7 @@ fn an_int8_artifact_is_calibrated_verified_and_runs_its_own_graphs_on_each_backe
     let dir = d.path();
     let t = trained();
     let (fp32, int8) = (t.fp32.clone(), dir.join("artifact-int8"));
-    let data = trained().data.clone();
+    let data = t.data.clone();
     let have: Vec<&str> = backends().iter().map(|b| b.as_str()).collect();
     let quantize = |out: &Path, backends: &str| quantize_with(&fp32, out, &data, (24, 8), backends, &[]);
     let (code, out, err) = quantize(&int8, &have.join(","));
@@ -291,7 +291,7 @@ fn quantize_refuses_bad_calibration_data_and_packages_nothing_over_the_tolerance
     monolift_integration::monolift_train(&[
         "synth",
         "--config",
-        &s(&trained().toml),
+        &s(&t.toml),
         "--set",
         "model.image_size=24",
         "--out",
@@ -308,14 +308,14 @@ fn quantize_refuses_bad_calibration_data_and_packages_nothing_over_the_tolerance
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("calibration data not found"), "{err}");
     // an int8 graph further from float32 than the tolerance: exit 3, nothing written
-    let (code, _, err) = q(&trained().data, &["--tolerance", "1e-9"]);
+    let (code, _, err) = q(&t.data, &["--tolerance", "1e-9"]);
     assert_eq!(code, 3, "{err}");
     assert!(
         err.contains("nothing was written") && err.contains("q95 over 4 windows"),
         "{err}"
     );
     assert!(!int8.exists() && !dir.join("artifact-int8.check.npz").exists());
-    let (code, _, err) = q(&trained().data, &["--gate-quantile", "0"]);
+    let (code, _, err) = q(&t.data, &["--gate-quantile", "0"]);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--gate-quantile 0 is not in (0, 1]"), "{err}");
     let leftovers: Vec<_> = std::fs::read_dir(dir)
@@ -325,7 +325,7 @@ fn quantize_refuses_bad_calibration_data_and_packages_nothing_over_the_tolerance
         .collect();
     assert!(leftovers.is_empty(), "staging left behind: {leftovers:?}");
     // an int8 artifact is not quantised again
-    let (code, out, err) = q(&trained().data, &[]);
+    let (code, out, err) = q(&t.data, &[]);
     assert_eq!(code, 0, "{out}\n{err}");
     let again = compile(&[
         "quantize",
@@ -333,7 +333,7 @@ fn quantize_refuses_bad_calibration_data_and_packages_nothing_over_the_tolerance
         "-o",
         &s(&dir.join("twice")),
         "--calibration",
-        &s(&trained().data),
+        &s(&t.data),
     ]);
     assert_eq!(again.0, 2, "{}", again.2);
     assert!(again.2.contains("already int8"), "{}", again.2);
@@ -347,12 +347,13 @@ fn quantize_refuses_bad_calibration_data_and_packages_nothing_over_the_tolerance
 fn the_verify_gate_is_a_quantile_of_the_windows_errors_and_1_gates_on_the_max() {
     let d = tempfile::tempdir().unwrap();
     let dir = d.path();
-    let fp32 = trained().fp32.clone();
+    let t = trained();
+    let fp32 = t.fp32.clone();
     let many = dir.join("many.hdf5");
     monolift_integration::monolift_train(&[
         "synth",
         "--config",
-        &s(&trained().toml),
+        &s(&t.toml),
         "--set",
         "data.synthetic_episodes=6",
         "--out",
@@ -385,8 +386,9 @@ fn the_verify_gate_is_a_quantile_of_the_windows_errors_and_1_gates_on_the_max() 
 fn a_bf16_artifact_runs_its_float32_graphs_with_bf16_products_on_tract_only() {
     let d = tempfile::tempdir().unwrap();
     let dir = d.path();
-    let fp32 = trained().fp32.clone();
-    let (data, bf16) = (trained().data.clone(), dir.join("artifact-bf16"));
+    let t = trained();
+    let fp32 = t.fp32.clone();
+    let (data, bf16) = (t.data.clone(), dir.join("artifact-bf16"));
     let have: Vec<&str> = backends().iter().map(|b| b.as_str()).collect();
     let run = || quantize_with(&fp32, &bf16, &data, (24, 8), &have.join(","), &["--precision", "bf16"]);
     if monolift_runtime::backend::bf16_products().is_err() {
@@ -466,7 +468,7 @@ fn ort_graphs_with_uint8_activations_are_recorded_and_verified() {
     let dir = d.path();
     let t = trained();
     let (fp32, int8) = (t.fp32.clone(), dir.join("artifact-int8"));
-    let data = trained().data.clone();
+    let data = t.data.clone();
     let (code, out, err) = quantize_with(&fp32, &int8, &data, (24, 8), "ort", &["--ort-activations", "u8"]);
     assert_eq!(code, 0, "{out}\n{err}");
     let a = Artifact::load(&int8).unwrap();
