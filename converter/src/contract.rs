@@ -35,6 +35,9 @@ pub const META_CONTROL_RATE: &str = "monolift.control_rate_hz";
 pub const META_INSTRUCTIONS: &str = "monolift.instructions";
 /// 256 x [r, g, b]: the depth heatmap colormap (train_py's depth.COLORMAP).
 pub const META_HEATMAP_LUT: &str = "monolift.heatmap_lut";
+/// JSON [near, far] metres: heatmaps on that fixed range of metric depth (data.heatmap_range);
+/// [] or absent: per-frame min-max.
+pub const META_HEATMAP_RANGE: &str = "monolift.heatmap_range";
 /// On a depth-estimator export: its variant, its weights ("random (seed N)" or a dir), S.
 pub const META_DEPTH_VARIANT: &str = "monolift.depth.variant";
 pub const META_DEPTH_WEIGHTS: &str = "monolift.depth.weights";
@@ -75,6 +78,7 @@ pub const ALL: &[(&str, &str)] = &[
     ("META_CONTROL_RATE", META_CONTROL_RATE),
     ("META_INSTRUCTIONS", META_INSTRUCTIONS),
     ("META_HEATMAP_LUT", META_HEATMAP_LUT),
+    ("META_HEATMAP_RANGE", META_HEATMAP_RANGE),
     ("META_DEPTH_VARIANT", META_DEPTH_VARIANT),
     ("META_DEPTH_WEIGHTS", META_DEPTH_WEIGHTS),
     ("META_DEPTH_INPUT", META_DEPTH_INPUT),

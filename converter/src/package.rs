@@ -370,7 +370,16 @@ fn package_rgbd(
     let mut teacher = joint.clone();
     let strip_rep = strip(&mut teacher, &outs)?;
     let lut = crate::passes::compose::lut_from_metadata(joint)?;
+    let range = crate::passes::compose::range_from_metadata(joint)?;
     let (h, w) = (meta.image.0 as i64, meta.image.1 as i64);
+    if let (Some((near, far)), Some(_)) = (range, depth_path) {
+        return Err(Error::Invalid(format!(
+            "the teacher was trained on heatmaps of metric depth on the fixed range [{near}, {far}] m \
+             (data.heatmap_range); a depth estimator's relative depth has no metres to put on that \
+             range: package it for sensor depth (--target rgbd-sensor), or train it with per-frame \
+             heatmaps"
+        )));
+    }
     let depth = match depth_path {
         Some(p) => {
             let d = proto::read_model(p, opts.max_bytes)?;
@@ -381,7 +390,7 @@ fn package_rgbd(
     };
     let composed = match &depth {
         Some(d) => crate::passes::compose::compose_rgbd(&teacher, d, &lut, h, w)?,
-        None => crate::passes::compose::compose_rgbd_sensor(&teacher, &lut, h, w)?,
+        None => crate::passes::compose::compose_rgbd_sensor(&teacher, &lut, range, h, w)?,
     };
     crate::validate::validate(&composed, None)?;
     let depth_input = if depth.is_some() { c::RGB } else { c::SENSOR_DEPTH };

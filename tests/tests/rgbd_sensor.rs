@@ -286,3 +286,69 @@ fn an_rgbd_export_trained_on_estimated_depth_needs_its_estimator() {
     let err = build_target(&m).unwrap_err().to_string();
     assert!(err.contains("--target rgbd --depth-model"), "{err}");
 }
+
+/// `data.heatmap_range`: the compiled heatmap ops put metric depth on the export's fixed
+/// range, level for level as `depth.depth_to_heatmap` does; the same export compiled as if
+/// per-frame differs from its golden heatmaps (so the check can fail); a depth estimator,
+/// whose depth has no metres, is refused for it.
+#[test]
+fn a_fixed_heatmap_range_reaches_the_compiled_heatmap_ops() {
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path();
+    let cfg = monolift_integration::tiny_toml(dir, "rgbd");
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(&cfg, text.replace("[data]\n", "[data]\nheatmap_range = [0.4, 1.6]\n")).unwrap();
+    monolift_integration::monolift_train(&["data", "--config", cfg.to_str().unwrap()]);
+    monolift_integration::export(&cfg, dir, None);
+    let joint = dir.join("joint.onnx");
+    let m = proto::read_model(&joint, proto::DEFAULT_MAX_BYTES).unwrap();
+    let range = m
+        .metadata_props
+        .iter()
+        .find(|p| p.key == "monolift.heatmap_range")
+        .unwrap();
+    assert_eq!(range.value, "[0.4, 1.6]");
+    let opts = |target| PackageOptions {
+        git_commit: "test".into(),
+        max_bytes: proto::DEFAULT_MAX_BYTES,
+        target,
+    };
+    let heat_diff = |artifact: &Path| {
+        let rep = monolift_converter::verify::verify(artifact, &dir.join("golden.npz"), 1e-4).unwrap();
+        let c = rep
+            .checks
+            .iter()
+            .find(|c| c.what.starts_with("depth.onnx per frame"))
+            .unwrap();
+        (c.max_abs_diff, rep.ok)
+    };
+    package(&joint, &dir.join("ranged"), &opts(Deploy::RgbdSensor)).unwrap();
+    assert_eq!(heat_diff(&dir.join("ranged")), (0.0, true));
+    // The same export with its range metadata emptied compiles per-frame heatmaps.
+    let mut per_frame = m.clone();
+    for p in per_frame
+        .metadata_props
+        .iter_mut()
+        .filter(|p| p.key == "monolift.heatmap_range")
+    {
+        p.value = "[]".into();
+    }
+    let pf = dir.join("per-frame.onnx");
+    proto::write_model(&per_frame, &pf, None).unwrap();
+    package(&pf, &dir.join("per-frame"), &opts(Deploy::RgbdSensor)).unwrap();
+    let (diff, ok) = heat_diff(&dir.join("per-frame"));
+    assert!(diff > 0.0 && !ok, "per-frame heatmaps matched the range golden: {diff}");
+    let err = package(
+        &joint,
+        &dir.join("estimated"),
+        &opts(Deploy::Rgbd {
+            depth_model: dir.join("depth.onnx"),
+        }),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("fixed range [0.4, 1.6] m") && err.contains("--target rgbd-sensor"),
+        "{err}"
+    );
+}

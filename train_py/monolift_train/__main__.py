@@ -247,7 +247,7 @@ def cmd_data(args) -> None:
 
             collect_config(cfg, out, demos=demos, seed=seed)
         if cfg.loss.has_teacher:
-            n = write_heatmaps(out, cfg.data.camera, cfg.data.depth_source)
+            n = write_heatmaps(out, cfg.data.camera, cfg.data.depth_source, cfg.data.heatmap_range)
             print(f"data: heatmaps written for {n} demos of {out}")
 
 
@@ -257,8 +257,9 @@ def cmd_heatmaps(args) -> None:
 
     cfg = _cfg(args)
     path = resolve(args.data or cfg.data.path)
-    n = write_heatmaps(path, cfg.data.camera, cfg.data.depth_source)
-    print(f"heatmaps: {n} demos written to {path} (source {cfg.data.depth_source})")
+    n = write_heatmaps(path, cfg.data.camera, cfg.data.depth_source, cfg.data.heatmap_range)
+    how = f"range {cfg.data.heatmap_range} m" if cfg.data.heatmap_range else "per-frame min-max"
+    print(f"heatmaps: {n} demos written to {path} (source {cfg.data.depth_source}, {how})")
 
 
 def cmd_train(args) -> None:

@@ -313,12 +313,13 @@ def collect_config(
             f"collect: {t:<28} {s['demos']} demos, expert success {s['expert_success_rate']:.0%} "
             f"({s['attempts']} attempts)"
         )
-    save_sample_grids(out, cfg.data.camera)
+    save_sample_grids(out, cfg.data.camera, depth_range=cfg.data.heatmap_range)
     return stats
 
 
-def save_sample_grids(path: Path, camera: str, frames: int = 4) -> Path:
-    """One PNG per task: a row of RGB frames over a row of their heatmaps."""
+def save_sample_grids(path: Path, camera: str, frames: int = 4, depth_range=None) -> Path:
+    """One PNG per task: a row of RGB frames over a row of their heatmaps (per-frame min-max,
+    or on ``depth_range`` metres)."""
     from PIL import Image
 
     from .dataset import read_dataset
@@ -335,6 +336,6 @@ def save_sample_grids(path: Path, camera: str, frames: int = 4) -> Path:
             depth = g[camera + names.DS_DEPTH_SUFFIX][()]
             idx = np.linspace(0, len(rgb) - 1, frames).round().astype(int)
             top = np.concatenate(list(rgb[idx]), axis=1)
-            bottom = np.concatenate(list(depth_to_heatmap(depth[idx])), axis=1)
+            bottom = np.concatenate(list(depth_to_heatmap(depth[idx], depth_range or None)), axis=1)
             Image.fromarray(np.concatenate([top, bottom], axis=0)).save(out_dir / f"{task}.png")
     return out_dir

@@ -45,6 +45,11 @@ class DataConfig:
     """Step limit of one episode, in collection and in evaluation."""
     depth_source: str = "sim"
     """``sim`` (simulator depth) or ``depth-anything-v2:<dir>`` (local weights)."""
+    heatmap_range: list[float] = field(default_factory=list)
+    """``[near, far]`` metres: heatmaps of metric depth on this fixed range (1/depth mapped
+    linearly, clipped) instead of each frame's min-max; empty: per-frame min-max. Only with
+    ``depth_source = "sim"`` (an estimator's relative depth has no metres); an
+    ``rgbd-sensor`` artifact computes its heatmaps the same way."""
     seed: int | None = None
     """Seed of the demonstrations (and of the evaluation episodes, offset from it); unset:
     ``train.seed``. Studies fix it so training seeds vary on the same data."""
@@ -76,6 +81,22 @@ class DataConfig:
             raise ConfigError(
                 f"{where}: data.depth_source must be 'sim' or 'depth-anything-v2:<dir>', got {self.depth_source!r}"
             )
+        if self.heatmap_range:
+            from .depth import check_range
+
+            if len(self.heatmap_range) != 2:
+                raise ConfigError(
+                    f"{where}: data.heatmap_range must be [near, far] in metres, got {self.heatmap_range}"
+                )
+            try:
+                check_range(self.heatmap_range)
+            except ValueError as e:
+                raise ConfigError(f"{where}: data.heatmap_range: {e}") from None
+            if self.depth_source != "sim":
+                raise ConfigError(
+                    f"{where}: data.heatmap_range needs metric depth (depth_source = 'sim'); "
+                    f"{self.depth_source!r} gives relative depth, which only a per-frame min-max can scale"
+                )
 
 
 @dataclass

@@ -194,15 +194,32 @@ def demo_order(key: str) -> tuple[int, str]:
     return (int(suffix), key) if suffix.isdigit() else (1 << 62, key)
 
 
+HEATMAP_RANGE_ATTR = "range"
+"""obs/<camera>_heatmap's attribute ``[near, far]`` (metres) when it was made on a fixed range
+(``data.heatmap_range``); absent: per-frame min-max. ``source`` names the depth source."""
+
+
+def heatmap_made_with(attrs) -> tuple[str | None, list[float]]:
+    """(depth source, fixed range or []) that a stored heatmap was made with."""
+    r = attrs.get(HEATMAP_RANGE_ATTR)
+    return attrs.get("source"), ([] if r is None else [float(v) for v in np.asarray(r).ravel()])
+
+
+def _normalisation(depth_range: list[float]) -> str:
+    return f"the fixed range {depth_range} m" if depth_range else "per-frame min-max"
+
+
 def read_dataset(
     path: str | Path,
     camera: str,
     tasks: list[str] | None = None,
     need_heatmap: bool = False,
     heatmap_source: str | None = None,
+    heatmap_range=None,
 ) -> Demos:
     """Read every demo (of ``tasks``, if given); with ``need_heatmap``, their heatmaps too,
-    made from ``heatmap_source`` if one is given. Problems are :class:`DatasetError`."""
+    made from ``heatmap_source`` (and on the fixed ``heatmap_range``, or per-frame when it is
+    empty) if a source is given. Problems are :class:`DatasetError`."""
     path = Path(path)
     if not path.exists():
         raise DatasetError(f"{path}: dataset not found (run `python -m monolift_train collect` or `synth` first)")
@@ -239,11 +256,18 @@ def read_dataset(
                         raise DatasetError(
                             f"{where}: no obs/{heat_key}; run the heatmap stage (`python -m monolift_train heatmaps`)"
                         )
-                    made_from = obs[heat_key].attrs.get("source")
+                    made_from, made_range = heatmap_made_with(obs[heat_key].attrs)
                     if heatmap_source is not None and made_from != heatmap_source:
                         raise DatasetError(
                             f"{where}: obs/{heat_key} was made from depth source {made_from!r}, not "
                             f"{heatmap_source!r}; run the heatmap stage (`python -m monolift_train heatmaps`)"
+                        )
+                    want_range = [float(v) for v in heatmap_range] if heatmap_range else []
+                    if heatmap_source is not None and made_range != want_range:
+                        raise DatasetError(
+                            f"{where}: obs/{heat_key} was made with {_normalisation(made_range)}, the config "
+                            f"asks for {_normalisation(want_range)} (data.heatmap_range); run the heatmap stage "
+                            f"(`python -m monolift_train heatmaps`)"
                         )
                     heat = obs[heat_key][()]
                     if stored_bottom_up(data):

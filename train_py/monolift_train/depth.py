@@ -1,15 +1,23 @@
 """Depth -> pseudo-coloured heatmap, the teacher's second input (paper 4.2.1).
 
-heatmap = COLORMAP[round(255 · norm(1 / depth))] with a per-frame min-max ``norm``:
+heatmap = COLORMAP[round(255 · norm(1 / depth))]:
 
 1. inverse depth, because Depth Anything V2 predicts relative inverse depth, so simulator
    depth and estimated depth end up in the same convention (near = large);
-2. per-frame normalisation to [0, 1] (relative depth has no fixed scale; a constant frame
-   maps to 0);
+2. ``norm`` to [0, 1]: by default per-frame min-max (relative depth has no fixed scale; a
+   constant frame maps to 0). Metric depth may instead use a fixed range ``[near, far]``
+   metres (``data.heatmap_range``): ``(1/d - 1/far) / (1/near - 1/far)`` clipped to [0, 1],
+   so a pixel's colour depends on its own depth only (the per-frame min-max recolours the
+   whole frame when the arm becomes the nearest point) and every level spans the same
+   relief in every frame;
 3. a fixed 256-entry colormap, "Turbo" evaluated from its published polynomial
    approximation (near = red, far = blue), stored as a uint8 lookup table so the same
    table can become a Gather in an ONNX graph;
 4. uint8 RGB of the frame's size.
+
+Both normalisations run in float64 (zero or negative depth, no return, is clamped to
+``MIN_DEPTH`` first); the compiler writes the same arithmetic as graph ops for an
+``rgbd-sensor`` artifact, so its heatmaps equal these to the level.
 """
 
 from __future__ import annotations
@@ -54,14 +62,37 @@ def normalise_per_frame(x: np.ndarray) -> np.ndarray:
     return out.astype(np.float32)
 
 
+def check_range(depth_range) -> tuple[float, float]:
+    """``[near, far]`` metres, 0 < near < far, as floats; anything else is a ValueError."""
+    try:
+        near, far = (float(v) for v in depth_range)
+    except (TypeError, ValueError):
+        raise ValueError(f"a heatmap range is [near, far] in metres, got {depth_range!r}") from None
+    if not (0 < near < far) or not np.isfinite(far):
+        raise ValueError(f"a heatmap range needs 0 < near < far (metres), got [{near}, {far}]")
+    return near, far
+
+
+def range_inverse_depth(depth: np.ndarray, depth_range) -> np.ndarray:
+    """Metric depth [..., h, w] -> [..., h, w] float32 in [0, 1] on a fixed range: 1 at
+    ``near`` or nearer, 0 at ``far`` or farther, linear in inverse depth between."""
+    near, far = check_range(depth_range)
+    inv = 1.0 / np.maximum(depth.astype(np.float64), MIN_DEPTH)
+    lo, scale = 1.0 / far, 1.0 / (1.0 / near - 1.0 / far)  # the compiler's constants, same f64 ops
+    return np.minimum(np.maximum((inv - lo) * scale, 0.0), 1.0).astype(np.float32)
+
+
 def colorize(norm: np.ndarray) -> np.ndarray:
     """[..., h, w] in [0, 1] -> [..., h, w, 3] uint8 through :data:`COLORMAP`."""
     idx = np.clip(np.round(norm * 255.0), 0, 255).astype(np.int64)
     return COLORMAP[idx]
 
 
-def depth_to_heatmap(depth: np.ndarray) -> np.ndarray:
-    """Metric depth [..., h, w] -> pseudo-coloured heatmap [..., h, w, 3] uint8."""
+def depth_to_heatmap(depth: np.ndarray, depth_range=None) -> np.ndarray:
+    """Metric depth [..., h, w] -> pseudo-coloured heatmap [..., h, w, 3] uint8: per-frame
+    min-max, or on the fixed ``depth_range`` ``[near, far]`` metres when one is given."""
+    if depth_range:
+        return colorize(range_inverse_depth(depth, depth_range))
     return colorize(normalised_inverse_depth(depth))
 
 

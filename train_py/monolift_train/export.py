@@ -108,7 +108,8 @@ def sensor_depth_samples(cfg: Config, batch: int, seed: int) -> dict[str, np.nda
     # Dropouts (no return) in the first frame only: clamped to MIN_DEPTH, their inverse then
     # dominates that frame's min-max, as in the Python path; the other frames stay smooth.
     depth[0, 0][g.random(depth.shape[2:]) < 0.01] = 0.0
-    return {names.SENSOR_DEPTH: depth, names.GOLDEN_SENSOR_HEATMAP: depth_to_heatmap(depth)}
+    heat = depth_to_heatmap(depth, cfg.data.heatmap_range or None)
+    return {names.SENSOR_DEPTH: depth, names.GOLDEN_SENSOR_HEATMAP: heat}
 
 
 def _check_writable(out_dir: Path) -> None:
@@ -202,6 +203,7 @@ def export(cfg: Config, out_dir: str | Path, checkpoint: str | Path | None = Non
             names.META_CONTROL_RATE: str(cfg.control.rate_hz),
             names.META_INSTRUCTIONS: json.dumps(instr),
             names.META_HEATMAP_LUT: json.dumps(COLORMAP.tolist()),
+            names.META_HEATMAP_RANGE: json.dumps(cfg.data.heatmap_range),
         }
         if state is not None and state.get("dataset_source"):
             meta[names.META_DATASET] = json.dumps(state["dataset_source"], sort_keys=True)

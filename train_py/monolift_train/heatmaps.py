@@ -10,14 +10,19 @@ import h5py
 import numpy as np
 
 from . import names
-from .dataset import DatasetError, demo_order, stored_bottom_up, write_array
+from .dataset import HEATMAP_RANGE_ATTR, DatasetError, demo_order, heatmap_made_with, stored_bottom_up, write_array
 from .depth import depth_to_heatmap
 
 
-def write_heatmaps(path: str | Path, camera: str, source: str = "sim") -> int:
-    """The depth stage for simulator depth: add obs/<camera>_heatmap to every demo that
-    lacks one (or has one from another source). Returns how many demos were written."""
+def write_heatmaps(path: str | Path, camera: str, source: str = "sim", depth_range=None) -> int:
+    """The depth stage: add obs/<camera>_heatmap to every demo that lacks one (or has one
+    made from another source or on another range). ``depth_range`` ``[near, far]`` metres
+    maps simulator depth on that fixed range instead of each frame's min-max. Returns how
+    many demos were written."""
     path = Path(path)
+    want_range = [float(v) for v in depth_range] if depth_range else []
+    if want_range and source != "sim":
+        raise DatasetError(f"a fixed heatmap range needs metric depth (source 'sim'), not {source!r}")
     depth_key = camera + names.DS_DEPTH_SUFFIX
     heat_key = camera + names.DS_HEATMAP_SUFFIX
     estimator = None
@@ -36,7 +41,7 @@ def write_heatmaps(path: str | Path, camera: str, source: str = "sim") -> int:
     with f:
         for key in sorted(f[names.DS_DATA].keys(), key=demo_order):
             obs = f[names.DS_DATA][key][names.DS_OBS]
-            if heat_key in obs and obs[heat_key].attrs.get("source") == source:
+            if heat_key in obs and heatmap_made_with(obs[heat_key].attrs) == (source, want_range):
                 continue
             if estimator is not None:
                 from .depth import inverse_depth_to_heatmap
@@ -54,11 +59,13 @@ def write_heatmaps(path: str | Path, camera: str, source: str = "sim") -> int:
                     f"from; use a depth-anything-v2:<dir> depth source"
                 )
             else:
-                heat = depth_to_heatmap(obs[depth_key][()])
+                heat = depth_to_heatmap(obs[depth_key][()], want_range or None)
             if heat_key in obs:
                 del obs[heat_key]
             write_array(obs, heat_key, heat)
             obs[heat_key].attrs["source"] = source
+            if want_range:
+                obs[heat_key].attrs[HEATMAP_RANGE_ATTR] = np.asarray(want_range, np.float64)
             written += 1
     return written
 

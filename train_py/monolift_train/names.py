@@ -52,6 +52,7 @@ META_PAD_MODE = "monolift.history_padding"  # how the first H-1 steps are filled
 META_CONTROL_RATE = "monolift.control_rate_hz"
 META_INSTRUCTIONS = "monolift.instructions"  # JSON {instruction: [384 floats]}
 META_HEATMAP_LUT = "monolift.heatmap_lut"  # JSON [[r, g, b] x 256]: depth.COLORMAP, for graph-side heatmaps
+META_HEATMAP_RANGE = "monolift.heatmap_range"  # JSON [near, far] metres (data.heatmap_range), [] = per-frame min-max
 # On a depth-estimator export (``export-depth``), copied into an rgbd artifact's manifest:
 META_DEPTH_VARIANT = "monolift.depth.variant"  # vits | vitb | vitl | "" (from a weights dir)
 META_DEPTH_WEIGHTS = "monolift.depth.weights"  # "random (seed N)" or the local weights dir

@@ -71,7 +71,14 @@ def probe(
     state = ckpt_io.load(checkpoint)
     cfg = from_dict(state["config"], str(checkpoint))
     teacher = cfg.loss.has_teacher
-    demos = read_dataset(data, cfg.data.camera, cfg.data.tasks or None, need_heatmap=teacher)
+    demos = read_dataset(
+        data,
+        cfg.data.camera,
+        cfg.data.tasks or None,
+        need_heatmap=teacher,
+        heatmap_source=cfg.data.depth_source if teacher else None,
+        heatmap_range=cfg.data.heatmap_range,
+    )
     if demos.image_size != (cfg.model.image_size, cfg.model.image_size):
         raise DatasetError(
             f"{data}: frames are {demos.image_size[0]}x{demos.image_size[1]}, the checkpoint "

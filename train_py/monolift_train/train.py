@@ -294,6 +294,7 @@ def load_training_data(cfg: Config, rank: int, world: int):
         cfg.data.tasks or None,
         need_heatmap=need_heat,
         heatmap_source=cfg.data.depth_source if need_heat else None,
+        heatmap_range=cfg.data.heatmap_range,
     )
     if demos.image_size != (cfg.model.image_size, cfg.model.image_size):
         raise DatasetError(

@@ -78,6 +78,23 @@ def test_set_overrides_fields_and_checks_them():
             config.override(cfg, [bad])
 
 
+def test_heatmap_range_is_checked_and_needs_metric_depth():
+    cfg = config.load(REPO / "models/quickstart.toml")
+    assert cfg.data.heatmap_range == []  # the default: per-frame min-max
+    x = config.override(cfg, ["data.heatmap_range=[0.5, 2]"])
+    assert x.data.heatmap_range == [0.5, 2] and x.sha256() != cfg.sha256()
+    for bad, msg in [
+        ("data.heatmap_range=[0.5]", r"must be \[near, far\]"),
+        ("data.heatmap_range=[2.0, 0.5]", "0 < near < far"),
+        ("data.heatmap_range=[0, 2.0]", "0 < near < far"),
+        ("data.heatmap_range=0.5", "must be a list"),
+    ]:
+        with pytest.raises(ConfigError, match=msg):
+            config.override(cfg, [bad])
+    with pytest.raises(ConfigError, match="needs metric depth"):
+        config.override(cfg, ["data.heatmap_range=[0.5, 2.0]", "data.depth_source=depth-anything-v2:/w"])
+
+
 def test_every_study_variant_is_a_valid_config():
     from monolift_train.study import STUDIES
 

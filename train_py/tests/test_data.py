@@ -76,6 +76,48 @@ def test_heatmap_on_a_known_ramp():
     assert (depth_to_heatmap(np.full((1, 2, 2), 3.0)) == COLORMAP[0]).all()
 
 
+def test_heatmap_on_a_fixed_range():
+    # [near, far] = [0.5, 2] m: inverse depth 2 .. 0.5 maps to 1 .. 0. Depth 0.25 and 0.5 ->
+    # 1 (clipped), 1 m -> (1 - 0.5) / 1.5 = 1/3 -> 85, 2 and 4 m -> 0, no return (0) -> 1.
+    depth = np.array([[[0.25, 0.5, 1.0, 2.0, 4.0, 0.0]]], np.float32)
+    heat = depth_to_heatmap(depth, [0.5, 2.0])
+    np.testing.assert_array_equal(heat[0, 0], COLORMAP[[255, 255, 85, 0, 0, 255]])
+    # A pixel's colour is its own depth's: bringing one pixel near leaves the others as they
+    # were, where the per-frame min-max recolours them all.
+    g = np.random.default_rng(0)
+    frame = g.uniform(1.0, 1.8, (1, 8, 8)).astype(np.float32)
+    near = frame.copy()
+    near[0, 0, 0] = 0.3
+    for r, same in [([0.5, 2.0], True), (None, False)]:
+        a, b = depth_to_heatmap(frame, r), depth_to_heatmap(near, r)
+        assert (a[0, 1:] == b[0, 1:]).all() == same, r
+    with pytest.raises(ValueError, match="0 < near < far"):
+        depth_to_heatmap(frame, [2.0, 1.0])
+
+
+def test_heatmap_stage_rewrites_on_another_range_and_training_reads_only_its_own(tmp_path):
+    p = tmp_path / "d.hdf5"
+    write_dataset(p, [_episode(4)], "cam", env="test", action_low=-np.ones(4), action_high=np.ones(4))
+    depth = _episode(4).depth
+    assert write_heatmaps(p, "cam") == 1
+    assert write_heatmaps(p, "cam", depth_range=[0.5, 2.0]) == 1  # another range: made again
+    assert write_heatmaps(p, "cam", depth_range=[0.5, 2.0]) == 0
+    with h5py.File(p) as f:
+        assert f["data/demo_0/obs/cam_heatmap"].attrs["range"].tolist() == [0.5, 2.0]
+    d = read_dataset(p, "cam", need_heatmap=True, heatmap_source="sim", heatmap_range=[0.5, 2.0])
+    np.testing.assert_array_equal(d.heatmap, depth_to_heatmap(depth, [0.5, 2.0]))
+    assert not np.array_equal(d.heatmap, depth_to_heatmap(depth))
+    with pytest.raises(DatasetError, match=r"made with the fixed range \[0.5, 2.0\] m, the config asks for per-frame"):
+        read_dataset(p, "cam", need_heatmap=True, heatmap_source="sim")
+    assert write_heatmaps(p, "cam") == 1  # back to per-frame: the attribute goes too
+    with h5py.File(p) as f:
+        assert "range" not in f["data/demo_0/obs/cam_heatmap"].attrs
+    with pytest.raises(DatasetError, match="per-frame min-max, the config asks for the fixed range"):
+        read_dataset(p, "cam", need_heatmap=True, heatmap_source="sim", heatmap_range=[0.5, 2.0])
+    with pytest.raises(DatasetError, match="needs metric depth"):
+        write_heatmaps(p, "cam", source="depth-anything-v2:/w", depth_range=[0.5, 2.0])
+
+
 def test_heatmap_stage_is_cached(tmp_path):
     p = tmp_path / "d.hdf5"
     write_dataset(p, [_episode(4)], "cam", env="test", action_low=-np.ones(4), action_high=np.ones(4))

@@ -54,16 +54,26 @@ impl Glue {
         self.nodes.push(n);
         Self::name(out)
     }
+    /// A constant: pushed once; a second call with the same name (the steps share
+    /// `zero`) returns the first.
     fn f32(&mut self, name: &str, dims: &[i64], v: &[f32]) -> String {
-        self.inits.push(tensor_f32(&Self::name(name), dims, v));
+        if !self.has(name) {
+            self.inits.push(tensor_f32(&Self::name(name), dims, v));
+        }
         Self::name(name)
+    }
+    fn has(&self, name: &str) -> bool {
+        let full = Self::name(name);
+        self.inits.iter().any(|t| t.name == full)
     }
     fn i64(&mut self, name: &str, v: &[i64]) -> String {
         self.inits.push(tensor_i64(&Self::name(name), &[v.len() as i64], v));
         Self::name(name)
     }
     fn f64(&mut self, name: &str, v: f64) -> String {
-        self.inits.push(tensor_f64(&Self::name(name), &[], &[v]));
+        if !self.has(name) {
+            self.inits.push(tensor_f64(&Self::name(name), &[], &[v]));
+        }
         Self::name(name)
     }
     /// `x` [F, 1, h, w] (inverse depth, f32, or f64 when `double`) -> `colours` [F, h, w, 3]
@@ -72,6 +82,24 @@ impl Glue {
     /// normalisation in f64, as `depth.normalise_per_frame` computes it, so the indices
     /// match the Python heatmaps exactly.
     fn heatmap(&mut self, x: &str, lut: &[[u8; 3]], double: bool) -> String {
+        let unit01 = self.per_frame_unit(x, double);
+        self.colours(&unit01, lut, double)
+    }
+    /// `inv` [F, 1, h, w] f64 inverse depth -> `colours` on the fixed range `[near, far]`
+    /// metres: `(inv - 1/far) * (1 / (1/near - 1/far))` clipped to [0, 1], the constants and
+    /// the ops those of `depth.range_inverse_depth`, so the levels match it exactly.
+    fn range_heatmap(&mut self, inv: &str, lut: &[[u8; 3]], (near, far): (f64, f64)) -> String {
+        let lo = self.f64("range_lo", 1.0 / far);
+        let scale = self.f64("range_scale", 1.0 / (1.0 / near - 1.0 / far));
+        let shifted = self.node("Sub", "range_shifted", &[inv, &lo], vec![]);
+        let scaled = self.node("Mul", "range_scaled", &[&shifted, &scale], vec![]);
+        let (zero, one) = (self.f64("zero64", 0.0), self.f64("one64", 1.0));
+        let above = self.node("Max", "range_above", &[&scaled, &zero], vec![]);
+        let unit01 = self.node("Min", "range_norm", &[&above, &one], vec![]);
+        self.colours(&unit01, lut, true)
+    }
+    /// Per-frame min-max of `x` to [0, 1] (a constant frame -> 0), in `x`'s type.
+    fn per_frame_unit(&mut self, x: &str, double: bool) -> String {
         let red = vec![attr_ints("axes", &[1, 2, 3]), attr_int("keepdims", 1)];
         let lo = self.node("ReduceMin", "lo", &[x], red.clone());
         let hi = self.node("ReduceMax", "hi", &[x], red);
@@ -85,8 +113,13 @@ impl Glue {
         let safe = self.node("Where", "safe_span", &[&varies, &span, &none], vec![]);
         let shifted = self.node("Sub", "shifted", &[x, &lo], vec![]);
         let scaled = self.node("Div", "scaled", &[&shifted, &safe], vec![]);
-        let mut unit01 = self.node("Where", "norm", &[&varies, &scaled, &nzero], vec![]);
-        let zero = if double { self.f32("zero", &[], &[0.0]) } else { nzero };
+        self.node("Where", "norm", &[&varies, &scaled, &nzero], vec![])
+    }
+    /// `unit01` [F, 1, h, w] in [0, 1] (f64 when `double`, else f32) -> [F, h, w, 3] uint8:
+    /// in f32, Round(255 x) (half to even, like numpy) and the colormap LUT.
+    fn colours(&mut self, unit01: &str, lut: &[[u8; 3]], double: bool) -> String {
+        let mut unit01 = unit01.to_string();
+        let zero = self.f32("zero", &[], &[0.0]);
         if double {
             unit01 = self.node("Cast", "norm32", &[&unit01], vec![attr_type("to", DataType::FLOAT)]);
         }
@@ -335,11 +368,18 @@ pub const MIN_DEPTH: f64 = 1e-3;
 ///
 /// ```text
 /// depth f32 [B,H',h,w] metres -> [F,1,h,w] -> f64 -> Max(MIN_DEPTH) -> 1/x
-///   -> per-frame min-max to [0,1] (constant -> 0) -> f32 -> Round(255 x) -> Gather(LUT)
-///   -> depth_heatmap u8 [B,H',h,w,3] -> teacher
+///   -> per-frame min-max to [0,1] (constant -> 0)
+///      or, with `range` [near, far], (x - 1/far) / (1/near - 1/far) clipped to [0,1]
+///   -> f32 -> Round(255 x) -> Gather(LUT) -> depth_heatmap u8 [B,H',h,w,3] -> teacher
 /// ```
 /// The normalisation runs in f64 like the Python, so the heatmaps match it exactly.
-pub fn compose_rgbd_sensor(teacher: &ModelProto, lut: &[[u8; 3]], h: i64, w: i64) -> Result<ModelProto> {
+pub fn compose_rgbd_sensor(
+    teacher: &ModelProto,
+    lut: &[[u8; 3]],
+    range: Option<(f64, f64)>,
+    h: i64,
+    w: i64,
+) -> Result<ModelProto> {
     if lut.len() != 256 {
         return Err(Error::Metadata {
             key: c::META_HEATMAP_LUT.into(),
@@ -388,7 +428,10 @@ pub fn compose_rgbd_sensor(teacher: &ModelProto, lut: &[[u8; 3]], h: i64, w: i64
     let clamped = gl.node("Max", "clamped", &[&d64, &min_depth], vec![]);
     let one = gl.f64("numerator", 1.0);
     let inv = gl.node("Div", "inverse", &[&one, &clamped], vec![]);
-    let colours = gl.heatmap(&inv, lut, true);
+    let colours = match range {
+        Some(r) => gl.range_heatmap(&inv, lut, r),
+        None => gl.heatmap(&inv, lut, true),
+    };
     // [F, h, w, 3] -> depth's own shape + [3]: a window, or one frame once the frame axis
     // is fixed to 1.
     let dshape = gl.node("Shape", "sensor_shape", &[c::SENSOR_DEPTH], vec![]);
@@ -401,6 +444,27 @@ pub fn compose_rgbd_sensor(teacher: &ModelProto, lut: &[[u8; 3]], h: i64, w: i64
     last.output = vec![c::DEPTH_HEATMAP.into()];
     gl.nodes.push(last);
     feed_teacher(teacher, gl.nodes, gl.inits, Some(depth_vi))
+}
+
+/// The fixed heatmap range `[near, far]` metres from the export's metadata
+/// (`data.heatmap_range`); `None` when it is `[]` or absent (an export from before the key):
+/// per-frame min-max.
+pub fn range_from_metadata(m: &ModelProto) -> Result<Option<(f64, f64)>> {
+    let Some(p) = m.metadata_props.iter().find(|p| p.key == c::META_HEATMAP_RANGE) else {
+        return Ok(None);
+    };
+    let bad = |detail: String| Error::Metadata {
+        key: c::META_HEATMAP_RANGE.into(),
+        detail,
+    };
+    let v: Vec<f64> = serde_json::from_str(&p.value).map_err(|e| bad(e.to_string()))?;
+    match v[..] {
+        [] => Ok(None),
+        [near, far] if near > 0.0 && near < far && far.is_finite() => Ok(Some((near, far))),
+        _ => Err(bad(format!(
+            "{v:?}: expected [] or [near, far] metres with 0 < near < far"
+        ))),
+    }
 }
 
 /// The LUT from the export's metadata.
@@ -417,4 +481,35 @@ pub fn lut_from_metadata(m: &ModelProto) -> Result<Vec<[u8; 3]>> {
         key: c::META_HEATMAP_LUT.into(),
         detail: e.to_string(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use onnx_protobuf::StringStringEntryProto;
+
+    fn with_range(value: Option<&str>) -> ModelProto {
+        let mut m = ModelProto::new();
+        if let Some(v) = value {
+            let mut p = StringStringEntryProto::new();
+            p.key = c::META_HEATMAP_RANGE.into();
+            p.value = v.into();
+            m.metadata_props.push(p);
+        }
+        m
+    }
+
+    #[test]
+    fn the_heatmap_range_metadata_is_read_and_checked() {
+        assert_eq!(range_from_metadata(&with_range(None)).unwrap(), None);
+        assert_eq!(range_from_metadata(&with_range(Some("[]"))).unwrap(), None);
+        assert_eq!(
+            range_from_metadata(&with_range(Some("[0.4, 1.6]"))).unwrap(),
+            Some((0.4, 1.6))
+        );
+        for bad in ["[1.6, 0.4]", "[0, 1]", "[0.5]", "[0.5, 1, 2]", "\"near\""] {
+            let e = range_from_metadata(&with_range(Some(bad))).unwrap_err().to_string();
+            assert!(e.contains(c::META_HEATMAP_RANGE), "{bad}: {e}");
+        }
+    }
 }
