@@ -257,6 +257,23 @@ def cmd_heatmaps(args) -> None:
 
     cfg = _cfg(args)
     path = resolve(args.data or cfg.data.path)
+    if args.report:
+        from .heatmaps import range_report
+
+        r = range_report(path, cfg.data.camera, cfg.data.heatmap_range)
+        ranged = f"on [{r['range'][0]:g}, {r['range'][1]:g}] m" if "range" in r else None
+        print(f"heatmaps: {path}, {r['frames']} frames of {cfg.data.camera}; levels that 1 cm of relief spans:")
+        print(f"  {'depth':>14}  {'per-frame min-max':>17}" + (f"  {ranged:>20}" if ranged else ""))
+        for row in r["rows"]:
+            line = f"  p{row['percentile']:<2} {row['depth_m']:8.3f} m  {row['per_frame']:17.2f}"
+            print(line + (f"  {row['range']:20.2f}" if ranged else ""))
+        if ranged:
+            print(
+                f"  {ranged} clips {100 * r['clipped_near']:.1f}% of pixels near and {100 * r['clipped_far']:.1f}% far"
+            )
+        else:
+            print("  (--set data.heatmap_range=[NEAR, FAR] adds a fixed range's column)")
+        return
     n = write_heatmaps(path, cfg.data.camera, cfg.data.depth_source, cfg.data.heatmap_range)
     how = f"range {cfg.data.heatmap_range} m" if cfg.data.heatmap_range else "per-frame min-max"
     print(f"heatmaps: {n} demos written to {path} (source {cfg.data.depth_source}, {how})")
@@ -492,6 +509,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = with_config(sub.add_parser("heatmaps", help="add pseudo-coloured depth heatmaps to a dataset"))
     s.add_argument("--data", help="HDF5 path (default: data.path of the config)")
+    s.add_argument(
+        "--report",
+        action="store_true",
+        help="write nothing; print the file's depth percentiles and the heatmap levels 1 cm of relief "
+        "spans at each, with per-frame min-max and on data.heatmap_range if set",
+    )
     s.set_defaults(fn=cmd_heatmaps)
 
     s = with_config(sub.add_parser("train", help="train teacher + student (torchrun-aware)"))

@@ -118,6 +118,33 @@ def test_heatmap_stage_rewrites_on_another_range_and_training_reads_only_its_own
         write_heatmaps(p, "cam", source="depth-anything-v2:/w", depth_range=[0.5, 2.0])
 
 
+def test_range_report_on_hand_computed_depth(tmp_path):
+    from monolift_train.heatmaps import levels_per_cm, range_report
+
+    # 1 cm at 1.5 m on [1, 2] m: 255 * 0.01 / 1.5^2 / (1/1 - 1/2) = 2.2667 levels
+    assert abs(float(levels_per_cm(1.5, 1.0, 2.0)) - 2.55 / 2.25 / 0.5) < 1e-12
+    # Every frame: 1 m, one pixel at 0.5 m and one at 2 m. Of 256 pixels p1 and p99 fall on
+    # those (4 each); each frame spans [0.5, 2]: at 1 m, 2.55 / 1.5 = 1.7 levels.
+    ep = _episode(4)
+    ep.depth[:] = 1.0
+    ep.depth[:, 0, 0], ep.depth[:, 0, 1] = 0.5, 2.0
+    p = tmp_path / "d.hdf5"
+    write_dataset(p, [ep], "cam", env="test", action_low=-np.ones(4), action_high=np.ones(4))
+    r = range_report(p, "cam", [0.8, 1.6])
+    assert r["frames"] == 4
+    rows = {row["percentile"]: row for row in r["rows"]}
+    assert (rows[1]["depth_m"], rows[50]["depth_m"], rows[99]["depth_m"]) == (0.5, 1.0, 2.0)
+    assert abs(rows[50]["per_frame"] - 1.7) < 1e-9
+    # On [0.8, 1.6] at 1 m: 2.55 / (1.25 - 0.625) = 4.08; 0.5 and 2 m lie outside: 0 levels.
+    assert abs(rows[50]["range"] - 4.08) < 1e-9 and rows[1]["range"] == 0.0 == rows[99]["range"]
+    assert r["clipped_near"] == r["clipped_far"] == 1 / 64
+    # Frames that move their near point: per-frame spans differ, the fixed range's do not.
+    ep.depth[2:, 0, 0] = 0.25
+    write_dataset(p, [ep], "cam", env="test", action_low=-np.ones(4), action_high=np.ones(4))
+    rows = {row["percentile"]: row for row in range_report(p, "cam")["rows"]}
+    assert abs(rows[50]["per_frame"] - (1.7 + 2.55 / 3.5) / 2) < 1e-9  # spans [0.5, 2] and [0.25, 2]
+
+
 def test_heatmap_stage_is_cached(tmp_path):
     p = tmp_path / "d.hdf5"
     write_dataset(p, [_episode(4)], "cam", env="test", action_low=-np.ones(4), action_high=np.ones(4))
