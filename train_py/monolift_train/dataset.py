@@ -205,6 +205,19 @@ def heatmap_made_with(attrs) -> tuple[str | None, list[float]]:
     return attrs.get("source"), ([] if r is None else [float(v) for v in np.asarray(r).ravel()])
 
 
+def read_for_config(cfg, path: str | Path, need_heatmap: bool) -> "Demos":
+    """:func:`read_dataset` with a config's camera and tasks; with ``need_heatmap``, heatmaps
+    made as the config makes them (``data.depth_source``, ``data.heatmap_range``)."""
+    return read_dataset(
+        path,
+        cfg.data.camera,
+        cfg.data.tasks or None,
+        need_heatmap=need_heatmap,
+        heatmap_source=cfg.data.depth_source if need_heatmap else None,
+        heatmap_range=cfg.data.heatmap_range,
+    )
+
+
 def _normalisation(depth_range: list[float]) -> str:
     return f"the fixed range {depth_range} m" if depth_range else "per-frame min-max"
 

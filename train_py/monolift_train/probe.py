@@ -27,7 +27,7 @@ import torch
 from . import checkpoint as ckpt_io
 from . import names
 from .config import from_dict
-from .dataset import DatasetError, read_dataset
+from .dataset import DatasetError, read_for_config
 from .model import MonoLift
 
 TARGETS = ("ee_z", "obj_x", "obj_y", "obj_z")
@@ -71,14 +71,7 @@ def probe(
     state = ckpt_io.load(checkpoint)
     cfg = from_dict(state["config"], str(checkpoint))
     teacher = cfg.loss.has_teacher
-    demos = read_dataset(
-        data,
-        cfg.data.camera,
-        cfg.data.tasks or None,
-        need_heatmap=teacher,
-        heatmap_source=cfg.data.depth_source if teacher else None,
-        heatmap_range=cfg.data.heatmap_range,
-    )
+    demos = read_for_config(cfg, data, teacher)
     if demos.image_size != (cfg.model.image_size, cfg.model.image_size):
         raise DatasetError(
             f"{data}: frames are {demos.image_size[0]}x{demos.image_size[1]}, the checkpoint "

@@ -27,7 +27,7 @@ from tqdm import tqdm
 from . import checkpoint as ckpt_io
 from . import language, norm_kernel
 from .config import Config, changed_keys, from_dict
-from .dataset import DatasetError, read_dataset
+from .dataset import DatasetError, read_for_config
 from .losses import monolift_loss, term_weights
 from .model import BasicBlock, MonoLift, format_breakdown, parameter_breakdown
 from .paths import resolve
@@ -288,14 +288,7 @@ def load_training_data(cfg: Config, rank: int, world: int):
     data stage); training reads them and never writes the data file."""
     path = resolve(cfg.data.path)
     need_heat = cfg.loss.has_teacher
-    demos = read_dataset(
-        path,
-        cfg.data.camera,
-        cfg.data.tasks or None,
-        need_heatmap=need_heat,
-        heatmap_source=cfg.data.depth_source if need_heat else None,
-        heatmap_range=cfg.data.heatmap_range,
-    )
+    demos = read_for_config(cfg, path, need_heat)
     if demos.image_size != (cfg.model.image_size, cfg.model.image_size):
         raise DatasetError(
             f"{path}: frames are {demos.image_size[0]}x{demos.image_size[1]} but "

@@ -25,7 +25,7 @@ import torch
 from . import checkpoint as ckpt_io
 from . import language
 from .config import from_dict
-from .dataset import DatasetError, read_dataset
+from .dataset import DatasetError, read_for_config
 from .losses import actor_loss
 from .model import MonoLift
 from .windows import Windows
@@ -35,14 +35,7 @@ def held_out(cfg, data: str | Path, action_mean: np.ndarray, action_std: np.ndar
     """(windows, normalised targets) of a held-out file for a run of ``cfg``; the frames'
     size and the action dimension must be the run's."""
     need_heat = cfg.loss.has_teacher
-    demos = read_dataset(
-        data,
-        cfg.data.camera,
-        cfg.data.tasks or None,
-        need_heatmap=need_heat,
-        heatmap_source=cfg.data.depth_source if need_heat else None,
-        heatmap_range=cfg.data.heatmap_range,
-    )
+    demos = read_for_config(cfg, data, need_heat)
     if demos.image_size != (cfg.model.image_size, cfg.model.image_size):
         raise DatasetError(
             f"{data}: frames are {demos.image_size[0]}x{demos.image_size[1]}, {whose} "
