@@ -104,17 +104,16 @@ def range_report(path: str | Path, camera: str, depth_range=None, frames: int = 
     depth = np.maximum(depth, MIN_DEPTH)
     lo, hi = depth.min(axis=(1, 2)), depth.max(axis=(1, 2))
     varies = hi > lo
+    near, far = check_range(depth_range) if depth_range else (None, None)
     rows = []
     for q, d in zip(REPORT_PERCENTILES, np.percentile(depth, REPORT_PERCENTILES)):
         row = {"percentile": q, "depth_m": float(d)}
         row["per_frame"] = float(np.median(levels_per_cm(d, lo[varies], hi[varies]))) if varies.any() else 0.0
-        if depth_range:
-            near, far = check_range(depth_range)
+        if near is not None:
             row["range"] = float(levels_per_cm(d, near, far)) if near <= d <= far else 0.0
         rows.append(row)
     out = {"frames": int(len(depth)), "rows": rows}
-    if depth_range:
-        near, far = check_range(depth_range)
+    if near is not None:
         out["range"] = [near, far]
         out["clipped_near"] = float((depth < near).mean())
         out["clipped_far"] = float((depth > far).mean())
