@@ -246,7 +246,7 @@ def cmd_data(args) -> None:
             from .collect import collect_config
 
             collect_config(cfg, out, demos=demos, seed=seed)
-        if cfg.loss.has_teacher:
+        if cfg.loss.needs_heatmaps:
             n = write_heatmaps(out, cfg.data.camera, cfg.data.depth_source, cfg.data.heatmap_range)
             print(f"data: heatmaps written for {n} demos of {out}")
 
@@ -469,10 +469,14 @@ def build_parser() -> argparse.ArgumentParser:
             "rgbd: the RGB+Depth baseline, depth at inference, beside TriKD and RGB-only; "
             "depth-quality: TriKD on simulator depth vs Depth Anything V2 heatmaps; "
             "hard: RGB-only, RGB+Depth, TriKD and joint (no distillation) on models/hard.toml; "
+            "frozen-teacher: RGB-only, RGB+Depth, and TriKD from that RGB+Depth run frozen "
+            "(exploratory); "
             "pilot: choose the hard study's tasks with RGB-only alone, seed 100)",
         )
     )
-    s.add_argument("study", choices=["ablation", "transfer", "rgbd", "depth-quality", "hard", "pilot"])
+    s.add_argument(
+        "study", choices=["ablation", "transfer", "rgbd", "depth-quality", "hard", "frozen-teacher", "pilot"]
+    )
     s.add_argument("--seeds", default="0,1,2", help="training seeds, comma-separated (default 0,1,2)")
     s.add_argument("--episodes", type=int, help="evaluation episodes per task and run (default: data.demos_per_task)")
     s.add_argument("--variants", help="a subset, comma-separated (default: all of the study's)")

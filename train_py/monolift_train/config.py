@@ -241,6 +241,14 @@ class LossConfig:
     teacher then learns only from the expert (its own Eq. 1 term) and the distillation
     terms only move the student; without the detach, L_SD would also pull the shared
     encoder's depth features toward the RGB ones and the two paths could collapse."""
+    teacher_checkpoint: str = ""
+    """A finished ``rgbd`` run's checkpoint (relative to the repository unless absolute): the
+    teacher trained first, then frozen. Only with ``variant = "trikd"``. The run then trains
+    the student alone (encoder, decoder and head, drawn as ``rgb-only`` draws them for the
+    same seed) on its Eq. 1 term and L_SD / L_TD / L_AD towards the frozen teacher's outputs
+    on the same windows (eval mode, no gradient); the teacher's own data, model and heatmap
+    settings must equal this run's. ``""``: the paper's joint training. Issue 16's
+    exploratory arm, not its pre-registered protocol."""
 
     def validate(self, where: str, model: ModelConfig) -> None:
         if self.variant not in VARIANTS:
@@ -250,6 +258,11 @@ class LossConfig:
         for name in ("lambda_spatial", "lambda_temporal", "lambda_action", "distill_start", "distill_ramp"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{where}: loss.{name} must be >= 0")
+        if self.teacher_checkpoint and self.variant != "trikd":
+            raise ConfigError(
+                f"{where}: loss.teacher_checkpoint (a frozen teacher to distil from) needs "
+                f'loss.variant = "trikd", got {self.variant!r}'
+            )
         if self.uses_action and model.head != "gaussian":
             raise ConfigError(
                 f"{where}: loss.action (Eq. 4, a KL between Gaussians) needs model.head = "
@@ -277,7 +290,18 @@ class LossConfig:
 
     @property
     def has_teacher(self) -> bool:
-        return self.variant in ("trikd", "rgbd")
+        """The model trains (and exports) a teacher path of its own; a frozen teacher
+        (``teacher_checkpoint``) lives outside it."""
+        return self.variant == "rgbd" or (self.variant == "trikd" and not self.teacher_checkpoint)
+
+    @property
+    def frozen_teacher(self) -> bool:
+        return bool(self.teacher_checkpoint)
+
+    @property
+    def needs_heatmaps(self) -> bool:
+        """Training reads the heatmaps: for its own teacher path or for the frozen teacher."""
+        return self.has_teacher or self.frozen_teacher
 
     @property
     def uses_spatial(self) -> bool:

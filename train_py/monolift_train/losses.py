@@ -157,7 +157,7 @@ def monolift_loss(
     if s is not None:
         parts["actor_student"] = actor_loss(s, target)
         loss = loss + parts["actor_student"]
-    if t is not None:
+    if t is not None and not lc.frozen_teacher:  # a frozen teacher learns nothing here
         parts["actor_teacher"] = actor_loss(t, target)
         loss = loss + parts["actor_teacher"]
     if s is None or t is None:

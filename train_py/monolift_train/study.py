@@ -57,6 +57,9 @@ from .paths import REPO
 from .provenance import git_state, sha256_file
 
 JOINT = ["loss.spatial=false", "loss.temporal=false", "loss.action=false"]
+RGBD_RUN = "{rgbd-run}"
+"""In a variant's overrides: the checkpoint of the same seed's ``rgbd`` run of this study
+(``OUT/rgbd-seed<S>/run/last.pt``), which the table builds first."""
 STUDIES: dict[str, list[tuple[str, list[str]]]] = {
     "ablation": [
         ("trikd", []),
@@ -72,6 +75,13 @@ STUDIES: dict[str, list[tuple[str, list[str]]]] = {
         ("rgbd", ["loss.variant=rgbd"]),
         ("trikd", []),
         ("joint", JOINT),
+    ],
+    # issue 16 item 8, exploratory (fresh seeds, never the pre-registered table): TriKD from
+    # a teacher trained first (the rgbd run of the same seed) and then frozen.
+    "frozen-teacher": [
+        ("rgb-only", ["loss.variant=rgb-only"]),
+        ("rgbd", ["loss.variant=rgbd"]),
+        ("trikd-frozen", [f"loss.teacher_checkpoint={RGBD_RUN}"]),
     ],
     # paper Figure 5b: TriKD's spatial and temporal branches on another policy family, an
     # RT-1-style discretised head (per-dimension bins, cross-entropy); no action branch.
@@ -102,6 +112,7 @@ LABELS = {
     "rt1-trikd": "RT-1 head + spatial + temporal",
     "rgbd": "RGB+Depth (depth at inference)",
     "joint": "joint, no distillation",
+    "trikd-frozen": "TriKD from a frozen teacher",
     "depth-sim": "simulator depth",
     **{f"depth-{v}": f"Depth Anything V2 {v}" for v in DEPTH_VARIANTS},
 }
@@ -273,10 +284,17 @@ def run_study(
     for v, vsets in table:
         for s in seeds:
             d = out / f"{v}-seed{s}"
+            teacher = (out / f"rgbd-seed{s}" / "run" / "last.pt").resolve()
+            if any(RGBD_RUN in a for a in vsets) and not teacher.is_file():
+                raise StudyError(
+                    f"{v} seed {s} distils from the rgbd run of seed {s}, and {teacher} does not exist; "
+                    f"keep the rgbd variant in the study (it is built first)"
+                )
+            ss = [a.replace(RGBD_RUN, str(teacher)) for a in vsets]
             print(f"== study {name}: {v} seed {s} ({time.time() - t0:.0f} s so far) -> {d}", flush=True)
             # Evaluate with the base config: the same episodes for every variant and seed.
             rec = build_and_evaluate(
-                config_path, d, common + vsets + [f"train.seed={s}"], base, episodes, compiler, runtime, workers
+                config_path, d, common + ss + [f"train.seed={s}"], base, episodes, compiler, runtime, workers
             )
             runs.append({"variant": v, "seed": s, **rec})
     prov = provenance_check(runs, allow_mixed)

@@ -31,7 +31,7 @@ from .dataset import DatasetError, read_for_config
 from .losses import monolift_loss, term_weights
 from .model import BasicBlock, MonoLift, format_breakdown, parameter_breakdown
 from .paths import resolve
-from .provenance import git_state
+from .provenance import git_state, sha256_file
 from .windows import Windows
 
 PROVENANCE = "provenance.json"
@@ -76,7 +76,7 @@ def draw_batch(cfg: Config, windows: Windows, rank: int, step: int):
     """The batch of ``step`` on ``rank`` (augmented), drawn from its own generator."""
     rng = np.random.default_rng([cfg.train.seed, rank, step])
     idx = rng.integers(0, len(windows), size=cfg.train.batch_size)
-    rgb, heat, instr, target = windows.batch(idx, cfg.loss.has_teacher)
+    rgb, heat, instr, target = windows.batch(idx, cfg.loss.needs_heatmaps)
     if cfg.train.augment_shift:
         streams = random_shift([rgb] + ([heat] if heat is not None else []), cfg.train.augment_shift, rng)
         rgb, heat = streams[0], (streams[1] if heat is not None else None)
@@ -145,8 +145,18 @@ class Step:
     compiling or running the compiled code raises, the step warns once, is redone eagerly
     (no optimiser state has changed yet) and the run stays eager."""
 
-    def __init__(self, cfg: Config, net: torch.nn.Module, model: MonoLift, opt, device: torch.device, precision: str):
+    def __init__(
+        self,
+        cfg: Config,
+        net: torch.nn.Module,
+        model: MonoLift,
+        opt,
+        device: torch.device,
+        precision: str,
+        teacher: MonoLift | None = None,
+    ):
         self.cfg, self.net, self.model, self.opt, self.device = cfg, net, model, opt, device
+        self.teacher = teacher  # loss.teacher_checkpoint: frozen, in eval mode
         self.dtype = torch.bfloat16 if precision == "bf16" else None
         self.compiled = None
         if cfg.train.compile:
@@ -160,32 +170,42 @@ class Step:
     def _autocast(self):
         return torch.autocast(self.device.type, dtype=self.dtype or torch.float32, enabled=self.dtype is not None)
 
-    def _tail_loss(self, f_rgb, f_dep, instr, target, k):
+    def _tail_loss(self, f_rgb, f_dep, instr, target, k, frozen=None):
         with self._autocast():
             out = self.model.from_tokens(f_rgb, f_dep, instr)
-        return self._objective(out, target, k)
+        return self._objective(out, target, k, frozen)
 
-    def _objective(self, out, target, k):
+    def _frozen_outputs(self, rgb, heat, instr):
+        """The frozen teacher's outputs on this batch (constants), or None."""
+        if self.teacher is None:
+            return None
+        with torch.no_grad(), self._autocast():
+            return self.teacher.from_tokens(*self.teacher.encode(rgb, heat), instr)["teacher"]
+
+    def _objective(self, out, target, k, frozen=None):
+        if frozen is not None:
+            out = {**out, "teacher": frozen}
         if self.dtype is not None:  # the loss in fp32, whatever the forward pass computed in
             out = {p: {n: v.float() for n, v in o.items()} for p, o in out.items()}
         return monolift_loss(out, target, self.cfg.loss, self.cfg.model.history, scale=k)
 
-    def _loss(self, rgb, heat, instr, target, k):
+    def _loss(self, rgb, heat, instr, target, k, frozen=None):
         with self._autocast():
             out = self.net(rgb, heat, instr)
-        return self._objective(out, target, k)
+        return self._objective(out, target, k, frozen)
 
-    def _compiled_loss(self, rgb, heat, instr, target, k):
+    def _compiled_loss(self, rgb, heat, instr, target, k, frozen=None):
         # k as a tensor: a compiled graph would specialise on (recompile for) each float
         k = torch.tensor(k, device=self.device)
         if self.net is not self.model:
-            return self.compiled(rgb, heat, instr, target, k)
+            return self.compiled(rgb, heat, instr, target, k, frozen)
         with self._autocast():
             f_rgb, f_dep = self.model.encode(rgb, heat)
-        return self.compiled(f_rgb, f_dep, instr, target, k)
+        return self.compiled(f_rgb, f_dep, instr, target, k, frozen)
 
     def _forward_backward(self, loss_fn, rgb, heat, instr, target, step: int, k: float, norms: dict | None):
-        loss, parts = loss_fn(rgb, heat, instr, target, k)
+        frozen = self._frozen_outputs(rgb, heat, instr)
+        loss, parts = loss_fn(rgb, heat, instr, target, k, frozen)
         if not torch.isfinite(loss):
             raise FloatingPointError(
                 f"step {step}: non-finite loss {loss.item()} ({ {n: v.item() for n, v in parts.items()} })"
@@ -287,7 +307,7 @@ def load_training_data(cfg: Config, rank: int, world: int):
     ``data.depth_source`` by the heatmap stage (``python -m monolift_train heatmaps``, or the
     data stage); training reads them and never writes the data file."""
     path = resolve(cfg.data.path)
-    need_heat = cfg.loss.has_teacher
+    need_heat = cfg.loss.needs_heatmaps
     demos = read_for_config(cfg, path, need_heat)
     if demos.image_size != (cfg.model.image_size, cfg.model.image_size):
         raise DatasetError(
@@ -301,6 +321,48 @@ def load_training_data(cfg: Config, rank: int, world: int):
         )
     emb = language.embed(demos.unique_instructions())
     return demos, Windows(demos, cfg.model.history, emb)
+
+
+def load_frozen_teacher(cfg: Config, demos, device: torch.device) -> tuple[MonoLift, str]:
+    """``loss.teacher_checkpoint``: a finished ``rgbd`` run trained on this run's data with
+    this run's model, as a frozen module in eval mode; and its file's sha256. Anything else
+    is refused, naming what differs. Building it leaves the global RNG untouched (the
+    student draws and trains as ``rgb-only`` does for the same seed)."""
+    path = resolve(cfg.loss.teacher_checkpoint)
+    where = f"loss.teacher_checkpoint {path}"
+    if not path.is_file():
+        raise ckpt_io.CheckpointError(f"{where}: no such file (train the rgbd run first)")
+    state = ckpt_io.load(path)
+    tcfg = from_dict(state["config"], str(path))
+    if tcfg.loss.variant != "rgbd":
+        raise ckpt_io.CheckpointError(
+            f"{where}: a frozen teacher is an rgbd run (the teacher alone); this one is {tcfg.loss.variant!r}"
+        )
+    if int(state["step"]) != tcfg.train.steps:
+        raise ckpt_io.CheckpointError(
+            f"{where}: stopped at step {state['step']} of {tcfg.train.steps}; finish (resume) that run first"
+        )
+    mine, theirs = cfg.to_dict(), tcfg.to_dict()
+    diff = [
+        f"{k} {a!r} (teacher) vs {b!r}"
+        for sec in ("model", "data")
+        for k, a, b in changed_keys({sec: theirs[sec]}, {sec: mine[sec]})
+    ]
+    if diff:
+        raise ckpt_io.CheckpointError(f"{where}: the teacher was trained with another model or data: {'; '.join(diff)}")
+    same = np.allclose(state["action_mean"].numpy(), demos.action_mean) and np.allclose(
+        state["action_std"].numpy(), demos.action_std
+    )
+    if not same or list(state["instructions"]) != list(demos.unique_instructions()):
+        raise ckpt_io.CheckpointError(
+            f"{where}: the teacher's action statistics or instructions differ from {cfg.data.path}'s "
+            f"(the data file changed since the teacher was trained)"
+        )
+    with torch.random.fork_rng(devices=[]):
+        teacher = MonoLift(tcfg)
+    teacher.load_state_dict(state["model"])
+    teacher = speed_options(cfg, teacher.to(device)).eval().requires_grad_(False)
+    return teacher, sha256_file(path)
 
 
 def train(
@@ -344,6 +406,7 @@ def train(
             (demos.action_high - demos.action_mean) / demos.action_std,
         )
     model = speed_options(cfg, model.to(device))
+    teacher, teacher_sha = load_frozen_teacher(cfg, demos, device) if cfg.loss.frozen_teacher else (None, "")
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
     start = 0
@@ -371,6 +434,11 @@ def train(
                 f"{last}: was trained with another config "
                 f"(sha {saved.sha256()[:12]} vs {cfg.sha256()[:12]} of {cfg.source}; "
                 f"changed: {diff}); pass --restart-if-changed to start over"
+            )
+        if state.get("teacher_sha256", "") != teacher_sha:
+            raise ckpt_io.CheckpointError(
+                f"{last}: was trained with a frozen teacher of sha256 {state.get('teacher_sha256', '')[:12] or 'none'}, "
+                f"but {cfg.loss.teacher_checkpoint} is now {teacher_sha[:12]}; pass --fresh to start over"
             )
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
@@ -440,6 +508,7 @@ def train(
                 "instruction_embeddings": torch.from_numpy(windows.instr_table),
                 "provenance": segments,
                 "dataset_source": demos.source,
+                "teacher_sha256": teacher_sha,
             },
             last,
         )
@@ -455,7 +524,7 @@ def train(
         file=sys.stderr,
     )
     net.train()
-    step_fn = Step(cfg, net, model, opt, device, precision)
+    step_fn = Step(cfg, net, model, opt, device, precision, teacher)
     t0 = time.perf_counter()
     for step in range(start, end):
         rgb, heat, instr, target = draw_batch(cfg, windows, rank, step)

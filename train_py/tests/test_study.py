@@ -175,3 +175,42 @@ def test_git_state_ignores_the_pipelines_outputs(tmp_path):
     assert git_state(tmp_path) == {"commit": s["commit"], "clean": False, "dirty": ["b.py"]}
     assert git_state(tmp_path / "results")["commit"] == s["commit"]
     assert git_state(tmp_path.parent / "nowhere")["commit"] == "unknown"
+
+
+def test_the_frozen_teacher_study_distils_each_seed_from_its_own_rgbd_run(tmp_path, monkeypatch):
+    """``{rgbd-run}`` in a variant's overrides becomes the same seed's rgbd checkpoint of this
+    study (built first); without that run the study stops before training anything."""
+    from monolift_train import study as st
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('name = "t"\n[data]\ntasks = ["reach-v3"]\n')
+    built = []
+
+    def fake_build(config_path, d, sets, eval_cfg, episodes, compiler, runtime, workers):
+        built.append((d.name, sets))
+        if "loss.variant=rgbd" in sets:
+            (d / "run").mkdir(parents=True)
+            (d / "run/last.pt").write_bytes(b"teacher")
+        rec = _run("x", 0, [[1, 0]])
+        return {k: rec[k] for k in ("outcomes", "commit", "clean", "average", "per_task", "successes")} | {
+            "sets": sets,
+            "checkpoint_sha256": "c",
+            "artifact_sha256": "a",
+        }
+
+    monkeypatch.setattr(st, "build_and_evaluate", fake_build)
+    out = tmp_path / "study"
+    r = st.run_study("frozen-teacher", str(cfg), out, seeds=[6, 7], episodes=2, log=tmp_path / "log.jsonl")
+    assert [b[0] for b in built] == [f"{v}-seed{s}" for v in ("rgb-only", "rgbd", "trikd-frozen") for s in (6, 7)]
+    for name, sets in built[4:]:
+        seed = name[-1]
+        assert f"loss.teacher_checkpoint={(out / f'rgbd-seed{seed}/run/last.pt').resolve()}" in sets
+    assert list(r["paired"]) == ["rgbd - rgb-only", "trikd-frozen - rgb-only"] and "decision" not in r
+    assert json.loads((out / "protocol.json").read_text())["variants"][2] == [
+        "trikd-frozen",
+        ["loss.teacher_checkpoint={rgbd-run}"],
+    ]
+    built.clear()
+    with pytest.raises(StudyError, match=r"trikd-frozen seed 8 distils from the rgbd run of seed 8, and .*rgbd-seed8"):
+        st.run_study("frozen-teacher", str(cfg), tmp_path / "s2", [8], 2, variants=["trikd-frozen"], log=tmp_path / "l")
+    assert built == []

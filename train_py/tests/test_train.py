@@ -223,3 +223,100 @@ def test_a_teacher_without_its_heatmaps_stops_and_names_the_stage(tmp_path):
         train(cfg)
     write_heatmaps(path, cfg.data.camera)  # the stage remakes them from the config's source
     assert train(cfg).exists()
+
+
+def _frozen_setup(tiny, teacher_steps=4, **model):
+    """An rgbd run finished into tmp/teacher, and a trikd config that distils from it."""
+    cfg, tmp = tiny
+    cfg = cfg.replace(model={"dropout": 0.0, **model}, train={"steps": 3, "precision": "fp32"})
+    teacher_cfg = cfg.replace(loss={"variant": "rgbd"}, train={"steps": teacher_steps, "out_dir": str(tmp / "teacher")})
+    path = train(teacher_cfg)
+    return cfg.replace(loss={"teacher_checkpoint": str(path)}), teacher_cfg, path
+
+
+def test_a_frozen_teacher_distils_into_a_student_drawn_as_rgb_only(tiny):
+    """loss.teacher_checkpoint: the logged step-0 loss is the hand total of the student's Eq. 1
+    term and λ-weighted L_SD, L_TD, L_AD towards the frozen teacher's outputs (eval mode), for a
+    student initialised exactly as rgb-only initialises it for the seed; the teacher has no
+    term of its own and never reaches the optimiser."""
+    from monolift_train.losses import action_distillation, actor_loss, spatial_distillation, temporal_distillation
+    from monolift_train.model import MonoLift
+    from monolift_train.provenance import sha256_file
+    from monolift_train.train import draw_batch, load_frozen_teacher, load_training_data
+
+    cfg, _, tpath = _frozen_setup(tiny)
+    tmp = tiny[1]
+    before = sha256_file(tpath)
+    assert cfg.loss.frozen_teacher and not cfg.loss.has_teacher and cfg.loss.needs_heatmaps
+    train(cfg)
+    rows = _metrics(tmp / "run")
+    assert "actor_teacher" not in rows[0] and {"spatial", "temporal", "action"} <= set(rows[0])
+    state = _state(tmp / "run" / "last.pt")
+    assert state["teacher_sha256"] == before == sha256_file(tpath)
+
+    # By hand: the rgb-only student of this seed at init, the teacher from its file, batch 0.
+    rgb_only = cfg.replace(loss={"variant": "rgb-only", "teacher_checkpoint": ""})
+    torch.manual_seed(cfg.train.seed)
+    student = MonoLift(rgb_only)
+    assert set(student.state_dict()) == set(state["model"])  # no fusion: the student's modules only
+    demos, windows = load_training_data(cfg, 0, 1)
+    teacher, sha = load_frozen_teacher(cfg, demos, torch.device("cpu"))
+    assert sha == before and not teacher.training and not any(p.requires_grad for p in teacher.parameters())
+    n_student = sum(1 for _ in student.parameters())
+    assert len(state["optimizer"]["param_groups"][0]["params"]) == n_student  # the teacher is not optimised
+    rgb, heat, instr, target = (torch.from_numpy(x) for x in draw_batch(cfg, windows, 0, 0))
+    with torch.no_grad():
+        s = student.student(rgb, instr)
+        t = teacher.teacher(rgb, heat, instr)
+        lc, h = cfg.loss, cfg.model.history
+        want = (
+            actor_loss(s, target)
+            + lc.lambda_spatial * spatial_distillation(s["spa"], t["spa"], h, lc.spatial_norm)
+            + lc.lambda_temporal * temporal_distillation(s["tem"], t["tem"])
+            + lc.lambda_action * action_distillation(t["mean"], t["std"], s["mean"], s["std"])
+        )
+    assert float(rows[0]["loss"]) == pytest.approx(float(want), rel=1e-4)
+    # A student distilling from a random teacher instead would log another loss.
+    with torch.no_grad(), torch.random.fork_rng(devices=[]):
+        torch.manual_seed(123)
+        other = MonoLift(cfg.replace(loss={"variant": "rgbd", "teacher_checkpoint": ""})).eval()
+        t2 = other.teacher(rgb, heat, instr)
+        assert float(spatial_distillation(s["spa"], t2["spa"], h, lc.spatial_norm)) != pytest.approx(
+            float(spatial_distillation(s["spa"], t["spa"], h, lc.spatial_norm)), rel=1e-3
+        )
+    # It deploys as a student: the export has no heatmap input and no teacher output.
+    import onnx
+
+    from monolift_train import names
+    from monolift_train.export import export
+
+    rep = export(cfg, tmp / "exp", checkpoint=tmp / "run" / "last.pt")
+    g = onnx.load(rep["onnx"]).graph
+    assert [i.name for i in g.input] == [names.RGB, names.INSTRUCTION]
+    assert [o.name for o in g.output] == [*names.STUDENT_OUTPUTS, names.ENCODER_BOUNDARY]
+
+
+def test_a_frozen_teacher_that_does_not_fit_is_refused(tiny):
+    from monolift_train.config import ConfigError
+
+    cfg, teacher_cfg, tpath = _frozen_setup(tiny)
+    _, tmp = tiny
+    with pytest.raises(ConfigError, match=r"teacher_checkpoint .* needs loss.variant = \"trikd\", got 'rgb-only'"):
+        from_dict({**cfg.to_dict(), "loss": {**cfg.to_dict()["loss"], "variant": "rgb-only"}}, "t")
+    with pytest.raises(ckpt_io.CheckpointError, match="no such file"):
+        train(cfg.replace(loss={"teacher_checkpoint": str(tmp / "nope.pt")}))
+    # An unfinished teacher; a trikd run as teacher; a teacher of another model.
+    train(teacher_cfg.replace(train={"steps": 8, "out_dir": str(tmp / "half")}), stop_after=2)
+    with pytest.raises(ckpt_io.CheckpointError, match="stopped at step 2 of 8"):
+        train(cfg.replace(loss={"teacher_checkpoint": str(tmp / "half/last.pt")}))
+    train(cfg.replace(loss={"teacher_checkpoint": ""}, train={"steps": 1, "out_dir": str(tmp / "joint")}))
+    with pytest.raises(ckpt_io.CheckpointError, match="is an rgbd run .* this one is 'trikd'"):
+        train(cfg.replace(loss={"teacher_checkpoint": str(tmp / "joint/last.pt")}))
+    with pytest.raises(ckpt_io.CheckpointError, match=r"another model or data: model.ff_dim 64 \(teacher\) vs 48"):
+        train(cfg.replace(model={"ff_dim": 48}))
+    assert not (tmp / "run/last.pt").exists()
+    # A run resumed after its teacher's file changed.
+    train(cfg, stop_after=1)
+    train(teacher_cfg.replace(train={"seed": 7}), fresh=True)  # another teacher in the same file
+    with pytest.raises(ckpt_io.CheckpointError, match="frozen teacher of sha256 .* is now"):
+        train(cfg, resume=True)
