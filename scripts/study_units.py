@@ -26,7 +26,9 @@ slower) is stopped after a checkpoint and carried, and its closed loop starts on
 expected to end before the deadline. (``carry --unit VARIANT-seedK --seconds N`` carries a unit
 stopped by hand, as carry-over would have carried it.) Every record names
 the machine it trained on and the precision the frozen trainer chose there; a host that would
-train at another precision than the recorded units (bf16 where they ran fp32) is refused.
+train at another precision than the recorded units (bf16 where they ran fp32) is refused;
+``MONOLIFT_NO_BF16=1`` in the environment hides bf16 from the frozen trainer here and in every
+unit's processes (``no_bf16_environment``), so that it trains fp32 on torch's own kernels.
 
 With ``--lanes K`` K units train side by side (threads of one process), each unit's processes
 on cores/K threads through OMP_NUM_THREADS (the frozen trainer's ``train.threads = 0`` keeps
@@ -55,6 +57,7 @@ import argparse
 import contextlib
 import datetime as dt
 import hashlib
+import importlib.util
 import io
 import json
 import os
@@ -211,8 +214,28 @@ def checkpoint_step(path: Path) -> int:
     return int(ckpt_io.load(path)["step"])
 
 
-# Environment variables that limit the CPU kernels torch uses (oneDNN's ISA, ATen's dispatch).
-ISA_LIMITS = ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA", "ATEN_CPU_CAPABILITY")
+# Environment variables that limit the CPU kernels torch uses (oneDNN's ISA, ATen's dispatch),
+# or hide bf16 from the frozen trainer (MONOLIFT_NO_BF16: no_bf16_environment).
+ISA_LIMITS = ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA", "ATEN_CPU_CAPABILITY", "MONOLIFT_NO_BF16")
+NO_BF16 = Path(__file__).resolve().parent / "no_bf16"
+
+
+def no_bf16_environment() -> bool:
+    """With MONOLIFT_NO_BF16=1, hide bf16 from the frozen trainer here and in every process a
+    unit starts, leaving torch's kernels alone (``no_bf16/sitecustomize.py``): the directory goes
+    first on PYTHONPATH for the children, and the same hook runs in this process. Where oneDNN
+    counts the CPU as bf16-capable (any AVX-512) the trainer then trains fp32 on oneDNN's
+    AVX-512 fp32 kernels, instead of on the AVX2 ones that ONEDNN_MAX_CPU_ISA=AVX2 leaves."""
+    v = os.environ.get("MONOLIFT_NO_BF16", "0")
+    if v == "0":
+        return False
+    if v != "1":
+        raise UnitError(f"MONOLIFT_NO_BF16={v!r}: give 1 (hide bf16 from the frozen trainer) or 0")
+    parts = [x for x in os.environ.get("PYTHONPATH", "").split(os.pathsep) if x and x != str(NO_BF16)]
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(NO_BF16), *parts])
+    spec = importlib.util.spec_from_file_location("monolift_no_bf16", NO_BF16 / "sitecustomize.py")
+    spec.loader.exec_module(importlib.util.module_from_spec(spec))  # the hook, in this process
+    return True
 
 
 def machine_facts(base) -> dict:
@@ -247,7 +270,8 @@ def machine_facts(base) -> dict:
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
         "preload": os.environ.get("LD_PRELOAD") or None,
-        # what narrows the kernels torch picks here (ONEDNN_MAX_CPU_ISA=AVX2 takes bf16 away)
+        # what narrows the kernels torch picks here or hides bf16 (ONEDNN_MAX_CPU_ISA=AVX2 and
+        # MONOLIFT_NO_BF16=1 both take bf16 away; only the first narrows the fp32 kernels too)
         "isa_limits": {k: os.environ[k] for k in ISA_LIMITS if os.environ.get(k)} or None,
     }
 
@@ -271,8 +295,9 @@ def check_machine(here: dict, done: dict, carried: dict) -> None:
             f"{'yes' if here['bf16'] else 'no'}) but these units trained at another precision: "
             f"{other}; a unit trained here would not be the protocol they ran"
             + (
-                " (ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2 in the environment limit torch to "
-                "the AVX2 kernels, where the frozen trainer trains fp32)"
+                " (MONOLIFT_NO_BF16=1 in the environment hides bf16 from the frozen trainer, which then "
+                "trains fp32 on torch's own kernels; ONEDNN_MAX_CPU_ISA=AVX2 does it by limiting oneDNN "
+                "to its AVX2 kernels, slower)"
                 if here["precision"] == "bf16"
                 else ""
             )
@@ -927,6 +952,7 @@ def main(argv=None) -> int:
     t.add_argument("--allow-mixed", action="store_true")
     args = ap.parse_args(argv)
     try:
+        no_bf16_environment()
         {"run": cmd_run, "table": cmd_table, "machine": cmd_machine, "carry": cmd_carry, "status": cmd_status}[
             args.cmd
         ](args)

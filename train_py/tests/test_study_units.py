@@ -270,6 +270,52 @@ def test_the_isa_limits_make_a_bf16_host_train_at_fp32_and_are_recorded(study_se
     assert _units().machine_facts(_units().config_mod.load(str(cfg)))["isa_limits"] is None
 
 
+def _isa_line(env: dict) -> str:
+    """oneDNN's ISA line from a fresh process that runs one fp32 convolution."""
+    import subprocess
+
+    code = "import torch; torch.nn.Conv2d(32, 32, 3)(torch.randn(4, 32, 24, 24)).sum().backward()"
+    out = subprocess.run(
+        [sys.executable, "-c", code], env={**env, "ONEDNN_VERBOSE": "1"}, capture_output=True, text=True, check=True
+    ).stdout
+    return next(ln for ln in out.splitlines() if ",info,cpu,isa:" in ln)
+
+
+def test_no_bf16_hides_bf16_from_the_trainer_and_its_children_and_leaves_the_kernels(study_setup):
+    """MONOLIFT_NO_BF16=1: the frozen trainer resolves fp32 in this process and in every process
+    a unit starts (the hook's directory first on PYTHONPATH), oneDNN keeps the ISA it picks
+    unlimited, a process that never imports torch does not import it, and the record says why."""
+    import subprocess
+
+    tmp, cfg, _calls = study_setup
+    plain = {k: v for k, v in os.environ.items() if k not in ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA")}
+    code = (
+        "import importlib.util, json, os, subprocess, sys\n"
+        f"spec = importlib.util.spec_from_file_location('u', {str(REPO / 'scripts/study_units.py')!r})\n"
+        "u = importlib.util.module_from_spec(spec); spec.loader.exec_module(u)\n"
+        "assert u.no_bf16_environment()\n"
+        f"facts = u.machine_facts(u.config_mod.load({str(cfg)!r}))\n"
+        "child = subprocess.run([sys.executable, '-c', 'import sys; t = \"torch\" in sys.modules; import torch; "
+        'from monolift_train import train as T; print(t, T.bf16_supported(torch.device("cpu")))\'], '
+        "capture_output=True, text=True, check=True).stdout.split()\n"
+        "print(json.dumps({'facts': facts, 'child': child, 'path': os.environ['PYTHONPATH']}))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], env={**plain, "MONOLIFT_NO_BF16": "1"}, capture_output=True, text=True, check=True
+    )
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    facts, here = got["facts"], _units().machine_facts(_units().config_mod.load(str(cfg)))
+    assert (facts["bf16"], facts["precision"], facts["isa"]) == (False, "fp32", here["isa"])
+    assert facts["isa_limits"] == {"MONOLIFT_NO_BF16": "1"}
+    assert got["child"] == ["False", "False"]  # torch not imported at start-up; bf16 hidden once it is
+    assert got["path"].split(os.pathsep)[0] == str(REPO / "scripts/no_bf16")
+    shim = {**plain, "MONOLIFT_NO_BF16": "1", "PYTHONPATH": got["path"]}
+    assert _isa_line(shim) == _isa_line(plain)  # the kernels torch picks are not limited
+    # a value other than 0 or 1 is refused before anything runs
+    os.environ["MONOLIFT_NO_BF16"] = "yes"
+    assert _units().main(["status", *_args(cfg, tmp)]) == 2
+
+
 def test_stop_due_at_the_deadline_or_after_the_last_checkpoint_before_it():
     u = _units()
     assert not u.stop_due(50, 100, [], False)
