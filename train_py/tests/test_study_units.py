@@ -281,7 +281,7 @@ def _isa_line(env: dict) -> str:
     return next(ln for ln in out.splitlines() if ",info,cpu,isa:" in ln)
 
 
-def test_no_bf16_hides_bf16_from_the_trainer_and_its_children_and_leaves_the_kernels(study_setup):
+def test_no_bf16_hides_bf16_from_the_trainer_and_its_children_and_leaves_the_kernels(study_setup, capsys):
     """MONOLIFT_NO_BF16=1: the frozen trainer resolves fp32 in this process and in every process
     a unit starts (the hook's directory first on PYTHONPATH), oneDNN keeps the ISA it picks
     unlimited, a process that never imports torch does not import it, and the record says why."""
@@ -314,6 +314,9 @@ def test_no_bf16_hides_bf16_from_the_trainer_and_its_children_and_leaves_the_ker
     # a value other than 0 or 1 is refused before anything runs
     os.environ["MONOLIFT_NO_BF16"] = "yes"
     assert _units().main(["status", *_args(cfg, tmp)]) == 2
+    assert "MONOLIFT_NO_BF16='yes': give 1" in capsys.readouterr().err
+    os.environ["MONOLIFT_NO_BF16"] = "0"
+    assert _units().main(["status", *_args(cfg, tmp)]) == 0
 
 
 def test_stop_due_at_the_deadline_or_after_the_last_checkpoint_before_it():
