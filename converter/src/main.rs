@@ -101,7 +101,8 @@ enum Cmd {
         out: PathBuf,
     },
     /// Run golden.npz through an artifact with tract: max |diff| <= tolerance against the
-    /// torch outputs, and the streaming pair equal to the full-window student. An int8
+    /// torch outputs (the encoder's tokens: tolerance times their largest |value| where that
+    /// is over 1), and the streaming pair equal to the full-window student. An int8
     /// artifact: those checks on its float32 graphs, then each backend's int8 graphs
     /// against them on the check windows, within the manifest's tolerance.
     Verify {

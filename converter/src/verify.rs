@@ -4,7 +4,8 @@
 //! frames one step at a time, in both modes; only what the policy keeps inside (the encoder's
 //! tokens, a depth model's heatmaps, the teacher on given heatmaps) is run on a backend
 //! directly. Checks (1) the full-window student against torch, (2) the encoder, frame by
-//! frame, against torch's encoder-boundary output, and (3) the streaming pair (encoder per
+//! frame, against torch's encoder-boundary output (a tolerance relative to the tokens' scale
+//! where that is over 1: [`scaled_tolerance`]), and (3) the streaming pair (encoder per
 //! frame + temporal) against the full-window student. An `rgbd-sensor` artifact:
 //! (1) teacher.onnx against torch's teacher, (2) depth.onnx, frame by frame, against the
 //! Python heatmaps of golden's sensor depth, exactly, (3) rgbd.onnx on rgb + depth against
@@ -268,12 +269,13 @@ pub fn verify(artifact_dir: &Path, golden_path: &Path, tolerance: f32) -> Result
                 })?;
                 d = max_keeping_nan(d, diff);
             }
+            let tol = scaled_tolerance(tolerance, bd);
             checks.push(Check {
                 what: "encoder per frame vs torch boundary".into(),
                 max_abs_diff: d,
                 quantile: None,
-                tolerance,
-                ok: d <= tolerance && d.is_finite(),
+                tolerance: tol,
+                ok: d <= tol && d.is_finite(),
             });
         }
         // (3) The streaming pair (encoder per new frame, temporal on the ring of tokens).
@@ -452,6 +454,20 @@ fn action_diff(a: &Tensor, b: &Tensor, action_std: &[f32]) -> Result<ActionDiff>
 }
 
 /// The larger of `m` and `d`, where a NaN on either side stays (`f32::max` would drop it).
+/// The tolerance of a check on unnormalised features (the encoder's tokens): `tolerance`
+/// times the largest finite |value| of torch's `reference` where that is over 1, else
+/// `tolerance` itself. An absolute bound must not fall under the float32 spacing of the
+/// values it compares: a TriKD student of the hard study (seed 3, step 14,000) had tokens up
+/// to 1,249, where one ulp is 1.2e-4, and tract's sums, ordered differently from torch's,
+/// were 3.7e-4 (2.9e-7 relative) off; the actions, on the same weights, 1.9e-7.
+fn scaled_tolerance(tolerance: f32, reference: &Tensor) -> f32 {
+    let scale = reference
+        .as_f32()
+        .map(|v| v.iter().filter(|x| x.is_finite()).fold(1.0f32, |m, x| m.max(x.abs())))
+        .unwrap_or(1.0);
+    tolerance * scale
+}
+
 fn max_keeping_nan(m: f32, d: f32) -> f32 {
     if m.is_nan() || d.is_nan() {
         f32::NAN
@@ -601,6 +617,27 @@ mod tests {
         let with_nan = [1.0, f32::NAN, 2.0, 3.0];
         assert_eq!(nearest_rank(&with_nan, 0.75), 3.0);
         assert!(nearest_rank(&with_nan, 1.0).is_nan());
+    }
+
+    #[test]
+    fn the_token_tolerance_scales_with_the_largest_token_over_one() {
+        let tokens = |v: Vec<f32>| Tensor::f32(vec![1, v.len()], v);
+        // O(1) tokens: the absolute tolerance as given
+        assert_eq!(scaled_tolerance(1e-4, &tokens(vec![0.5, -0.9, 0.0])), 1e-4);
+        // the hard study's TriKD seed 3: tokens up to 1,249 in magnitude
+        let big = tokens(vec![3.0, -1249.0, 12.5]);
+        let tol = scaled_tolerance(1e-4, &big);
+        assert!((tol - 0.1249).abs() < 1e-6, "{tol}");
+        let ulp = 1249.0f32.to_bits();
+        let three_ulps = f32::from_bits(ulp + 3) - 1249.0; // 3.66e-4, the diff that failed
+        assert!(three_ulps > 1e-4 && three_ulps <= tol);
+        // non-finite values do not set the scale (a NaN diff fails the check by itself)
+        assert_eq!(
+            scaled_tolerance(1e-4, &tokens(vec![f32::INFINITY, f32::NAN, 2.0])),
+            2e-4
+        );
+        // uint8 references (heatmaps) keep the absolute tolerance
+        assert_eq!(scaled_tolerance(1e-4, &Tensor::u8(vec![1, 2], vec![255, 0])), 1e-4);
     }
 
     #[test]
