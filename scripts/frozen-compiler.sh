@@ -3,11 +3,12 @@
 # (../frozen-<sha12>-<patch name>), and print the binary's path. The study's frozen worktree
 # (scripts/frozen-run.sh) stays clean: its trainer, exporter and runtime are untouched, and
 # the patched compiler, given as `study_units.py run --compiler PATH`, runs with
-# MONOLIFT_ROOT at that worktree (its Python stages, its commit in the manifest).
+# MONOLIFT_ROOT at the frozen worktree (frozen-run.sh sets it: its Python stages, its commit
+# in the manifest).
 #
-#   bash scripts/frozen-compiler.sh de9c492 scripts/frozen-patches/de9c492-verify-token-scale.patch
+#   bash scripts/frozen-compiler.sh de9c492 scripts/frozen-patches/de9c492/verify-token-scale.patch
 #
-# Used by the hard study for one deviation (README, "Deviations"): the encoder check of
+# Used by the hard study for one deviation (README: the hard study's "Deviation"): the encoder check of
 # `verify` at de9c492 has an absolute tolerance that one float32 ulp of large tokens exceeds.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"

@@ -453,7 +453,6 @@ fn action_diff(a: &Tensor, b: &Tensor, action_std: &[f32]) -> Result<ActionDiff>
     })
 }
 
-/// The larger of `m` and `d`, where a NaN on either side stays (`f32::max` would drop it).
 /// The tolerance of a check on unnormalised features (the encoder's tokens): `tolerance`
 /// times the largest finite |value| of torch's `reference` where that is over 1, else
 /// `tolerance` itself. An absolute bound must not fall under the float32 spacing of the
@@ -468,6 +467,7 @@ fn scaled_tolerance(tolerance: f32, reference: &Tensor) -> f32 {
     tolerance * scale
 }
 
+/// The larger of `m` and `d`, where a NaN on either side stays (`f32::max` would drop it).
 fn max_keeping_nan(m: f32, d: f32) -> f32 {
     if m.is_nan() || d.is_nan() {
         f32::NAN
