@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Run a command with the hard study paused: every process group under the running
-# scripts/hard-study-session.sh (its own, and those of the carry-over builds, which start in
-# their own sessions) gets SIGSTOP first and SIGCONT when the command ends, whatever way it
+# Run a command with the study paused (the hard study or its exploratory arms): every process
+# group under the running scripts/study-session.sh (its own, and those of the carry-over
+# builds, which start in their own sessions) gets SIGSTOP first and SIGCONT when the command ends, whatever way it
 # ends. Each pause is logged to logs/pause.log (the study's records count pauses in their wall
 # time, so the log says where they went). With no study running it just runs the command.
 # Pauses may overlap: each holds a file in logs/study-pauses.d/ (beside the log) while its
@@ -15,7 +15,7 @@ why="$1"
 shift 2
 log="${STUDY_PAUSED_LOG:-$root/logs/pause.log}"
 mkdir -p "$(dirname "$log")"
-top=$(pgrep -f "${STUDY_PAUSED_MATCH:-scripts/hard-study-session.sh}" | head -1)  # (tests match another)
+top=$(pgrep -f "${STUDY_PAUSED_MATCH:-scripts/study-session.sh}" | head -1)  # (tests match another)
 groups=()
 if [ -n "$top" ]; then
   # every descendant of the session script, and the process groups they are in

@@ -86,6 +86,12 @@ EVAL_MINUTES = 10
 # The least time left for which a carry-over starts (the data stage and a first checkpoint).
 CARRY_MIN_MINUTES = 15
 CARRIED = ["last.pt", "config.json", "metrics.csv", "validation.csv", "provenance.json"]
+# A variant's overrides may name the same seed's rgbd run (``study frozen-teacher``: a teacher
+# trained first, then frozen). The frozen commit of the hard study has no such placeholder.
+TEACHER_RUN = getattr(S, "RGBD_RUN", None)
+# In the record of an rgbd unit that another variant distils from: its checkpoint, so that a
+# later session on a fresh checkout has the teacher (sha256 checked against the record).
+TEACHER_COPY = "run__last.pt"
 COPIED = [
     "run/metrics.csv",
     "run/validation.csv",
@@ -100,6 +106,46 @@ HEATMAP_SUFFIX = "_heatmap"
 
 class UnitError(RuntimeError):
     pass
+
+
+def needs_teacher(vsets: list[str]) -> bool:
+    """The variant distils from its seed's rgbd unit (its overrides name ``TEACHER_RUN``)."""
+    return TEACHER_RUN is not None and any(TEACHER_RUN in a for a in vsets)
+
+
+def teacher_path(out: Path, s: int) -> Path:
+    """Where run_study finds the rgbd run of seed ``s`` (the path it substitutes)."""
+    return (out / f"rgbd-seed{s}" / "run" / "last.pt").resolve()
+
+
+def unit_sets(vsets: list[str], s: int, out: Path) -> list[str]:
+    """A variant's overrides for seed ``s`` as run_study gives them: the placeholder for the
+    seed's rgbd run replaced by that run's checkpoint."""
+    if not needs_teacher(vsets):
+        return list(vsets)
+    return [a.replace(TEACHER_RUN, str(teacher_path(out, s))) for a in vsets]
+
+
+def ensure_teacher(s: int, out: Path, records: Path, done: dict) -> None:
+    """Before a unit that distils from seed ``s``'s rgbd unit builds: that unit is recorded,
+    and its checkpoint is where run_study reads it, with the sha256 its record holds;
+    restored from the record's copy (a fresh checkout has none in ``out``)."""
+    rec = done.get(("rgbd", s))
+    if rec is None:
+        raise UnitError(f"seed {s}'s rgbd unit is not recorded: nothing to distil from")
+    want, dst = rec["checkpoint_sha256"], teacher_path(out, s)
+    if dst.exists() and sha256_file(dst) == want:
+        return
+    src = records / f"rgbd-seed{s}" / TEACHER_COPY
+    if not src.exists():
+        raise UnitError(f"seed {s}'s teacher: {dst} is missing or other than recorded, and {src} does not exist")
+    if sha256_file(src) != want:
+        raise UnitError(f"{src}: its sha256 is not the checkpoint_sha256 of rgbd seed {s}'s record")
+    if dst.exists():
+        raise UnitError(f"{dst}: not the checkpoint rgbd seed {s}'s record holds; move it away to restore the record's")
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(src, dst)
+    print(f"== teacher: rgbd seed {s}'s checkpoint restored from {src}", flush=True)
 
 
 def ensure_same_data(args, base, common: list[str], done: dict) -> None:
@@ -355,7 +401,7 @@ def cmd_run(args) -> None:
         restore_carry(meta, carry / f"{v}-seed{s}", out / f"{v}-seed{s}")
     if args.lanes > 1:
         done = load_records(records, protocol)
-        prewrite_heatmaps(base, [vs for v, vs, s in units if (v, s) not in done])
+        prewrite_heatmaps(base, [unit_sets(vs, s, out) for v, vs, s in units if (v, s) not in done])
     claimed: set = set()
     lock = threading.Lock()
 
@@ -364,10 +410,15 @@ def cmd_run(args) -> None:
         to end before the deadline; else ("carry", u) for the unit to build until it (one
         already in progress first); else (None, why it stops)."""
         done = load_records(records, protocol)
-        todo = [u for u in units if (u[0], u[2]) not in done and (u[0], u[2]) not in claimed]
+        left_all = [u for u in units if (u[0], u[2]) not in done and (u[0], u[2]) not in claimed]
+        # a unit that distils from its seed's rgbd unit waits until that one is recorded
+        todo = [u for u in left_all if not needs_teacher(u[1]) or ("rgbd", u[2]) in done]
         if not todo:
             busy = f"; {len(claimed)} in the other lanes" if claimed else ""
-            return None, f"== units: {len(done)}/{len(units)} recorded under {records}{busy}; none left for this lane"
+            wait = f"; {len(left_all)} wait for their seed's rgbd unit" if left_all else ""
+            return None, (
+                f"== units: {len(done)}/{len(units)} recorded under {records}{busy}{wait}; none left for this lane"
+            )
         now = dt.datetime.now()
         left = {(v, s): unit_minutes(v, out / f"{v}-seed{s}", base.train.steps, done, expect) for v, _, s in todo}
         fits = [u for u in todo if deadline is None or now + dt.timedelta(minutes=left[u[0], u[2]]) <= deadline]
@@ -423,6 +474,8 @@ def cmd_run(args) -> None:
                     return
                 claimed.add((u[0], u[2]))
             v, vsets, s = u
+            if needs_teacher(vsets):
+                ensure_teacher(s, out, records, load_records(records, protocol))
             if what == "carry":
                 if not build(v, vsets, s, fits=False):
                     return  # stopped at the deadline; its run directory is in the carry (and stays claimed)
@@ -491,11 +544,15 @@ def prewrite_heatmaps(base, todo_sets: list[list[str]]) -> None:
 
     for vsets in todo_sets:
         cfg = config_mod.override(base, vsets)
-        if not cfg.loss.has_teacher:
+        if not getattr(cfg.loss, "needs_heatmaps", cfg.loss.has_teacher):
             continue
+        depth_range = getattr(cfg.data, "heatmap_range", None)  # (none in the hard study's commit)
         for p in (cfg.data.path, cfg.data.heldout_path):
             if p and Path(p).exists():
-                n = write_heatmaps(p, cfg.data.camera, cfg.data.depth_source)
+                if depth_range:
+                    n = write_heatmaps(p, cfg.data.camera, cfg.data.depth_source, depth_range)
+                else:
+                    n = write_heatmaps(p, cfg.data.camera, cfg.data.depth_source)
                 if n:
                     print(f"== lanes: heatmaps written for {n} demos of {p}", flush=True)
         return  # one teacher variant's sets decide the heatmaps (the depth source is the config's)
@@ -539,7 +596,7 @@ def carry_over(
     deadline, whose build is only watched (what it prints says so)."""
     d = out / f"{v}-seed{s}"
     ck, stamps = d / "run/last.pt", d / ".stamps"
-    cmd = build_command(args.config, d, common + vsets + [f"train.seed={s}"], compiler)
+    cmd = build_command(args.config, d, common + unit_sets(vsets, s, out) + [f"train.seed={s}"], compiler)
     end = deadline.timestamp()
     print(
         f"== {'build' if fits else 'carry-over'}: {args.study} {v} seed {s} -> {d}, "
@@ -662,7 +719,7 @@ def run_unit(
     built = before.pop()["seconds"] if built_here and before else 0
     t0 = time.time() - built
     print(f"== unit {n_done + 1}/{n_all}: {args.study} {v} seed {s} -> {d} ({dt.datetime.now():%H:%M})", flush=True)
-    all_sets = common + vsets + [f"train.seed={s}"]  # run_study's arguments for this unit
+    all_sets = common + unit_sets(vsets, s, out) + [f"train.seed={s}"]  # run_study's arguments for this unit
     rec = S.build_and_evaluate(args.config, d, all_sets, base, args.episodes, compiler, None, None)
     seconds = round(time.time() - t0)
     sessions = before + [
@@ -686,6 +743,8 @@ def run_unit(
         if src.exists():
             dst = tmp / rel.replace("/", "__")
             shutil.copyfile(src, dst)
+    if v == "rgbd" and any(needs_teacher(vs) for _, vs in S.STUDIES[args.study]):
+        shutil.copyfile(d / "run/last.pt", tmp / TEACHER_COPY)  # the teacher of this seed's distillation
     record = {
         "variant": v,
         "seed": s,

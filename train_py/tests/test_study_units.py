@@ -812,3 +812,105 @@ def test_study_paused_stops_every_group_under_the_session_and_resumes_them(tmp_p
         for p in sleeps:
             subprocess.run(["kill", p])
         top.kill()
+
+
+def _teacher_writing_fake(calls, state):
+    """The fake build and closed loop, plus what a real build leaves that a later unit reads:
+    ``run/last.pt`` (its sha256 in the record). A unit that distils from its seed's rgbd run
+    must find its checkpoint where run_study reads it and, under study_units (``state``'s
+    records directory set), that run recorded."""
+    import hashlib
+
+    inner = _fake_build_and_evaluate(calls)
+    seen = []
+
+    def fake(config_path, d, all_sets, eval_cfg, episodes, compiler, runtime, workers):
+        rec = inner(config_path, d, all_sets, eval_cfg, episodes, compiler, runtime, workers)
+        seed = int([a for a in all_sets if a.startswith("train.seed=")][0].split("=")[1])
+        teacher = [a.split("=", 1)[1] for a in all_sets if a.startswith("loss.teacher_checkpoint=")]
+        if teacher:
+            if state.get("records"):
+                assert (state["records"] / f"rgbd-seed{seed}/record.json").exists()  # recorded before
+            seen.append((seed, teacher[0], (d.parent / f"rgbd-seed{seed}/run/last.pt").read_bytes()))
+        ck = d / "run/last.pt"
+        ck.parent.mkdir(parents=True, exist_ok=True)
+        ck.write_bytes(f"weights of {d.name}".encode())
+        rec["checkpoint_sha256"] = hashlib.sha256(ck.read_bytes()).hexdigest()
+        return rec
+
+    return fake, seen
+
+
+def test_a_frozen_teacher_unit_distils_from_its_seeds_recorded_rgbd_run_also_on_a_fresh_checkout(
+    study_setup, monkeypatch, capsys
+):
+    import shutil
+
+    tmp, cfg, calls = study_setup
+    u = _units()
+    records = tmp / "records"
+    state = {}
+    fake, seen = _teacher_writing_fake(calls, state)
+    monkeypatch.setattr(S, "build_and_evaluate", fake)
+    whole = S.run_study("frozen-teacher", str(cfg), tmp / "whole", [0, 1], 5, log=tmp / "log-whole.jsonl")
+    whole_calls = sorted((v, s, tuple(a)) for v, s, a, *_ in calls)
+    assert len(seen) == 2
+    calls.clear()
+    seen.clear()
+    state["records"] = records
+    ft = ["--study", "frozen-teacher", "--seeds", "0,1"]
+    out = tmp / "whole"  # the same working directory: run_study's arguments name its teacher paths
+    shutil.rmtree(out)
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(out)), *ft]) == 0
+    assert sorted((v, s, tuple(a)) for v, s, a, *_ in calls) == whole_calls
+    assert [(s, t) for s, t, _ in seen] == [(s, str((out / f"rgbd-seed{s}/run/last.pt").resolve())) for s in (0, 1)]
+    # the rgbd records hold their checkpoints (the teacher for a later session); no other does
+    assert (records / "rgbd-seed1/run__last.pt").read_bytes() == b"weights of rgbd-seed1"
+    assert not (records / "rgb-only-seed1/run__last.pt").exists()
+    assert u.main(["table", *_args(cfg, tmp, "--out", str(tmp / "t"), "--log", str(tmp / "l")), *ft]) == 0
+    assert json.loads((tmp / "t/study.json").read_text())["summary"] == whole["summary"]
+
+    # a fresh checkout: the rgbd unit recorded, its working directory gone; the distilling
+    # unit restores the teacher from the record (sha256 checked) and distils from it
+    shutil.rmtree(records / "trikd-frozen-seed1")
+    shutil.rmtree(out)
+    calls.clear()
+    seen.clear()
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(out)), *ft]) == 0
+    assert [(v, s) for v, s, *_ in calls] == [("trikd", 1)]
+    assert seen[0][2] == b"weights of rgbd-seed1"
+    assert "rgbd seed 1's checkpoint restored" in capsys.readouterr().out
+    # a copy that is not the recorded checkpoint is refused, naming it
+    shutil.rmtree(records / "trikd-frozen-seed1")
+    shutil.rmtree(out)
+    (records / "rgbd-seed1/run__last.pt").write_bytes(b"other weights")
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(out)), *ft]) == 2
+    assert "its sha256 is not the checkpoint_sha256 of rgbd seed 1's record" in capsys.readouterr().err
+    # without its seed's rgbd unit recorded, a distilling unit waits (here: nothing else is left)
+    shutil.rmtree(records / "rgbd-seed1")
+    calls.clear()
+    soon = (dt.datetime.now() + dt.timedelta(minutes=20)).isoformat(timespec="minutes")
+    wait = ["--deadline", soon, "--expect", "rgbd=85", "--expect", "trikd-frozen=1"]
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(out), *wait), *ft]) == 0
+    assert [v for v, *_ in calls] == []  # rgbd does not fit in 20 min, and trikd-frozen, which would, waits
+
+
+def test_lanes_start_a_distilling_unit_only_after_its_seeds_rgbd_unit_is_recorded(study_setup, monkeypatch):
+    import torch
+
+    tmp, cfg, calls = study_setup
+    u = _units()
+    monkeypatch.setattr(torch, "set_num_threads", lambda n: None)
+    fake, seen = _teacher_writing_fake(calls, {"records": tmp / "records"})
+
+    def slow_rgbd(*a, **kw):  # the rgbd unit is the slowest: the other lane reaches its seed's trikd-frozen first
+        if "loss.variant=rgbd" in a[2]:
+            time.sleep(0.3)
+        return fake(*a, **kw)
+
+    monkeypatch.setattr(S, "build_and_evaluate", slow_rgbd)
+    monkeypatch.setattr(u, "prewrite_heatmaps", lambda base, todo: None)
+    ft = ["--study", "frozen-teacher", "--seeds", "0,1", "--lanes", "2"]
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work")), *ft]) == 0
+    assert sorted((v, s) for v, s, *_ in calls) == sorted((v, s) for v in ("rgb-only", "rgbd", "trikd") for s in (0, 1))
+    assert sorted(s for s, *_ in seen) == [0, 1]  # each after its rgbd record (asserted in the fake)
