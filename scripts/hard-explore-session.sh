@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# One working session of the hard study's exploratory arms (issue 16 item 8;
+# results/hard-explore.md): scripts/study-session.sh with their name, their frozen commit and
+# their protocol — study frozen-teacher on range heatmaps, seeds 6-11, in data files of their
+# own. Records in results/hard-explore-runs/, the unit in progress in results/hard-explore-carry/.
+#
+#   MONOLIFT_NO_BF16=1 bash scripts/hard-explore-session.sh 2026-12-25T02:10 --lanes 2 [--expect rgbd=270 ...] [>> logs/hard-explore.log]
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+[ $# -ge 1 ] || { echo "usage: $0 DEADLINE [study_units.py run options...] (ISO 8601 local time: no unit starts that would end after it)" >&2; exit 2; }
+deadline="$1"
+shift
+commit=2f09240  # results/hard-explore.md: the plan
+exec bash "$root/scripts/study-session.sh" hard-explore "$commit" "$deadline" \
+  --study frozen-teacher --config models/hard.toml --seeds 6,7,8,9,10,11 --episodes 30 \
+  --set 'data.heatmap_range=[1.1,2.5]' --set data.path=data/hard-explore.hdf5 \
+  --set data.heldout_path=data/hard-explore-heldout.hdf5 "$@"
