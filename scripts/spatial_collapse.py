@@ -40,12 +40,17 @@ def tokens(checkpoint: str, data: str, n: int = 128) -> dict[str, float]:
     with torch.no_grad():
         f_s, f_dep = model.encode(torch.from_numpy(rgb), torch.from_numpy(heat))
         f_t = model.fusion(f_s, f_dep)
+    return {"step": int(state["step"]), **measures(f_s, f_dep, f_t)}
+
+
+def measures(f_s: torch.Tensor, f_dep: torch.Tensor, f_t: torch.Tensor) -> dict[str, float]:
+    """The columns above from [F, N, D] tokens: student (E(rgb)), heatmap (E(heatmap)) and
+    fused (the L_SD target). L_SD is Eq. 2 per token (squared L2 over D), averaged."""
 
     def norm(x):
         return float(x.norm(dim=-1).mean())
 
     return {
-        "step": int(state["step"]),
         "F_S": norm(f_s),
         "F_dep": norm(f_dep),
         "F_T": norm(f_t),
