@@ -36,6 +36,12 @@ from .windows import Windows
 
 PROVENANCE = "provenance.json"
 VALIDATION = "validation.csv"
+COLLAPSE_SPREAD = 1e-3
+"""Below this across-frame spread of the encoder's RGB tokens (relative to their across-frame
+mean) the encoder no longer looks at its images. The hard study's collapsed TriKD seeds
+showed 1e-4 (an image-independent encoder meets Eq. 2 on raw tokens), its healthy runs
+0.33-1.24 (README, the hard study's result; ``scripts/spatial_collapse.py``)."""
+COLLAPSE_WINDOWS = 64
 
 
 def select_device(name: str) -> torch.device:
@@ -244,6 +250,31 @@ class Step:
 
 
 SHARED_MODULES = ("encoder", "decoder")
+
+
+def token_spread(model: MonoLift, rgb: torch.Tensor) -> float:
+    """Across-frame std of E(rgb) over the norm of its across-frame mean, per token (norms
+    averaged over tokens): 0 for an encoder that gives every frame the same tokens. ``rgb``:
+    [B, H, h, w, 3] uint8 windows. No gradient, no random draw."""
+    with torch.no_grad():
+        f = model.encoder(rgb).float()  # (F, N, D)
+    mean = f.mean(0).norm(dim=-1).mean()
+    return float(f.std(0).norm(dim=-1).mean() / mean.clamp_min(1e-12))
+
+
+def collapse_warning(cfg: Config, step: int, spread: float) -> str:
+    """The one line a run prints when its encoder stops looking at its images."""
+    why = ""
+    shared = not cfg.loss.frozen_teacher  # a frozen teacher's target does not move with the student's encoder
+    if cfg.loss.uses_spatial and cfg.loss.spatial_norm == "none" and shared:
+        why = (
+            "; with one shared encoder, Eq. 2 on raw tokens has this trivial minimum: loss.spatial_norm = "
+            '"frame" or a frozen teacher (loss.teacher_checkpoint) has none'
+        )
+    return (
+        f"warning: step {step}: the encoder's RGB tokens no longer depend on the image (across-frame spread "
+        f"{spread:.1e} of their mean, under {COLLAPSE_SPREAD:g}): the policy cannot see{why}"
+    )
 
 
 def term_grad_norms(model: MonoLift, parts: dict, weights: dict[str, float]) -> dict[str, float]:
@@ -482,9 +513,21 @@ def train(
     log = MetricsLog(out_dir / "metrics.csv", start) if main else None
     vlog = MetricsLog(out_dir / VALIDATION, start) if held is not None else None
 
+    collapse_rgb = torch.from_numpy(
+        windows.batch(np.arange(min(COLLAPSE_WINDOWS, len(windows))), False)[0]
+    )  # fixed windows: the check draws nothing
+    warned = []
+
     def save(step: int):
         if not main:
             return
+        if not warned:
+            model.eval()
+            spread = token_spread(model, collapse_rgb.to(device))
+            model.train()
+            if spread < COLLAPSE_SPREAD:
+                tqdm.write(collapse_warning(cfg, step, spread), file=sys.stderr)  # on a line of its own, under the bar
+                warned.append(step)
         if held is not None and vlog.last_step != step:  # eval mode, no RNG drawn: the run goes on as without
             from .validate import flat, measure
 

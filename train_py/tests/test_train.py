@@ -320,3 +320,40 @@ def test_a_frozen_teacher_that_does_not_fit_is_refused(tiny):
     train(teacher_cfg.replace(train={"seed": 7}), fresh=True)  # another teacher in the same file
     with pytest.raises(ckpt_io.CheckpointError, match="frozen teacher of sha256 .* is now"):
         train(cfg, resume=True)
+
+
+def test_token_spread_is_zero_for_an_encoder_that_ignores_its_images(tiny):
+    from monolift_train.model import MonoLift
+    from monolift_train.train import COLLAPSE_SPREAD, token_spread
+
+    cfg, _ = tiny
+    torch.manual_seed(0)
+    model = MonoLift(cfg).eval()
+    rgb = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (4, 3, 16, 16, 3), dtype=np.uint8))
+    with torch.no_grad():
+        f = model.encoder(rgb).numpy()  # (12, N, D): 4 windows of 3 frames
+    std = np.linalg.norm(f.std(0, ddof=1), axis=-1).mean()  # per token over the frames, then over tokens
+    mean = np.linalg.norm(f.mean(0), axis=-1).mean()
+    assert token_spread(model, rgb) == pytest.approx(std / mean, rel=1e-5)
+    assert token_spread(model, rgb) > 100 * COLLAPSE_SPREAD  # a fresh encoder follows its images
+    with torch.no_grad():  # the last 1x1 projection ignores what it is given: every frame the same tokens
+        model.encoder.proj.weight.zero_()
+        model.encoder.proj.bias.fill_(2.0)
+    assert token_spread(model, rgb) == 0.0
+
+
+def test_a_run_whose_encoder_collapses_says_so_once(tiny, monkeypatch, capsys):
+    import monolift_train.train as T
+
+    cfg, tmp = tiny
+    cfg = cfg.replace(train={"steps": 10, "checkpoint_every": 5})
+    monkeypatch.setattr(T, "COLLAPSE_SPREAD", float("inf"))  # every spread counts as collapsed
+    train(cfg)
+    lines = [x for x in capsys.readouterr().err.splitlines() if "no longer depend on the image" in x]
+    assert len(lines) == 1 and lines[0].startswith("warning: step 5: ")
+    assert 'loss.spatial_norm = "frame"' in lines[0]  # TriKD with Eq. 2 on raw tokens: the hint
+    frozen = cfg.replace(loss={"spatial_norm": "frame"})
+    assert "spatial_norm" not in T.collapse_warning(frozen, 5, 0.0)
+    monkeypatch.setattr(T, "COLLAPSE_SPREAD", 1e-3)
+    train(cfg.replace(train={"out_dir": str(tmp / "run2")}))
+    assert "no longer depend on the image" not in capsys.readouterr().err  # 10 steps: no collapse
