@@ -23,6 +23,7 @@ import torch
 from monolift_train import checkpoint as ckpt_io
 from monolift_train.config import from_dict
 from monolift_train.model import MonoLift
+from monolift_train.train import spread
 from monolift_train.validate import held_out
 
 
@@ -54,7 +55,7 @@ def measures(f_s: torch.Tensor, f_dep: torch.Tensor, f_t: torch.Tensor) -> dict[
         "F_S": norm(f_s),
         "F_dep": norm(f_dep),
         "F_T": norm(f_t),
-        "spread": float(f_s.std(0).norm(dim=-1).mean() / f_s.mean(0).norm(dim=-1).mean()),
+        "spread": spread(f_s),  # what training's collapse warning checks
         "beta": float((f_s * f_t).sum() / (f_s * f_s).sum()),
         "L_SD": float((f_s - f_t).pow(2).sum(-1).mean()),
     }

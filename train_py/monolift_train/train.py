@@ -252,14 +252,17 @@ class Step:
 SHARED_MODULES = ("encoder", "decoder")
 
 
-def token_spread(model: MonoLift, rgb: torch.Tensor) -> float:
-    """Across-frame std of E(rgb) over the norm of its across-frame mean, per token (norms
-    averaged over tokens): 0 for an encoder that gives every frame the same tokens. ``rgb``:
-    [B, H, h, w, 3] uint8 windows. No gradient, no random draw."""
-    with torch.no_grad():
-        f = model.encoder(rgb).float()  # (F, N, D)
+def spread(f: torch.Tensor) -> float:
+    """Tokens [F, N, D]: their across-frame std over the norm of their across-frame mean, per
+    token (norms averaged over tokens); 0 when every frame has the same tokens."""
     mean = f.mean(0).norm(dim=-1).mean()
     return float(f.std(0).norm(dim=-1).mean() / mean.clamp_min(1e-12))
+
+
+def token_spread(model: MonoLift, rgb: torch.Tensor) -> float:
+    """:func:`spread` of E(rgb) for [B, H, h, w, 3] uint8 windows. No gradient, no random draw."""
+    with torch.no_grad():
+        return spread(model.encoder(rgb).float())
 
 
 def collapse_warning(cfg: Config, step: int, spread: float) -> str:
