@@ -17,6 +17,12 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 name="$1" commit="$2" deadline="$3"
 shift 3
 cd "$root"
+for p in "results/$name-runs" "results/$name-carry"; do  # what the session commits: not ignored
+  if git check-ignore -q "$p/unit/record.json"; then
+    echo "study-session: $p is git-ignored (.gitignore): its records could not be committed" >&2
+    exit 2
+  fi
+done
 bash scripts/system-deps.sh
 bash scripts/setup.sh
 bash scripts/frozen-run.sh "$commit" -- .venv/bin/python "$root/scripts/study_units.py" run \
