@@ -265,7 +265,7 @@ def token_spread(model: MonoLift, rgb: torch.Tensor) -> float:
         return spread(model.encoder(rgb).float())
 
 
-def collapse_warning(cfg: Config, step: int, spread: float) -> str:
+def collapse_warning(cfg: Config, step: int, value: float) -> str:
     """The one line a run prints when its encoder stops looking at its images."""
     why = ""
     shared = not cfg.loss.frozen_teacher  # a frozen teacher's target does not move with the student's encoder
@@ -276,7 +276,7 @@ def collapse_warning(cfg: Config, step: int, spread: float) -> str:
         )
     return (
         f"warning: step {step}: the encoder's RGB tokens no longer depend on the image (across-frame spread "
-        f"{spread:.1e} of their mean, under {COLLAPSE_SPREAD:g}): the policy cannot see{why}"
+        f"{value:.1e} of their mean, under {COLLAPSE_SPREAD:g}): the policy cannot see{why}"
     )
 
 
@@ -516,9 +516,11 @@ def train(
     log = MetricsLog(out_dir / "metrics.csv", start) if main else None
     vlog = MetricsLog(out_dir / VALIDATION, start) if held is not None else None
 
-    collapse_rgb = torch.from_numpy(
-        windows.batch(np.arange(min(COLLAPSE_WINDOWS, len(windows))), False)[0]
-    )  # fixed windows: the check draws nothing
+    collapse_rgb = (  # fixed windows, on the device once: the check draws nothing
+        torch.from_numpy(windows.batch(np.arange(min(COLLAPSE_WINDOWS, len(windows))), False)[0]).to(device)
+        if main
+        else None
+    )
     warned = []
 
     def save(step: int):
@@ -526,10 +528,10 @@ def train(
             return
         if not warned:
             model.eval()
-            spread = token_spread(model, collapse_rgb.to(device))
+            now = token_spread(model, collapse_rgb)
             model.train()
-            if spread < COLLAPSE_SPREAD:
-                tqdm.write(collapse_warning(cfg, step, spread), file=sys.stderr)  # on a line of its own, under the bar
+            if now < COLLAPSE_SPREAD:
+                tqdm.write(collapse_warning(cfg, step, now), file=sys.stderr)  # on a line of its own, under the bar
                 warned.append(step)
         if held is not None and vlog.last_step != step:  # eval mode, no RNG drawn: the run goes on as without
             from .validate import flat, measure
