@@ -148,6 +148,20 @@ def ensure_teacher(s: int, out: Path, records: Path, done: dict) -> None:
     print(f"== teacher: rgbd seed {s}'s checkpoint restored from {src}", flush=True)
 
 
+def ensure_teachers_chosen(table, seeds: list[int], done: dict, args) -> None:
+    """A variant that distils from its seed's rgbd unit needs that unit: in the units this run
+    takes, or recorded. Otherwise it would wait for a unit that never runs."""
+    if any(v == "rgbd" for v, _ in table):
+        return
+    pupils = [v for v, vsets in table if needs_teacher(vsets)]
+    lacking = [s for s in seeds if ("rgbd", s) not in done]
+    if pupils and lacking:
+        raise UnitError(
+            f"--variants {args.variants}: {pupils} distil from their seed's rgbd unit, which --variants "
+            f"leaves out and which is not recorded for seed(s) {lacking}"
+        )
+
+
 def ensure_same_data(args, base, common: list[str], done: dict) -> None:
     """Before any unit trains: the data the recorded units trained on is the data here. A
     fresh checkout has no data; the frozen commit's data stage makes it (as a build would:
@@ -193,17 +207,29 @@ def h5_content_sha256(path: Path) -> str:
 def setup(args):
     if args.study not in S.STUDIES:
         raise UnitError(f"unknown study {args.study!r}; known: {sorted(S.STUDIES)}")
-    table = S.STUDIES[args.study]
+    full = S.STUDIES[args.study]
+    table = full
+    if getattr(args, "variants", None):
+        want = [x.strip() for x in args.variants.split(",") if x.strip()]
+        unknown = [v for v in want if v not in dict(full)]
+        if unknown or not want:
+            raise UnitError(
+                f"--variants {args.variants!r}: {'unknown ' + str(unknown) if unknown else 'none named'}; "
+                f"{args.study} has {[v for v, _ in full]}"
+            )
+        table = [(v, x) for v, x in full if v in want]
     seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
     base = config_mod.override(config_mod.load(args.config), args.set or [])
     common = list(args.set or []) + [f"data.seed={base.data_seed}"]
-    # The protocol run_study locks (OUT/protocol.json): every record carries it.
+    # The protocol run_study locks (OUT/protocol.json): every record carries it. It names the
+    # study's whole table: --variants only chooses which of its units a command takes, so a
+    # unit recorded under a subset pairs with one recorded under the whole table.
     protocol = {
         "study": args.study,
         "config": base.to_dict(),
         "seeds": seeds,
         "episodes_per_task": args.episodes,
-        "variants": [[v, s] for v, s in table],
+        "variants": [[v, s] for v, s in full],
         "sets": list(args.set or []),
     }
     return table, seeds, base, common, protocol
@@ -394,6 +420,7 @@ def cmd_run(args) -> None:
     )
     carried = load_carry(carry, protocol) if carry else {}
     check_machine(here, load_records(records, protocol), carried)
+    ensure_teachers_chosen(table, seeds, load_records(records, protocol), args)
     # Seed-major: each seed's variants together, so that whatever is recorded pairs.
     units = [(v, vsets, s) for s in seeds for v, vsets in table]
     ensure_same_data(args, base, common, load_records(records, protocol))
@@ -817,6 +844,8 @@ def cmd_table(args) -> None:
         "config_sha256": base.sha256(),
         "seeds": seeds,
         "episodes_per_task": args.episodes,
+        "variants": order,
+        "variants_left_out": [v for v, _ in S.STUDIES[args.study] if v not in order],
         "tasks": base.data.tasks,
         "runs": runs,
         "summary": summary,
@@ -835,7 +864,13 @@ def cmd_table(args) -> None:
     ):
         result["decision"] = S.decide(result["paired"])
     (out / "study.json").write_text(json.dumps(result, indent=2))
-    (out / "study.md").write_text(S.markdown(result))
+    md = S.markdown(result)
+    if result["variants_left_out"]:
+        md += (
+            f"\nVariants: {', '.join(order)} of the study's table; left out (--variants): "
+            f"{', '.join(result['variants_left_out'])}.\n"
+        )
+    (out / "study.md").write_text(md)
     S.plot(result, out / "study.png")
     row = {
         "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
@@ -848,6 +883,7 @@ def cmd_table(args) -> None:
         "mixed": prov["mixed"],
         "out": str(out),
         "units": str(args.records),
+        "variants_left_out": result["variants_left_out"],
         "summary": {
             v: {"pooled": x["pooled"], "ci95": x["ci95"], "seed_rates": x["seed_rates"]} for v, x in summary.items()
         },
@@ -963,6 +999,11 @@ def main(argv=None) -> int:
         s.add_argument("--episodes", type=int, required=True)
         s.add_argument("--set", action="append", default=[])
         s.add_argument("--records", required=True, help="directory of unit records (committed)")
+        s.add_argument(
+            "--variants",
+            help="a subset of the study's variants, comma-separated (default: all): the units this "
+            "command takes; the protocol, and so the records, still name the whole table",
+        )
     r = sub.choices["run"]
     r.add_argument("--out", required=True, help="the study's working directory (checkpoints, artifacts)")
     r.add_argument("--deadline", help="start no unit expected to end after this local time (ISO 8601)")

@@ -914,3 +914,50 @@ def test_lanes_start_a_distilling_unit_only_after_its_seeds_rgbd_unit_is_recorde
     assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work")), *ft]) == 0
     assert sorted((v, s) for v, s, *_ in calls) == sorted((v, s) for v in ("rgb-only", "rgbd", "trikd") for s in (0, 1))
     assert sorted(s for s, *_ in seen) == [0, 1]  # each after its rgbd record (asserted in the fake)
+
+
+def test_variants_take_a_subset_of_the_units_under_the_whole_tables_protocol(study_setup, monkeypatch, capsys):
+    tmp, cfg, calls = study_setup
+    u = _units()
+    fake, seen = _teacher_writing_fake(calls, {"records": tmp / "records"})
+    monkeypatch.setattr(S, "build_and_evaluate", fake)
+    ft = ["--study", "frozen-teacher", "--seeds", "0,1"]
+    run = ["run", *_args(cfg, tmp, "--out", str(tmp / "work")), *ft]
+
+    def table(*extra):
+        return u.main(["table", *_args(cfg, tmp, "--out", str(tmp / "t"), "--log", str(tmp / "l")), *ft, *extra])
+
+    # refused before any unit runs: an unknown variant; a distilling one without its teachers
+    assert u.main([*run, "--variants", "rgbd,nope"]) == 2
+    assert "unknown ['nope']; frozen-teacher has ['rgb-only', 'rgbd', 'trikd-frozen']" in capsys.readouterr().err
+    assert u.main([*run, "--variants", "trikd-frozen"]) == 2
+    err = capsys.readouterr().err
+    assert "['trikd-frozen'] distil from their seed's rgbd unit" in err and "seed(s) [0, 1]" in err
+    assert calls == []
+
+    # the subset runs its units only, seed-major
+    assert u.main([*run, "--variants", "rgbd,rgb-only"]) == 0
+    assert [(v, s) for v, s, *_ in calls] == [("rgb-only", 0), ("rgbd", 0), ("rgb-only", 1), ("rgbd", 1)]
+    # its table: those units, the pair between them, and what it left out, named
+    assert table("--variants", "rgb-only,rgbd") == 0
+    res = json.loads((tmp / "t/study.json").read_text())
+    assert res["variants"] == ["rgb-only", "rgbd"] and res["variants_left_out"] == ["trikd-frozen"]
+    assert list(res["paired"]) == ["rgbd - rgb-only"] and len(res["runs"]) == 4
+    assert "left out (--variants): trikd-frozen." in (tmp / "t/study.md").read_text()
+    assert json.loads((tmp / "l").read_text().splitlines()[-1])["variants_left_out"] == ["trikd-frozen"]
+    # the whole table's is refused: two of its units are not recorded
+    capsys.readouterr()
+    assert table() == 2
+    assert "2 units not recorded yet: ['trikd-frozen-seed0', 'trikd-frozen-seed1']" in capsys.readouterr().err
+
+    # the records carry the whole table's protocol: its run takes only what is left, and the
+    # distilling variant alone is accepted now that its teachers are recorded
+    calls.clear()
+    assert u.main([*run, "--variants", "trikd-frozen"]) == 0
+    assert [(v, s) for v, s, *_ in calls] == [("trikd", 0), ("trikd", 1)]
+    assert [s for s, *_ in seen] == [0, 1]
+    calls.clear()
+    assert u.main(run) == 0 and calls == []
+    assert table() == 0
+    res = json.loads((tmp / "t/study.json").read_text())
+    assert res["variants_left_out"] == [] and len(res["runs"]) == 6
