@@ -11,7 +11,9 @@ under ``--records`` (a directory of the main checkout, committed after each sess
 already recorded are skipped; a unit is started only if its expected duration fits before
 ``--deadline`` (so no session ends inside a training run). ``table`` builds the study's
 table from the records with the frozen commit's ``summarise`` / ``paired`` / ``decide`` /
-``markdown`` / ``plot``, as ``run_study`` would, once every unit is recorded.
+``markdown`` / ``plot``, as ``run_study`` would, once every unit is recorded. ``look`` is a
+plan's one interim look (``LOOK_ARMS``): the paired comparisons over the seeds it names, once
+each of their units is recorded, and the plan's futility rule on them (``OUT/look.json``).
 
 A unit with a teacher trains longer than a session here, so with ``--carry DIR`` the session's
 tail is not idle: when no unit fits, the next one's build (the frozen commit's own
@@ -910,6 +912,110 @@ def cmd_table(args) -> None:
     print((out / "study.md").read_text())
 
 
+# The exploratory arms' one look (results/hard-explore.md, "One look"), written on 2026-12-25
+# before any outcome of its units was read: once seeds 6-8 are recorded, an arm whose mean
+# paired difference over them is LOOK_STOP_AT_OR_BELOW or less stops. Arms by study: name, the
+# paired comparison that decides it.
+LOOK_ARMS = {"frozen-teacher": [("arm 1", "rgbd - rgb-only"), ("arm 3", "trikd-frozen - rgb-only")]}
+LOOK_STOP_AT_OR_BELOW = 0.0
+
+
+def look_decision(study: str, paired: dict) -> dict:
+    """The look's rule on ``paired`` (:func:`S.paired` of the look's seeds): each arm stops or
+    runs on; what runs next (``variants_next``: the units later sessions take, ``--variants``)
+    and what that means, as the plan words it."""
+    arms = {}
+    for name, key in LOOK_ARMS[study]:
+        if key not in paired:
+            raise UnitError(f"the look needs {key!r}; this table pairs only {sorted(paired)}")
+        mean = paired[key]["mean"]
+        # rounded: a mean that is exactly 0 in success counts must not run on by float noise
+        arms[name] = {"pair": key, "mean": mean, "stops": bool(round(mean, 9) <= LOOK_STOP_AT_OR_BELOW)}
+    a1, a3 = arms["arm 1"]["stops"], arms["arm 3"]["stops"]
+    every = [v for v, _ in S.STUDIES[study]]
+    if a1 and a3:
+        variants = []
+        next_ = (
+            "both arms stop: no further unit of frozen-teacher starts, and arm 2 starts "
+            "(scripts/hard-explore-128-session.sh); both are reported on the look's seeds, stopped"
+        )
+    elif a3:
+        variants = ["rgb-only", "rgbd"]
+        next_ = (
+            "arm 3 stops: its trikd-frozen units stop, reported on the look's seeds; rgb-only and rgbd "
+            "run on to the last seed (--variants rgb-only,rgbd)"
+        )
+    elif a1:
+        variants = every
+        next_ = (
+            "arm 1 stops while arm 3 runs on: every unit runs on, the rgbd units as arm 3's teachers; "
+            "arm 1 is still reported on every seed, and cannot win"
+        )
+    else:
+        variants, next_ = every, "neither arm stops: every unit runs on to the last seed"
+    return {"arms": arms, "variants_next": variants, "next": next_}
+
+
+def _points(x: float) -> str:
+    return f"{round(100 * x, 1) + 0.0:+.1f}"  # + 0.0: no "-0.0"
+
+
+def cmd_look(args) -> None:
+    """The one look a plan allows before the end (LOOK_ARMS): the paired comparisons over the
+    seeds it names, once each of their units is recorded, and the plan's futility rule on them.
+    It reads outcomes, so it refuses while any unit of those seeds is missing; it is written once
+    (OUT/look.json): a look at other seeds is refused."""
+    table, seeds, base, _common, protocol = setup(args)
+    if args.study not in LOOK_ARMS:
+        raise UnitError(f"no look is planned for study {args.study!r} (planned: {sorted(LOOK_ARMS)})")
+    look = [int(x) for x in args.look_seeds.split(",") if x.strip()]
+    if not look or sorted(set(look)) != sorted(look) or not set(look) < set(seeds):
+        raise UnitError(f"--look-seeds {args.look_seeds!r}: not a proper subset of the protocol's seeds {seeds}")
+    out = Path(args.out)
+    prev = out / "look.json"
+    if prev.exists() and json.loads(prev.read_text())["look_seeds"] != look:
+        raise UnitError(f"{prev}: the one look was taken at seeds {json.loads(prev.read_text())['look_seeds']}")
+    done = load_records(Path(args.records), protocol)
+    missing = [f"{v}-seed{s}" for s in look for v, _ in table if (v, s) not in done]
+    if missing:
+        raise UnitError(f"the look waits for {len(missing)} unit(s): {missing}")
+    order = [v for v, _ in table]
+    runs = [done[(v, s)] for v, _ in table for s in look]
+    paired = S.paired(runs, order, look)
+    rule = look_decision(args.study, paired)
+    res = {
+        "study": args.study,
+        "seeds": seeds,
+        "look_seeds": look,
+        "stop_at_or_below": LOOK_STOP_AT_OR_BELOW,
+        "paired": {k: {"per_seed": x["per_seed"], "mean": x["mean"], "t95": x["t95"]} for k, x in paired.items()},
+        **rule,
+        "git_commit": S._git_commit(),
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    prev.write_text(json.dumps(res, indent=2) + "\n")
+    lines = [
+        f"# {args.study}: the look at seeds {', '.join(map(str, look))} of {', '.join(map(str, seeds))}",
+        "",
+        f"An arm stops if its mean paired difference is {100 * LOOK_STOP_AT_OR_BELOW:g} points or less. "
+        "Nothing is claimed from a look.",
+        "",
+        "| arm | paired | per seed (points) | mean | t 95% | |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, a in rule["arms"].items():
+        x = paired[a["pair"]]
+        per = ", ".join(_points(d) for d in x["per_seed"])
+        lines.append(
+            f"| {name} | {a['pair']} | {per} | {_points(x['mean'])} | {_points(x['t95'][0])} to "
+            f"{_points(x['t95'][1])} | {'stops' if a['stops'] else 'runs on'} |"
+        )
+    lines += ["", f"Next: {rule['next']}.", ""]
+    (out / "look.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+
+
 def cmd_machine(args) -> None:
     """Name the machine in a record written before records named it: this host's facts, noted
     afterwards, with the evidence that the unit trained on this host."""
@@ -991,7 +1097,7 @@ def cmd_status(args) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name in ("run", "table", "machine", "carry", "status"):
+    for name in ("run", "table", "machine", "carry", "status", "look"):
         s = sub.add_parser(name)
         s.add_argument("--study", default="hard")
         s.add_argument("--config", required=True)
@@ -1050,12 +1156,20 @@ def main(argv=None) -> int:
     t.add_argument("--out", required=True)
     t.add_argument("--log", required=True, help="results/log.jsonl to append the study's row to")
     t.add_argument("--allow-mixed", action="store_true")
+    lk = sub.choices["look"]
+    lk.add_argument("--look-seeds", required=True, help="the seeds the plan's one look reads, e.g. 6,7,8")
+    lk.add_argument("--out", required=True, help="where look.json and look.md go")
     args = ap.parse_args(argv)
     try:
         no_bf16_environment()
-        {"run": cmd_run, "table": cmd_table, "machine": cmd_machine, "carry": cmd_carry, "status": cmd_status}[
-            args.cmd
-        ](args)
+        {
+            "run": cmd_run,
+            "table": cmd_table,
+            "machine": cmd_machine,
+            "carry": cmd_carry,
+            "status": cmd_status,
+            "look": cmd_look,
+        }[args.cmd](args)
     except (UnitError, S.StudyError) as e:
         print(f"study_units: {e}", file=sys.stderr)
         return 2

@@ -961,3 +961,96 @@ def test_variants_take_a_subset_of_the_units_under_the_whole_tables_protocol(stu
     assert table() == 0
     res = json.loads((tmp / "t/study.json").read_text())
     assert res["variants_left_out"] == [] and len(res["runs"]) == 6
+
+
+def test_the_look_reads_only_its_seeds_once_they_are_recorded_and_applies_the_plans_rule(
+    study_setup, monkeypatch, capsys
+):
+    tmp, cfg, calls = study_setup
+    u = _units()
+    fake, _seen = _teacher_writing_fake(calls, {})
+    # success rates by (variant, seed), the same on both tasks: 5 episodes each
+    rate = {
+        "rgb-only": {0: 0.4, 1: 0.4, 2: 0.4},
+        "rgbd": {0: 0.8, 1: 0.2, 2: 0.0},  # paired: +40, -20 points (seed 2: -40, outside the look)
+        "trikd": {0: 0.2, 1: 0.6, 2: 1.0},  # paired: -20, +20: mean 0, which stops the arm
+    }
+
+    def exact(config_path, d, all_sets, eval_cfg, episodes, compiler, runtime, workers):
+        rec = fake(config_path, d, all_sets, eval_cfg, episodes, compiler, runtime, workers)
+        v, s = calls[-1][0], calls[-1][1]
+        k = round(rate[v][s] * episodes)
+        out = [[1] * k + [0] * (episodes - k) for _ in TASKS]
+        rec.update(
+            outcomes=out,
+            average={"rate": k / episodes},
+            per_task={t: k / episodes for t in TASKS},
+            successes={t: [k, episodes] for t in TASKS},
+        )
+        return rec
+
+    monkeypatch.setattr(S, "build_and_evaluate", exact)
+    ft = ["--study", "frozen-teacher"]
+    run = ["run", *_args(cfg, tmp, "--out", str(tmp / "work")), *ft]
+
+    def look(seeds="0,1", study=ft):
+        return u.main(["look", *_args(cfg, tmp, "--out", str(tmp / "look")), *study, "--look-seeds", seeds])
+
+    assert look(study=[]) == 2
+    assert "no look is planned for study 'hard'" in capsys.readouterr().err
+    for bad in ("0,1,2", "0,7", "0,0"):
+        assert look(bad) == 2
+        assert "not a proper subset of the protocol's seeds [0, 1, 2]" in capsys.readouterr().err
+    # it reads no outcome while a unit of its seeds is missing
+    assert u.main([*run, "--variants", "rgb-only,rgbd"]) == 0
+    assert look() == 2
+    assert "waits for 2 unit(s): ['trikd-frozen-seed0', 'trikd-frozen-seed1']" in capsys.readouterr().err
+    assert not (tmp / "look").exists()
+    assert u.main(run) == 0
+    capsys.readouterr()
+
+    assert look() == 0
+    res = json.loads((tmp / "look/look.json").read_text())
+    assert res["look_seeds"] == [0, 1] and res["seeds"] == [0, 1, 2]
+    p = res["paired"]
+    assert p["rgbd - rgb-only"]["per_seed"] == pytest.approx([0.4, -0.2])
+    assert p["rgbd - rgb-only"]["mean"] == pytest.approx(0.1)
+    assert p["trikd-frozen - rgb-only"]["per_seed"] == pytest.approx([-0.2, 0.2])
+    assert p["trikd-frozen - rgb-only"]["mean"] == pytest.approx(0.0, abs=1e-12)
+    assert res["arms"]["arm 1"]["stops"] is False and res["arms"]["arm 3"]["stops"] is True
+    assert res["variants_next"] == ["rgb-only", "rgbd"]
+    md = (tmp / "look/look.md").read_text()
+    assert "| arm 1 | rgbd - rgb-only | +40.0, -20.0 | +10.0 |" in md and md.count("runs on |") == 1
+    assert "| arm 3 | trikd-frozen - rgb-only | -20.0, +20.0 | +0.0 |" in md and "stops |" in md
+    assert "Next: arm 3 stops" in capsys.readouterr().out
+    # one look: the same seeds again give the same file; other seeds are refused
+    before = (tmp / "look/look.json").read_text()
+    assert look() == 0 and json.loads((tmp / "look/look.json").read_text())["arms"] == json.loads(before)["arms"]
+    capsys.readouterr()
+    assert look("0,2") == 2
+    assert "the one look was taken at seeds [0, 1]" in capsys.readouterr().err
+
+
+def test_the_looks_rule_in_each_case():
+    u = _units()
+
+    def dec(arm1, arm3):
+        return u.look_decision(
+            "frozen-teacher", {"rgbd - rgb-only": {"mean": arm1}, "trikd-frozen - rgb-only": {"mean": arm3}}
+        )
+
+    every = ["rgb-only", "rgbd", "trikd-frozen"]
+    d = dec(0.05, 0.01)
+    assert [a["stops"] for a in d["arms"].values()] == [False, False] and d["variants_next"] == every
+    d = dec(-0.01, 0.10)
+    assert [a["stops"] for a in d["arms"].values()] == [True, False] and d["variants_next"] == every
+    assert "rgbd units as arm 3's teachers" in d["next"]
+    d = dec(0.10, -0.30)
+    assert [a["stops"] for a in d["arms"].values()] == [False, True] and d["variants_next"] == ["rgb-only", "rgbd"]
+    d = dec(0.0, 0.0)
+    assert [a["stops"] for a in d["arms"].values()] == [True, True] and d["variants_next"] == []
+    d = dec(1e-17, -1e-17)  # an exact 0 in success counts, seen through float sums
+    assert [a["stops"] for a in d["arms"].values()] == [True, True]
+    assert "arm 2 starts" in d["next"]
+    with pytest.raises(u.UnitError, match="the look needs 'trikd-frozen - rgb-only'"):
+        u.look_decision("frozen-teacher", {"rgbd - rgb-only": {"mean": 0.1}})
