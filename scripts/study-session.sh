@@ -5,7 +5,8 @@
 # fits before DEADLINE; then the next unit's build runs until DEADLINE and its run directory
 # goes to results/NAME-carry/ (the next session resumes it). Records go to results/NAME-runs/,
 # working directories to results/NAME/. Commits results/NAME-runs/ and results/NAME-carry/
-# (those paths only) at the end: only what is committed outlives the session.
+# (those paths only; scripts/study-commit.sh) every 10 minutes while the units train and at the
+# end: only what is committed outlives the session.
 #
 #   bash scripts/study-session.sh NAME COMMIT DEADLINE --config C --seeds S --episodes N [run options...]
 #
@@ -25,20 +26,19 @@ for p in "results/$name-runs" "results/$name-carry"; do  # what the session comm
 done
 bash scripts/system-deps.sh
 bash scripts/setup.sh
+# Commit what the units left every STUDY_COMMIT_EVERY seconds while they train (records as they
+# land, the carry's snapshots: study_units.py --snapshot-every), so that a session cut off by a
+# restart keeps them; then once at the end.
+(
+  while sleep "${STUDY_COMMIT_EVERY:-600}"; do
+    bash scripts/study-commit.sh "$name" mid-session || echo "study-session: a mid-session commit failed" >&2
+  done
+) &
+committer=$!
 bash scripts/frozen-run.sh "$commit" -- .venv/bin/python "$root/scripts/study_units.py" run \
   --out "$root/results/$name" --records "$root/results/$name-runs" \
   --carry "$root/results/$name-carry" --deadline "$deadline" "$@" || status=$?
-paths=()
-for p in "results/$name-runs" "results/$name-carry"; do
-  if [ -e "$p" ] || [ -n "$(git ls-files -- "$p")" ]; then paths+=("$p"); fi
-done
-if [ ${#paths[@]} -gt 0 ]; then
-  git add -A -- "${paths[@]}"
-  if ! git diff --cached --quiet -- "${paths[@]}"; then
-    n=$(find "results/$name-runs" -name record.json 2>/dev/null | wc -l)
-    busy=$(find "results/$name-carry" -name carry.json 2>/dev/null | xargs -r -n1 dirname | xargs -r -n1 basename | paste -sd, -)
-    git commit -q -m "$name: $n units recorded${busy:+; in progress (carried): $busy}" --only -- "${paths[@]}"
-    echo "study-session: committed $(git rev-parse --short HEAD): $(git log -1 --format=%s)"
-  fi
-fi
+kill "$committer" 2>/dev/null || true
+wait "$committer" 2>/dev/null || true
+bash scripts/study-commit.sh "$name"
 exit "${status:-0}"

@@ -25,8 +25,11 @@ was never stopped (its test: kill and resume matches an uninterrupted run). With
 a unit started because it was expected to fit is held to the deadline the same way: its build
 runs under that watch, so one that would end after it after all (the machine was paused or
 slower) is stopped after a checkpoint and carried, and its closed loop starts only if it is
-expected to end before the deadline. (``carry --unit VARIANT-seedK --seconds N`` carries a unit
-stopped by hand, as carry-over would have carried it.) Every record names
+expected to end before the deadline. While a build trains on, its run directory also goes to
+the carry every ``--snapshot-every`` minutes (after a fresh checkpoint; one session entry per
+session), and study-session.sh commits the records and the carry every 10 minutes, so a
+session cut off by a restart loses at most that much of a build. (``carry --unit VARIANT-seedK
+--seconds N`` carries a unit stopped by hand, as carry-over would have carried it.) Every record names
 the machine it trained on and the precision the frozen trainer chose there; a host that would
 train at another precision than the recorded units (bf16 where they ran fp32) is refused;
 ``MONOLIFT_NO_BF16=1`` in the environment hides bf16 from the frozen trainer here and in every
@@ -58,6 +61,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime as dt
+import fcntl
 import hashlib
 import importlib.util
 import io
@@ -87,6 +91,10 @@ DEFAULT_MINUTES = {"rgb-only": 70, "rgbd": 85, "trikd": 105, "joint": 105}
 EVAL_MINUTES = 10
 # The least time left for which a carry-over starts (the data stage and a first checkpoint).
 CARRY_MIN_MINUTES = 15
+# This command's mark on the carry's session entries (main() renews it: one per session): a
+# snapshot taken during a build is replaced by the same command's next save of that unit,
+# never added to it.
+RUN_ID = ""
 CARRIED = ["last.pt", "config.json", "metrics.csv", "validation.csv", "provenance.json"]
 # A variant's overrides may name the same seed's rgbd run (``study frozen-teacher``: a teacher
 # trained first, then frozen). The frozen commit of the hard study has no such placeholder.
@@ -636,6 +644,7 @@ def carry_over(
     t0 = time.time()
     proc = subprocess.Popen(cmd, cwd=S.REPO, start_new_session=True)
     seen, saves, stopped = _mtime(ck), [], False
+    every, last_snap = 60 * (getattr(args, "snapshot_every", 0) or 0), t0
     trained, last = 0.0, time.time()  # the training clock: wall time less the pauses
     while proc.poll() is None:
         time.sleep(poll)
@@ -653,6 +662,11 @@ def carry_over(
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
             stopped = True
+        elif fresh and every and now - last_snap >= every:  # the build trains on: keep what it has
+            last_snap = now
+            snap = save_carry(carry, v, s, d, base, protocol, round(now - t0), here, snapshot=True)
+            if snap:
+                print(f"== snapshot: {v} seed {s} at step {snap['step']} kept in {carry / d.name}", flush=True)
     seconds = round(time.time() - t0)
     if proc.returncode and not stopped:
         raise UnitError(f"{d.name}: build failed (exit {proc.returncode}): {' '.join(cmd)}")
@@ -681,14 +695,33 @@ def load_carry(carry: Path, protocol: dict) -> dict:
     return _load_units(carry, "carry.json", "carried", protocol)
 
 
-def save_carry(carry: Path, v, s, d: Path, base, protocol, seconds: int, here: dict) -> dict | None:
+@contextlib.contextmanager
+def carry_lock(carry: Path):
+    """Held while the carry or the records change (a swap of a carried unit; a record and the
+    removal of its carry): the session's committer takes it too (scripts/study-commit.sh),
+    so no commit sees a unit half moved. Beside the carry, so it is never committed."""
+    carry.parent.mkdir(parents=True, exist_ok=True)
+    with open(carry.parent / f".{carry.name}.lock", "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def save_carry(
+    carry: Path, v, s, d: Path, base, protocol, seconds: int, here: dict, snapshot: bool = False
+) -> dict | None:
     """The unit's run directory into ``carry/<v>-seed<s>/`` (whole or not at all), with the
-    sessions that trained it so far."""
+    sessions that trained it so far. ``snapshot``: taken while the build runs on (its last
+    checkpoint and what the trainer drops on resume), so that a session cut off mid-build
+    loses only what came after it; the same command's next save of the unit replaces its entry."""
     run = d / "run"
     if not (run / "last.pt").exists():
         return None
     dst = carry / f"{v}-seed{s}"
     prev = json.loads((dst / "carry.json").read_text()) if (dst / "carry.json").exists() else None
+    before = [x for x in (prev["sessions"] if prev else []) if x.get("run_id") != RUN_ID]
     step = checkpoint_step(run / "last.pt")
     tmp = carry / f".{v}-seed{s}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -704,12 +737,22 @@ def save_carry(carry: Path, v, s, d: Path, base, protocol, seconds: int, here: d
         "protocol": protocol,
         "config_sha256": base.sha256(),
         "last_pt_sha256": sha256_file(tmp / "last.pt"),
-        "sessions": (prev["sessions"] if prev else [])
-        + [{"ended": time.strftime("%Y-%m-%dT%H:%M:%S"), "step": step, "seconds": seconds, "machine": here}],
+        "sessions": before
+        + [
+            {
+                "ended": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                "step": step,
+                "seconds": seconds,
+                "machine": here,
+                "run_id": RUN_ID,
+                **({"snapshot": True} if snapshot else {}),
+            }
+        ],
     }
     (tmp / "carry.json").write_text(json.dumps(meta, indent=1) + "\n")
-    shutil.rmtree(dst, ignore_errors=True)
-    tmp.rename(dst)
+    with carry_lock(carry):
+        shutil.rmtree(dst, ignore_errors=True)
+        tmp.rename(dst)
     return meta
 
 
@@ -795,10 +838,11 @@ def run_unit(
         **extra,
     }
     (tmp / "record.json").write_text(json.dumps(record, indent=1) + "\n")
-    shutil.rmtree(unit_dir, ignore_errors=True)
-    tmp.rename(unit_dir)  # a record is whole or absent
-    if carried:
-        shutil.rmtree(carried, ignore_errors=True)  # recorded: nothing is in progress
+    with carry_lock(carry) if carry else contextlib.nullcontext():
+        shutil.rmtree(unit_dir, ignore_errors=True)
+        tmp.rename(unit_dir)  # a record is whole or absent
+        if carried:
+            shutil.rmtree(carried, ignore_errors=True)  # recorded: nothing is in progress
     print(f"== unit {v} seed {s}: {seconds / 60:.0f} min; recorded in {unit_dir}", flush=True)
 
 
@@ -1138,6 +1182,15 @@ def main(argv=None) -> int:
         help="a malloc library for every unit's processes (LD_PRELOAD), e.g. "
         "/usr/lib/x86_64-linux-gnu/libtcmalloc_minimal.so.4 (results/parallel-training.md: +4-7%% here)",
     )
+    r.add_argument(
+        "--snapshot-every",
+        type=float,
+        default=30.0,
+        metavar="MIN",
+        help="with --carry: a build's run directory goes to the carry this often, after a fresh checkpoint, "
+        "while it trains on (the session's committer keeps it), so a session cut off mid-build loses at most "
+        "this much of it; 0: only at the deadline (default: 30)",
+    )
     r.add_argument("--poll", type=float, default=5.0, help=argparse.SUPPRESS)
     r.add_argument("--compiler", help=argparse.SUPPRESS)  # tests: a stand-in for monolift-compile
     m = sub.choices["machine"]
@@ -1160,6 +1213,8 @@ def main(argv=None) -> int:
     lk.add_argument("--look-seeds", required=True, help="the seeds the plan's one look reads, e.g. 6,7,8")
     lk.add_argument("--out", required=True, help="where look.json and look.md go")
     args = ap.parse_args(argv)
+    global RUN_ID
+    RUN_ID = f"{platform.node()}:{os.getpid()}:{time.time_ns()}"
     try:
         no_bf16_environment()
         {

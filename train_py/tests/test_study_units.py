@@ -1054,3 +1054,134 @@ def test_the_looks_rule_in_each_case():
     assert "arm 2 starts" in d["next"]
     with pytest.raises(u.UnitError, match="the look needs 'trikd-frozen - rgb-only'"):
         u.look_decision("frozen-teacher", {"rgbd - rgb-only": {"mean": 0.1}})
+
+
+def test_snapshots_keep_a_build_in_the_carry_and_a_session_cut_off_after_one_resumes_to_the_same_weights(
+    tmp_path, monkeypatch, capsys
+):
+    """--snapshot-every: while a build trains, its run directory goes to the carry after fresh
+    checkpoints, one session entry per process (a later save replaces it). A session cut off
+    after a snapshot (nothing after it committed): the next one resumes from it and the unit
+    ends with the weights of a run that was never stopped."""
+    import shutil
+    import subprocess
+
+    import torch
+
+    from monolift_train import checkpoint as ckpt_io
+    from monolift_train.config import from_dict
+    from monolift_train.synth import make_dataset
+
+    from conftest import tiny_dict, write_toml
+
+    u = _units()
+    d = tiny_dict(tmp_path, train={"steps": 100, "checkpoint_every": 20, "threads": 1, "log_every": 10})
+    cfg = write_toml(tmp_path / "hard.toml", d)
+    c = from_dict(d, "t")
+    make_dataset(c.data.path, c.model.image_size, c.data.synthetic_episodes, c.data.synthetic_steps, 0, c.data.camera)
+    compiler = tmp_path / "compile.py"
+    compiler.write_text(FAKE_COMPILER.replace("TRAIN_PY", str(REPO / "train_py")))
+    wrapper = tmp_path / "compile"
+    wrapper.write_text(f'#!/bin/sh\nexec {sys.executable} {compiler} "$@"\n')
+    wrapper.chmod(0o755)
+    sets = [f"data.seed={c.data_seed}", "loss.variant=rgb-only", "train.seed=0"]
+    ref = tmp_path / "ref"
+    assert subprocess.run(u.build_command(cfg, ref, sets, str(wrapper)), cwd=S.REPO).returncode == 0
+
+    snaps, save_carry = [], u.save_carry
+
+    def spy(carry, v, s, d, *a, snapshot=False, **k):
+        m = save_carry(carry, v, s, d, *a, snapshot=snapshot, **k)
+        if snapshot and m:  # what a mid-session commit would have kept
+            keep = tmp_path / f"snap{len(snaps)}"
+            shutil.copytree(carry / f"{v}-seed{s}", keep)
+            snaps.append((m["step"], keep))
+        return m
+
+    monkeypatch.setattr(u, "save_carry", spy)
+    monkeypatch.setattr(u, "stop_due", lambda now, end, saves, fresh: fresh and len(saves) >= 4)
+    carry, work = tmp_path / "carry", tmp_path / "work"
+    soon = (dt.datetime.now() + dt.timedelta(minutes=30)).isoformat(timespec="minutes")
+    common = [
+        *("--config", str(cfg), "--seeds", "0", "--episodes", "5", "--records", str(tmp_path / "records")),
+        *("--out", str(work), "--carry", str(carry), "--compiler", str(wrapper), "--poll", "0.02"),
+    ]
+    every = ["--snapshot-every", "0.0001"]  # at every fresh checkpoint
+    assert u.main(["run", *common, *every, "--deadline", soon, "--expect", "rgb-only=100"]) == 0
+    assert "== snapshot: rgb-only seed 0 at step" in capsys.readouterr().out
+    final = json.loads((carry / "rgb-only-seed0/carry.json").read_text())
+    steps = [k for k, _ in snaps]
+    assert steps and steps == sorted(set(steps)) and all(0 < k < final["step"] for k in steps)
+    for k, keep in snaps:
+        m = json.loads((keep / "carry.json").read_text())
+        assert [(x["step"], x.get("snapshot")) for x in m["sessions"]] == [(k, True)]
+        assert ckpt_io.load(keep / "last.pt")["step"] == k
+    # the deadline's save replaced this process's snapshot entry
+    assert [(x["step"], x.get("snapshot")) for x in final["sessions"]] == [(final["step"], None)]
+
+    # cut off after the first snapshot: the commit holds only it, and no working directory
+    k0, keep = snaps[0]
+    shutil.rmtree(carry / "rgb-only-seed0")
+    shutil.copytree(keep, carry / "rgb-only-seed0")
+    shutil.rmtree(work)
+    monkeypatch.setattr(u, "stop_due", lambda now, end, saves, fresh: False)
+    monkeypatch.setattr(S, "build_and_evaluate", _building_fake(u))
+    later = (dt.datetime.now() + dt.timedelta(minutes=14)).isoformat(timespec="minutes")
+    assert u.main(["run", *common, *every, "--deadline", later, "--expect", "rgb-only=1"]) == 0
+    rec = json.loads((tmp_path / "records/rgb-only-seed0/record.json").read_text())
+    assert [(x["step"], x.get("snapshot")) for x in rec["sessions"]] == [(k0, True), (100, None)]
+    assert f"steps {k0}->100 " in (work / "rgb-only-seed0/train.log").read_text()
+    a, b = ckpt_io.load(ref / "run/last.pt"), ckpt_io.load(work / "rgb-only-seed0/run/last.pt")
+    assert a["step"] == b["step"] == 100
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    sa, sb = a["optimizer"]["state"], b["optimizer"]["state"]
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[k]["exp_avg_sq"], sb[k]["exp_avg_sq"]) for k in sa)
+
+
+def test_study_commit_commits_the_records_and_carry_only_and_waits_for_a_move_in_progress(tmp_path):
+    import subprocess
+    import time as _time
+
+    u = _units()
+    repo = tmp_path / "repo"
+    (repo / "scripts").mkdir(parents=True)
+    shutil_copy = (REPO / "scripts/study-commit.sh").read_text()
+    (repo / "scripts/study-commit.sh").write_text(shutil_copy)
+
+    def git(*a):
+        return subprocess.run(["git", "-C", str(repo), *a], capture_output=True, text=True, check=True).stdout
+
+    git("init", "-q")
+    git("config", "user.email", "t@t")
+    git("config", "user.name", "t")
+    (repo / ".gitignore").write_text("/results/.*.lock\n")
+    git("add", ".")
+    git("commit", "-q", "-m", "base")
+    for p, text in (
+        ("results/x-runs/rgbd-seed0/record.json", "{}"),
+        ("results/x-carry/rgb-only-seed1/carry.json", "{}"),
+        ("results/other.txt", "not the study's"),
+    ):
+        (repo / p).parent.mkdir(parents=True, exist_ok=True)
+        (repo / p).write_text(text)
+    cmd = ["bash", str(repo / "scripts/study-commit.sh"), "x", "mid-session"]
+    with u.carry_lock(repo / "results/x-carry"):  # a unit being moved: the commit waits
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+        _time.sleep(1.0)
+        assert proc.poll() is None and git("log", "--format=%s") == "base\n"
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and "study-commit: committed" in out
+    assert (
+        git("log", "-1", "--format=%s") == "x: 1 units recorded; in progress (carried): rgb-only-seed1 (mid-session)\n"
+    )
+    assert git("ls-files", "results").split() == [
+        "results/x-carry/rgb-only-seed1/carry.json",
+        "results/x-runs/rgbd-seed0/record.json",
+    ]
+    assert "results/other.txt" in git("status", "--short")
+    # nothing changed: no commit; the carry's removal is committed
+    assert subprocess.run(cmd, capture_output=True, text=True).stdout == ""
+    (repo / "results/x-carry/rgb-only-seed1/carry.json").unlink()
+    assert subprocess.run(["bash", str(repo / "scripts/study-commit.sh"), "x"]).returncode == 0
+    assert git("log", "-1", "--format=%s") == "x: 1 units recorded\n"
+    assert git("ls-files", "results").split() == ["results/x-runs/rgbd-seed0/record.json"]

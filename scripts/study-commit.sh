@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Commit a study's records and carry (results/NAME-runs/, results/NAME-carry/; those paths only)
+# if they changed, under the lock study_units.py holds while it moves a unit between them, so a
+# commit never holds half a move. study-session.sh calls it every few minutes while the units
+# train (an environment restart loses whatever is not committed) and once at the end.
+#
+#   bash scripts/study-commit.sh NAME [NOTE]    # NOTE: appended to the message, e.g. "mid-session"
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+[ $# -ge 1 ] || { echo "usage: $0 NAME [NOTE]" >&2; exit 2; }
+name="$1" note="${2:-}"
+cd "$root"
+paths=()
+for p in "results/$name-runs" "results/$name-carry"; do
+  if [ -e "$p" ] || [ -n "$(git ls-files -- "$p")" ]; then paths+=("$p"); fi
+done
+[ ${#paths[@]} -gt 0 ] || exit 0
+mkdir -p results
+exec 9>>"results/.$name-carry.lock"  # study_units.py's carry_lock
+flock 9
+git add -A -- "${paths[@]}"
+if ! git diff --cached --quiet -- "${paths[@]}"; then
+  n=$(find "results/$name-runs" -name record.json 2>/dev/null | wc -l)
+  busy=$(find "results/$name-carry" -name carry.json 2>/dev/null | xargs -r -n1 dirname | xargs -r -n1 basename | paste -sd, -)
+  git commit -q -m "$name: $n units recorded${busy:+; in progress (carried): $busy}${note:+ ($note)}" --only -- "${paths[@]}"
+  echo "study-commit: committed $(git rev-parse --short HEAD): $(git log -1 --format=%s)"
+fi
