@@ -1185,11 +1185,11 @@ def main(argv=None) -> int:
     r.add_argument(
         "--snapshot-every",
         type=float,
-        default=30.0,
+        default=45.0,
         metavar="MIN",
         help="with --carry: a build's run directory goes to the carry this often, after a fresh checkpoint, "
         "while it trains on (the session's committer keeps it), so a session cut off mid-build loses at most "
-        "this much of it; 0: only at the deadline (default: 30)",
+        "this much of it; 0: only at the deadline (default: 45; each snapshot commits a checkpoint, ≈ 10 MB of .git)",
     )
     r.add_argument("--poll", type=float, default=5.0, help=argparse.SUPPRESS)
     r.add_argument("--compiler", help=argparse.SUPPRESS)  # tests: a stand-in for monolift-compile
