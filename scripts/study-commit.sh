@@ -20,8 +20,10 @@ exec 9>>"results/.$name-carry.lock"  # study_units.py's carry_lock
 flock 9
 git add -A -- "${paths[@]}"
 if ! git diff --cached --quiet -- "${paths[@]}"; then
-  n=$(find "results/$name-runs" -name record.json 2>/dev/null | wc -l)
-  busy=$(find "results/$name-carry" -name carry.json 2>/dev/null | xargs -r -n1 dirname | xargs -r -n1 basename | paste -sd, -)
+  # (either folder may be absent: find fails there, and pipefail would end the script)
+  n=$(find "results/$name-runs" -name record.json -not -path '*/.*' 2>/dev/null | wc -l) || true
+  busy=$(find "results/$name-carry" -mindepth 2 -maxdepth 2 -name carry.json -not -path '*/.*' 2>/dev/null |
+    xargs -r -n1 dirname | xargs -r -n1 basename | paste -sd, -) || true
   git commit -q -m "$name: $n units recorded${busy:+; in progress (carried): $busy}${note:+ ($note)}" --only -- "${paths[@]}"
   echo "study-commit: committed $(git rev-parse --short HEAD): $(git log -1 --format=%s)"
 fi

@@ -1139,14 +1139,14 @@ def test_snapshots_keep_a_build_in_the_carry_and_a_session_cut_off_after_one_res
 
 
 def test_study_commit_commits_the_records_and_carry_only_and_waits_for_a_move_in_progress(tmp_path):
+    import shutil
     import subprocess
     import time as _time
 
     u = _units()
     repo = tmp_path / "repo"
     (repo / "scripts").mkdir(parents=True)
-    shutil_copy = (REPO / "scripts/study-commit.sh").read_text()
-    (repo / "scripts/study-commit.sh").write_text(shutil_copy)
+    shutil.copyfile(REPO / "scripts/study-commit.sh", repo / "scripts/study-commit.sh")
 
     def git(*a):
         return subprocess.run(["git", "-C", str(repo), *a], capture_output=True, text=True, check=True).stdout
@@ -1154,34 +1154,36 @@ def test_study_commit_commits_the_records_and_carry_only_and_waits_for_a_move_in
     git("init", "-q")
     git("config", "user.email", "t@t")
     git("config", "user.name", "t")
-    (repo / ".gitignore").write_text("/results/.*.lock\n")
+    shutil.copyfile(REPO / ".gitignore", repo / ".gitignore")  # the lock and a unit being written: ignored
     git("add", ".")
     git("commit", "-q", "-m", "base")
     for p, text in (
-        ("results/x-runs/rgbd-seed0/record.json", "{}"),
-        ("results/x-carry/rgb-only-seed1/carry.json", "{}"),
+        ("results/hard-explore-runs/rgbd-seed0/record.json", "{}"),
+        ("results/hard-explore-carry/rgb-only-seed1/carry.json", "{}"),
+        ("results/hard-explore-carry/.trikd-frozen-seed0.tmp/carry.json", "{}"),  # being written
         ("results/other.txt", "not the study's"),
     ):
         (repo / p).parent.mkdir(parents=True, exist_ok=True)
         (repo / p).write_text(text)
-    cmd = ["bash", str(repo / "scripts/study-commit.sh"), "x", "mid-session"]
-    with u.carry_lock(repo / "results/x-carry"):  # a unit being moved: the commit waits
+    cmd = ["bash", str(repo / "scripts/study-commit.sh"), "hard-explore", "mid-session"]
+    with u.carry_lock(repo / "results/hard-explore-carry"):  # a unit being moved: the commit waits
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
         _time.sleep(1.0)
         assert proc.poll() is None and git("log", "--format=%s") == "base\n"
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 0 and "study-commit: committed" in out
     assert (
-        git("log", "-1", "--format=%s") == "x: 1 units recorded; in progress (carried): rgb-only-seed1 (mid-session)\n"
+        git("log", "-1", "--format=%s")
+        == "hard-explore: 1 units recorded; in progress (carried): rgb-only-seed1 (mid-session)\n"
     )
     assert git("ls-files", "results").split() == [
-        "results/x-carry/rgb-only-seed1/carry.json",
-        "results/x-runs/rgbd-seed0/record.json",
+        "results/hard-explore-carry/rgb-only-seed1/carry.json",
+        "results/hard-explore-runs/rgbd-seed0/record.json",
     ]
     assert "results/other.txt" in git("status", "--short")
     # nothing changed: no commit; the carry's removal is committed
     assert subprocess.run(cmd, capture_output=True, text=True).stdout == ""
-    (repo / "results/x-carry/rgb-only-seed1/carry.json").unlink()
-    assert subprocess.run(["bash", str(repo / "scripts/study-commit.sh"), "x"]).returncode == 0
-    assert git("log", "-1", "--format=%s") == "x: 1 units recorded\n"
-    assert git("ls-files", "results").split() == ["results/x-runs/rgbd-seed0/record.json"]
+    (repo / "results/hard-explore-carry/rgb-only-seed1/carry.json").unlink()
+    assert subprocess.run(["bash", str(repo / "scripts/study-commit.sh"), "hard-explore"]).returncode == 0
+    assert git("log", "-1", "--format=%s") == "hard-explore: 1 units recorded\n"
+    assert git("ls-files", "results").split() == ["results/hard-explore-runs/rgbd-seed0/record.json"]
