@@ -386,28 +386,22 @@ for s in ("train", "export", "package"):
 """
 
 
-def test_a_carried_unit_resumes_on_a_fresh_checkout_to_the_weights_of_an_unstopped_one(tmp_path, monkeypatch, capsys):
-    """Carry-over with the real trainer: stopped after a checkpoint, the working directory
-    lost (a fresh checkout), restored from the carry and finished, the unit's checkpoint holds
-    the weights, optimiser state and RNG of a run that was never stopped."""
-    import shutil
+def _real_trainer_unit(u, tmp_path, steps):
+    """A tiny config of ``steps`` (checkpoint every 20), its synthetic data, monolift-compile's
+    stand-in whose build runs the real trainer, and a reference build of rgb-only seed 0 that
+    was never stopped: (config, compiler, reference directory)."""
     import subprocess
 
-    import torch
-
-    from monolift_train import checkpoint as ckpt_io
     from monolift_train.config import from_dict
-    from monolift_train.provenance import sha256_file
     from monolift_train.synth import make_dataset
 
     from conftest import tiny_dict, write_toml
 
-    u = _units()
-    d = tiny_dict(tmp_path, train={"steps": 200, "checkpoint_every": 20, "threads": 1, "log_every": 10})
+    d = tiny_dict(tmp_path, train={"steps": steps, "checkpoint_every": 20, "threads": 1, "log_every": 10})
     cfg = write_toml(tmp_path / "hard.toml", d)
     c = from_dict(d, "t")
     make_dataset(c.data.path, c.model.image_size, c.data.synthetic_episodes, c.data.synthetic_steps, 0, c.data.camera)
-    compiler = tmp_path / "compile.py"  # monolift-compile's stand-in: its build runs the real trainer
+    compiler = tmp_path / "compile.py"
     compiler.write_text(FAKE_COMPILER.replace("TRAIN_PY", str(REPO / "train_py")))
     wrapper = tmp_path / "compile"
     wrapper.write_text(f'#!/bin/sh\nexec {sys.executable} {compiler} "$@"\n')
@@ -415,6 +409,22 @@ def test_a_carried_unit_resumes_on_a_fresh_checkout_to_the_weights_of_an_unstopp
     sets = [f"data.seed={c.data_seed}", "loss.variant=rgb-only", "train.seed=0"]
     ref = tmp_path / "ref"
     assert subprocess.run(u.build_command(cfg, ref, sets, str(wrapper)), cwd=S.REPO).returncode == 0
+    return cfg, wrapper, ref
+
+
+def test_a_carried_unit_resumes_on_a_fresh_checkout_to_the_weights_of_an_unstopped_one(tmp_path, monkeypatch, capsys):
+    """Carry-over with the real trainer: stopped after a checkpoint, the working directory
+    lost (a fresh checkout), restored from the carry and finished, the unit's checkpoint holds
+    the weights, optimiser state and RNG of a run that was never stopped."""
+    import shutil
+
+    import torch
+
+    from monolift_train import checkpoint as ckpt_io
+    from monolift_train.provenance import sha256_file
+
+    u = _units()
+    cfg, wrapper, ref = _real_trainer_unit(u, tmp_path, 200)
 
     saves_at_stop = []
 
@@ -1064,29 +1074,13 @@ def test_snapshots_keep_a_build_in_the_carry_and_a_session_cut_off_after_one_res
     after a snapshot (nothing after it committed): the next one resumes from it and the unit
     ends with the weights of a run that was never stopped."""
     import shutil
-    import subprocess
 
     import torch
 
     from monolift_train import checkpoint as ckpt_io
-    from monolift_train.config import from_dict
-    from monolift_train.synth import make_dataset
-
-    from conftest import tiny_dict, write_toml
 
     u = _units()
-    d = tiny_dict(tmp_path, train={"steps": 100, "checkpoint_every": 20, "threads": 1, "log_every": 10})
-    cfg = write_toml(tmp_path / "hard.toml", d)
-    c = from_dict(d, "t")
-    make_dataset(c.data.path, c.model.image_size, c.data.synthetic_episodes, c.data.synthetic_steps, 0, c.data.camera)
-    compiler = tmp_path / "compile.py"
-    compiler.write_text(FAKE_COMPILER.replace("TRAIN_PY", str(REPO / "train_py")))
-    wrapper = tmp_path / "compile"
-    wrapper.write_text(f'#!/bin/sh\nexec {sys.executable} {compiler} "$@"\n')
-    wrapper.chmod(0o755)
-    sets = [f"data.seed={c.data_seed}", "loss.variant=rgb-only", "train.seed=0"]
-    ref = tmp_path / "ref"
-    assert subprocess.run(u.build_command(cfg, ref, sets, str(wrapper)), cwd=S.REPO).returncode == 0
+    cfg, wrapper, ref = _real_trainer_unit(u, tmp_path, 100)
 
     snaps, save_carry = [], u.save_carry
 
