@@ -1017,8 +1017,9 @@ def cmd_look(args) -> None:
         raise UnitError(f"--look-seeds {args.look_seeds!r}: not a proper subset of the protocol's seeds {seeds}")
     out = Path(args.out)
     prev = out / "look.json"
-    if prev.exists() and json.loads(prev.read_text())["look_seeds"] != look:
-        raise UnitError(f"{prev}: the one look was taken at seeds {json.loads(prev.read_text())['look_seeds']}")
+    taken = json.loads(prev.read_text())["look_seeds"] if prev.exists() else look
+    if taken != look:
+        raise UnitError(f"{prev}: the one look was taken at seeds {taken}")
     done = load_records(Path(args.records), protocol)
     missing = [f"{v}-seed{s}" for s in look for v, _ in table if (v, s) not in done]
     if missing:
