@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import csv
 import datetime as dt
 import fcntl
 import hashlib
@@ -905,6 +906,7 @@ def cmd_table(args) -> None:
         "precision": precisions[0],
         "machines": sorted({f"{r['machine']['cpu']} ({r['machine']['isa']})" for r in done.values()}),
     }
+    result["instruments"] = training_instruments(Path(args.records), [(v, s) for v, _ in table for s in seeds])
     if args.study == "hard" and all(
         k in result["paired"] for k in ("rgbd - rgb-only", "trikd - rgb-only", "trikd - joint")
     ):
@@ -916,6 +918,7 @@ def cmd_table(args) -> None:
             f"\nVariants: {', '.join(order)} of the study's table; left out (--variants): "
             f"{', '.join(result['variants_left_out'])}.\n"
         )
+    md += instruments_markdown(result["instruments"])
     (out / "study.md").write_text(md)
     S.plot(result, out / "study.png")
     row = {
@@ -954,6 +957,58 @@ def cmd_table(args) -> None:
     with open(args.log, "a") as f:
         f.write(json.dumps(row) + "\n")
     print((out / "study.md").read_text())
+
+
+# The distillation's training instruments (results/hard-explore.md: "whether trikd-frozen's L_SD
+# stays bounded"), read from each record's metrics.csv, descriptive only: L_SD (the ``spatial``
+# column) at the first row at or after INSTRUMENT_STEP (the main study's collapsed seeds had left
+# the others there: 19-26 against 1.2-1.9), at its largest and at the last row, and the largest
+# gradient norm. A unit without a ``spatial`` column (no distillation) has none.
+INSTRUMENT_STEP = 1000
+
+
+def training_instruments(records: Path, units: list[tuple[str, int]]) -> dict:
+    out = {}
+    for v, s in units:
+        path = records / f"{v}-seed{s}" / "run__metrics.csv"
+        if not path.exists():
+            continue
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+        if not rows or "spatial" not in rows[0]:
+            continue
+        steps = [int(r["step"]) for r in rows]
+        l_sd = [float(r["spatial"]) for r in rows]
+        grad = [float(r["grad_norm"]) for r in rows]
+        at = next((i for i, x in enumerate(steps) if x >= INSTRUMENT_STEP), None)
+        top = max(range(len(l_sd)), key=l_sd.__getitem__)
+        out[f"{v}-seed{s}"] = {
+            "l_sd_at": None if at is None else {"step": steps[at], "value": l_sd[at]},
+            "l_sd_max": {"step": steps[top], "value": l_sd[top]},
+            "l_sd_end": {"step": steps[-1], "value": l_sd[-1]},
+            "grad_norm_max": max(grad),
+        }
+    return out
+
+
+def instruments_markdown(inst: dict) -> str:
+    if not inst:
+        return ""
+    lines = [
+        "",
+        "Training instruments (each record's metrics.csv; descriptive, not part of any decision): L_SD "
+        f"(Eq. 2) at step {INSTRUMENT_STEP}, at its largest and at the end, and the largest gradient norm.",
+        "",
+        f"| unit | L_SD at {INSTRUMENT_STEP} | L_SD largest (step) | L_SD at the end (step) | largest gradient norm |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for unit, x in inst.items():
+        at = "n/a" if x["l_sd_at"] is None else f"{x['l_sd_at']['value']:.3g}"
+        lines.append(
+            f"| {unit} | {at} | {x['l_sd_max']['value']:.3g} ({x['l_sd_max']['step']:,}) | "
+            f"{x['l_sd_end']['value']:.3g} ({x['l_sd_end']['step']:,}) | {x['grad_norm_max']:.3g} |"
+        )
+    return "\n".join(lines) + "\n"
 
 
 # The exploratory arms' one look (results/hard-explore.md, "One look"), written on 2026-12-25

@@ -1181,3 +1181,38 @@ def test_study_commit_commits_the_records_and_carry_only_and_waits_for_a_move_in
     assert subprocess.run(["bash", str(repo / "scripts/study-commit.sh"), "hard-explore"]).returncode == 0
     assert git("log", "-1", "--format=%s") == "hard-explore: 1 units recorded\n"
     assert git("ls-files", "results").split() == ["results/hard-explore-runs/rgbd-seed0/record.json"]
+
+
+def test_the_table_reports_each_distilling_units_l_sd_from_its_metrics(study_setup):
+    tmp, cfg, calls = study_setup
+    u = _units()
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"))]) == 0
+    rec = tmp / "records"
+    head = "step,loss,actor_student,spatial,temporal,action,lr,grad_norm\n"
+    # seed 0 healthy, seed 1 grows without bound, seed 2 never reached step 1000 (a short run)
+    rows = {
+        0: [(500, 149.0, 9.0), (950, 3.0, 5.0), (1000, 1.35, 4.0), (14000, 0.7, 2.0)],
+        1: [(500, 2.0, 9.0), (1050, 22.9, 300.0), (7500, 8070.0, 2.07e4), (14000, 396.0, 50.0)],
+        2: [(50, 5.0, 1.0), (100, 4.0, 2.0)],
+    }
+    for s, rs in rows.items():
+        text = head + "".join(f"{st},0,0,{sd},0,0,1e-4,{g}\n" for st, sd, g in rs)
+        (rec / f"trikd-seed{s}/run__metrics.csv").write_text(text)
+    # no spatial column: rgb-only's metrics give no row
+    (rec / "rgb-only-seed0/run__metrics.csv").write_text("step,loss,actor_student,lr,grad_norm\n50,1,1,1e-4,3\n")
+    assert u.main(["table", *_args(cfg, tmp, "--out", str(tmp / "t"), "--log", str(tmp / "l"))]) == 0
+    inst = json.loads((tmp / "t/study.json").read_text())["instruments"]
+    assert sorted(inst) == ["trikd-seed0", "trikd-seed1", "trikd-seed2"]
+    assert inst["trikd-seed0"] == {
+        "l_sd_at": {"step": 1000, "value": 1.35},
+        "l_sd_max": {"step": 500, "value": 149.0},
+        "l_sd_end": {"step": 14000, "value": 0.7},
+        "grad_norm_max": 9.0,
+    }
+    assert inst["trikd-seed1"]["l_sd_at"] == {"step": 1050, "value": 22.9}  # the first row at or after 1000
+    assert inst["trikd-seed1"]["l_sd_max"] == {"step": 7500, "value": 8070.0}
+    assert inst["trikd-seed1"]["grad_norm_max"] == 2.07e4
+    assert inst["trikd-seed2"]["l_sd_at"] is None
+    md = (tmp / "t/study.md").read_text()
+    assert "| trikd-seed1 | 22.9 | 8.07e+03 (7,500) | 396 (14,000) | 2.07e+04 |" in md
+    assert "| trikd-seed2 | n/a | 5 (50) | 4 (100) | 2 |" in md
