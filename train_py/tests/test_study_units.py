@@ -1216,3 +1216,14 @@ def test_the_table_reports_each_distilling_units_l_sd_from_its_metrics(study_set
     md = (tmp / "t/study.md").read_text()
     assert "| trikd-seed1 | 22.9 | 8.07e+03 (7,500) | 396 (14,000) | 2.07e+04 |" in md
     assert "| trikd-seed2 | n/a | 5 (50) | 4 (100) | 2 |" in md
+
+
+def test_the_instruments_read_back_the_main_studys_collapse_from_its_records():
+    """README's figures for the main study's TriKD seeds, from the committed records."""
+    u = _units()
+    inst = u.training_instruments(REPO / "results/hard-study-runs", [("trikd", s) for s in range(6)])
+    at = {k: round(x["l_sd_at"]["value"], 1) for k, x in inst.items()}
+    assert at == {f"trikd-seed{s}": v for s, v in zip(range(6), (1.9, 22.9, 1.2, 19.2, 25.9, 1.4))}
+    end = [inst[f"trikd-seed{s}"]["l_sd_end"]["value"] for s in (1, 3, 4)]
+    assert [f"{x:.2g}" for x in end] == ["4e+02", "1.6e+05", "2.5e+04"]
+    assert all(x["l_sd_end"]["step"] == 14000 for x in inst.values())
