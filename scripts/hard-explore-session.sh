@@ -3,6 +3,8 @@
 # results/hard-explore.md): scripts/study-session.sh with their name, their frozen commit and
 # their protocol — study frozen-teacher on range heatmaps, seeds 6-11, in data files of their
 # own. Records in results/hard-explore-runs/, the unit in progress in results/hard-explore-carry/.
+# The plan's one look is taken as soon as seeds 6-8 are recorded (results/hard-explore-look/),
+# and from then on only the variants its rule lets run on start.
 #
 #   MONOLIFT_NO_BF16=1 bash scripts/hard-explore-session.sh 2026-12-25T02:10 --lanes 2 [--expect rgbd=270 ...] [>> logs/hard-explore.log]
 set -euo pipefail
@@ -14,4 +16,5 @@ commit=2f09240  # results/hard-explore.md: the plan
 exec bash "$root/scripts/study-session.sh" hard-explore "$commit" "$deadline" \
   --study frozen-teacher --config models/hard.toml --seeds 6,7,8,9,10,11 --episodes 30 \
   --set 'data.heatmap_range=[1.1,2.5]' --set data.path=data/hard-explore.hdf5 \
-  --set data.heldout_path=data/hard-explore-heldout.hdf5 "$@"
+  --set data.heldout_path=data/hard-explore-heldout.hdf5 \
+  --look-seeds 6,7,8 --look-out "$root/results/hard-explore-look" "$@"

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Commit a study's records and carry (results/NAME-runs/, results/NAME-carry/; those paths only)
+# Commit a study's records, carry and look (results/NAME-runs/, results/NAME-carry/,
+# results/NAME-look/; those paths only)
 # if they changed, under the lock study_units.py holds while it moves a unit between them, so a
 # commit never holds half a move. study-session.sh calls it every few minutes while the units
 # train (an environment restart loses whatever is not committed) and once at the end.
@@ -11,7 +12,7 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 name="$1" note="${2:-}"
 cd "$root"
 paths=()
-for p in "results/$name-runs" "results/$name-carry"; do
+for p in "results/$name-runs" "results/$name-carry" "results/$name-look"; do
   if [ -e "$p" ] || [ -n "$(git ls-files -- "$p")" ]; then paths+=("$p"); fi
 done
 [ ${#paths[@]} -gt 0 ] || exit 0

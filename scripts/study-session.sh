@@ -4,9 +4,9 @@
 # in its worktree), then run the study's units from the frozen worktree of COMMIT until none
 # fits before DEADLINE; then the next unit's build runs until DEADLINE and its run directory
 # goes to results/NAME-carry/ (the next session resumes it). Records go to results/NAME-runs/,
-# working directories to results/NAME/. Commits results/NAME-runs/ and results/NAME-carry/
-# (those paths only; scripts/study-commit.sh) every 10 minutes while the units train and at the
-# end: only what is committed outlives the session.
+# working directories to results/NAME/, a planned look (run --look-seeds) to results/NAME-look/.
+# Commits those three (those paths only; scripts/study-commit.sh) every 10 minutes while the
+# units train and at the end: only what is committed outlives the session.
 #
 #   bash scripts/study-session.sh NAME COMMIT DEADLINE --config C --seeds S --episodes N [run options...]
 #
@@ -18,7 +18,9 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 name="$1" commit="$2" deadline="$3"
 shift 3
 cd "$root"
-for p in "results/$name-runs" "results/$name-carry"; do  # what the session commits: not ignored
+kept=("results/$name-runs" "results/$name-carry")
+case " $* " in *" --look-seeds "*) kept+=("results/$name-look") ;; esac
+for p in "${kept[@]}"; do  # what the session commits: not ignored
   if git check-ignore -q "$p/unit/record.json"; then
     echo "study-session: $p is git-ignored (.gitignore): its records could not be committed" >&2
     exit 2

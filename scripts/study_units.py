@@ -13,7 +13,9 @@ already recorded are skipped; a unit is started only if its expected duration fi
 table from the records with the frozen commit's ``summarise`` / ``paired`` / ``decide`` /
 ``markdown`` / ``plot``, as ``run_study`` would, once every unit is recorded. ``look`` is a
 plan's one interim look (``LOOK_ARMS``): the paired comparisons over the seeds it names, once
-each of their units is recorded, and the plan's futility rule on them (``OUT/look.json``).
+each of their units is recorded, and the plan's futility rule on them (``OUT/look.json``);
+``run --look-seeds`` takes that look itself as soon as those units are recorded, and from then
+on starts only the variants its rule lets run on.
 
 A unit with a teacher trains longer than a session here, so with ``--carry DIR`` the session's
 tail is not idle: when no unit fits, the next one's build (the frozen commit's own
@@ -429,6 +431,12 @@ def cmd_run(args) -> None:
         + (f" (limited by {here['isa_limits']})" if here["isa_limits"] else ""),
         flush=True,
     )
+    look = look_seeds_of(args, seeds) if args.look_seeds else None
+    look_out = Path(args.look_out) if args.look_out else None
+    if look is not None:
+        if look_out is None:
+            raise UnitError("--look-seeds needs --look-out (where look.json goes)")
+        look_taken(look_out, look)  # taken at other seeds: refused
     carried = load_carry(carry, protocol) if carry else {}
     check_machine(here, load_records(records, protocol), carried)
     ensure_teachers_chosen(table, seeds, load_records(records, protocol), args)
@@ -443,19 +451,45 @@ def cmd_run(args) -> None:
     claimed: set = set()
     lock = threading.Lock()
 
+    def look_allows(done: dict) -> set | None:
+        """With --look-seeds: the variants the plan's look lets start after its seeds (None:
+        every one, before the look). The look is taken here, under the lanes' lock, as soon as
+        every unit of its seeds (the whole table's) is recorded."""
+        if look is None:
+            return None
+        res = look_taken(look_out, look)
+        if res is None:
+            full = S.STUDIES[args.study]
+            if any((v, s) not in done for s in look for v, _ in full):
+                return None
+            print(f"== look: every unit of seeds {look} is recorded; the plan's one look:", flush=True)
+            print(take_look(args.study, full, seeds, look, done, look_out), flush=True)
+            res = look_taken(look_out, look)
+        return set(res["variants_next"])
+
     def next_unit():
         """(what, unit) for a free lane, under ``lock``: ("run", u) for the first unit expected
         to end before the deadline; else ("carry", u) for the unit to build until it (one
         already in progress first); else (None, why it stops)."""
         done = load_records(records, protocol)
-        left_all = [u for u in units if (u[0], u[2]) not in done and (u[0], u[2]) not in claimed]
+        allowed = look_allows(done)
+        stopped = sorted({v for v, _ in table} - allowed) if allowed is not None else []
+        left_all = [
+            u
+            for u in units
+            if (u[0], u[2]) not in done
+            and (u[0], u[2]) not in claimed
+            and (u[0] not in stopped or u[2] in look)  # the look's seeds are all recorded by then
+        ]
         # a unit that distils from its seed's rgbd unit waits until that one is recorded
         todo = [u for u in left_all if not needs_teacher(u[1]) or ("rgbd", u[2]) in done]
         if not todo:
             busy = f"; {len(claimed)} in the other lanes" if claimed else ""
             wait = f"; {len(left_all)} wait for their seed's rgbd unit" if left_all else ""
+            halt = f"; the look stopped {', '.join(stopped)} ({look_out / 'look.md'})" if stopped else ""
             return None, (
-                f"== units: {len(done)}/{len(units)} recorded under {records}{busy}{wait}; none left for this lane"
+                f"== units: {len(done)}/{len(units)} recorded under {records}{busy}{wait}{halt}; "
+                "none left for this lane"
             )
         now = dt.datetime.now()
         left = {(v, s): unit_minutes(v, out / f"{v}-seed{s}", base.train.steps, done, expect) for v, _, s in todo}
@@ -1059,32 +1093,40 @@ def _points(x: float) -> str:
     return f"{round(100 * x, 1) + 0.0:+.1f}"  # + 0.0: no "-0.0"
 
 
-def cmd_look(args) -> None:
-    """The one look a plan allows before the end (LOOK_ARMS): the paired comparisons over the
-    seeds it names, once each of their units is recorded, and the plan's futility rule on them.
-    It reads outcomes, so it refuses while any unit of those seeds is missing; it is written once
-    (OUT/look.json): a look at other seeds is refused."""
-    table, seeds, base, _common, protocol = setup(args)
+def look_seeds_of(args, seeds: list[int]) -> list[int]:
+    """``--look-seeds``, checked: a proper subset of the protocol's seeds, for a study with a
+    planned look."""
     if args.study not in LOOK_ARMS:
         raise UnitError(f"no look is planned for study {args.study!r} (planned: {sorted(LOOK_ARMS)})")
     look = [int(x) for x in args.look_seeds.split(",") if x.strip()]
     if not look or sorted(set(look)) != sorted(look) or not set(look) < set(seeds):
         raise UnitError(f"--look-seeds {args.look_seeds!r}: not a proper subset of the protocol's seeds {seeds}")
-    out = Path(args.out)
+    return look
+
+
+def look_taken(out: Path, look: list[int]) -> dict | None:
+    """OUT/look.json if the one look was taken, else None; refused if it was taken at other seeds."""
     prev = out / "look.json"
-    taken = json.loads(prev.read_text())["look_seeds"] if prev.exists() else look
-    if taken != look:
-        raise UnitError(f"{prev}: the one look was taken at seeds {taken}")
-    done = load_records(Path(args.records), protocol)
+    if not prev.exists():
+        return None
+    res = json.loads(prev.read_text())
+    if res["look_seeds"] != look:
+        raise UnitError(f"{prev}: the one look was taken at seeds {res['look_seeds']}")
+    return res
+
+
+def take_look(study: str, table, seeds: list[int], look: list[int], done: dict, out: Path) -> str:
+    """The look itself: the paired comparisons over ``look``, the rule on them, OUT/look.json
+    and OUT/look.md written; returns look.md's text."""
     missing = [f"{v}-seed{s}" for s in look for v, _ in table if (v, s) not in done]
     if missing:
         raise UnitError(f"the look waits for {len(missing)} unit(s): {missing}")
     order = [v for v, _ in table]
     runs = [done[(v, s)] for v, _ in table for s in look]
     paired = S.paired(runs, order, look)
-    rule = look_decision(args.study, paired)
+    rule = look_decision(study, paired)
     res = {
-        "study": args.study,
+        "study": study,
         "seeds": seeds,
         "look_seeds": look,
         "stop_at_or_below": LOOK_STOP_AT_OR_BELOW,
@@ -1093,10 +1135,8 @@ def cmd_look(args) -> None:
         "git_commit": S._git_commit(),
         "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
-    out.mkdir(parents=True, exist_ok=True)
-    prev.write_text(json.dumps(res, indent=2) + "\n")
     lines = [
-        f"# {args.study}: the look at seeds {', '.join(map(str, look))} of {', '.join(map(str, seeds))}",
+        f"# {study}: the look at seeds {', '.join(map(str, look))} of {', '.join(map(str, seeds))}",
         "",
         f"An arm stops if its mean paired difference is {100 * LOOK_STOP_AT_OR_BELOW:g} points or less. "
         "Nothing is claimed from a look.",
@@ -1112,8 +1152,22 @@ def cmd_look(args) -> None:
             f"{_points(x['t95'][1])} | {'stops' if a['stops'] else 'runs on'} |"
         )
     lines += ["", f"Next: {rule['next']}.", ""]
+    out.mkdir(parents=True, exist_ok=True)
     (out / "look.md").write_text("\n".join(lines))
-    print("\n".join(lines))
+    (out / "look.json").write_text(json.dumps(res, indent=2) + "\n")  # last: look.json marks the look taken
+    return "\n".join(lines)
+
+
+def cmd_look(args) -> None:
+    """The one look a plan allows before the end (LOOK_ARMS): the paired comparisons over the
+    seeds it names, once each of their units is recorded, and the plan's futility rule on them.
+    It reads outcomes, so it refuses while any unit of those seeds is missing; it is written once
+    (OUT/look.json): a look at other seeds is refused."""
+    table, seeds, base, _common, protocol = setup(args)
+    look = look_seeds_of(args, seeds)
+    out = Path(args.out)
+    look_taken(out, look)
+    print(take_look(args.study, table, seeds, look, load_records(Path(args.records), protocol), out))
 
 
 def cmd_machine(args) -> None:
@@ -1247,6 +1301,12 @@ def main(argv=None) -> int:
         "while it trains on (the session's committer keeps it), so a session cut off mid-build loses at most "
         "this much of it; 0: only at the deadline (default: 45; each snapshot commits a checkpoint, ≈ 10 MB of .git)",
     )
+    r.add_argument(
+        "--look-seeds",
+        help="the plan's one look (as the look subcommand), taken as soon as every unit of these seeds is "
+        "recorded; afterwards only the variants its rule lets run on start (look.json's variants_next)",
+    )
+    r.add_argument("--look-out", help="with --look-seeds: where look.json and look.md go (read if there)")
     r.add_argument("--poll", type=float, default=5.0, help=argparse.SUPPRESS)
     r.add_argument("--compiler", help=argparse.SUPPRESS)  # tests: a stand-in for monolift-compile
     m = sub.choices["machine"]

@@ -973,18 +973,17 @@ def test_variants_take_a_subset_of_the_units_under_the_whole_tables_protocol(stu
     assert res["variants_left_out"] == [] and len(res["runs"]) == 6
 
 
-def test_the_look_reads_only_its_seeds_once_they_are_recorded_and_applies_the_plans_rule(
-    study_setup, monkeypatch, capsys
-):
-    tmp, cfg, calls = study_setup
-    u = _units()
+# success rates by (variant, seed) for the look's tests, the same on both tasks: 5 episodes each
+LOOK_RATES = {
+    "rgb-only": {0: 0.4, 1: 0.4, 2: 0.4},
+    "rgbd": {0: 0.8, 1: 0.2, 2: 0.0},  # paired: +40, -20 points (seed 2: -40, outside the look)
+    "trikd": {0: 0.2, 1: 0.6, 2: 1.0},  # paired: -20, +20: mean 0, which stops the arm
+}
+
+
+def _exact_rates_fake(calls, rate):
+    """The teacher-writing fake with outcomes of exactly ``rate[variant][seed]``."""
     fake, _seen = _teacher_writing_fake(calls, {})
-    # success rates by (variant, seed), the same on both tasks: 5 episodes each
-    rate = {
-        "rgb-only": {0: 0.4, 1: 0.4, 2: 0.4},
-        "rgbd": {0: 0.8, 1: 0.2, 2: 0.0},  # paired: +40, -20 points (seed 2: -40, outside the look)
-        "trikd": {0: 0.2, 1: 0.6, 2: 1.0},  # paired: -20, +20: mean 0, which stops the arm
-    }
 
     def exact(config_path, d, all_sets, eval_cfg, episodes, compiler, runtime, workers):
         rec = fake(config_path, d, all_sets, eval_cfg, episodes, compiler, runtime, workers)
@@ -999,6 +998,15 @@ def test_the_look_reads_only_its_seeds_once_they_are_recorded_and_applies_the_pl
         )
         return rec
 
+    return exact
+
+
+def test_the_look_reads_only_its_seeds_once_they_are_recorded_and_applies_the_plans_rule(
+    study_setup, monkeypatch, capsys
+):
+    tmp, cfg, calls = study_setup
+    u = _units()
+    exact = _exact_rates_fake(calls, LOOK_RATES)
     monkeypatch.setattr(S, "build_and_evaluate", exact)
     ft = ["--study", "frozen-teacher"]
     run = ["run", *_args(cfg, tmp, "--out", str(tmp / "work")), *ft]
@@ -1132,7 +1140,7 @@ def test_snapshots_keep_a_build_in_the_carry_and_a_session_cut_off_after_one_res
     assert sa.keys() == sb.keys() and all(torch.equal(sa[k]["exp_avg_sq"], sb[k]["exp_avg_sq"]) for k in sa)
 
 
-def test_study_commit_commits_the_records_and_carry_only_and_waits_for_a_move_in_progress(tmp_path):
+def test_study_commit_commits_the_records_carry_and_look_only_and_waits_for_a_move_in_progress(tmp_path):
     import shutil
     import subprocess
     import time as _time
@@ -1155,6 +1163,7 @@ def test_study_commit_commits_the_records_and_carry_only_and_waits_for_a_move_in
         ("results/hard-explore-runs/rgbd-seed0/record.json", "{}"),
         ("results/hard-explore-carry/rgb-only-seed1/carry.json", "{}"),
         ("results/hard-explore-carry/.trikd-frozen-seed0.tmp/carry.json", "{}"),  # being written
+        ("results/hard-explore-look/look.json", "{}"),
         ("results/other.txt", "not the study's"),
     ):
         (repo / p).parent.mkdir(parents=True, exist_ok=True)
@@ -1172,6 +1181,7 @@ def test_study_commit_commits_the_records_and_carry_only_and_waits_for_a_move_in
     )
     assert git("ls-files", "results").split() == [
         "results/hard-explore-carry/rgb-only-seed1/carry.json",
+        "results/hard-explore-look/look.json",
         "results/hard-explore-runs/rgbd-seed0/record.json",
     ]
     assert "results/other.txt" in git("status", "--short")
@@ -1180,7 +1190,10 @@ def test_study_commit_commits_the_records_and_carry_only_and_waits_for_a_move_in
     (repo / "results/hard-explore-carry/rgb-only-seed1/carry.json").unlink()
     assert subprocess.run(["bash", str(repo / "scripts/study-commit.sh"), "hard-explore"]).returncode == 0
     assert git("log", "-1", "--format=%s") == "hard-explore: 1 units recorded\n"
-    assert git("ls-files", "results").split() == ["results/hard-explore-runs/rgbd-seed0/record.json"]
+    assert git("ls-files", "results").split() == [
+        "results/hard-explore-look/look.json",
+        "results/hard-explore-runs/rgbd-seed0/record.json",
+    ]
 
 
 def test_the_table_reports_each_distilling_units_l_sd_from_its_metrics(study_setup):
@@ -1227,3 +1240,56 @@ def test_the_instruments_read_back_the_main_studys_collapse_from_its_records():
     end = [inst[f"trikd-seed{s}"]["l_sd_end"]["value"] for s in (1, 3, 4)]
     assert [f"{x:.2g}" for x in end] == ["4e+02", "1.6e+05", "2.5e+04"]
     assert all(x["l_sd_end"]["step"] == 14000 for x in inst.values())
+
+
+def test_run_takes_the_look_once_its_seeds_are_recorded_and_starts_only_what_its_rule_lets_run_on(
+    study_setup, monkeypatch, capsys
+):
+    tmp, cfg, calls = study_setup
+    u = _units()
+    monkeypatch.setattr(S, "build_and_evaluate", _exact_rates_fake(calls, LOOK_RATES))
+    ft = ["--study", "frozen-teacher"]
+    run = ["run", *_args(cfg, tmp, "--out", str(tmp / "work")), *ft, "--look-seeds", "0,1"]
+    assert u.main(run) == 2
+    assert "--look-seeds needs --look-out" in capsys.readouterr().err
+    run += ["--look-out", str(tmp / "look")]
+    assert u.main(run) == 0
+    # seeds 0 and 1 whole, then the look (arm 3 stops: LOOK_RATES), then seed 2 without trikd-frozen
+    assert [(v, s) for v, s, *_ in calls] == [
+        ("rgb-only", 0),
+        ("rgbd", 0),
+        ("trikd", 0),
+        ("rgb-only", 1),
+        ("rgbd", 1),
+        ("trikd", 1),
+        ("rgb-only", 2),
+        ("rgbd", 2),
+    ]
+    out = capsys.readouterr().out
+    assert "== look: every unit of seeds [0, 1] is recorded" in out and "Next: arm 3 stops" in out
+    assert "the look stopped trikd-frozen" in out
+    taken = (tmp / "look/look.json").read_text()
+    res = json.loads(taken)
+    assert res["variants_next"] == ["rgb-only", "rgbd"] and res["arms"]["arm 3"]["stops"] is True
+    # the look subcommand on the same records gives the same rule
+    look = ["look", *_args(cfg, tmp, "--out", str(tmp / "look2")), *ft, "--look-seeds", "0,1"]
+    assert u.main(look) == 0
+    assert json.loads((tmp / "look2/look.json").read_text())["arms"] == res["arms"]
+    # a later session: the look is read, not taken again; trikd-frozen seed 2 still does not start
+    calls.clear()
+    assert u.main(run) == 0
+    assert calls == [] and (tmp / "look/look.json").read_text() == taken
+    # the one look was taken at seeds 0, 1: a run naming others is refused before anything starts
+    assert u.main([*run[:-4], "--look-seeds", "0,2", "--look-out", str(tmp / "look")]) == 2
+    assert "the one look was taken at seeds [0, 1]" in capsys.readouterr().err
+
+
+def test_run_before_its_look_seeds_are_recorded_takes_no_look_and_stops_nothing(study_setup, monkeypatch, capsys):
+    tmp, cfg, calls = study_setup
+    u = _units()
+    monkeypatch.setattr(S, "build_and_evaluate", _exact_rates_fake(calls, LOOK_RATES))
+    ft = ["--study", "frozen-teacher", "--look-seeds", "0,1", "--look-out", str(tmp / "look")]
+    # trikd-frozen left out: seeds 0 and 1 are never whole, so no outcome is read and nothing stops
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work")), *ft, "--variants", "rgb-only,rgbd"]) == 0
+    assert [(v, s) for v, s, *_ in calls] == [(v, s) for s in (0, 1, 2) for v in ("rgb-only", "rgbd")]
+    assert not (tmp / "look").exists() and "== look" not in capsys.readouterr().out
