@@ -1293,3 +1293,29 @@ def test_run_before_its_look_seeds_are_recorded_takes_no_look_and_stops_nothing(
     assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work")), *ft, "--variants", "rgb-only,rgbd"]) == 0
     assert [(v, s) for v, s, *_ in calls] == [(v, s) for s in (0, 1, 2) for v in ("rgb-only", "rgbd")]
     assert not (tmp / "look").exists() and "== look" not in capsys.readouterr().out
+
+
+def test_hard_explore_session_passes_the_look_and_starts_arm_2_only_when_the_look_stops_both_arms(tmp_path):
+    import shutil
+    import subprocess
+
+    (tmp_path / "scripts").mkdir()
+    shutil.copyfile(REPO / "scripts/hard-explore-session.sh", tmp_path / "scripts/hard-explore-session.sh")
+    for name in ("study-session.sh", "hard-explore-128-session.sh"):  # stand-ins: their arguments, a line each
+        (tmp_path / "scripts" / name).write_text(f'echo "{name} $*" >> "$(dirname "$0")/../calls"\n')
+
+    def session():
+        (tmp_path / "calls").unlink(missing_ok=True)
+        cmd = ["bash", str(tmp_path / "scripts/hard-explore-session.sh"), "2026-12-25T06:04", "--lanes", "2"]
+        assert subprocess.run(cmd, capture_output=True, text=True).returncode == 0
+        return (tmp_path / "calls").read_text().splitlines()
+
+    calls = session()  # no look yet
+    assert len(calls) == 1 and calls[0].startswith("study-session.sh hard-explore 2f09240 2026-12-25T06:04 ")
+    assert f"--look-seeds 6,7,8 --look-out {tmp_path}/results/hard-explore-look --lanes 2" in calls[0]
+    look = tmp_path / "results/hard-explore-look/look.json"
+    look.parent.mkdir(parents=True)
+    look.write_text(json.dumps({"variants_next": ["rgb-only", "rgbd"]}))  # arm 3 stopped: arm 1 runs on
+    assert len(session()) == 1
+    look.write_text(json.dumps({"variants_next": []}))  # both stopped
+    assert session()[1] == "hard-explore-128-session.sh 2026-12-25T06:04 --lanes 2"
