@@ -1217,6 +1217,11 @@ def cmd_status(args) -> None:
     carried = load_carry(Path(args.carry), protocol) if args.carry else {}
     expect = parse_expect(args.expect)
     steps = base.train.steps
+    stopped, look_seeds = set(), []
+    taken = Path(args.look_out) / "look.json" if args.look_out else None
+    if taken and taken.exists():  # the look's rule, not its outcomes: what no longer starts
+        res = json.loads(taken.read_text())
+        stopped, look_seeds = {v for v, _ in table} - set(res["variants_next"]), res["look_seeds"]
     rows, left_min = [], 0.0
     for s in seeds:
         for v, _ in table:
@@ -1224,6 +1229,8 @@ def cmd_status(args) -> None:
                 r = done[v, s]
                 n = len(r.get("sessions") or []) or 1
                 state, left = f"recorded {r['finished'][:16]}: {r['seconds'] / 60:.0f} min over {n} session(s)", 0.0
+            elif v in stopped and s not in look_seeds:
+                state, left = f"stopped by the look ({taken.parent / 'look.md'})", 0.0
             elif args.out and (Path(args.out) / f"{v}-seed{s}/run/last.pt").exists():
                 step = checkpoint_step(Path(args.out) / f"{v}-seed{s}/run/last.pt")
                 state = f"in progress here at step {step}/{steps}"
@@ -1321,6 +1328,7 @@ def main(argv=None) -> int:
     st.add_argument("--carry", help="the carry directory (units in progress)")
     st.add_argument("--out", help="the study's working directory: units in progress on this machine")
     st.add_argument("--expect", action="append", default=[], metavar="VARIANT=MINUTES")
+    st.add_argument("--look-out", help="where the plan's look went (run --look-out): units it stopped are not left")
     t = sub.choices["table"]
     t.add_argument("--out", required=True)
     t.add_argument("--log", required=True, help="results/log.jsonl to append the study's row to")

@@ -1275,6 +1275,13 @@ def test_run_takes_the_look_once_its_seeds_are_recorded_and_starts_only_what_its
     look = ["look", *_args(cfg, tmp, "--out", str(tmp / "look2")), *ft, "--look-seeds", "0,1"]
     assert u.main(look) == 0
     assert json.loads((tmp / "look2/look.json").read_text())["arms"] == res["arms"]
+    # status names the stopped unit and leaves its hours out
+    st = ["status", *_args(cfg, tmp), *ft, "--expect", "trikd-frozen=60", "--look-out", str(tmp / "look")]
+    assert u.main(st) == 0
+    out = capsys.readouterr().out
+    assert f"| trikd-frozen | 2 | stopped by the look ({tmp / 'look/look.md'}) | 0 |" in out
+    assert "≈ 0.0 unit-hours left" in out
+    assert u.main(st[:-2]) == 0 and "| trikd-frozen | 2 | to do | 60 |" in capsys.readouterr().out
     # a later session: the look is read, not taken again; trikd-frozen seed 2 still does not start
     calls.clear()
     assert u.main(run) == 0
