@@ -400,6 +400,16 @@ def parse_expect(items: list[str]) -> dict:
     return out
 
 
+def local_time(iso: str) -> dt.datetime:
+    """``--deadline``: ISO 8601, local time; one with an offset (``…Z``, ``…+01:00``) is
+    converted to local time (the clocks it is compared with are naive local time)."""
+    try:
+        t = dt.datetime.fromisoformat(iso)
+    except ValueError:
+        raise UnitError(f"--deadline {iso}: not an ISO 8601 time (e.g. 2026-12-25T09:13)") from None
+    return t.astimezone().replace(tzinfo=None) if t.tzinfo else t
+
+
 def cmd_run(args) -> None:
     table, seeds, base, common, protocol = setup(args)
     out, records = Path(args.out), Path(args.records)
@@ -407,7 +417,7 @@ def cmd_run(args) -> None:
     out.mkdir(parents=True, exist_ok=True)
     records.mkdir(parents=True, exist_ok=True)
     S._lock_protocol(out, protocol)
-    deadline = dt.datetime.fromisoformat(args.deadline) if args.deadline else None
+    deadline = local_time(args.deadline) if args.deadline else None
     expect = parse_expect(args.expect)
     if args.lanes < 1:
         raise UnitError(f"--lanes {args.lanes}: give 1 or more")
@@ -483,6 +493,11 @@ def cmd_run(args) -> None:
         ]
         # a unit that distils from its seed's rgbd unit waits until that one is recorded
         todo = [u for u in left_all if not needs_teacher(u[1]) or ("rgbd", u[2]) in done]
+        if look is not None and allowed is None:
+            # Before the look, its seeds' units come first, carried over if none fits: the look
+            # waits on them, and a unit of a later seed may belong to an arm the look stops. A
+            # later seed's unit takes a lane only when none of the look's seeds' units can.
+            todo = [u for u in todo if u[2] in look] or todo
         if not todo:
             busy = f"; {len(claimed)} in the other lanes" if claimed else ""
             wait = f"; {len(left_all)} wait for their seed's rgbd unit" if left_all else ""
@@ -1273,7 +1288,10 @@ def main(argv=None) -> int:
         )
     r = sub.choices["run"]
     r.add_argument("--out", required=True, help="the study's working directory (checkpoints, artifacts)")
-    r.add_argument("--deadline", help="start no unit expected to end after this local time (ISO 8601)")
+    r.add_argument(
+        "--deadline",
+        help="start no unit expected to end after this time (ISO 8601: local time, or with an offset such as Z)",
+    )
     r.add_argument(
         "--expect",
         action="append",

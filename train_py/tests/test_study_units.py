@@ -1302,6 +1302,36 @@ def test_run_before_its_look_seeds_are_recorded_takes_no_look_and_stops_nothing(
     assert not (tmp / "look").exists() and "== look" not in capsys.readouterr().out
 
 
+def test_before_the_look_its_seeds_units_come_first_even_carried_over(study_setup, monkeypatch, capsys):
+    tmp, cfg, calls = study_setup
+    u = _units()
+    monkeypatch.setattr(u, "prewrite_heatmaps", lambda base, todo: None)
+    carried = []
+
+    def fake_carry(v, vsets, s, *a, fits=False, **kw):
+        if fits:
+            return True  # built under the deadline: its closed loop follows
+        carried.append((v, s))
+        return False  # stopped at the deadline
+
+    monkeypatch.setattr(u, "carry_over", fake_carry)
+    # an offset-aware deadline (…Z) is read as the same instant in local time
+    soon = (dt.datetime.now(dt.timezone.utc) + dt.timedelta(minutes=45)).strftime("%Y-%m-%dT%H:%MZ")
+    ft = ["--study", "frozen-teacher", "--look-out", str(tmp / "look")]
+    ft += ["--expect", "rgb-only=30", "--expect", "rgbd=60", "--expect", "trikd-frozen=60"]
+    common = ["--out", str(tmp / "out"), "--carry", str(tmp / "carry"), "--deadline", soon, *ft]
+    # rgb-only fits at every seed and rgbd at none: seed 2's rgb-only waits while rgbd seed 0,
+    # which the look waits on, is carried over
+    assert u.main(["run", *_args(cfg, tmp, *common, "--look-seeds", "0,1")]) == 0
+    assert [(v, s) for v, s, *_ in calls] == [("rgb-only", 0), ("rgb-only", 1)] and carried == [("rgbd", 0)]
+    # without a look the first unit that fits goes first, as before
+    calls.clear(), carried.clear()
+    assert u.main(["run", *_args(cfg, tmp, *common)]) == 0
+    assert [(v, s) for v, s, *_ in calls] == [("rgb-only", 2)] and carried == [("rgbd", 0)]
+    assert u.main(["run", *_args(cfg, tmp, *[a if a != soon else "soon" for a in common])]) == 2
+    assert "--deadline soon: not an ISO 8601 time" in capsys.readouterr().err
+
+
 def test_hard_explore_session_passes_the_look_and_starts_arm_2_only_when_the_look_stops_both_arms(tmp_path):
     import shutil
     import subprocess
