@@ -526,9 +526,31 @@ def cmd_run(args) -> None:
             return None, f"== carry-over: under {CARRY_MIN_MINUTES} min left; nothing more starts"
         return "carry", (v, vsets, s)
 
+    def halted(v) -> bool:
+        """Has the look, taken while this unit of a later seed trained (in another lane),
+        stopped its variant? (No unit of the look's seeds is in progress when it is taken.)"""
+        if look is None:
+            return False
+        res = look_taken(look_out, look)
+        return res is not None and v not in res["variants_next"]
+
     def build(v, vsets, s, fits: bool) -> bool:
         return carry_over(
-            v, vsets, s, args, base, common, protocol, out, carry, deadline, here, compiler, poll=args.poll, fits=fits
+            v,
+            vsets,
+            s,
+            args,
+            base,
+            common,
+            protocol,
+            out,
+            carry,
+            deadline,
+            here,
+            compiler,
+            poll=args.poll,
+            fits=fits,
+            halt=(lambda: halted(v)) if look is not None else None,
         )
 
     def record(v, vsets, s, built_here: bool) -> None:
@@ -563,21 +585,20 @@ def cmd_run(args) -> None:
             v, vsets, s = u
             if needs_teacher(vsets):
                 ensure_teacher(s, out, records, load_records(records, protocol))
-            if what == "carry":
-                if not build(v, vsets, s, fits=False):
-                    return  # stopped at the deadline; its run directory is in the carry (and stays claimed)
-            else:
-                held = carry is not None and deadline is not None
-                if held:  # a unit that fits is held to the deadline too: an estimate can run short
-                    if not build(v, vsets, s, fits=True):
-                        return  # stopped at the deadline and carried (it stays claimed)
-                    if dt.datetime.now() + dt.timedelta(minutes=EVAL_MINUTES) > deadline:
-                        print(
-                            f"== unit {v} seed {s}: built (carried); its closed loop (~{EVAL_MINUTES} min) "
-                            "would end after the deadline and waits for the next session",
-                            flush=True,
-                        )
-                        return
+            held = what == "run" and carry is not None and deadline is not None
+            # a unit that fits is held to the deadline too: an estimate can run short
+            if (what == "carry" or held) and not build(v, vsets, s, fits=held):
+                if halted(v):  # the look stopped its arm: carried, and this lane takes another unit
+                    continue  # (it stays claimed: nothing starts it again here)
+                return  # stopped at the deadline; its run directory is in the carry (and stays claimed)
+            if what != "carry":
+                if held and dt.datetime.now() + dt.timedelta(minutes=EVAL_MINUTES) > deadline:
+                    print(
+                        f"== unit {v} seed {s}: built (carried); its closed loop (~{EVAL_MINUTES} min) "
+                        "would end after the deadline and waits for the next session",
+                        flush=True,
+                    )
+                    return
                 record(v, vsets, s, built_here=held)
             with lock:
                 claimed.discard((v, s))
@@ -673,14 +694,30 @@ def trained_seconds(gap: float, poll: float) -> float:
 
 
 def carry_over(
-    v, vsets, s, args, base, common, protocol, out, carry, deadline, here, compiler, poll: float = 5.0, fits=False
+    v,
+    vsets,
+    s,
+    args,
+    base,
+    common,
+    protocol,
+    out,
+    carry,
+    deadline,
+    here,
+    compiler,
+    poll: float = 5.0,
+    fits=False,
+    halt=None,
 ) -> bool:
     """Build the unit (train, export, package: no closed loop) until ``deadline``; training is
     stopped just after the last checkpoint expected to land before it (SIGKILL: the frozen
     trainer resumes a killed run to the bytes of an uninterrupted one), never inside the data
     stage (which writes the shared data file) or after training. The run directory goes to the
     carry. True if the build ended by itself. ``fits``: a unit expected to end before the
-    deadline, whose build is only watched (what it prints says so)."""
+    deadline, whose build is only watched (what it prints says so). ``halt``: asked just after
+    each checkpoint; True stops the build there too (a unit of an arm the look stopped while
+    it trained), carried as at the deadline."""
     d = out / f"{v}-seed{s}"
     ck, stamps = d / "run/last.pt", d / ".stamps"
     cmd = build_command(args.config, d, common + unit_sets(vsets, s, out) + [f"train.seed={s}"], compiler)
@@ -693,7 +730,7 @@ def carry_over(
     )
     t0 = time.time()
     proc = subprocess.Popen(cmd, cwd=S.REPO, start_new_session=True)
-    seen, saves, stopped = _mtime(ck), [], False
+    seen, saves, stopped, halted = _mtime(ck), [], False, False
     every, last_snap = 60 * (getattr(args, "snapshot_every", 0) or 0), t0
     trained, last = 0.0, time.time()  # the training clock: wall time less the pauses
     while proc.poll() is None:
@@ -708,7 +745,8 @@ def carry_over(
             saves.append(trained)
         if not (stamps / "data").exists() or (stamps / "train").exists():
             continue  # the data stage, or training is over: let the stage end
-        if stop_due(now, end, saves, fresh):
+        halted = fresh and halt is not None and halt()
+        if halted or stop_due(now, end, saves, fresh):
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
             stopped = True
@@ -721,7 +759,7 @@ def carry_over(
     if proc.returncode and not stopped:
         raise UnitError(f"{d.name}: build failed (exit {proc.returncode}): {' '.join(cmd)}")
     meta = save_carry(carry, v, s, d, base, protocol, seconds, here)
-    state = "stopped" if stopped else "built"
+    state = "stopped by the look" if halted else "stopped" if stopped else "built"
     if meta is None:
         print(f"== carry-over: {v} seed {s} {state} before its first checkpoint; nothing to carry", flush=True)
     else:

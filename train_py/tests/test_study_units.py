@@ -1332,6 +1332,99 @@ def test_before_the_look_its_seeds_units_come_first_even_carried_over(study_setu
     assert "--deadline soon: not an ISO 8601 time" in capsys.readouterr().err
 
 
+TICKING_COMPILER = """
+import sys, time
+from pathlib import Path
+sys.path.insert(0, "TRAIN_PY")
+from monolift_train import checkpoint as ckpt_io
+a = sys.argv[1:]
+out = Path(a[a.index("--out") + 1])
+(out / "run").mkdir(parents=True, exist_ok=True)
+(out / ".stamps").mkdir(exist_ok=True)
+(out / ".stamps/data").write_text("data")
+keys = ("model", "optimizer", "scheduler", "config", "rng_torch")
+for step in range(10, 101, 10):  # a checkpoint every 10 steps, 0.15 s apart
+    time.sleep(0.15)
+    ckpt_io.save_atomic({"format": ckpt_io.CHECKPOINT_FORMAT, "step": step, **dict.fromkeys(keys, {})}, out / "run/last.pt")
+for st in ("train", "export", "package"):
+    (out / ".stamps" / st).write_text(st)
+"""
+
+
+def test_a_build_is_stopped_just_after_the_checkpoint_at_which_halt_says_so_and_carried(tmp_path, capsys):
+    import types
+
+    u = _units()
+    compiler = tmp_path / "compile.py"
+    compiler.write_text(TICKING_COMPILER.replace("TRAIN_PY", str(REPO / "train_py")))
+    wrapper = tmp_path / "compile"
+    wrapper.write_text(f'#!/bin/sh\nexec {sys.executable} {compiler} "$@"\n')
+    wrapper.chmod(0o755)
+    args = types.SimpleNamespace(config="c.toml", study="frozen-teacher", snapshot_every=0)
+    base = types.SimpleNamespace(train=types.SimpleNamespace(steps=100), sha256=lambda: "cfg")
+    out, carry = tmp_path / "out", tmp_path / "carry"
+    far = dt.datetime.now() + dt.timedelta(hours=1)
+    asked = []
+
+    def halt():  # the look is taken while the unit's third checkpoint is written
+        asked.append(u.checkpoint_step(out / "rgbd-seed3/run/last.pt"))
+        return len(asked) >= 3
+
+    build = (out, carry, far, {"cpu": "x"}, str(wrapper))
+    assert not u.carry_over("rgbd", [], 3, args, base, [], {"p": 1}, *build, poll=0.02, halt=halt)
+    meta = json.loads((carry / "rgbd-seed3/carry.json").read_text())
+    assert asked == [10, 20, 30] and meta["step"] == 30 and not (out / "rgbd-seed3/.stamps/train").exists()
+    assert "== carry-over: rgbd seed 3 stopped by the look at step 30/100" in capsys.readouterr().out
+    # never halted: the build ends by itself, asked at each checkpoint
+    asked.clear()
+    assert u.carry_over("rgbd", [], 4, args, base, [], {"p": 1}, *build, poll=0.02, halt=lambda: asked.append(1))
+    assert len(asked) >= 5 and "rgbd seed 4 built at step 100/100" in capsys.readouterr().out
+
+
+# seed 0 paired: rgbd -20 points, trikd-frozen -20: the look at seed 0 stops both arms
+BOTH_STOP = {"rgb-only": {0: 0.4, 1: 0.4}, "rgbd": {0: 0.2, 1: 0.2}, "trikd": {0: 0.2, 1: 0.2}}
+
+
+def test_a_later_seeds_unit_in_another_lane_stops_when_the_look_stops_its_arm_and_is_not_recorded(
+    study_setup, monkeypatch, capsys
+):
+    import threading
+
+    tmp, cfg, calls = study_setup
+    u = _units()
+    monkeypatch.setattr(u, "lane_environment", lambda lanes: 1)
+    monkeypatch.setattr(u, "prewrite_heatmaps", lambda base, todo: None)
+    monkeypatch.setattr(S, "build_and_evaluate", _exact_rates_fake(calls, BOTH_STOP))
+    filler_started, builds, halts = threading.Event(), [], []
+
+    def fake_carry(v, vsets, s, *a, fits=False, halt=None, **kw):
+        builds.append((v, s))
+        if (v, s) == ("rgbd", 0):  # the look's seed waits until the other lane takes seed 1
+            assert filler_started.wait(10)
+        if s == 1:  # a later seed's unit: trains until the look (taken in the other lane) stops it
+            filler_started.set()
+            for _ in range(500):
+                if halt():
+                    halts.append((v, s))
+                    return False
+                time.sleep(0.02)
+        return True
+
+    monkeypatch.setattr(u, "carry_over", fake_carry)
+    later = (dt.datetime.now() + dt.timedelta(hours=5)).isoformat(timespec="minutes")
+    ft = ["--study", "frozen-teacher", "--seeds", "0,1", "--look-seeds", "0", "--look-out", str(tmp / "look")]
+    common = ["--out", str(tmp / "out"), "--carry", str(tmp / "carry"), "--deadline", later, "--lanes", "2"]
+    assert u.main(["run", *_args(cfg, tmp, *common), *ft, "--expect", "rgb-only=1"]) == 0
+    assert halts == [("rgb-only", 1)] and sorted(builds) == [
+        ("rgb-only", 0),
+        ("rgb-only", 1),
+        ("rgbd", 0),
+        ("trikd-frozen", 0),
+    ]
+    assert [(v, s) for v, s, *_ in calls] == [("rgb-only", 0), ("rgbd", 0), ("trikd", 0)]
+    assert json.loads((tmp / "look/look.json").read_text())["variants_next"] == []
+
+
 def test_hard_explore_session_passes_the_look_and_starts_arm_2_only_when_the_look_stops_both_arms(tmp_path):
     import shutil
     import subprocess
