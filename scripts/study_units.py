@@ -1219,7 +1219,11 @@ def cmd_look(args) -> None:
     table, seeds, base, _common, protocol = setup(args)
     look = look_seeds_of(args, seeds)
     out = Path(args.out)
-    look_taken(out, look)
+    prev = look_taken(out, look)
+    if prev is not None:  # the one look stands as taken (its time too): read back, never redone
+        print(f"== look: taken at {prev['time']} ({out / 'look.json'}); not taken again", flush=True)
+        print((out / "look.md").read_text())
+        return
     print(take_look(args.study, table, seeds, look, load_records(Path(args.records), protocol), out))
 
 

@@ -1275,6 +1275,12 @@ def test_run_takes_the_look_once_its_seeds_are_recorded_and_starts_only_what_its
     look = ["look", *_args(cfg, tmp, "--out", str(tmp / "look2")), *ft, "--look-seeds", "0,1"]
     assert u.main(look) == 0
     assert json.loads((tmp / "look2/look.json").read_text())["arms"] == res["arms"]
+    # taken once: asked again, it reads the look back and rewrites nothing (not even its time)
+    capsys.readouterr()
+    assert u.main([*look, "--out", str(tmp / "look")]) == 0  # the last --out counts
+    out = capsys.readouterr().out
+    assert f"taken at {res['time']}" in out and "not taken again" in out and "Next: arm 3 stops" in out
+    assert (tmp / "look/look.json").read_text() == taken
     # status names the stopped unit and leaves its hours out
     st = ["status", *_args(cfg, tmp), *ft, "--expect", "trikd-frozen=60", "--look-out", str(tmp / "look")]
     assert u.main(st) == 0
