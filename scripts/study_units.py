@@ -809,7 +809,9 @@ def save_carry(
         return None
     dst = carry / f"{v}-seed{s}"
     prev = json.loads((dst / "carry.json").read_text()) if (dst / "carry.json").exists() else None
-    before = [x for x in (prev["sessions"] if prev else []) if x.get("run_id") != RUN_ID]
+    # this command's snapshots of the unit are replaced; a build of it that ended earlier in
+    # this command (a carry-over that finished, then the build held to the deadline) stays
+    before = [x for x in (prev["sessions"] if prev else []) if not (x.get("run_id") == RUN_ID and x.get("snapshot"))]
     step = checkpoint_step(run / "last.pt")
     tmp = carry / f".{v}-seed{s}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -867,8 +869,8 @@ def run_unit(
     v, vsets, s, args, base, common, protocol, out, records, carry, compiler, here, n_done, n_all, built_here=False
 ) -> None:
     """Build (what is not built yet), closed loop, held-out validate / probe, and the record.
-    ``built_here``: carry_over built it just now in this session, and its carry's last entry
-    is this session's build, which this session's entry then includes."""
+    ``built_here``: carry_over built it just now in this session, and its carry's entries of
+    this command (``RUN_ID``) are this session's builds, which this session's entry then includes."""
     d = out / f"{v}-seed{s}"
     carried = carry / f"{v}-seed{s}" if carry else None
     before = (
@@ -876,7 +878,11 @@ def run_unit(
         if carried and (carried / "carry.json").exists()
         else []
     )
-    built = before.pop()["seconds"] if built_here and before else 0
+    # this session's builds (a carry-over that ended by itself, then the build held to the
+    # deadline) are its one entry, with the closed loop
+    mine = [x for x in before if built_here and x.get("run_id") == RUN_ID]
+    before = [x for x in before if x not in mine]
+    built = sum(x["seconds"] for x in mine)
     t0 = time.time() - built
     print(f"== unit {n_done + 1}/{n_all}: {args.study} {v} seed {s} -> {d} ({dt.datetime.now():%H:%M})", flush=True)
     all_sets = common + unit_sets(vsets, s, out) + [f"train.seed={s}"]  # run_study's arguments for this unit

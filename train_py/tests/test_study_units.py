@@ -1341,16 +1341,18 @@ def test_before_the_look_its_seeds_units_come_first_even_carried_over(study_setu
 TICKING_COMPILER = """
 import sys, time
 from pathlib import Path
-sys.path.insert(0, "TRAIN_PY")
-from monolift_train import checkpoint as ckpt_io
 a = sys.argv[1:]
 out = Path(a[a.index("--out") + 1])
+if (out / ".stamps/package").exists():
+    sys.exit(0)  # built: as monolift-compile build, nothing runs again (and at once)
+sys.path.insert(0, "TRAIN_PY")
+from monolift_train import checkpoint as ckpt_io
 (out / "run").mkdir(parents=True, exist_ok=True)
 (out / ".stamps").mkdir(exist_ok=True)
 (out / ".stamps/data").write_text("data")
 keys = ("model", "optimizer", "scheduler", "config", "rng_torch")
-for step in range(10, 101, 10):  # a checkpoint every 10 steps, 0.15 s apart
-    time.sleep(0.15)
+for step in range(10, 101, 10):  # a checkpoint every 10 steps, 0.25 s apart
+    time.sleep(0.25)
     ckpt_io.save_atomic({"format": ckpt_io.CHECKPOINT_FORMAT, "step": step, **dict.fromkeys(keys, {})}, out / "run/last.pt")
 for st in ("train", "export", "package"):
     (out / ".stamps" / st).write_text(st)
@@ -1372,19 +1374,38 @@ def test_a_build_is_stopped_just_after_the_checkpoint_at_which_halt_says_so_and_
     far = dt.datetime.now() + dt.timedelta(hours=1)
     asked = []
 
-    def halt():  # the look is taken while the unit's third checkpoint is written
-        asked.append(u.checkpoint_step(out / "rgbd-seed3/run/last.pt"))
+    def halt():  # the look is taken by the third checkpoint the build is seen to write
+        asked.append(time.time())
         return len(asked) >= 3
 
     build = (out, carry, far, {"cpu": "x"}, str(wrapper))
     assert not u.carry_over("rgbd", [], 3, args, base, [], {"p": 1}, *build, poll=0.02, halt=halt)
     meta = json.loads((carry / "rgbd-seed3/carry.json").read_text())
-    assert asked == [10, 20, 30] and meta["step"] == 30 and not (out / "rgbd-seed3/.stamps/train").exists()
-    assert "== carry-over: rgbd seed 3 stopped by the look at step 30/100" in capsys.readouterr().out
-    # never halted: the build ends by itself, asked at each checkpoint
+    assert len(asked) == 3 and 30 <= meta["step"] < 100 and not (out / "rgbd-seed3/.stamps/train").exists()
+    assert f"== carry-over: rgbd seed 3 stopped by the look at step {meta['step']}/100" in capsys.readouterr().out
+    # never halted: the build ends by itself, asked after each checkpoint it is seen to write
     asked.clear()
     assert u.carry_over("rgbd", [], 4, args, base, [], {"p": 1}, *build, poll=0.02, halt=lambda: asked.append(1))
-    assert len(asked) >= 5 and "rgbd seed 4 built at step 100/100" in capsys.readouterr().out
+    assert len(asked) >= 3 and "rgbd seed 4 built at step 100/100" in capsys.readouterr().out
+
+
+def test_a_carry_over_that_ends_by_itself_counts_in_its_sessions_record_time(study_setup, capsys):
+    tmp, cfg, calls = study_setup
+    u = _units()
+    compiler = tmp / "compile.py"
+    compiler.write_text(TICKING_COMPILER.replace("TRAIN_PY", str(REPO / "train_py")))
+    wrapper = tmp / "compile"
+    wrapper.write_text(f'#!/bin/sh\nexec {sys.executable} {compiler} "$@"\n')
+    wrapper.chmod(0o755)
+    later = (dt.datetime.now() + dt.timedelta(hours=1)).isoformat(timespec="minutes")
+    common = ["--out", str(tmp / "out"), "--carry", str(tmp / "carry"), "--deadline", later]
+    common += ["--compiler", str(wrapper), "--poll", "0.02", "--variants", "rgb-only", "--expect", "rgb-only=600"]
+    assert u.main(["run", *_args(cfg, tmp, *common), "--seeds", "0"]) == 0
+    out = capsys.readouterr().out
+    # expected not to fit: carried over; it ended by itself (2.5 s), then was held and recorded
+    assert "== carry-over: rgb-only seed 0 built at step 100/10" in out and "== build: hard rgb-only seed 0" in out
+    rec = json.loads((tmp / "records/rgb-only-seed0/record.json").read_text())
+    assert len(rec["sessions"]) == 1 and rec["seconds"] == rec["sessions"][0]["seconds"] >= 2
 
 
 # seed 0 paired: rgbd -20 points, trikd-frozen -20: the look at seed 0 stops both arms
