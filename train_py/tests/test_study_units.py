@@ -1359,15 +1359,21 @@ for st in ("train", "export", "package"):
 """
 
 
+def _ticking_compiler(tmp):
+    """TICKING_COMPILER as an executable monolift-compile stand-in under ``tmp``."""
+    compiler = tmp / "compile.py"
+    compiler.write_text(TICKING_COMPILER.replace("TRAIN_PY", str(REPO / "train_py")))
+    wrapper = tmp / "compile"
+    wrapper.write_text(f'#!/bin/sh\nexec {sys.executable} {compiler} "$@"\n')
+    wrapper.chmod(0o755)
+    return wrapper
+
+
 def test_a_build_is_stopped_just_after_the_checkpoint_at_which_halt_says_so_and_carried(tmp_path, capsys):
     import types
 
     u = _units()
-    compiler = tmp_path / "compile.py"
-    compiler.write_text(TICKING_COMPILER.replace("TRAIN_PY", str(REPO / "train_py")))
-    wrapper = tmp_path / "compile"
-    wrapper.write_text(f'#!/bin/sh\nexec {sys.executable} {compiler} "$@"\n')
-    wrapper.chmod(0o755)
+    wrapper = _ticking_compiler(tmp_path)
     args = types.SimpleNamespace(config="c.toml", study="frozen-teacher", snapshot_every=0)
     base = types.SimpleNamespace(train=types.SimpleNamespace(steps=100), sha256=lambda: "cfg")
     out, carry = tmp_path / "out", tmp_path / "carry"
@@ -1392,11 +1398,7 @@ def test_a_build_is_stopped_just_after_the_checkpoint_at_which_halt_says_so_and_
 def test_a_carry_over_that_ends_by_itself_counts_in_its_sessions_record_time(study_setup, capsys):
     tmp, cfg, calls = study_setup
     u = _units()
-    compiler = tmp / "compile.py"
-    compiler.write_text(TICKING_COMPILER.replace("TRAIN_PY", str(REPO / "train_py")))
-    wrapper = tmp / "compile"
-    wrapper.write_text(f'#!/bin/sh\nexec {sys.executable} {compiler} "$@"\n')
-    wrapper.chmod(0o755)
+    wrapper = _ticking_compiler(tmp)
     later = (dt.datetime.now() + dt.timedelta(hours=1)).isoformat(timespec="minutes")
     common = ["--out", str(tmp / "out"), "--carry", str(tmp / "carry"), "--deadline", later]
     common += ["--compiler", str(wrapper), "--poll", "0.02", "--variants", "rgb-only", "--expect", "rgb-only=600"]
