@@ -956,25 +956,95 @@ def _probe(ckpt: Path, heldout: Path | None) -> dict:
     return probe(str(ckpt), str(heldout), 4000)
 
 
+def table_parts(args, table, seeds: list[int]) -> tuple[list, list[int], dict | None]:
+    """What ``table`` reports: (variants, seeds) of the table over the protocol's seeds, and
+    the look's stop, if ``--look-out`` names a look that stopped a variant: {"look": its
+    look.json, "variants": those it stopped, "seeds": the look's} (the plan reports a stopped
+    arm on the look's seeds as it stands). A look that stopped every arm leaves the look's
+    seeds alone: every variant is reported there."""
+    if not getattr(args, "look_out", None):
+        return table, seeds, None
+    p = Path(args.look_out) / "look.json"
+    if not p.exists():
+        raise UnitError(f"{p}: no look was taken there")
+    res = json.loads(p.read_text())
+    if res.get("study") != args.study or res.get("seeds") != seeds:
+        raise UnitError(f"{p}: the look of study {res.get('study')!r} on seeds {res.get('seeds')}, not this one")
+    stopped = [v for v, _ in table if v not in res["variants_next"] and v != "rgb-only"]  # the arms
+    if not stopped:
+        return table, seeds, None
+    stop = {"look": str(p), "time": res["time"], "variants": stopped, "seeds": res["look_seeds"]}
+    if not res["variants_next"]:  # every arm stopped, and with them the reference's later seeds
+        return table, res["look_seeds"], stop
+    return [(v, x) for v, x in table if v not in stopped], seeds, stop
+
+
+def _runs(done: dict, units: list[tuple[str, int]]) -> list[dict]:
+    return [{k: x for k, x in done[u].items() if k not in ("protocol",)} for u in units]
+
+
+def _log_stats(r: dict) -> dict:
+    """A table's figures as results/log.jsonl keeps them."""
+    return {
+        "summary": {
+            v: {"pooled": x["pooled"], "ci95": x["ci95"], "seed_rates": x["seed_rates"]}
+            for v, x in r["summary"].items()
+        },
+        "paired": {
+            k: {"mean": x["mean"], "t95": x["t95"], "bootstrap95": x["bootstrap95"], "mcnemar_p": x["mcnemar"]["p"]}
+            for k, x in r["paired"].items()
+        },
+    }
+
+
+def stopped_markdown(r: dict) -> str:
+    """The section on what the plan's look stopped: named, and reported on the look's seeds."""
+    st = r["stopped_at_look"]
+    names, at = ", ".join(st["variants"]), ", ".join(map(str, st["seeds"]))
+    lines = [
+        "",
+        f"## Stopped at the look: {names}",
+        "",
+        f"The plan's one look ({st['look']}, taken {st['time']}) stopped {names}: from then on no unit of "
+        f"it started. As the plan says, a stopped arm is reported on the look's seeds ({at}) as it stands, "
+        "and it cannot win.",
+    ]
+    if "summary" not in st:  # every arm stopped: the table above is on the look's seeds
+        lines += ["", f"The table above is on the look's seeds ({at}) alone."]
+        return "\n".join(lines) + "\n"
+    sub = {k: r[k] for k in ("study", "config", "config_sha256", "git_commit", "episodes_per_task")}
+    sub.update(seeds=st["seeds"], summary=st["summary"], paired=st["paired"])
+    return "\n".join(lines) + "\n\n" + S.markdown(sub)
+
+
 def cmd_table(args) -> None:
-    """The study's table from its records, as run_study's tail computes it."""
+    """The study's table from its records, as run_study's tail computes it; with ``--look-out``,
+    a variant the plan's look stopped is reported on the look's seeds, apart."""
     table, seeds, base, common, protocol = setup(args)
     done = load_records(Path(args.records), protocol)
-    missing = [f"{v}-seed{s}" for v, _ in table for s in seeds if (v, s) not in done]
+    shown, shown_seeds, stop = table_parts(args, table, seeds)
+    units = [(v, s) for v, _ in shown for s in shown_seeds]
+    apart = []  # the stopped variants' units and the reference's, on the look's seeds
+    if stop and shown_seeds == seeds:
+        apart = [(v, s) for v in ["rgb-only", *stop["variants"]] for s in stop["seeds"]]
+    every = list(dict.fromkeys(units + apart))
+    missing = [f"{v}-seed{s}" for v, s in every if (v, s) not in done]
     if missing:
-        raise UnitError(f"{len(missing)} units not recorded yet: {missing}")
-    no_machine = sorted(f"{v}-seed{s}" for (v, s), r in done.items() if "machine" not in r)
+        hint = " (a variant the plan's look stopped: give --look-out)" if args.study in LOOK_ARMS and not stop else ""
+        raise UnitError(f"{len(missing)} units not recorded yet: {missing}{hint}")
+    recs = {u: done[u] for u in every}
+    no_machine = sorted(f"{v}-seed{s}" for (v, s), r in recs.items() if "machine" not in r)
     if no_machine:
         raise UnitError(f"records without the machine they trained on: {no_machine}")
-    precisions = sorted({x["machine"]["precision"] for r in done.values() for x in [r, *r.get("sessions", [])]})
+    precisions = sorted({x["machine"]["precision"] for r in recs.values() for x in [r, *r.get("sessions", [])]})
     if len(precisions) != 1:
         raise UnitError(f"the units trained at {len(precisions)} precisions: {precisions}")
-    data_ids = sorted({r["data"]["content_sha256"] for r in done.values()})
+    data_ids = sorted({r["data"]["content_sha256"] for r in recs.values()})
     if len(data_ids) != 1:
         raise UnitError(f"the units were trained on {len(data_ids)} different data sets: {data_ids}")
-    runs = [{k: x for k, x in done[(v, s)].items() if k not in ("protocol",)} for v, _ in table for s in seeds]
-    prov = S.provenance_check(runs, args.allow_mixed)
-    order = [v for v, _ in table]
+    runs = _runs(done, units)
+    prov = S.provenance_check(_runs(done, every), args.allow_mixed)
+    order = [v for v, _ in shown]
     summary = S.summarise(runs, order)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -982,24 +1052,34 @@ def cmd_table(args) -> None:
         "study": args.study,
         "config": str(args.config),
         "config_sha256": base.sha256(),
-        "seeds": seeds,
+        "seeds": shown_seeds,
         "episodes_per_task": args.episodes,
         "variants": order,
-        "variants_left_out": [v for v, _ in S.STUDIES[args.study] if v not in order],
+        "variants_left_out": [v for v, _ in S.STUDIES[args.study] if v not in {t for t, _ in table}],
         "tasks": base.data.tasks,
         "runs": runs,
         "summary": summary,
-        "paired": S.paired(runs, order, seeds),
+        "paired": S.paired(runs, order, shown_seeds),
         "provenance": prov,
         "skipped": {},
         "git_commit": S._git_commit(),
-        "seconds": sum(r["seconds"] for r in runs),
+        "seconds": sum(r["seconds"] for r in recs.values()),
         "units": str(args.records),
         "data_content_sha256": data_ids[0],
         "precision": precisions[0],
-        "machines": sorted({f"{r['machine']['cpu']} ({r['machine']['isa']})" for r in done.values()}),
+        "machines": sorted({f"{r['machine']['cpu']} ({r['machine']['isa']})" for r in recs.values()}),
     }
-    result["instruments"] = training_instruments(Path(args.records), [(v, s) for v, _ in table for s in seeds])
+    if stop:
+        result["stopped_at_look"] = dict(stop)
+    if apart:
+        runs_apart = _runs(done, apart)
+        order_apart = ["rgb-only", *stop["variants"]]
+        result["stopped_at_look"].update(
+            runs=runs_apart,
+            summary=S.summarise(runs_apart, order_apart),
+            paired=S.paired(runs_apart, order_apart, stop["seeds"]),
+        )
+    result["instruments"] = training_instruments(Path(args.records), every)
     if args.study == "hard" and all(
         k in result["paired"] for k in ("rgbd - rgb-only", "trikd - rgb-only", "trikd - joint")
     ):
@@ -1011,6 +1091,8 @@ def cmd_table(args) -> None:
             f"\nVariants: {', '.join(order)} of the study's table; left out (--variants): "
             f"{', '.join(result['variants_left_out'])}.\n"
         )
+    if stop:
+        md += stopped_markdown(result)
     md += instruments_markdown(result["instruments"])
     (out / "study.md").write_text(md)
     S.plot(result, out / "study.png")
@@ -1026,13 +1108,7 @@ def cmd_table(args) -> None:
         "out": str(out),
         "units": str(args.records),
         "variants_left_out": result["variants_left_out"],
-        "summary": {
-            v: {"pooled": x["pooled"], "ci95": x["ci95"], "seed_rates": x["seed_rates"]} for v, x in summary.items()
-        },
-        "paired": {
-            k: {"mean": x["mean"], "t95": x["t95"], "bootstrap95": x["bootstrap95"], "mcnemar_p": x["mcnemar"]["p"]}
-            for k, x in result["paired"].items()
-        },
+        **_log_stats(result),
         "runs": [
             {
                 "variant": r["variant"],
@@ -1042,9 +1118,14 @@ def cmd_table(args) -> None:
                 "checkpoint_sha256": r["checkpoint_sha256"],
                 "artifact_sha256": r["artifact_sha256"],
             }
-            for r in runs
+            for r in _runs(done, every)
         ],
     }
+    if stop:
+        row["stopped_at_look"] = {
+            **{k: stop[k] for k in ("look", "variants", "seeds")},
+            **(_log_stats(result["stopped_at_look"]) if apart else {}),
+        }
     if "decision" in result:
         row["decision"] = result["decision"]
     with open(args.log, "a") as f:
@@ -1399,6 +1480,11 @@ def main(argv=None) -> int:
     t.add_argument("--out", required=True)
     t.add_argument("--log", required=True, help="results/log.jsonl to append the study's row to")
     t.add_argument("--allow-mixed", action="store_true")
+    t.add_argument(
+        "--look-out",
+        help="where the plan's look went (run --look-out): a variant it stopped is reported on the look's "
+        "seeds, in a section of its own, and the table covers the others on every seed",
+    )
     lk = sub.choices["look"]
     lk.add_argument("--look-seeds", required=True, help="the seeds the plan's one look reads, e.g. 6,7,8")
     lk.add_argument("--out", required=True, help="where look.json and look.md go")

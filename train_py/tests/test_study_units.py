@@ -1308,6 +1308,77 @@ def test_run_before_its_look_seeds_are_recorded_takes_no_look_and_stops_nothing(
     assert not (tmp / "look").exists() and "== look" not in capsys.readouterr().out
 
 
+def test_the_table_after_the_look_reports_a_stopped_arm_on_the_looks_seeds_apart(study_setup, monkeypatch, capsys):
+    tmp, cfg, calls = study_setup
+    u = _units()
+    monkeypatch.setattr(S, "build_and_evaluate", _exact_rates_fake(calls, LOOK_RATES))
+    ft = ["--study", "frozen-teacher"]
+    look = ["--look-out", str(tmp / "look")]
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work")), *ft, "--look-seeds", "0,1", *look]) == 0
+    head = "step,loss,actor_student,spatial,temporal,action,lr,grad_norm\n"
+    (tmp / "records/trikd-frozen-seed0/run__metrics.csv").write_text(head + "1000,0,0,1.5,0,0,1e-4,3\n")
+    table = ["table", *_args(cfg, tmp, "--out", str(tmp / "t"), "--log", str(tmp / "log.jsonl")), *ft]
+    capsys.readouterr()
+    assert u.main(table) == 2  # arm 3 stopped: seed 2 has no trikd-frozen unit
+    err = capsys.readouterr().err
+    assert (
+        "1 units not recorded yet: ['trikd-frozen-seed2'] (a variant the plan's look stopped: give --look-out)" in err
+    )
+    assert u.main([*table, "--look-out", str(tmp / "nowhere")]) == 2
+    assert "no look was taken there" in capsys.readouterr().err
+
+    assert u.main([*table, *look]) == 0
+    r = json.loads((tmp / "t/study.json").read_text())
+    # arm 1 on every seed (LOOK_RATES: +40, -20, -40 points)
+    assert r["variants"] == ["rgb-only", "rgbd"] and r["seeds"] == [0, 1, 2] and r["variants_left_out"] == []
+    assert list(r["paired"]) == ["rgbd - rgb-only"]
+    assert r["paired"]["rgbd - rgb-only"]["per_seed"] == pytest.approx([0.4, -0.2, -0.4])
+    # arm 3 on the look's seeds, with the reference's units of those seeds: the look's own figures
+    st = r["stopped_at_look"]
+    assert st["variants"] == ["trikd-frozen"] and st["seeds"] == [0, 1] and st["look"] == str(tmp / "look/look.json")
+    assert [(x["variant"], x["seed"]) for x in st["runs"]] == [
+        ("rgb-only", 0),
+        ("rgb-only", 1),
+        ("trikd-frozen", 0),
+        ("trikd-frozen", 1),
+    ]
+    assert list(st["paired"]) == ["trikd-frozen - rgb-only"]
+    taken = json.loads((tmp / "look/look.json").read_text())["paired"]["trikd-frozen - rgb-only"]
+    assert st["paired"]["trikd-frozen - rgb-only"]["per_seed"] == pytest.approx([-0.2, 0.2])
+    assert st["paired"]["trikd-frozen - rgb-only"]["t95"] == pytest.approx(taken["t95"])
+    assert st["summary"]["rgb-only"]["seed_rates"] == pytest.approx([0.4, 0.4])
+    assert st["summary"]["trikd-frozen"]["success"] == 2 * 1 + 2 * 3  # 1 and 3 of 5 episodes (0.2, 0.6), 2 tasks
+    assert list(r["instruments"]) == ["trikd-frozen-seed0"]  # a stopped unit's L_SD is still reported
+    md = (tmp / "t/study.md").read_text()
+    assert "## Stopped at the look: trikd-frozen" in md and "seeds [0, 1], 5 episodes" in md
+    assert "| trikd-frozen - rgb-only | -20.0, +20.0 | " in md  # mean 0 (printed -0.0: float noise)
+    assert "| rgbd - rgb-only | +40.0, -20.0, -40.0 | -6.7 |" in md
+    row = json.loads((tmp / "log.jsonl").read_text().splitlines()[-1])
+    assert len(row["runs"]) == 8 and set(row["paired"]) == {"rgbd - rgb-only"}
+    assert row["stopped_at_look"]["variants"] == ["trikd-frozen"]
+    assert set(row["stopped_at_look"]["paired"]) == {"trikd-frozen - rgb-only"}
+    assert r["seconds"] == sum(
+        json.loads((tmp / f"records/{v}-seed{s}/record.json").read_text())["seconds"]
+        for v, s in [("rgb-only", 0), ("rgb-only", 1), ("rgb-only", 2), ("rgbd", 0), ("rgbd", 1), ("rgbd", 2)]
+        + [("trikd-frozen", 0), ("trikd-frozen", 1)]
+    )
+
+    # a look that stopped both arms: every variant is reported on the look's seeds alone
+    both = json.loads((tmp / "look/look.json").read_text())
+    (tmp / "look2").mkdir()
+    (tmp / "look2/look.json").write_text(json.dumps({**both, "variants_next": []}))
+    assert u.main([*table, "--look-out", str(tmp / "look2")]) == 0
+    r = json.loads((tmp / "t/study.json").read_text())
+    assert r["variants"] == ["rgb-only", "rgbd", "trikd-frozen"] and r["seeds"] == [0, 1]
+    assert r["paired"]["rgbd - rgb-only"]["per_seed"] == pytest.approx([0.4, -0.2])
+    assert r["stopped_at_look"]["variants"] == ["rgbd", "trikd-frozen"] and "summary" not in r["stopped_at_look"]
+    assert "The table above is on the look's seeds (0, 1) alone." in (tmp / "t/study.md").read_text()
+    # a look of other seeds is not this study's
+    (tmp / "look2/look.json").write_text(json.dumps({**both, "seeds": [0, 1, 2, 3]}))
+    assert u.main([*table, "--look-out", str(tmp / "look2")]) == 2
+    assert "not this one" in capsys.readouterr().err
+
+
 def test_before_the_look_its_seeds_units_come_first_even_carried_over(study_setup, monkeypatch, capsys):
     tmp, cfg, calls = study_setup
     u = _units()
