@@ -4,8 +4,9 @@
 # their protocol — study frozen-teacher on range heatmaps, seeds 6-11, in data files of their
 # own. Records in results/hard-explore-runs/, the unit in progress in results/hard-explore-carry/.
 # The plan's one look is taken as soon as seeds 6-8 are recorded (results/hard-explore-look/),
-# and from then on only the variants its rule lets run on start; if it stops both arms, arm 2's
-# session (scripts/hard-explore-128-session.sh) follows with the same deadline and options.
+# and from then on only the variants its rule lets run on start; once it has stopped both arms,
+# or once every unit it let run on is recorded, arm 2's session (scripts/hard-explore-128-session.sh)
+# follows with the same deadline and options.
 #
 #   MONOLIFT_NO_BF16=1 bash scripts/hard-explore-session.sh 2026-12-25T02:10 --lanes 2 [--expect rgbd=270 ...] [>> logs/hard-explore.log]
 set -euo pipefail
@@ -14,14 +15,28 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 deadline="$1"
 shift
 commit=2f09240  # results/hard-explore.md: the plan
+seeds=6,7,8,9,10,11
 bash "$root/scripts/study-session.sh" hard-explore "$commit" "$deadline" \
-  --study frozen-teacher --config models/hard.toml --seeds 6,7,8,9,10,11 --episodes 30 \
+  --study frozen-teacher --config models/hard.toml --seeds "$seeds" --episodes 30 \
   --set 'data.heatmap_range=[1.1,2.5]' --set data.path=data/hard-explore.hdf5 \
   --set data.heldout_path=data/hard-explore-heldout.hdf5 \
   --look-seeds 6,7,8 --look-out "$root/results/hard-explore-look" "$@"
-# Both arms stopped at the look: the plan's arm 2 starts, in what is left of this session.
+# Arm 2 comes after arms 1 and 3 (the plan, "Arm 2"): it starts, in what is left of this session,
+# once the look has stopped both arms, or once every unit the look let run on is recorded.
 look="$root/results/hard-explore-look/look.json"
-if [ -f "$look" ] && python3 -c 'import json, sys; sys.exit(json.load(open(sys.argv[1]))["variants_next"] != [])' "$look"; then
-  echo "hard-explore-session: the look stopped arms 1 and 3 ($look); arm 2 starts: scripts/hard-explore-128-session.sh"
+if [ -f "$look" ] && why="$(python3 - "$look" "$root/results/hard-explore-runs" "$seeds" <<'PY'
+import json, pathlib, sys
+look, records, seeds = json.load(open(sys.argv[1])), pathlib.Path(sys.argv[2]), sys.argv[3].split(",")
+on = look["variants_next"]
+if not on:
+    print("the look stopped arms 1 and 3")
+    sys.exit(0)
+left = [f"{v}-seed{s}" for v in on for s in seeds if not (records / f"{v}-seed{s}" / "record.json").exists()]
+if left:
+    sys.exit(1)
+print(f"every unit the look let run on ({', '.join(on)}, seeds {', '.join(seeds)}) is recorded")
+PY
+)"; then
+  echo "hard-explore-session: $why ($look); arm 2 starts: scripts/hard-explore-128-session.sh"
   exec bash "$root/scripts/hard-explore-128-session.sh" "$deadline" "$@"
 fi

@@ -1525,7 +1525,7 @@ def test_a_later_seeds_unit_in_another_lane_stops_when_the_look_stops_its_arm_an
     assert json.loads((tmp / "look/look.json").read_text())["variants_next"] == []
 
 
-def test_hard_explore_session_passes_the_look_and_starts_arm_2_only_when_the_look_stops_both_arms(tmp_path):
+def test_hard_explore_session_passes_the_look_and_starts_arm_2_when_the_look_stops_both_arms_or_arm_1_ends(tmp_path):
     import shutil
     import subprocess
 
@@ -1547,5 +1547,18 @@ def test_hard_explore_session_passes_the_look_and_starts_arm_2_only_when_the_loo
     look.parent.mkdir(parents=True)
     look.write_text(json.dumps({"variants_next": ["rgb-only", "rgbd"]}))  # arm 3 stopped: arm 1 runs on
     assert len(session()) == 1
+    # arm 1 runs on to seed 11: arm 2 follows once its last unit is recorded, not before
+    for v in ("rgb-only", "rgbd"):
+        for s in range(6, 12):
+            if (v, s) != ("rgbd", 11):
+                (tmp_path / f"results/hard-explore-runs/{v}-seed{s}").mkdir(parents=True)
+                (tmp_path / f"results/hard-explore-runs/{v}-seed{s}/record.json").write_text("{}")
+    (tmp_path / "results/hard-explore-runs/trikd-frozen-seed6").mkdir()  # a stopped arm's unit counts for nothing
+    assert len(session()) == 1
+    (tmp_path / "results/hard-explore-runs/rgbd-seed11").mkdir()
+    assert len(session()) == 1  # a unit's directory without its record: not recorded
+    (tmp_path / "results/hard-explore-runs/rgbd-seed11/record.json").write_text("{}")
+    assert session()[1] == "hard-explore-128-session.sh 2026-12-25T06:04 --lanes 2"
     look.write_text(json.dumps({"variants_next": []}))  # both stopped
+    shutil.rmtree(tmp_path / "results/hard-explore-runs")
     assert session()[1] == "hard-explore-128-session.sh 2026-12-25T06:04 --lanes 2"
