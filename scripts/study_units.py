@@ -956,14 +956,15 @@ def _probe(ckpt: Path, heldout: Path | None) -> dict:
     return probe(str(ckpt), str(heldout), 4000)
 
 
-def table_parts(args, table, seeds: list[int]) -> tuple[list, list[int], dict | None]:
-    """What ``table`` reports: (variants, seeds) of the table over the protocol's seeds, and
-    the look's stop, if ``--look-out`` names a look that stopped a variant: {"look": its
-    look.json, "variants": those it stopped, "seeds": the look's} (the plan reports a stopped
-    arm on the look's seeds as it stands). A look that stopped every arm leaves the look's
-    seeds alone: every variant is reported there."""
+def table_parts(args, table, seeds: list[int]) -> tuple[list, list[int], dict | None, list]:
+    """What ``table`` reports: (variants, seeds) of the table over the protocol's seeds; the
+    look's stop, if ``--look-out`` names a look that stopped a variant: {"look": its look.json,
+    "variants": those it stopped, "seeds": the look's}; and the units reported apart, the
+    stopped variants' and the reference's on the look's seeds (the plan reports a stopped arm
+    there as it stands). A look that stopped every arm leaves the look's seeds alone: every
+    variant is reported there, and nothing apart."""
     if not getattr(args, "look_out", None):
-        return table, seeds, None
+        return table, seeds, None, []
     p = Path(args.look_out) / "look.json"
     if not p.exists():
         raise UnitError(f"{p}: no look was taken there")
@@ -972,11 +973,13 @@ def table_parts(args, table, seeds: list[int]) -> tuple[list, list[int], dict | 
         raise UnitError(f"{p}: the look of study {res.get('study')!r} on seeds {res.get('seeds')}, not this one")
     stopped = [v for v, _ in table if v not in res["variants_next"] and v != "rgb-only"]  # the arms
     if not stopped:
-        return table, seeds, None
-    stop = {"look": str(p), "time": res["time"], "variants": stopped, "seeds": res["look_seeds"]}
+        return table, seeds, None, []
+    look = res["look_seeds"]
+    stop = {"look": str(p), "time": res["time"], "variants": stopped, "seeds": look}
     if not res["variants_next"]:  # every arm stopped, and with them the reference's later seeds
-        return table, res["look_seeds"], stop
-    return [(v, x) for v, x in table if v not in stopped], seeds, stop
+        return table, look, stop, []
+    apart = [(v, s) for v in ["rgb-only", *stopped] for s in look]
+    return [(v, x) for v, x in table if v not in stopped], seeds, stop, apart
 
 
 def _runs(done: dict, units: list[tuple[str, int]]) -> list[dict]:
@@ -1022,11 +1025,8 @@ def cmd_table(args) -> None:
     a variant the plan's look stopped is reported on the look's seeds, apart."""
     table, seeds, base, common, protocol = setup(args)
     done = load_records(Path(args.records), protocol)
-    shown, shown_seeds, stop = table_parts(args, table, seeds)
+    shown, shown_seeds, stop, apart = table_parts(args, table, seeds)
     units = [(v, s) for v, _ in shown for s in shown_seeds]
-    apart = []  # the stopped variants' units and the reference's, on the look's seeds
-    if stop and shown_seeds == seeds:
-        apart = [(v, s) for v in ["rgb-only", *stop["variants"]] for s in stop["seeds"]]
     every = list(dict.fromkeys(units + apart))
     missing = [f"{v}-seed{s}" for v, s in every if (v, s) not in done]
     if missing:
@@ -1043,7 +1043,8 @@ def cmd_table(args) -> None:
     if len(data_ids) != 1:
         raise UnitError(f"the units were trained on {len(data_ids)} different data sets: {data_ids}")
     runs = _runs(done, units)
-    prov = S.provenance_check(_runs(done, every), args.allow_mixed)
+    runs_every = _runs(done, every)
+    prov = S.provenance_check(runs_every, args.allow_mixed)
     order = [v for v, _ in shown]
     summary = S.summarise(runs, order)
     out = Path(args.out)
@@ -1118,7 +1119,7 @@ def cmd_table(args) -> None:
                 "checkpoint_sha256": r["checkpoint_sha256"],
                 "artifact_sha256": r["artifact_sha256"],
             }
-            for r in _runs(done, every)
+            for r in runs_every
         ],
     }
     if stop:
