@@ -176,27 +176,31 @@ def ensure_teachers_chosen(table, seeds: list[int], done: dict, args) -> None:
 
 
 def ensure_same_data(args, base, common: list[str], done: dict) -> None:
-    """Before any unit trains: the data the recorded units trained on is the data here. A
-    fresh checkout has no data; the frozen commit's data stage makes it (as a build would:
-    the collection is seeded, and a file that holds it is kept), then its content hash must
-    equal the records'."""
+    """Before any unit trains: the data (and held-out data) the recorded units trained on is
+    the data here. A fresh checkout has neither; the frozen commit's data stage makes them (as
+    a build would: the collection is seeded, and a file that holds it is kept), then their
+    content hashes must equal the records'. The stage runs here, before the lanes, whenever
+    one of the two files is missing (a session cut off between them left only the first):
+    otherwise each lane's build would collect the missing one into the same file at once."""
     data = Path(base.data.path)
-    if not data.exists():
+    heldout = Path(base.data.heldout_path) if base.data.heldout_path else None
+    if any(p is not None and not p.exists() for p in (data, heldout)):
         sets = [x for a in common + ["loss.variant=rgb-only"] for x in ("--set", a)]  # no heatmaps: builds add them
         r = subprocess.run(
             [sys.executable, "-m", "monolift_train", "data", "--config", str(args.config), *sets], cwd=S.REPO
         )
         if r.returncode:
             raise UnitError(f"the data stage failed (exit {r.returncode})")
-    want = sorted({r["data"]["content_sha256"] for r in done.values()})
-    if not want:
-        return
-    got = h5_content_sha256(data)
-    if want != [got]:
-        raise UnitError(
-            f"{data}: its demonstrations (content sha256 {got[:16]}) are not those the recorded units "
-            f"trained on ({[w[:16] for w in want]}); a unit trained on them would not pair"
-        )
+    for what, path, key in (("demonstrations", data, "data"), ("held-out demonstrations", heldout, "heldout")):
+        want = sorted({(r.get(key) or {}).get("content_sha256") for r in done.values()} - {None})
+        if not want or path is None:
+            continue
+        got = h5_content_sha256(path)
+        if want != [got]:
+            raise UnitError(
+                f"{path}: its {what} (content sha256 {got[:16]}) are not those of the recorded units "
+                f"({[w[:16] for w in want]}); a unit run on them would not pair"
+            )
 
 
 def h5_content_sha256(path: Path) -> str:

@@ -159,8 +159,45 @@ def test_a_new_session_refuses_data_other_than_the_records(study_setup, capsys):
     with h5py.File(tmp / "d.hdf5", "a") as f:  # other demonstrations: refused before anything trains
         f["x"][0] = 5
     assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"))]) == 2
-    assert "are not those the recorded units trained on" in capsys.readouterr().err
+    assert "its demonstrations (content sha256" in capsys.readouterr().err
     assert len(calls) == n
+
+
+def test_a_missing_held_out_file_is_collected_before_the_lanes_and_checked(study_setup, monkeypatch, capsys):
+    """A session cut off after the data file and before the held-out one: the next session's
+    data stage runs first (not each lane's build at once), and the held-out data must be the
+    records' as the training data must."""
+    tmp, cfg, calls = study_setup
+    heldout = tmp / "h.hdf5"
+    cfg.write_text(cfg.read_text().replace("[train]", f'heldout_path = "{heldout}"\n[train]'))
+    u = _units()
+    real, stages = u.subprocess.run, []
+
+    def run(argv, *a, **k):
+        if argv[1:4] == ["-m", "monolift_train", "data"]:  # the frozen data stage: writes what is missing
+            stages.append(argv)
+            if not heldout.exists():
+                with h5py.File(heldout, "w") as f:
+                    f["x"] = np.arange(4)
+            return u.subprocess.CompletedProcess(argv, 0)
+        return real(argv, *a, **k)
+
+    monkeypatch.setattr(u.subprocess, "run", run)
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"))]) == 0
+    assert len(stages) == 1 and "loss.variant=rgb-only" in stages[0]  # no heatmaps: builds add them
+    assert len(calls) == 12  # every unit, each recorded with the held-out data's hash
+    for p in (tmp / "records").glob("*/record.json"):
+        assert json.loads(p.read_text())["heldout"]["content_sha256"] == u.h5_content_sha256(heldout)
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"))]) == 0
+    assert len(stages) == 1 and len(calls) == 12  # both files there: no stage; nothing left
+    with h5py.File(heldout, "a") as f:  # other held-out demonstrations: refused before anything trains
+        f["x"][0] = 7
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"))]) == 2
+    assert f"{heldout}: its held-out demonstrations (content sha256" in capsys.readouterr().err
+    assert len(calls) == 12
+    heldout.unlink()  # gone: collected again (seeded: the records' data), checked, nothing left to run
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"))]) == 0
+    assert len(stages) == 2 and len(calls) == 12
 
 
 def test_no_unit_starts_that_would_end_after_the_deadline(study_setup, capsys):
