@@ -6,7 +6,8 @@
 # The plan's one look is taken as soon as seeds 6-8 are recorded (results/hard-explore-look/),
 # and from then on only the variants its rule lets run on start; once it has stopped both arms,
 # or once every unit it let run on is recorded, arm 2's session (scripts/hard-explore-128-session.sh)
-# follows with the same deadline and options.
+# follows with the same deadline and options, unless one of arm 2's sessions runs already (its
+# lanes may be started beside arm 1's last units: the plan orders the arms only to spend the machine).
 #
 #   MONOLIFT_NO_BF16=1 bash scripts/hard-explore-session.sh 2026-12-25T02:10 --lanes 2 [--expect rgbd=270 ...] [>> logs/hard-explore.log]
 set -euo pipefail
@@ -37,6 +38,11 @@ if left:
 print(f"every unit the look let run on ({', '.join(on)}, seeds {', '.join(seeds)}) is recorded")
 PY
 )"; then
+  held="$root/results/.hard-explore-128-runs.run.lock"  # study_units.py's sole_run: arm 2 runs already
+  if [ -f "$held" ] && ! flock -n "$held" true; then
+    echo "hard-explore-session: $why ($look); arm 2 runs already ($(cat "$held")): not started again"
+    exit 0
+  fi
   echo "hard-explore-session: $why ($look); arm 2 starts: scripts/hard-explore-128-session.sh"
   exec bash "$root/scripts/hard-explore-128-session.sh" "$deadline" "$@"
 fi

@@ -414,7 +414,39 @@ def local_time(iso: str) -> dt.datetime:
     return t.astimezone().replace(tzinfo=None) if t.tzinfo else t
 
 
+@contextlib.contextmanager
+def sole_run(records: Path):
+    """Held for the whole of ``run``: one run per study at a time. A second run of the same
+    records (a session script started twice; a study's own session chained into while another
+    of its sessions runs) would claim the same units into the same directories; it is refused
+    at once, naming the pid that holds the study. Beside the records, so it is never committed."""
+    records.parent.mkdir(parents=True, exist_ok=True)
+    with open(records.parent / f".{records.name}.run.lock", "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            who = f.read().strip() or "another process"
+            raise UnitError(
+                f"{records}: another study_units.py run of this study is running ({who}); "
+                f"one at a time (it claims the same units)"
+            ) from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"pid {os.getpid()} on {platform.node()}, since {time.strftime('%Y-%m-%dT%H:%M:%S')}\n")
+        f.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def cmd_run(args) -> None:
+    with sole_run(Path(args.records)):
+        _run(args)
+
+
+def _run(args) -> None:
     table, seeds, base, common, protocol = setup(args)
     out, records = Path(args.out), Path(args.records)
     carry = Path(args.carry) if args.carry else None

@@ -200,6 +200,30 @@ def test_a_missing_held_out_file_is_collected_before_the_lanes_and_checked(study
     assert len(stages) == 2 and len(calls) == 12
 
 
+def test_a_second_run_of_the_same_study_is_refused_while_one_runs(study_setup, capsys):
+    """Two runs of one study's records would claim the same units into the same directories
+    (a session script started twice, or a study's session chained into while another of its
+    sessions runs): the second is refused at once, naming the holder."""
+    import fcntl
+
+    tmp, cfg, calls = study_setup
+    u = _units()
+    lock = tmp / ".records.run.lock"
+    with open(lock, "a+") as held:  # a run in progress: its lock, its line
+        fcntl.flock(held, fcntl.LOCK_EX)
+        held.write("pid 4242 on host, since 2026-12-25T13:00:00\n")
+        held.flush()
+        assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"))]) == 2
+        err = capsys.readouterr().err
+        assert "another study_units.py run of this study is running (pid 4242 on host" in err
+        assert calls == [] and not (tmp / "work").exists()
+        fcntl.flock(held, fcntl.LOCK_UN)
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"))]) == 0  # it ended: this one runs
+    assert len(calls) == 12
+    assert lock.read_text().startswith(f"pid {os.getpid()} on ")  # the holder's line, for the next refusal
+    assert u.main(["run", *_args(cfg, tmp, "--out", str(tmp / "work"))]) == 0  # the lock is let go at the end
+
+
 def test_no_unit_starts_that_would_end_after_the_deadline(study_setup, capsys):
     tmp, cfg, calls = study_setup
     u = _units()
@@ -1231,6 +1255,22 @@ def test_study_commit_commits_the_records_carry_and_look_only_and_waits_for_a_mo
         "results/hard-explore-look/look.json",
         "results/hard-explore-runs/rgbd-seed0/record.json",
     ]
+    # another study's commit in progress in this checkout (its session beside this one): waits.
+    # The carry now holds only an ignored unit being written: it is left out of the commit
+    # (`commit --only` of a folder git does not know fails)
+    (repo / "results/hard-explore-runs/rgbd-seed1").mkdir()
+    (repo / "results/hard-explore-runs/rgbd-seed1/record.json").write_text("{}")
+    import fcntl
+
+    with open(repo / "results/.study-commit.lock", "a") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+        _time.sleep(1.0)
+        assert proc.poll() is None and git("log", "-1", "--format=%s") == "hard-explore: 1 units recorded\n"
+        fcntl.flock(held, fcntl.LOCK_UN)
+    out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and git("log", "-1", "--format=%s") == "hard-explore: 2 units recorded (mid-session)\n"
+    assert "results/.study-commit.lock" not in git("ls-files", "results")
 
 
 def test_the_table_reports_each_distilling_units_l_sd_from_its_metrics(study_setup):
@@ -1596,6 +1636,15 @@ def test_hard_explore_session_passes_the_look_and_starts_arm_2_when_the_look_sto
     assert len(session()) == 1  # a unit's directory without its record: not recorded
     (tmp_path / "results/hard-explore-runs/rgbd-seed11/record.json").write_text("{}")
     assert session()[1] == "hard-explore-128-session.sh 2026-12-25T06:04 --lanes 2"
+    import fcntl
+
+    with open(tmp_path / "results/.hard-explore-128-runs.run.lock", "a+") as held:  # arm 2 runs beside: not again
+        fcntl.flock(held, fcntl.LOCK_EX)
+        held.write("pid 4242 on host, since 2026-12-25T13:00:00\n")
+        held.flush()
+        assert len(session()) == 1
+        fcntl.flock(held, fcntl.LOCK_UN)
+    assert session()[1] == "hard-explore-128-session.sh 2026-12-25T06:04 --lanes 2"  # it ended: follows
     look.write_text(json.dumps({"variants_next": []}))  # both stopped
     shutil.rmtree(tmp_path / "results/hard-explore-runs")
     assert session()[1] == "hard-explore-128-session.sh 2026-12-25T06:04 --lanes 2"
